@@ -1,0 +1,1 @@
+"""Shells around formation.control: the leader and the followers (next issue)."""

@@ -1,0 +1,204 @@
+"""Barrier-function follower law (METHOD.md; Han, Huang & Panagou, ACC 2018 style recentred barriers).
+
+One code path: the follower processes and the planner's prediction both call these functions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formation.geometry import World
+from formation.params import Clearances, ControlParams, Safety
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class Model:
+    """Everything the controller and the planner's prediction need: world, safety, gains."""
+
+    world: World
+    safety: Safety = field(default_factory=Safety)
+    control: ControlParams = field(default_factory=ControlParams)
+
+    @property
+    def pair_min(self) -> float:
+        return self.safety.pair_min(self.world.robot)
+
+    @property
+    def clear(self) -> Clearances:
+        return Clearances.of(self.safety, self.control)
+
+    def with_world(self, world: World) -> Model:
+        return Model(world, self.safety, self.control)
+
+
+def _band_coef(s: Array, lo: float, hi: float) -> Array:
+    """d/ds-derived coefficient of the recentred collision barrier V = (min{0, (s - hi^2)/(s - lo^2)})^2.
+
+    grad V = coef * grad(s) / 2 with coef = 4 (s - a)(a - b)/(s - b)^3, a = hi^2, b = lo^2; zero outside
+    lo < sqrt(s) < hi (C^1 at hi). Below lo the barrier is undefined; we clamp to just above lo.
+    """
+    a, b = hi * hi, lo * lo
+    s = np.maximum(s, b * (1 + 1e-4) + 1e-12)
+    active = s < a
+    return np.where(active, 4.0 * (s - a) * (a - b) / (s - b) ** 3, 0.0)
+
+
+def _conn_coef(s: Array, r_a: float, r_s: float) -> Array:
+    """Coefficient of the connectivity barrier V^m = (min{0, (r_a^2 - s)/(r_s^2 - s)})^2:
+    grad V^m = coef * grad(s) / 2, coef = 4 (A - s)(A - B)/(B - s)^3, A = r_a^2, B = r_s^2."""
+    a, b = r_a * r_a, r_s * r_s
+    s = np.minimum(s, b * (1 - 1e-4))
+    return np.where(s > a, 4.0 * (a - s) * (a - b) / (b - s) ** 3, 0.0)
+
+
+def _band_value(s: Array, lo: float, hi: float) -> Array:
+    a, b = hi * hi, lo * lo
+    s = np.maximum(s, b * (1 + 1e-4) + 1e-12)
+    return np.where(s < a, ((s - a) / (s - b)) ** 2, 0.0)
+
+
+def potential(x: Array, tau: Array, model: Model) -> float:
+    """V of `potential_gradient` (for gradient checks and diagnostics), x and tau (N, 2)."""
+    c, sf = model.control, model.safety
+    n = x.shape[0]
+    y = x - tau
+    v = 0.0
+    if n > 1:
+        v += 0.5 * c.k_f * float(np.sum((y[1:] - y[0]) ** 2))
+        iu = np.triu_indices(n, 1)
+        if n > 2 and c.k_n > 0:
+            yf = y[1:]
+            dyf = yf[:, None] - yf[None]
+            v += 0.5 * c.k_n / (n - 1) * float(np.sum(dyf**2)) / 2
+        d = x[:, None, :] - x[None, :, :]
+        s = np.sum(d * d, axis=-1)[iu]
+        v += c.k_c * float(np.sum(_band_value(s, model.pair_min, sf.d_c)))
+        a, b = (c.r_a_frac * sf.r_s) ** 2, sf.r_s**2
+        sm = np.minimum(s, b * (1 - 1e-4))
+        v += c.k_m * float(np.sum(np.where(sm > a, ((a - sm) / (b - sm)) ** 2, 0.0)))
+    if model.world.n_obstacles and c.k_o > 0:
+        cl = model.clear
+        dist, _ = model.world.clearances(x)
+        v += c.k_o * float(np.sum(np.where(dist > 0, _band_value(dist * dist, cl.c_s, cl.c_c), 0.0)))
+    return v
+
+
+Obs = tuple[Array, Array]  # per-obstacle clearances (N, K) and their gradients (N, K, 2)
+
+
+def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = None) -> Array:
+    """grad_i V for every agent i, x and tau of shape (N, 2) (row 0 = leader). Returns (N, 2).
+
+    V = k_f/2 sum_i ||Y_i0||^2 + k_n/(2(N-1)) sum_{i<j, i,j>=1} ||Y_ij||^2
+        + k_c sum V^c(X_ij) + k_m sum V^m(X_ij) + k_o sum_i sum_obs V^o(clearance)
+    Decision (METHOD gap): the formation edges are the complete graph, with leader edges weighted
+    k_f and follower-follower edges k_n/(N-1), so the rigid-translation mode decays at rate k k_f
+    for any N (with equal weights it slows down like 1/N).
+    """
+    c = model.control
+    sf = model.safety
+    n = x.shape[0]
+    y = x - tau
+    grad = np.zeros_like(x)
+    if n > 1:
+        grad[1:] += c.k_f * (y[1:] - y[0])
+        grad[0] -= c.k_f * np.sum(y[1:] - y[0], axis=0)
+        if n > 2 and c.k_n > 0:
+            yf = y[1:]
+            grad[1:] += c.k_n / (n - 1) * ((n - 1) * yf - yf.sum(axis=0))
+        d = x[:, None, :] - x[None, :, :]  # X_ij
+        s = np.einsum("ijk,ijk->ij", d, d)
+        r_a = c.r_a_frac * sf.r_s
+        np.fill_diagonal(s, 0.5 * (sf.d_c * sf.d_c + r_a * r_a))  # between both bands: no self-term
+        # each barrier only where some pair is inside its band (they are zero elsewhere)
+        coef = None
+        if c.k_c > 0 and float(s.min()) < sf.d_c * sf.d_c:
+            coef = c.k_c * _band_coef(s, model.pair_min, sf.d_c)
+        if c.k_m > 0 and float(s.max()) > r_a * r_a:
+            cm = c.k_m * _conn_coef(s, r_a, sf.r_s)
+            coef = cm if coef is None else coef + cm
+        if coef is not None:
+            grad += np.einsum("ij,ijk->ik", coef, d)
+    if model.world.n_obstacles and c.k_o > 0:
+        cl = model.clear
+        dist, g = obs if obs is not None else model.world.clearances(x)
+        if float(dist.min()) < cl.c_c:
+            coef_o = np.where(dist > 0, c.k_o * _band_coef(dist * dist, cl.c_s, cl.c_c), 0.0)
+            # grad of (d^2) is 2 d grad d; the band coefficient carries the factor 2 already.
+            grad += np.einsum("ik,ikc->ic", coef_o * dist, g)
+    return grad
+
+
+def follower_velocities(x: Array, tau: Array, model: Model, obs: Obs | None = None) -> Array:
+    """u_i = -k grad_i V, saturated at v_max per agent; row 0 (the leader) is zero. Shapes (N, 2)."""
+    u = -model.control.k * potential_gradient(x, tau, model, obs)
+    u[0] = 0.0
+    sp = np.linalg.norm(u, axis=1)
+    over = sp > model.control.v_max
+    u[over] *= (model.control.v_max / sp[over])[:, None]
+    return u
+
+
+def follower_velocity(agent: int, x: Array, tau: Array, model: Model) -> Array:
+    """The decentralised law for one follower (the same computation, its own row). Returns (2,)."""
+    if not 1 <= agent < x.shape[0]:
+        raise ValueError(f"follower index must be in 1..{x.shape[0] - 1}, got {agent}")
+    return follower_velocities(x, tau, model)[agent]
+
+
+def _pair_dist(x: Array) -> Array:
+    d = x[:, None] - x[None]
+    r = np.sqrt(np.einsum("ijk,ijk->ij", d, d))
+    np.fill_diagonal(r, np.inf)
+    return r
+
+
+def unsafe_agents(x_new: Array, x_old: Array, model: Model, old: tuple[Array, Array] | None = None) -> NDArray[np.bool_]:
+    """Agents whose move x_old -> x_new breaks safety and makes it worse.
+
+    Unsafe: a pair closer than the pair safety distance and closer than before, a clearance below
+    c_s and lower than before, or a footprint leaving the bounds. `old` = (pair distances (N, N),
+    clearances (N,)) of x_old when the caller has them.
+    """
+    w = model.world
+    if old is None:
+        old = (_pair_dist(x_old), w.clearance(x_old) if w.n_obstacles else np.full(x_old.shape[0], np.inf))
+    do, co = old
+    dn = _pair_dist(x_new)
+    bad = np.any((dn < model.pair_min) & (dn < do - 1e-12), axis=1)
+    if w.n_obstacles:
+        cn = w.clearance(x_new)
+        bad |= (cn < model.clear.c_s) & (cn < co - 1e-12)
+    inb = w.in_bounds(x_new)
+    if not bool(inb.all()):
+        bad |= ~inb & w.in_bounds(x_old)
+    return bad
+
+
+def step_followers(x: Array, tau: Array, model: Model) -> Array:
+    """One discrete control step for agents 1..N-1 (the leader, row 0, is held where it is).
+
+    Back-off (METHOD): a follower whose trial step would cross a barrier halves its step, up to
+    `max_backoff` times, then holds still; repeated until no moving agent is unsafe, so no discrete
+    step ever crosses the pair safety distance or c_s.
+    """
+    w = model.world
+    obs = w.clearances(x) if w.n_obstacles else None
+    u = follower_velocities(x, tau, model, obs)
+    old = (_pair_dist(x), obs[0].min(axis=1) if obs is not None else np.full(x.shape[0], np.inf))
+    h = np.full(x.shape[0], model.control.dt)
+    h[0] = 0.0
+    halvings = np.zeros(x.shape[0], dtype=int)
+    for _ in range(model.control.max_backoff + x.shape[0] + 1):
+        trial = x + h[:, None] * u
+        bad = unsafe_agents(trial, x, model, old) & (h > 0)
+        if not bad.any():
+            return trial
+        halvings[bad] += 1
+        h[bad] = np.where(halvings[bad] > model.control.max_backoff, 0.0, h[bad] / 2)
+    return x.copy()

@@ -1,0 +1,77 @@
+"""Search costs of the paper: formational error g_f (eq. 1), obstacle term g_o (eq. 3), edge cost."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formation.params import Weights
+
+Array = NDArray[np.float64]
+
+
+def formational_error(x: Array, tau: Array) -> float:
+    """E_f = 1/2 sum_i sum_{j != i} ||Y_ij||, Y_i = X_i - tau_i; x, tau (N, 2)."""
+    y = x - tau
+    d = y[:, None, :] - y[None, :, :]
+    return 0.5 * float(np.sum(np.sqrt(np.sum(d * d, axis=-1))))
+
+
+def g_formation(x: Array, tau: Array, beta: float) -> float:
+    """Eq. (1): g_f = E_f / (N^2 beta), beta the formation's RMS radius (m)."""
+    n = x.shape[0]
+    if n < 2 or beta <= 0:
+        return 0.0
+    return formational_error(x, tau) / (n * n * beta)
+
+
+def g_obstacle(c_o: Array, c_o_parent: Array, o_s: float) -> float:
+    """Eq. (3) with c_o, c_o^P (per-agent clearances, (N,)) clipped to [0, o_s].
+
+    Decision (METHOD): unclipped, g_o < 0 once min c_o > o_s, which breaks A*/RRT*; clipping (a range
+    sensor saturating at o_s) keeps a = (o_s - min c_o)/o_s in [0, 1], g_o >= 0, and is the paper's
+    formula inside the range.
+    """
+    c = np.clip(np.asarray(c_o, dtype=float), 0.0, o_s)
+    cp = np.clip(np.asarray(c_o_parent, dtype=float), 0.0, o_s)
+    a = (o_s - float(np.min(c))) / o_s
+    return a * math.exp(-a * float(np.mean(c - cp)))
+
+
+@dataclass(frozen=True)
+class EdgeCost:
+    """Cost terms of one edge; `total` = w_L L + lambda_1 g_f + lambda_2 g_o + w_s [switch]."""
+
+    length: float
+    formation: float
+    obstacle: float
+    switched: bool
+    total: float
+
+    @staticmethod
+    def of(length: float, g_f: float, g_o: float, switched: bool, w: Weights) -> EdgeCost:
+        total = w.length * length + w.formation * g_f + w.obstacle * g_o + (w.switch if switched else 0.0)
+        return EdgeCost(length, g_f, g_o, switched, total)
+
+
+@dataclass(frozen=True)
+class CostBreakdown:
+    """Sums over a path: total (weighted), and the unweighted length, g_f and g_o sums."""
+
+    total: float = 0.0
+    length: float = 0.0
+    formation: float = 0.0
+    obstacle: float = 0.0
+    switches: int = 0
+
+    def add(self, e: EdgeCost) -> CostBreakdown:
+        return CostBreakdown(
+            self.total + e.total,
+            self.length + e.length,
+            self.formation + e.formation,
+            self.obstacle + e.obstacle,
+            self.switches + int(e.switched),
+        )

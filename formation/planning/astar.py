@@ -1,0 +1,305 @@
+"""A* over (cell, shape, scale) with follower prediction (paper Sec. II-B/C; Hart, Nilsson, Raphael 1968).
+
+Lazy A*: a successor is queued with the lower bound g + w_L L (+ w_s for a switch) and its edge
+(the barrier-controller prediction) is evaluated only when it is popped, so most switch edges in
+open space are never simulated. The octile heuristic is admissible because every other cost term is
+>= 0 (g_o after clipping, METHOD.md).
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formation.control import Model
+from formation.params import Weights
+from formation.costs import CostBreakdown, EdgeCost, g_formation, g_obstacle
+from formation.planning.common import (
+    Deadline,
+    PathNode,
+    PlanResult,
+    PlanStats,
+    Problem,
+    Progress,
+    initial_state,
+    resimulate,
+)
+from formation.planning.prediction import PredictionCache, assign_slots, simulate_edge
+
+Array = NDArray[np.float64]
+_Key = tuple[int, int, int]  # (cell x, cell y, formation variant)
+_MOVES = [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)]
+_OCTILE_MAX = math.sqrt(4 - 2 * math.sqrt(2))  # max of octile / euclidean
+
+
+@dataclass(frozen=True)
+class AStarOptions:
+    """resolution: grid step (m); scales: scale levels per shape from 1 down to min_scale;
+    max_nodes: expansion budget; resim_retries: searches re-run after a failed final pass;
+    switch_clearance: shape switches are offered where some robot is closer than this (m) to an
+    obstacle, and anywhere towards a required goal formation. Decision: in open space the paper's
+    costs barely tell shapes apart, so a switch there only adds w_s and triples the states.
+    """
+
+    resolution: float = 0.5
+    scales: int = 1
+    max_nodes: int = 200_000
+    progress_every: int = 250
+    resim_retries: int = 3
+    switch_clearance: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.resolution) and self.resolution > 0):
+            raise ValueError(f"resolution must be finite and > 0, got {self.resolution}")
+        if self.scales < 1 or self.max_nodes < 1:
+            raise ValueError("scales and max_nodes must be >= 1")
+
+
+@dataclass
+class _Node:
+    cell: tuple[int, int]
+    v: int  # index into variants
+    p: Array
+    x: Array
+    tau: Array
+    c_o: Array
+    g: float
+    parent: int
+    cost: CostBreakdown
+
+
+def leader_cost_to_go(
+    model: Model, start: Array, goal: Array, res: float, tol: float, weights: Weights
+) -> dict[tuple[int, int], float]:
+    """Heuristic: leader-only cost-to-go on the grid (backward Dijkstra from every cell within `tol`
+    of the goal). A cell is open when the leader's box fits there (clearance >= c_s, inside the
+    bounds); an edge is open when both its cells are, a relaxation of the formation problem (a
+    feasible formation path moves its leader along such cells).
+
+    Edge cost into cell q: w_L L + lambda_2 a_q exp(-a_q L), with a_q = (o_s - min(c_leader(q), o_s))/o_s.
+    Since min c_o <= the leader's clearance, a >= a_q; and a exp(-a m) grows with a while a m < 1.
+    Decision: m = mean(c - c^P) <= L holds when every robot moves at most L (all free-space edges);
+    an edge whose followers travel further while re-settling can cost less, so A* is then
+    bounded-suboptimal rather than exact. Cells that cannot reach the goal are absent.
+    """
+    (x0, y0), (x1, y1) = model.world.bounds
+    ix0, ix1 = math.floor((x0 - start[0]) / res), math.ceil((x1 - start[0]) / res)
+    iy0, iy1 = math.floor((y0 - start[1]) / res), math.ceil((y1 - start[1]) / res)
+    gx, gy = np.meshgrid(np.arange(ix0, ix1 + 1), np.arange(iy0, iy1 + 1), indexing="ij")
+    pts = start + res * np.stack([gx.ravel(), gy.ravel()], axis=1).astype(float)
+    free = model.world.in_bounds(pts)
+    o_s = model.safety.o_s
+    if model.world.n_obstacles:
+        cl = model.world.clearance(pts)
+        free &= cl >= model.clear.c_s
+        a_cell = ((o_s - np.minimum(cl, o_s)) / o_s).reshape(gx.shape)
+    else:
+        a_cell = np.zeros(gx.shape)
+    nx, ny = gx.shape
+    free_grid = free.reshape(nx, ny)
+    dist = np.full((nx, ny), math.inf)
+    heap: list[tuple[float, int, int]] = []
+    near_goal = (np.linalg.norm(pts - goal, axis=1) <= tol).reshape(nx, ny) & free_grid
+    for i, j in zip(*np.nonzero(near_goal), strict=True):
+        dist[i, j] = 0.0
+        heap.append((0.0, int(i), int(j)))
+    heapq.heapify(heap)
+    steps = [(dx, dy, res * math.hypot(dx, dy)) for dx, dy in _MOVES]
+    while heap:
+        d, i, j = heapq.heappop(heap)
+        if d > dist[i, j]:
+            continue
+        aq = float(a_cell[i, j])  # the edge (a, b) -> (i, j) ends in (i, j)
+        for dx, dy, length in steps:
+            a, b = i + dx, j + dy
+            if 0 <= a < nx and 0 <= b < ny and free_grid[a, b]:
+                c = weights.length * length + weights.obstacle * aq * math.exp(-aq * length)
+                if d + c < dist[a, b]:
+                    dist[a, b] = d + c
+                    heapq.heappush(heap, (d + c, a, b))
+    return {(int(gx[i, j]), int(gy[i, j])): float(dist[i, j]) for i, j in zip(*np.nonzero(np.isfinite(dist)), strict=True)}
+
+
+def plan(
+    problem: Problem,
+    options: AStarOptions | None = None,
+    deadline: Deadline | None = None,
+    progress: Callable[[Progress], None] | None = None,
+) -> PlanResult:
+    """Plan with A*; see the module docstring. Returns a PlanResult (never raises on no path)."""
+    options = options or AStarOptions()
+    deadline = deadline or Deadline()
+    blocked: set[tuple[_Key, _Key]] = set()
+    total = PlanStats()
+    result: PlanResult | None = None
+    for attempt in range(options.resim_retries + 1):
+        result, failed_edge = _search(problem, options, deadline, progress, blocked)
+        s = result.stats
+        total = PlanStats(
+            time_s=deadline.elapsed(),
+            nodes_expanded=total.nodes_expanded + s.nodes_expanded,
+            edges_evaluated=total.edges_evaluated + s.edges_evaluated,
+            fast_edges=total.fast_edges + s.fast_edges,
+            iterations=attempt + 1,
+            first_solution_s=total.first_solution_s or s.first_solution_s,
+            first_solution_cost=total.first_solution_cost or s.first_solution_cost,
+            resim_attempts=attempt + 1,
+        )
+        if failed_edge is None:
+            break
+        blocked.add(failed_edge)
+    assert result is not None
+    return replace(result, stats=total)
+
+
+def _search(
+    problem: Problem,
+    options: AStarOptions,
+    deadline: Deadline,
+    progress: Callable[[Progress], None] | None,
+    blocked: set[tuple[_Key, _Key]],
+) -> tuple[PlanResult, tuple[_Key, _Key] | None]:
+    model, weights = problem.model, problem.weights
+    x0, f0, bad = initial_state(problem)
+    if bad is not None:
+        return replace(bad, algorithm="astar"), None
+    variants = problem.variants(options.scales)
+    vindex = {f.key: i for i, f in enumerate(variants)}
+    res = options.resolution
+    start = np.asarray(problem.start, dtype=float)
+    goal = np.asarray(problem.goal, dtype=float)
+    o_s = model.safety.o_s
+    cache = PredictionCache()
+    h2d = leader_cost_to_go(model, start, goal, res, problem.goal_tolerance, weights)
+
+    def h(p: Array, v: int) -> float:
+        cell = (round((p[0] - start[0]) / res), round((p[1] - start[1]) / res))
+        hv = h2d.get(cell, math.inf)
+        if problem.goal_formation is not None and variants[v].name != problem.goal_formation:
+            hv += weights.switch
+        return hv
+
+    nodes = [_Node((0, 0), vindex[f0.key], start, x0, np.array(f0.offsets), model.world.clearance(x0), 0.0, -1, CostBreakdown())]
+    best_g: dict[tuple[int, int, int], float] = {(0, 0, nodes[0].v): 0.0}
+    closed: set[tuple[int, int, int]] = set()
+    seq = 0
+    # heap entries: (f, -g, seq, parent_id, child cell, child variant, evaluated node id or -1); ties go deeper
+    heap: list[tuple[float, float, int, int, tuple[int, int], int, int]] = [(h(start, nodes[0].v), 0.0, 0, -1, (0, 0), nodes[0].v, 0)]
+    expanded = edges = fast = 0
+    tree: list[tuple[tuple[float, float], tuple[float, float], str]] = []
+    status = None
+    goal_id = -1
+    while heap:
+        status = deadline.check()
+        if status is not None:
+            break
+        if expanded >= options.max_nodes:
+            status = "no_path"
+            break
+        _, _, _, pid, cell, v, nid = heapq.heappop(heap)
+        key = (cell[0], cell[1], v)
+        if key in closed:
+            continue
+        if nid < 0:  # lazy edge: evaluate now
+            parent = nodes[pid]
+            p = start + res * np.array(cell, dtype=float)
+            switched = v != parent.v
+            if ((parent.cell[0], parent.cell[1], parent.v), key) in blocked:
+                continue
+            tau = assign_slots(parent.x, variants[v].offsets) if switched else parent.tau
+            out = simulate_edge(parent.x, p, tau, model, c_start=parent.c_o, cache=cache)
+            edges += 1
+            fast += int(out.fast)
+            if not out.ok:
+                continue
+            e = EdgeCost.of(
+                float(np.linalg.norm(p - parent.p)),
+                g_formation(out.x, tau, variants[v].beta),
+                g_obstacle(out.c_o, parent.c_o, o_s),
+                switched,
+                weights,
+            )
+            g = parent.g + e.total
+            if g >= best_g.get(key, math.inf):
+                continue
+            best_g[key] = g
+            nodes.append(_Node(cell, v, p, out.x, tau, out.c_o, g, pid, parent.cost.add(e)))
+            seq += 1
+            heapq.heappush(heap, (g + h(p, v), -g, seq, pid, cell, v, len(nodes) - 1))
+            continue
+        node = nodes[nid]
+        if best_g.get(key, math.inf) < node.g - 1e-12:
+            continue
+        closed.add(key)
+        expanded += 1
+        if node.parent >= 0:
+            tree.append(((float(nodes[node.parent].p[0]), float(nodes[node.parent].p[1])), (float(node.p[0]), float(node.p[1])), variants[node.v].name))
+        if progress is not None and expanded % options.progress_every == 0:
+            progress(Progress("astar", expanded, edges, None, deadline.elapsed()))
+        if float(np.linalg.norm(node.p - goal)) <= problem.goal_tolerance and (
+            problem.goal_formation is None or variants[node.v].name == problem.goal_formation
+        ):
+            goal_id = nid
+            break
+        # successors: 8 moves in the same formation, and switches in place
+        for dx, dy in _MOVES:
+            c2 = (cell[0] + dx, cell[1] + dy)
+            k2 = (c2[0], c2[1], node.v)
+            if k2 in closed:
+                continue
+            p2 = start + res * np.array(c2, dtype=float)
+            if not bool(model.world.in_bounds(p2[None])[0]):
+                continue
+            g2 = node.g + weights.length * res * math.hypot(dx, dy)
+            if g2 < best_g.get(k2, math.inf):
+                seq += 1
+                heapq.heappush(heap, (g2 + h(p2, node.v), -g2, seq, nid, c2, node.v, -1))
+        near_clutter = float(node.c_o.min()) < options.switch_clearance
+        for v2 in range(len(variants)):
+            k2 = (cell[0], cell[1], v2)
+            if v2 == node.v or k2 in closed:
+                continue
+            if not near_clutter and variants[v2].name != problem.goal_formation:
+                continue
+            g2 = node.g + weights.switch
+            if g2 < best_g.get(k2, math.inf):
+                seq += 1
+                heapq.heappush(heap, (g2 + h(node.p, v2), -g2, seq, nid, cell, v2, -1))
+    else:
+        status = "no_path"
+    stats = PlanStats(time_s=deadline.elapsed(), nodes_expanded=expanded, edges_evaluated=edges, fast_edges=fast)
+    if goal_id < 0:
+        if status is None:
+            status = "no_path"
+        msg = {
+            "no_path": f"no path: A* exhausted {expanded} states at resolution {res} m without reaching the goal",
+            "timeout": f"no path found within the time limit ({expanded} states expanded)",
+            "cancelled": "planning was cancelled",
+        }[status]
+        return PlanResult(status, "astar", msg, stats=stats, tree=tuple(tree)), None
+    chain = []
+    i = goal_id
+    while i >= 0:
+        chain.append(i)
+        i = nodes[i].parent
+    chain.reverse()
+    path = [PathNode(nodes[i].p, variants[nodes[i].v].name, variants[nodes[i].v].scale, nodes[i].tau, variants[nodes[i].v].beta) for i in chain]
+    last = nodes[goal_id]
+    if float(np.linalg.norm(last.p - goal)) > 1e-9:
+        tail = simulate_edge(last.x, goal, last.tau, model, c_start=last.c_o)
+        if tail.ok:
+            path.append(PathNode(goal.copy(), path[-1].name, path[-1].scale, last.tau, path[-1].beta))
+    stats = replace(stats, first_solution_s=deadline.elapsed(), first_solution_cost=last.g)
+    ok, why, wps, cost, k = resimulate(x0, path, model, weights)
+    if not ok and k >= len(chain):  # only the exact-goal tail failed: stop at the goal cell
+        path = path[: len(chain)]
+        ok, why, wps, cost, k = resimulate(x0, path, model, weights)
+    if not ok:
+        a, b = nodes[chain[k - 1]], nodes[chain[k]]
+        return PlanResult("no_path", "astar", why, stats=stats, tree=tuple(tree)), ((a.cell[0], a.cell[1], a.v), (b.cell[0], b.cell[1], b.v))
+    return PlanResult("ok", "astar", "", tuple(wps), cost, stats, tuple(tree)), None

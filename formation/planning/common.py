@@ -1,0 +1,305 @@
+"""The planning problem, termination, results, and the final re-simulation pass shared by A* and RRT*."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formation.control import Model
+from formation.costs import CostBreakdown, EdgeCost, g_formation, g_obstacle
+from formation.params import Weights
+from formation.planning.prediction import simulate_edge
+from formation.shapes import Formation, scales_for
+
+Array = NDArray[np.float64]
+Status = Literal["ok", "no_path", "timeout", "cancelled", "infeasible_start", "infeasible_goal"]
+
+
+@dataclass(frozen=True, eq=False)
+class Problem:
+    """A formation planning problem (OMPL's problem definition): world and team model, weights,
+    the formation library (scale-1 shapes the team may take), start and goal.
+
+    start_followers (N-1, 2) are the followers' current positions; absent, they stand in the start
+    formation's slots. goal_formation None accepts any shape at the goal.
+    """
+
+    model: Model
+    weights: Weights
+    library: tuple[Formation, ...]
+    start: tuple[float, float]
+    start_formation: str
+    goal: tuple[float, float]
+    goal_formation: str | None = None
+    goal_tolerance: float = 0.5
+    min_scale: float = 1.0
+    start_followers: Array | None = None
+
+    def __post_init__(self) -> None:
+        if not self.library:
+            raise ValueError("the formation library is empty")
+        names = [f.name for f in self.library]
+        if len(set(names)) != len(names):
+            raise ValueError(f"formation names must be unique, got {names}")
+        ns = {f.n for f in self.library}
+        if len(ns) != 1:
+            raise ValueError(f"every formation must have the same number of agents, got sizes {sorted(ns)}")
+        if self.start_formation not in names:
+            raise ValueError(f"start_formation {self.start_formation!r} is not in the library {names}")
+        if self.goal_formation is not None and self.goal_formation not in names:
+            raise ValueError(f"goal_formation {self.goal_formation!r} is not in the library {names}")
+        if not (0.0 < self.min_scale <= 1.0):
+            raise ValueError(f"min_scale must be in (0, 1], got {self.min_scale}")
+        if not (math.isfinite(self.goal_tolerance) and self.goal_tolerance > 0):
+            raise ValueError(f"goal_tolerance must be finite and > 0, got {self.goal_tolerance}")
+        for name, p in (("start", self.start), ("goal", self.goal)):
+            if len(p) != 2 or not all(math.isfinite(v) for v in p):
+                raise ValueError(f"{name} must be two finite numbers, got {p}")
+        if self.start_followers is not None:
+            sf = np.asarray(self.start_followers, dtype=float)
+            if sf.shape != (self.n - 1, 2) or not np.all(np.isfinite(sf)):
+                raise ValueError(f"start_followers must be {self.n - 1} finite [x, y] pairs, got shape {sf.shape}")
+
+    @property
+    def n(self) -> int:
+        return self.library[0].n
+
+    def formation(self, name: str) -> Formation:
+        for f in self.library:
+            if f.name == name:
+                return f
+        raise KeyError(name)
+
+    def variants(self, count: int) -> list[Formation]:
+        """Library shapes and, with min_scale < 1, up to `count` scaled copies each (scale 1 first)."""
+        out = []
+        for f in self.library:
+            for s in scales_for(f, self.model.safety, self.model.world.robot, self.min_scale, count):
+                out.append(f if s == 1.0 else f.scaled(s))
+        return out
+
+
+class Deadline:
+    """Termination condition: a time limit on a clock the caller passes in, and a cancel callback.
+
+    The core reads no clock itself; `clock` is e.g. time.monotonic, given by the shell.
+    """
+
+    def __init__(
+        self,
+        time_limit_s: float = math.inf,
+        clock: Callable[[], float] | None = None,
+        cancel: Callable[[], bool] | None = None,
+    ) -> None:
+        if not (time_limit_s > 0):
+            raise ValueError(f"time_limit_s must be > 0, got {time_limit_s}")
+        self.time_limit_s = time_limit_s
+        self.clock = clock
+        self.cancel = cancel
+        self._t0 = clock() if clock else 0.0
+
+    def elapsed(self) -> float:
+        return self.clock() - self._t0 if self.clock else 0.0
+
+    def check(self) -> Status | None:
+        """None to go on, else "cancelled" or "timeout"."""
+        if self.cancel is not None and self.cancel():
+            return "cancelled"
+        if self.clock is not None and self.elapsed() > self.time_limit_s:
+            return "timeout"
+        return None
+
+
+@dataclass(frozen=True)
+class Progress:
+    algorithm: str
+    nodes: int
+    edges: int
+    best_cost: float | None
+    elapsed_s: float
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """One reference waypoint: leader position, formation (name, scale), per-agent offsets (N, 2)
+    relative to the leader in agent order, and the followers (N-1, 2) predicted by the controller."""
+
+    leader: tuple[float, float]
+    formation: str
+    scale: float
+    offsets: Array
+    followers: Array
+
+    def positions(self) -> Array:
+        return np.vstack([np.asarray(self.leader)[None], self.followers])
+
+
+@dataclass(frozen=True)
+class PlanStats:
+    time_s: float = 0.0
+    nodes_expanded: int = 0
+    edges_evaluated: int = 0
+    fast_edges: int = 0
+    iterations: int = 0
+    first_solution_s: float | None = None
+    first_solution_cost: float | None = None
+    resim_attempts: int = 0
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    status: Status
+    algorithm: str
+    message: str = ""
+    waypoints: tuple[Waypoint, ...] = ()
+    cost: CostBreakdown = field(default_factory=CostBreakdown)
+    stats: PlanStats = field(default_factory=PlanStats)
+    tree: tuple[tuple[tuple[float, float], tuple[float, float], str], ...] = ()  # (from, to, formation)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+# --- start / goal ------------------------------------------------------------------------------------
+
+def static_problem(x: Array, model: Model) -> str | None:
+    """Why robots at x (N, 2) are not a valid configuration (boxes in obstacles, out of bounds,
+    pairs too close or beyond r_s), or None."""
+    w = model.world
+    out = ~w.in_bounds(x)
+    if out.any():
+        return f"agent {int(np.argmax(out))} is outside the world bounds"
+    if w.n_obstacles:
+        cl = w.clearance(x)
+        if float(cl.min()) <= 0.0:
+            i = int(np.argmin(cl))
+            return f"agent {i} at ({x[i, 0]:.2f}, {x[i, 1]:.2f}) is inside an obstacle"
+    n = x.shape[0]
+    if n > 1:
+        d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(n) * 1e9
+        i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+        if d[i, j] < model.pair_min - 1e-9:
+            return f"agents {i} and {j} are {d[i, j]:.3f} m apart, closer than the safety distance {model.pair_min:.3f} m"
+        d2 = d - np.eye(n) * 1e9
+        if float(d2.max()) >= model.safety.r_s:
+            return f"agents are more than r_s = {model.safety.r_s} m apart"
+    return None
+
+
+def formation_fits(p: Array, f: Formation, model: Model) -> bool:
+    """Do all robots of f with the leader at p stand free (clearance >= c_s, in bounds)?"""
+    x = np.asarray(p)[None] + f.offsets
+    if not bool(np.all(model.world.in_bounds(x))):
+        return False
+    return not model.world.n_obstacles or float(model.world.clearance(x).min()) >= model.clear.c_s
+
+
+def initial_state(problem: Problem) -> tuple[Array, Formation, PlanResult | None]:
+    """(x0 (N, 2), start formation, None) or a result explaining why start/goal are infeasible."""
+    f0 = problem.formation(problem.start_formation)
+    start = np.asarray(problem.start, dtype=float)
+    if problem.start_followers is None:
+        x0 = start[None] + f0.offsets
+    else:
+        x0 = np.vstack([start[None], np.asarray(problem.start_followers, dtype=float)])
+    why = static_problem(x0, problem.model)
+    if why is not None:
+        return x0, f0, PlanResult("infeasible_start", "", f"the start is infeasible: {why}")
+    goal = np.asarray(problem.goal, dtype=float)
+    why = static_problem(goal[None], problem.model)
+    if why is not None:
+        return x0, f0, PlanResult("infeasible_goal", "", f"the goal is infeasible: the leader {why.removeprefix('agent 0 ')}")
+    goal_shapes = [f for f in problem.variants(4) if problem.goal_formation in (None, f.name)]
+    if not any(formation_fits(goal, f, problem.model) for f in goal_shapes):
+        names = sorted({f.name for f in goal_shapes})
+        return x0, f0, PlanResult(
+            "infeasible_goal", "", f"the goal is infeasible: no allowed formation ({', '.join(names)}) fits with the leader at the goal"
+        )
+    return x0, f0, None
+
+
+# --- the final re-simulation pass --------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PathNode:
+    """A node of a found path: leader position, formation name/scale and agent-order offsets."""
+
+    p: Array
+    name: str
+    scale: float
+    offsets: Array
+    beta: float
+
+
+def segment_safe(xa: Array, xb: Array, model: Model, step: float = 0.05) -> bool:
+    """Is straight-line motion of every robot from xa to xb (N, 2) collision-free (boxes vs obstacles,
+    boxes vs boxes, inside the bounds)? Sampled finely with a convexity margin."""
+    span = float(np.max(np.linalg.norm(xb - xa, axis=1)))
+    m = max(1, math.ceil(span / step))
+    diag = model.world.robot.diagonal
+    for k in range(m + 1):
+        x = xa + (xb - xa) * (k / m)
+        if not bool(np.all(model.world.in_bounds(x))):
+            return False
+        if model.world.n_obstacles and float(model.world.clearance(x).min()) <= 0.5 * step:
+            return False
+        if x.shape[0] > 1:
+            d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(x.shape[0]) * 1e9
+            if float(d.min()) < diag:
+                return False
+    return True
+
+
+def _thin(states: list[Array], model: Model, spacing: float) -> list[Array]:
+    """Keep states so that consecutive kept ones are <= spacing apart per robot and straight-line safe."""
+    kept = [states[0]]
+    for s in states[1:-1]:
+        if float(np.max(np.linalg.norm(s - kept[-1], axis=1))) >= spacing:
+            kept.append(s)
+    kept.append(states[-1])
+    out = [kept[0]]
+    for a, b in zip(kept, kept[1:], strict=False):
+        if segment_safe(a, b, model):
+            out.append(b)
+        else:  # fall back to every controller step between a and b
+            ia = next(i for i, s in enumerate(states) if s is a)
+            ib = next(i for i, s in enumerate(states) if s is b)
+            out.extend(states[ia + 1 : ib + 1])
+    return out
+
+
+def resimulate(
+    x0: Array, path: list[PathNode], model: Model, weights: Weights, spacing: float = 0.3
+) -> tuple[bool, str, list[Waypoint], CostBreakdown, int]:
+    """Re-simulate the chosen path with the full controller (METHOD decision: costs are
+    path-dependent, so the reply's followers and costs come from this pass; the plan is rejected
+    if it fails). Returns (ok, reason, waypoints, cost, index of the failing path node)."""
+    x = np.array(x0, dtype=float)
+    cost = CostBreakdown()
+    c_prev = model.world.clearance(x)
+    first = path[0]
+    wps = [Waypoint((float(x[0, 0]), float(x[0, 1])), first.name, first.scale, first.offsets, x[1:].copy())]
+    for k in range(1, len(path)):
+        prev, node = path[k - 1], path[k]
+        out = simulate_edge(x, node.p, node.offsets, model, c_start=c_prev, record=True, allow_fast=False)
+        if not out.ok:
+            return False, f"edge {k} to ({node.p[0]:.2f}, {node.p[1]:.2f}) failed on re-simulation: {out.reason}", wps, cost, k
+        switched = (prev.name, round(prev.scale, 6)) != (node.name, round(node.scale, 6))
+        e = EdgeCost.of(
+            float(np.linalg.norm(node.p - prev.p)),
+            g_formation(out.x, node.offsets, node.beta),
+            g_obstacle(out.c_o, c_prev, model.safety.o_s),
+            switched,
+            weights,
+        )
+        cost = cost.add(e)
+        for s in _thin(out.states, model, spacing)[1:]:
+            wps.append(Waypoint((float(s[0, 0]), float(s[0, 1])), node.name, node.scale, node.offsets, s[1:].copy()))
+        x, c_prev = out.x, out.c_o
+    return True, "", wps, cost, len(path)

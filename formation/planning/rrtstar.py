@@ -1,0 +1,276 @@
+"""RRT* over (leader position, formation shape, scale) with the paper's clutter bias (Sec. II-C;
+Karaman & Frazzoli; Perez et al. 2011).
+
+- Clutter bias: a sample whose leader is free but whose followers collide is stored and re-tried with
+  other shapes and smaller scales (pair distances stay above the safety distance); stored samples are
+  re-explored with probability `clutter_bias`.
+- Two-direction check: choose-parent simulates Q -> P, rewiring simulates P -> Q. An edge travels in
+  the formation of its end node, so with different shapes the two directions differ in feasibility
+  and cost, and both are checked.
+- After a first solution, samples are drawn from the informed ellipse (valid because every edge costs
+  at least w_L times its length).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formation.costs import CostBreakdown, EdgeCost, g_formation, g_obstacle
+from formation.planning.common import (
+    Deadline,
+    PathNode,
+    PlanResult,
+    PlanStats,
+    Problem,
+    Progress,
+    formation_fits,
+    initial_state,
+    resimulate,
+)
+from formation.planning.prediction import EdgeOutcome, PredictionCache, assign_slots, simulate_edge
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class RRTStarOptions:
+    """eta: steer length (m); goal_bias / clutter_bias: sampling probabilities; scales: scale
+    levels per shape in [min_scale, 1]; keep_shape: probability a sample keeps its nearest node's
+    formation; max_iterations: sample budget; stop_at_first: return the first solution."""
+
+    eta: float = 2.0
+    goal_bias: float = 0.1
+    clutter_bias: float = 0.15
+    scales: int = 4
+    keep_shape: float = 0.9
+    max_iterations: int = 2000
+    max_parent_candidates: int = 6
+    stop_at_first: bool = False
+    informed: bool = True
+    progress_every: int = 100
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.eta) and self.eta > 0):
+            raise ValueError(f"eta must be finite and > 0, got {self.eta}")
+        for name in ("goal_bias", "clutter_bias", "keep_shape"):
+            v = getattr(self, name)
+            if not 0 <= v <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {v}")
+        if self.goal_bias + self.clutter_bias > 1:
+            raise ValueError("goal_bias + clutter_bias must not exceed 1")
+        if self.scales < 1 or self.max_iterations < 1 or self.max_parent_candidates < 1:
+            raise ValueError("scales, max_iterations and max_parent_candidates must be >= 1")
+
+
+@dataclass
+class _Node:
+    p: Array
+    v: int
+    x: Array
+    tau: Array
+    c_o: Array
+    g: float
+    parent: int
+    children: set[int] = field(default_factory=set)
+
+
+def plan(
+    problem: Problem,
+    options: RRTStarOptions | None = None,
+    deadline: Deadline | None = None,
+    progress: Callable[[Progress], None] | None = None,
+) -> PlanResult:
+    """Plan with RRT*; seeded by options.seed (same seed and problem -> same plan)."""
+    options = options or RRTStarOptions()
+    deadline = deadline or Deadline()
+    model, weights = problem.model, problem.weights
+    x0, f0, bad = initial_state(problem)
+    if bad is not None:
+        return PlanResult(bad.status, "rrtstar", bad.message)
+    rng = np.random.default_rng(options.seed)
+    variants = problem.variants(options.scales)
+    vindex = {f.key: i for i, f in enumerate(variants)}
+    # re-try order for the clutter bias: shapes at scale 1 first, then smaller scales
+    retry_order = sorted(range(len(variants)), key=lambda i: (-variants[i].scale, i))
+    goal_vs = [i for i, f in enumerate(variants) if problem.goal_formation in (None, f.name)]
+    unit_vs = [i for i, f in enumerate(variants) if f.scale == 1.0]  # smaller scales come from the clutter bias
+    start = np.asarray(problem.start, dtype=float)
+    goal = np.asarray(problem.goal, dtype=float)
+    (bx0, by0), (bx1, by1) = model.world.bounds
+    area = (bx1 - bx0) * (by1 - by0) - sum(b.size[0] * b.size[1] for b in model.world.obstacles)
+    gamma = 1.1 * math.sqrt(3 * max(area, 1.0) / math.pi)
+    o_s = model.safety.o_s
+    cache = PredictionCache()
+
+    nodes = [_Node(start, vindex[f0.key], x0, np.array(f0.offsets), model.world.clearance(x0), 0.0, -1)]
+    pos = np.zeros((options.max_iterations + 1, 2))
+    pos[0] = start
+    pool: list[Array] = []
+    goal_nodes: list[int] = []
+    edges = fast = 0
+    first_s: float | None = None
+    first_cost: float | None = None
+    status = None
+    it = 0
+
+    def edge(i: int, q: Array, v: int, tau: Array | None = None) -> tuple[EdgeOutcome, Array, EdgeCost] | None:
+        nonlocal edges, fast
+        src = nodes[i]
+        if tau is None:
+            tau = src.tau if v == src.v else assign_slots(src.x, variants[v].offsets)
+        out = simulate_edge(src.x, q, tau, model, c_start=src.c_o, cache=cache)
+        edges += 1
+        fast += int(out.fast)
+        if not out.ok:
+            return None
+        e = EdgeCost.of(
+            float(np.linalg.norm(q - src.p)),
+            g_formation(out.x, tau, variants[v].beta),
+            g_obstacle(out.c_o, src.c_o, o_s),
+            variants[v].key != variants[src.v].key,
+            weights,
+        )
+        return out, tau, e
+
+    def best_goal() -> float:
+        return min((nodes[i].g for i in goal_nodes), default=math.inf)
+
+    def sample() -> tuple[Array, int | None]:
+        u = rng.random()
+        if u < options.goal_bias:
+            return goal.copy(), int(goal_vs[rng.integers(len(goal_vs))]) if problem.goal_formation else None
+        if u < options.goal_bias + options.clutter_bias and pool:
+            p = pool[int(rng.integers(len(pool)))] + rng.normal(0.0, 0.25, 2)
+            return p, int(retry_order[int(rng.integers(len(retry_order)))])
+        c_best = best_goal()
+        if options.informed and math.isfinite(c_best):
+            c_min = float(np.linalg.norm(goal - start))
+            a = 0.5 * c_best / weights.length
+            bsq = max(a * a - 0.25 * c_min * c_min, 1e-12)
+            for _ in range(20):
+                r, th = math.sqrt(rng.random()), 2 * math.pi * rng.random()
+                local = np.array([a * r * math.cos(th), math.sqrt(bsq) * r * math.sin(th)])
+                ang = math.atan2(goal[1] - start[1], goal[0] - start[0])
+                rot = np.array([[math.cos(ang), -math.sin(ang)], [math.sin(ang), math.cos(ang)]])
+                p = 0.5 * (start + goal) + rot @ local
+                if bx0 <= p[0] <= bx1 and by0 <= p[1] <= by1:
+                    return p, None
+        return np.array([rng.uniform(bx0, bx1), rng.uniform(by0, by1)]), None
+
+    while it < options.max_iterations:
+        status = deadline.check()
+        if status is not None:
+            break
+        it += 1
+        p, v_s = sample()
+        n = len(nodes)
+        d = np.linalg.norm(pos[:n] - p, axis=1)
+        inear = int(np.argmin(d))
+        dist = float(d[inear])
+        if dist < 1e-9:
+            continue
+        q = nodes[inear].p + (p - nodes[inear].p) * min(1.0, options.eta / dist)
+        if v_s is None:
+            v_s = nodes[inear].v if rng.random() < options.keep_shape else int(unit_vs[int(rng.integers(len(unit_vs)))])
+        if not bool(model.world.in_bounds(q[None])[0]) or (model.world.n_obstacles and float(model.world.clearance(q[None])[0]) < model.clear.c_s):
+            continue  # the leader itself is not free
+        if not formation_fits(q, variants[v_s], model):  # clutter bias
+            if len(pool) < 500:
+                pool.append(q.copy())
+            v_s = next((v for v in retry_order if formation_fits(q, variants[v], model)), None)
+            if v_s is None:
+                continue
+        r = min(gamma * math.sqrt(math.log(n + 1) / (n + 1)), options.eta)
+        dq = np.linalg.norm(pos[:n] - q, axis=1)
+        near = [int(i) for i in np.nonzero(dq <= max(r, 1e-9))[0]]
+        if inear not in near:
+            near.append(inear)
+        sw = weights.switch
+
+        def lower(i: int, v: int = v_s) -> float:
+            return nodes[i].g + weights.length * float(dq[i]) + (sw if variants[nodes[i].v].key != variants[v].key else 0.0)
+
+        best: tuple[int, tuple[EdgeOutcome, Array, EdgeCost]] | None = None
+        best_cost = math.inf
+        for i in sorted(near, key=lower)[: options.max_parent_candidates]:
+            if lower(i) >= best_cost:
+                break
+            res = edge(i, q, v_s)  # direction Q -> P
+            if res is not None and nodes[i].g + res[2].total < best_cost:
+                best, best_cost = (i, res), nodes[i].g + res[2].total
+        if best is None:
+            continue
+        ip, (out, tau, _) = best
+        new = len(nodes)
+        nodes.append(_Node(q, v_s, out.x, tau, out.c_o, best_cost, ip))
+        nodes[ip].children.add(new)
+        pos[new] = q
+        # rewire: direction P -> Q, which differs from Q -> P when the shapes differ
+        for j in near:
+            if j == ip:
+                continue
+            nj = nodes[j]
+            lb = best_cost + weights.length * float(dq[j]) + (sw if variants[nj.v].key != variants[v_s].key else 0.0)
+            if lb >= nj.g:
+                continue
+            res = edge(new, nj.p, nj.v, nj.tau)
+            if res is None or best_cost + res[2].total >= nj.g:
+                continue
+            delta = best_cost + res[2].total - nj.g
+            nodes[nj.parent].children.discard(j)
+            nj.parent, nj.x, nj.c_o = new, res[0].x, res[0].c_o
+            nodes[new].children.add(j)
+            stack = [j]
+            while stack:  # propagate the cost change to descendants
+                k = stack.pop()
+                nodes[k].g += delta
+                stack.extend(nodes[k].children)
+        if float(np.linalg.norm(q - goal)) <= problem.goal_tolerance and v_s in goal_vs:
+            goal_nodes.append(new)
+            if first_s is None:
+                first_s, first_cost = deadline.elapsed(), best_cost
+                if options.stop_at_first:
+                    break
+        if progress is not None and it % options.progress_every == 0:
+            progress(Progress("rrtstar", len(nodes), edges, best_goal() if goal_nodes else None, deadline.elapsed()))
+
+    tree = tuple(
+        ((float(nodes[k.parent].p[0]), float(nodes[k.parent].p[1])), (float(k.p[0]), float(k.p[1])), variants[k.v].name)
+        for k in nodes
+        if k.parent >= 0
+    )
+    stats = PlanStats(deadline.elapsed(), len(nodes), edges, fast, it, first_s, first_cost)
+    why = ""
+    for gi in sorted(goal_nodes, key=lambda i: nodes[i].g):
+        chain = []
+        i = gi
+        while i >= 0:
+            chain.append(i)
+            i = nodes[i].parent
+        chain.reverse()
+        path = [PathNode(nodes[i].p, variants[nodes[i].v].name, variants[nodes[i].v].scale, nodes[i].tau, variants[nodes[i].v].beta) for i in chain]
+        last = nodes[gi]
+        if float(np.linalg.norm(last.p - goal)) > 1e-9 and simulate_edge(last.x, goal, last.tau, model, c_start=last.c_o).ok:
+            path.append(PathNode(goal.copy(), path[-1].name, path[-1].scale, last.tau, path[-1].beta))
+        ok, why, wps, cost, k = resimulate(x0, path, model, weights)
+        if not ok and k >= len(chain):
+            ok, why, wps, cost, k = resimulate(x0, path[: len(chain)], model, weights)
+        stats = PlanStats(deadline.elapsed(), len(nodes), edges, fast, it, first_s, first_cost, stats.resim_attempts + 1)
+        if ok:
+            return PlanResult("ok", "rrtstar", "", tuple(wps), cost, stats, tree)
+    if status is None:
+        status = "no_path"
+    msg = {
+        "no_path": f"no path: RRT* drew {it} samples ({len(nodes)} nodes) without a collision-free way to the goal",
+        "timeout": f"no path found within the time limit ({it} samples, {len(nodes)} nodes)",
+        "cancelled": "planning was cancelled",
+    }[status]
+    if why:
+        msg += f"; the best candidate failed re-simulation: {why}"
+    return PlanResult(status, "rrtstar", msg, (), CostBreakdown(), stats, tree)

@@ -1,0 +1,1 @@
+"""The `formation` command line: the composition root that dispatches to every shell."""

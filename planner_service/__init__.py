@@ -1,0 +1,1 @@
+"""Shell around formation.planning: the Zenoh queryable planner (next issue)."""

@@ -1,0 +1,1 @@
+"""The wire: key expressions, typed messages, msgpack codec and the Zenoh config helper (next issue)."""

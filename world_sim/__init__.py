@@ -1,0 +1,1 @@
+"""Shells around formation.geometry: the world simulator and the Rerun recorder."""
