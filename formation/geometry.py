@@ -231,6 +231,7 @@ def _polygon_sd(p: Array, verts: Array, normals: Array, offs: Array, grad: bool)
 
 # --- FCL reference ----------------------------------------------------------------------------------
 
+
 def _rotz(yaw: float) -> Array:
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -242,8 +243,7 @@ class FclWorld:
     def __init__(self, world: World) -> None:
         self.world = world
         self._obs = [
-            fcl.CollisionObject(fcl.Box(*b.size), fcl.Transform(_rotz(b.yaw), np.array(b.center, dtype=float)))
-            for b in world.obstacles
+            fcl.CollisionObject(fcl.Box(*b.size), fcl.Transform(_rotz(b.yaw), np.array(b.center, dtype=float))) for b in world.obstacles
         ]
         self._robot_geom = fcl.Box(*world.robot.size)
         self._manager = fcl.DynamicAABBTreeCollisionManager()

@@ -96,7 +96,17 @@ class _Reader:
                 raise self.fail(f"{where}{key}.{extra[0]}", f"unknown field (known: {', '.join(sorted(allowed))})")
         return v
 
-    def num(self, d: dict[str, Any], key: str, where: str, default: float | None = None, *, lo: float | None = None, lo_open: bool = False, hi: float | None = None) -> float:
+    def num(
+        self,
+        d: dict[str, Any],
+        key: str,
+        where: str,
+        default: float | None = None,
+        *,
+        lo: float | None = None,
+        lo_open: bool = False,
+        hi: float | None = None,
+    ) -> float:
         if key not in d:
             if default is None:
                 raise self.fail(f"{where}{key}", "is required")
@@ -213,7 +223,11 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
         yaw = r.num(o, "yaw", where + ".", 0.0)
         obstacles.append(Box(oid, center, size, yaw))  # type: ignore[arg-type]
     if "random_boxes" in wt:
-        obstacles.extend(_random_boxes(r, r.table(wt, "random_boxes", "world.", {"count", "seed", "size", "height", "region", "keep_clear", "yaw"}), bounds))
+        obstacles.extend(
+            _random_boxes(
+                r, r.table(wt, "random_boxes", "world.", {"count", "seed", "size", "height", "region", "keep_clear", "yaw"}), bounds
+            )
+        )
     try:
         world = World(bounds, tuple(obstacles), robot)
     except ValueError as e:
@@ -232,8 +246,12 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
     craw = r.table(doc, "control", "", cfields)
     dc = ControlParams()
     ckw: dict[str, Any] = {}
-    for k, v in craw.items():
-        ckw[k] = r.integer(craw, k, "control.") if isinstance(getattr(dc, k), int) and not isinstance(getattr(dc, k), float) else r.num(craw, k, "control.")
+    for k in craw:
+        ckw[k] = (
+            r.integer(craw, k, "control.")
+            if isinstance(getattr(dc, k), int) and not isinstance(getattr(dc, k), float)
+            else r.num(craw, k, "control.")
+        )
     try:
         control = ControlParams(**ckw)
     except ValueError as e:
@@ -259,11 +277,16 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
             if "offsets" in fd:
                 offs = fd["offsets"]
                 if not isinstance(offs, list) or len(offs) != n:
-                    raise r.fail(where + ".offsets", f"must list {n} [dx, dy] pairs (team.n = {n}), got {len(offs) if isinstance(offs, list) else offs!r}")
+                    raise r.fail(
+                        where + ".offsets",
+                        f"must list {n} [dx, dy] pairs (team.n = {n}), got {len(offs) if isinstance(offs, list) else offs!r}",
+                    )
                 f = from_offsets(fname, [list(r.vec(o, 2, f"{where}.offsets")) for o in offs])
             else:
                 shape = r.string(fd, "shape", where + ".")
-                f = make(shape, n, r.num(fd, "spacing", where + ".", spacing, lo=0, lo_open=True), r.num(fd, "yaw", where + ".", 0.0), name=fname)
+                f = make(
+                    shape, n, r.num(fd, "spacing", where + ".", spacing, lo=0, lo_open=True), r.num(fd, "yaw", where + ".", 0.0), name=fname
+                )
         except ScenarioError:
             raise
         except ValueError as e:
@@ -279,7 +302,10 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
         elif a in SHAPES:
             f = make(a, n, spacing)
         else:
-            raise r.fail("formations.allowed", f"unknown formation {a!r} (library shapes: {', '.join(sorted(SHAPES))}; defined: {', '.join(sorted(defined)) or 'none'})")
+            raise r.fail(
+                "formations.allowed",
+                f"unknown formation {a!r} (library shapes: {', '.join(sorted(SHAPES))}; defined: {', '.join(sorted(defined)) or 'none'})",
+            )
         try:
             validate(f, safety, robot)
         except ValueError as e:
@@ -308,7 +334,11 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
     rdef = RRTStarOptions()
     rkw: dict[str, Any] = {}
     for k in rraw:
-        rkw[k] = r.integer(rraw, k, "planner.rrtstar.") if isinstance(getattr(rdef, k), int) and not isinstance(getattr(rdef, k), bool | float) else r.num(rraw, k, "planner.rrtstar.")
+        rkw[k] = (
+            r.integer(rraw, k, "planner.rrtstar.")
+            if isinstance(getattr(rdef, k), int) and not isinstance(getattr(rdef, k), bool | float)
+            else r.num(rraw, k, "planner.rrtstar.")
+        )
     try:
         planner = PlannerSettings(
             algorithm,
@@ -319,4 +349,17 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
         )
     except ValueError as e:
         raise r.fail("planner", str(e)) from None
-    return Scenario(name, description, model, weights, tuple(library), (start[0], start[1]), start_formation, (goal[0], goal[1]), goal_formation, goal_tolerance, min_scale, planner)
+    return Scenario(
+        name,
+        description,
+        model,
+        weights,
+        tuple(library),
+        (start[0], start[1]),
+        start_formation,
+        (goal[0], goal[1]),
+        goal_formation,
+        goal_tolerance,
+        min_scale,
+        planner,
+    )

@@ -118,6 +118,7 @@ def scales_for(f: Formation, safety: Safety, robot: Robot, min_scale: float, cou
 
 # --- the shape library -------------------------------------------------------------------------------
 
+
 def _finish(name: str, pts: Array, spacing: float, yaw: float) -> Formation:
     """Normalise min pair distance to `spacing`, rotate by yaw, put the leader at the front slot."""
     pts = np.asarray(pts, dtype=float)

@@ -16,8 +16,6 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.control import Model
-from formation.params import Weights
 from formation.costs import CostBreakdown, EdgeCost, g_formation, g_obstacle
 from formation.planning.common import (
     Deadline,
@@ -27,6 +25,7 @@ from formation.planning.common import (
     Problem,
     Progress,
     initial_state,
+    leader_cost_to_go,
     resimulate,
 )
 from formation.planning.prediction import PredictionCache, assign_slots, simulate_edge
@@ -49,7 +48,7 @@ class AStarOptions:
     resolution: float = 0.5
     scales: int = 1
     max_nodes: int = 200_000
-    progress_every: int = 250
+    progress_every: int = 50
     resim_retries: int = 3
     switch_clearance: float = 2.0
 
@@ -71,58 +70,6 @@ class _Node:
     g: float
     parent: int
     cost: CostBreakdown
-
-
-def leader_cost_to_go(
-    model: Model, start: Array, goal: Array, res: float, tol: float, weights: Weights
-) -> dict[tuple[int, int], float]:
-    """Heuristic: leader-only cost-to-go on the grid (backward Dijkstra from every cell within `tol`
-    of the goal). A cell is open when the leader's box fits there (clearance >= c_s, inside the
-    bounds); an edge is open when both its cells are, a relaxation of the formation problem (a
-    feasible formation path moves its leader along such cells).
-
-    Edge cost into cell q: w_L L + lambda_2 a_q exp(-a_q L), with a_q = (o_s - min(c_leader(q), o_s))/o_s.
-    Since min c_o <= the leader's clearance, a >= a_q; and a exp(-a m) grows with a while a m < 1.
-    Decision: m = mean(c - c^P) <= L holds when every robot moves at most L (all free-space edges);
-    an edge whose followers travel further while re-settling can cost less, so A* is then
-    bounded-suboptimal rather than exact. Cells that cannot reach the goal are absent.
-    """
-    (x0, y0), (x1, y1) = model.world.bounds
-    ix0, ix1 = math.floor((x0 - start[0]) / res), math.ceil((x1 - start[0]) / res)
-    iy0, iy1 = math.floor((y0 - start[1]) / res), math.ceil((y1 - start[1]) / res)
-    gx, gy = np.meshgrid(np.arange(ix0, ix1 + 1), np.arange(iy0, iy1 + 1), indexing="ij")
-    pts = start + res * np.stack([gx.ravel(), gy.ravel()], axis=1).astype(float)
-    free = model.world.in_bounds(pts)
-    o_s = model.safety.o_s
-    if model.world.n_obstacles:
-        cl = model.world.clearance(pts)
-        free &= cl >= model.clear.c_s
-        a_cell = ((o_s - np.minimum(cl, o_s)) / o_s).reshape(gx.shape)
-    else:
-        a_cell = np.zeros(gx.shape)
-    nx, ny = gx.shape
-    free_grid = free.reshape(nx, ny)
-    dist = np.full((nx, ny), math.inf)
-    heap: list[tuple[float, int, int]] = []
-    near_goal = (np.linalg.norm(pts - goal, axis=1) <= tol).reshape(nx, ny) & free_grid
-    for i, j in zip(*np.nonzero(near_goal), strict=True):
-        dist[i, j] = 0.0
-        heap.append((0.0, int(i), int(j)))
-    heapq.heapify(heap)
-    steps = [(dx, dy, res * math.hypot(dx, dy)) for dx, dy in _MOVES]
-    while heap:
-        d, i, j = heapq.heappop(heap)
-        if d > dist[i, j]:
-            continue
-        aq = float(a_cell[i, j])  # the edge (a, b) -> (i, j) ends in (i, j)
-        for dx, dy, length in steps:
-            a, b = i + dx, j + dy
-            if 0 <= a < nx and 0 <= b < ny and free_grid[a, b]:
-                c = weights.length * length + weights.obstacle * aq * math.exp(-aq * length)
-                if d + c < dist[a, b]:
-                    dist[a, b] = d + c
-                    heapq.heappush(heap, (d + c, a, b))
-    return {(int(gx[i, j]), int(gy[i, j])): float(dist[i, j]) for i, j in zip(*np.nonzero(np.isfinite(dist)), strict=True)}
 
 
 def plan(
@@ -238,7 +185,13 @@ def _search(
         closed.add(key)
         expanded += 1
         if node.parent >= 0:
-            tree.append(((float(nodes[node.parent].p[0]), float(nodes[node.parent].p[1])), (float(node.p[0]), float(node.p[1])), variants[node.v].name))
+            tree.append(
+                (
+                    (float(nodes[node.parent].p[0]), float(nodes[node.parent].p[1])),
+                    (float(node.p[0]), float(node.p[1])),
+                    variants[node.v].name,
+                )
+            )
         if progress is not None and expanded % options.progress_every == 0:
             progress(Progress("astar", expanded, edges, None, deadline.elapsed()))
         if float(np.linalg.norm(node.p - goal)) <= problem.goal_tolerance and (
@@ -277,7 +230,7 @@ def _search(
         if status is None:
             status = "no_path"
         msg = {
-            "no_path": f"no path: A* exhausted {expanded} states at resolution {res} m without reaching the goal",
+            "no_path": f"A* exhausted {expanded} states at resolution {res} m without reaching the goal",
             "timeout": f"no path found within the time limit ({expanded} states expanded)",
             "cancelled": "planning was cancelled",
         }[status]
@@ -288,7 +241,9 @@ def _search(
         chain.append(i)
         i = nodes[i].parent
     chain.reverse()
-    path = [PathNode(nodes[i].p, variants[nodes[i].v].name, variants[nodes[i].v].scale, nodes[i].tau, variants[nodes[i].v].beta) for i in chain]
+    path = [
+        PathNode(nodes[i].p, variants[nodes[i].v].name, variants[nodes[i].v].scale, nodes[i].tau, variants[nodes[i].v].beta) for i in chain
+    ]
     last = nodes[goal_id]
     if float(np.linalg.norm(last.p - goal)) > 1e-9:
         tail = simulate_edge(last.x, goal, last.tau, model, c_start=last.c_o)
@@ -301,5 +256,8 @@ def _search(
         ok, why, wps, cost, k = resimulate(x0, path, model, weights)
     if not ok:
         a, b = nodes[chain[k - 1]], nodes[chain[k]]
-        return PlanResult("no_path", "astar", why, stats=stats, tree=tuple(tree)), ((a.cell[0], a.cell[1], a.v), (b.cell[0], b.cell[1], b.v))
+        return PlanResult("no_path", "astar", why, stats=stats, tree=tuple(tree)), (
+            (a.cell[0], a.cell[1], a.v),
+            (b.cell[0], b.cell[1], b.v),
+        )
     return PlanResult("ok", "astar", "", tuple(wps), cost, stats, tuple(tree)), None

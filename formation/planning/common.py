@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -17,6 +19,7 @@ from formation.planning.prediction import simulate_edge
 from formation.shapes import Formation, scales_for
 
 Array = NDArray[np.float64]
+MOVES8 = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
 Status = Literal["ok", "no_path", "timeout", "cancelled", "infeasible_start", "infeasible_goal"]
 
 
@@ -168,6 +171,7 @@ class PlanResult:
 
 # --- start / goal ------------------------------------------------------------------------------------
 
+
 def static_problem(x: Array, model: Model) -> str | None:
     """Why robots at x (N, 2) are not a valid configuration (boxes in obstacles, out of bounds,
     pairs too close or beyond r_s), or None."""
@@ -183,7 +187,8 @@ def static_problem(x: Array, model: Model) -> str | None:
     n = x.shape[0]
     if n > 1:
         d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(n) * 1e9
-        i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+        ii, jj = np.unravel_index(int(np.argmin(d)), d.shape)
+        i, j = int(ii), int(jj)
         if d[i, j] < model.pair_min - 1e-9:
             return f"agents {i} and {j} are {d[i, j]:.3f} m apart, closer than the safety distance {model.pair_min:.3f} m"
         d2 = d - np.eye(n) * 1e9
@@ -218,13 +223,133 @@ def initial_state(problem: Problem) -> tuple[Array, Formation, PlanResult | None
     goal_shapes = [f for f in problem.variants(4) if problem.goal_formation in (None, f.name)]
     if not any(formation_fits(goal, f, problem.model) for f in goal_shapes):
         names = sorted({f.name for f in goal_shapes})
-        return x0, f0, PlanResult(
-            "infeasible_goal", "", f"the goal is infeasible: no allowed formation ({', '.join(names)}) fits with the leader at the goal"
+        return (
+            x0,
+            f0,
+            PlanResult(
+                "infeasible_goal", "", f"the goal is infeasible: no allowed formation ({', '.join(names)}) fits with the leader at the goal"
+            ),
+        )
+    if not leader_can_reach(problem.model, start, goal, problem.goal_tolerance):
+        return (
+            x0,
+            f0,
+            PlanResult("no_path", "", "the obstacles separate the start from the goal; not even the leader alone can get through"),
         )
     return x0, f0, None
 
 
+def leader_can_reach(model: Model, start: Array, goal: Array, tol: float) -> bool:
+    """False only when no continuous collision-free path exists for the leader alone (a proof).
+
+    Flood fill on a grid of spacing h over a relaxed free space: a grid point is open when its
+    clearance is >= c_s - h/sqrt(2) and its footprint is within h/sqrt(2) of the bounds. Clearance is
+    1-Lipschitz, so every cell a free continuous path crosses has an open grid point, and consecutive
+    cells are 8-neighbours: no path in the relaxed grid means no path at all.
+    """
+    w = model.world
+    (x0, y0), (x1, y1) = w.bounds
+    h = max(0.1, max(x1 - x0, y1 - y0) / 400)
+    slack = h / math.sqrt(2)
+    xs = np.arange(x0, x1 + h, h)
+    ys = np.arange(y0, y1 + h, h)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    pts = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    hx, hy = w.robot.size[0] / 2, w.robot.size[1] / 2
+    ok = (pts[:, 0] - hx >= x0 - slack) & (pts[:, 0] + hx <= x1 + slack) & (pts[:, 1] - hy >= y0 - slack) & (pts[:, 1] + hy <= y1 + slack)
+    if w.n_obstacles:
+        for chunk in range(0, len(pts), 20000):
+            sl = slice(chunk, chunk + 20000)
+            ok[sl] &= w.clearance(pts[sl]) >= model.clear.c_s - slack
+    grid = ok.reshape(gx.shape)
+    near_goal = (np.hypot(gx - goal[0], gy - goal[1]) <= tol + slack) & grid
+    i0 = (round((start[0] - x0) / h), round((start[1] - y0) / h))
+    seen = np.zeros_like(grid)
+    stack = [i0] if grid[i0] else []
+    seen[i0] = True
+    nx, ny = grid.shape
+    while stack:
+        i, j = stack.pop()
+        if near_goal[i, j]:
+            return True
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                a, b = i + di, j + dj
+                if 0 <= a < nx and 0 <= b < ny and grid[a, b] and not seen[a, b]:
+                    seen[a, b] = True
+                    stack.append((a, b))
+    return False
+
+
+def leader_cost_to_go(model: Model, start: Array, goal: Array, res: float, tol: float, weights: Weights) -> dict[tuple[int, int], float]:
+    """Heuristic: leader-only cost-to-go on the grid (backward Dijkstra from every cell within `tol`
+    of the goal). A cell is open when the leader's box fits there (clearance >= c_s, inside the
+    bounds); an edge is open when both its cells are, a relaxation of the formation problem (a
+    feasible formation path moves its leader along such cells).
+
+    Edge cost into cell q: w_L L + lambda_2 a_q exp(-a_q L), with a_q = (o_s - min(c_leader(q), o_s))/o_s.
+    Since min c_o <= the leader's clearance, a >= a_q; and a exp(-a m) grows with a while a m < 1.
+    Decision: m = mean(c - c^P) <= L holds when every robot moves at most L (all free-space edges);
+    an edge whose followers travel further while re-settling can cost less, so A* is then
+    bounded-suboptimal rather than exact. Cells that cannot reach the goal are absent.
+    """
+    (x0, y0), (x1, y1) = model.world.bounds
+    ix0, ix1 = math.floor((x0 - start[0]) / res), math.ceil((x1 - start[0]) / res)
+    iy0, iy1 = math.floor((y0 - start[1]) / res), math.ceil((y1 - start[1]) / res)
+    gx, gy = np.meshgrid(np.arange(ix0, ix1 + 1), np.arange(iy0, iy1 + 1), indexing="ij")
+    pts = start + res * np.stack([gx.ravel(), gy.ravel()], axis=1).astype(float)
+    free = model.world.in_bounds(pts)
+    o_s = model.safety.o_s
+    if model.world.n_obstacles:
+        cl = model.world.clearance(pts)
+        free &= cl >= model.clear.c_s
+        a_cell = ((o_s - np.minimum(cl, o_s)) / o_s).reshape(gx.shape)
+    else:
+        a_cell = np.zeros(gx.shape)
+    nx, ny = gx.shape
+    free_grid = free.reshape(nx, ny)
+    dist = np.full((nx, ny), math.inf)
+    heap: list[tuple[float, int, int]] = []
+    near_goal = (np.linalg.norm(pts - goal, axis=1) <= tol).reshape(nx, ny) & free_grid
+    for i, j in zip(*np.nonzero(near_goal), strict=True):
+        dist[i, j] = 0.0
+        heap.append((0.0, int(i), int(j)))
+    heapq.heapify(heap)
+    steps = [(dx, dy, res * math.hypot(dx, dy)) for dx, dy in MOVES8]
+    while heap:
+        d, i, j = heapq.heappop(heap)
+        if d > dist[i, j]:
+            continue
+        aq = float(a_cell[i, j])  # the edge (a, b) -> (i, j) ends in (i, j)
+        for dx, dy, length in steps:
+            a, b = i + dx, j + dy
+            if 0 <= a < nx and 0 <= b < ny and free_grid[a, b]:
+                c = weights.length * length + weights.obstacle * aq * math.exp(-aq * length)
+                if d + c < dist[a, b]:
+                    dist[a, b] = d + c
+                    heapq.heappush(heap, (d + c, a, b))
+    return {(int(gx[i, j]), int(gy[i, j])): float(dist[i, j]) for i, j in zip(*np.nonzero(np.isfinite(dist)), strict=True)}
+
+
+def leader_guide_path(model: Model, start: Array, goal: Array, tol: float, weights: Weights, res: float) -> list[Array]:
+    """The leader-only shortest grid path from start towards the goal (descending the cost-to-go),
+    or [] when there is none. Used to bias RRT* samples through narrow passages."""
+    h = leader_cost_to_go(model, start, goal, res, tol, weights)
+    cell = (0, 0)
+    if cell not in h:
+        return []
+    out = [start.copy()]
+    while h[cell] > 0:
+        nxt = min(((cell[0] + dx, cell[1] + dy) for dx, dy in MOVES8), key=lambda c: h.get(c, math.inf))
+        if h.get(nxt, math.inf) >= h[cell]:
+            break
+        cell = nxt
+        out.append(start + res * np.array(cell, dtype=float))
+    return out
+
+
 # --- the final re-simulation pass --------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class PathNode:
@@ -264,7 +389,7 @@ def _thin(states: list[Array], model: Model, spacing: float) -> list[Array]:
             kept.append(s)
     kept.append(states[-1])
     out = [kept[0]]
-    for a, b in zip(kept, kept[1:], strict=False):
+    for a, b in itertools.pairwise(kept):
         if segment_safe(a, b, model):
             out.append(b)
         else:  # fall back to every controller step between a and b

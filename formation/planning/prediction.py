@@ -199,14 +199,37 @@ def _simulate(x: Array, b: Array, tau: Array, model: Model, c_start: Array, reco
     for k in range(1, n_sub + 1):
         lead = a + (b - a) * (k / n_sub)
         if not bool(w.in_bounds(lead[None])[0]):
-            return EdgeOutcome(False, f"leader leaves the world bounds at ({lead[0]:.2f}, {lead[1]:.2f})", x, c_start, steps, states=states, cacheable=False)
+            return EdgeOutcome(
+                False,
+                f"leader leaves the world bounds at ({lead[0]:.2f}, {lead[1]:.2f})",
+                x,
+                c_start,
+                steps,
+                states=states,
+                cacheable=False,
+            )
         if w.n_obstacles and float(w.clearance(lead[None])[0]) < cs:
-            return EdgeOutcome(False, f"leader within {cs:.3f} m of an obstacle at ({lead[0]:.2f}, {lead[1]:.2f})", x, c_start, steps, states=states, cacheable=False)
+            return EdgeOutcome(
+                False,
+                f"leader within {cs:.3f} m of an obstacle at ({lead[0]:.2f}, {lead[1]:.2f})",
+                x,
+                c_start,
+                steps,
+                states=states,
+                cacheable=False,
+            )
         x[0] = lead
         x = step_followers(x, tau, model)
         steps += 1
         if not _pairs_ok(x, model):
-            return EdgeOutcome(False, f"robots closer than {model.pair_min:.3f} m or beyond r_s near ({lead[0]:.2f}, {lead[1]:.2f})", x, c_start, steps, states=states)
+            return EdgeOutcome(
+                False,
+                f"robots closer than {model.pair_min:.3f} m or beyond r_s near ({lead[0]:.2f}, {lead[1]:.2f})",
+                x,
+                c_start,
+                steps,
+                states=states,
+            )
         if record:
             states.append(x.copy())
     err0 = float(np.max(np.linalg.norm(x - (x[0] + tau), axis=1)))

@@ -30,6 +30,7 @@ from formation.planning.common import (
     Progress,
     formation_fits,
     initial_state,
+    leader_guide_path,
     resimulate,
 )
 from formation.planning.prediction import EdgeOutcome, PredictionCache, assign_slots, simulate_edge
@@ -46,13 +47,15 @@ class RRTStarOptions:
     eta: float = 2.0
     goal_bias: float = 0.1
     clutter_bias: float = 0.15
+    guide_bias: float = 0.2
+    guide_resolution: float = 0.25
     scales: int = 4
     keep_shape: float = 0.9
     max_iterations: int = 2000
     max_parent_candidates: int = 6
     stop_at_first: bool = False
     informed: bool = True
-    progress_every: int = 100
+    progress_every: int = 10
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -62,8 +65,10 @@ class RRTStarOptions:
             v = getattr(self, name)
             if not 0 <= v <= 1:
                 raise ValueError(f"{name} must be in [0, 1], got {v}")
-        if self.goal_bias + self.clutter_bias > 1:
-            raise ValueError("goal_bias + clutter_bias must not exceed 1")
+        if not 0 <= self.guide_bias <= 1:
+            raise ValueError(f"guide_bias must be in [0, 1], got {self.guide_bias}")
+        if self.goal_bias + self.clutter_bias + self.guide_bias > 1:
+            raise ValueError("goal_bias + clutter_bias + guide_bias must not exceed 1")
         if self.scales < 1 or self.max_iterations < 1 or self.max_parent_candidates < 1:
             raise ValueError("scales, max_iterations and max_parent_candidates must be >= 1")
 
@@ -107,9 +112,12 @@ def plan(
     gamma = 1.1 * math.sqrt(3 * max(area, 1.0) / math.pi)
     o_s = model.safety.o_s
     cache = PredictionCache()
+    guide = (
+        leader_guide_path(model, start, goal, problem.goal_tolerance, weights, options.guide_resolution) if options.guide_bias > 0 else []
+    )
 
     nodes = [_Node(start, vindex[f0.key], x0, np.array(f0.offsets), model.world.clearance(x0), 0.0, -1)]
-    pos = np.zeros((options.max_iterations + 1, 2))
+    pos = np.zeros((2 * options.max_iterations + 1, 2))
     pos[0] = start
     pool: list[Array] = []
     goal_nodes: list[int] = []
@@ -138,6 +146,13 @@ def plan(
         )
         return out, tau, e
 
+    def add_node(parent: int, q: Array, v: int, out: EdgeOutcome, tau: Array, g: float) -> int:
+        k = len(nodes)
+        nodes.append(_Node(q, v, out.x, tau, out.c_o, g, parent))
+        nodes[parent].children.add(k)
+        pos[k] = q
+        return k
+
     def best_goal() -> float:
         return min((nodes[i].g for i in goal_nodes), default=math.inf)
 
@@ -148,6 +163,8 @@ def plan(
         if u < options.goal_bias + options.clutter_bias and pool:
             p = pool[int(rng.integers(len(pool)))] + rng.normal(0.0, 0.25, 2)
             return p, int(retry_order[int(rng.integers(len(retry_order)))])
+        if u < options.goal_bias + options.clutter_bias + options.guide_bias and guide:
+            return guide[int(rng.integers(len(guide)))] + rng.normal(0.0, 0.3, 2), None
         c_best = best_goal()
         if options.informed and math.isfinite(c_best):
             c_min = float(np.linalg.norm(goal - start))
@@ -178,7 +195,9 @@ def plan(
         q = nodes[inear].p + (p - nodes[inear].p) * min(1.0, options.eta / dist)
         if v_s is None:
             v_s = nodes[inear].v if rng.random() < options.keep_shape else int(unit_vs[int(rng.integers(len(unit_vs)))])
-        if not bool(model.world.in_bounds(q[None])[0]) or (model.world.n_obstacles and float(model.world.clearance(q[None])[0]) < model.clear.c_s):
+        if not bool(model.world.in_bounds(q[None])[0]) or (
+            model.world.n_obstacles and float(model.world.clearance(q[None])[0]) < model.clear.c_s
+        ):
             continue  # the leader itself is not free
         if not formation_fits(q, variants[v_s], model):  # clutter bias
             if len(pool) < 500:
@@ -193,8 +212,8 @@ def plan(
             near.append(inear)
         sw = weights.switch
 
-        def lower(i: int, v: int = v_s) -> float:
-            return nodes[i].g + weights.length * float(dq[i]) + (sw if variants[nodes[i].v].key != variants[v].key else 0.0)
+        def lower(i: int, v: int = v_s, dq: Array = dq) -> float:
+            return nodes[i].g + weights.length * float(dq[i]) + (weights.switch if variants[nodes[i].v].key != variants[v].key else 0.0)
 
         best: tuple[int, tuple[EdgeOutcome, Array, EdgeCost]] | None = None
         best_cost = math.inf
@@ -204,13 +223,19 @@ def plan(
             res = edge(i, q, v_s)  # direction Q -> P
             if res is not None and nodes[i].g + res[2].total < best_cost:
                 best, best_cost = (i, res), nodes[i].g + res[2].total
+        if best is None and v_s != nodes[inear].v and len(nodes) + 2 <= len(pos):
+            # switching while driving into clutter fails where switching first succeeds: switch in
+            # place at the nearest node, then move in the new shape
+            res_sw = edge(inear, nodes[inear].p, v_s)
+            if res_sw is not None:
+                mid = add_node(inear, nodes[inear].p, v_s, res_sw[0], res_sw[1], nodes[inear].g + res_sw[2].total)
+                res_mv = edge(mid, q, v_s)
+                if res_mv is not None:
+                    best, best_cost = (mid, res_mv), nodes[mid].g + res_mv[2].total
         if best is None:
             continue
         ip, (out, tau, _) = best
-        new = len(nodes)
-        nodes.append(_Node(q, v_s, out.x, tau, out.c_o, best_cost, ip))
-        nodes[ip].children.add(new)
-        pos[new] = q
+        new = add_node(ip, q, v_s, out, tau, best_cost)
         # rewire: direction P -> Q, which differs from Q -> P when the shapes differ
         for j in near:
             if j == ip:
@@ -254,7 +279,10 @@ def plan(
             chain.append(i)
             i = nodes[i].parent
         chain.reverse()
-        path = [PathNode(nodes[i].p, variants[nodes[i].v].name, variants[nodes[i].v].scale, nodes[i].tau, variants[nodes[i].v].beta) for i in chain]
+        path = [
+            PathNode(nodes[i].p, variants[nodes[i].v].name, variants[nodes[i].v].scale, nodes[i].tau, variants[nodes[i].v].beta)
+            for i in chain
+        ]
         last = nodes[gi]
         if float(np.linalg.norm(last.p - goal)) > 1e-9 and simulate_edge(last.x, goal, last.tau, model, c_start=last.c_o).ok:
             path.append(PathNode(goal.copy(), path[-1].name, path[-1].scale, last.tau, path[-1].beta))
@@ -267,7 +295,7 @@ def plan(
     if status is None:
         status = "no_path"
     msg = {
-        "no_path": f"no path: RRT* drew {it} samples ({len(nodes)} nodes) without a collision-free way to the goal",
+        "no_path": f"RRT* drew {it} samples ({len(nodes)} nodes) without a collision-free way to the goal",
         "timeout": f"no path found within the time limit ({it} samples, {len(nodes)} nodes)",
         "cancelled": "planning was cancelled",
     }[status]

@@ -1,0 +1,72 @@
+"""Read a plan back: its formation stretches, switch points and safety margins (for reports and tests)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from formation.control import Model
+from formation.costs import formational_error
+from formation.planning.common import Waypoint
+
+
+@dataclass(frozen=True)
+class Stretch:
+    """A maximal run of waypoints in one formation (name, scale)."""
+
+    formation: str
+    scale: float
+    first: int  # waypoint indices, inclusive
+    last: int
+    start: tuple[float, float]
+    end: tuple[float, float]
+    length: float  # leader path length (m)
+
+
+def stretches(waypoints: tuple[Waypoint, ...] | list[Waypoint]) -> list[Stretch]:
+    out: list[Stretch] = []
+    i = 0
+    while i < len(waypoints):
+        j = i
+        key = (waypoints[i].formation, round(waypoints[i].scale, 6))
+        while j + 1 < len(waypoints) and (waypoints[j + 1].formation, round(waypoints[j + 1].scale, 6)) == key:
+            j += 1
+        # the stretch's leader path runs from the switch point (the previous stretch's end) to its last waypoint
+        k0 = i - 1 if i > 0 else i
+        pts = np.array([w.leader for w in waypoints[k0 : j + 1]])
+        length = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1))) if len(pts) > 1 else 0.0
+        out.append(Stretch(key[0], waypoints[i].scale, i, j, waypoints[k0].leader, waypoints[j].leader, length))
+        i = j + 1
+    return out
+
+
+def path_length(waypoints: tuple[Waypoint, ...] | list[Waypoint]) -> float:
+    pts = np.array([w.leader for w in waypoints])
+    return float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1))) if len(pts) > 1 else 0.0
+
+
+@dataclass(frozen=True)
+class Margins:
+    """Safety margins along a plan's waypoints: smallest robot-obstacle clearance (m) and which agent,
+    smallest pair distance (m), largest formational error E_f (m)."""
+
+    min_clearance: float
+    min_clearance_agent: int
+    min_pair_distance: float
+    max_formational_error: float
+
+
+def margins(waypoints: tuple[Waypoint, ...] | list[Waypoint], model: Model) -> Margins:
+    best_c, best_agent, best_pair, worst_e = np.inf, -1, np.inf, 0.0
+    for w in waypoints:
+        x = w.positions()
+        if model.world.n_obstacles:
+            c = model.world.clearance(x)
+            if float(c.min()) < best_c:
+                best_c, best_agent = float(c.min()), int(np.argmin(c))
+        if x.shape[0] > 1:
+            d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(x.shape[0]) * 1e9
+            best_pair = min(best_pair, float(d.min()))
+        worst_e = max(worst_e, formational_error(x, w.offsets))
+    return Margins(best_c, best_agent, best_pair, worst_e)

@@ -1,0 +1,87 @@
+"""A PNG like the paper's Fig. 3: obstacles, the leader path coloured by formation, and the team drawn
+at the start, at every switch and at the goal."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Polygon, Rectangle
+
+from formation.control import Model
+from formation.planning.common import PlanResult
+from formation.planning.summary import stretches
+from world_sim.recording import shape_color
+
+
+def _rgb(name: str) -> tuple[float, float, float]:
+    r, g, b = shape_color(name)
+    return (r / 255, g / 255, b / 255)
+
+
+def plan_figure(result: PlanResult, model: Model, path: Path, title: str, start: tuple[float, float], goal: tuple[float, float]) -> None:
+    (x0, y0), (x1, y1) = model.world.bounds
+    w_in = 11.0
+    h_in = max(4.0, min(11.0, w_in * (y1 - y0) / (x1 - x0) + 1.2))
+    fig, ax = plt.subplots(figsize=(w_in, h_in), dpi=120)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=1.0, ec="0.4"))
+    for box in model.world.obstacles:
+        ax.add_patch(Polygon(box.corners_xy(), closed=True, fc="0.55", ec="0.3", lw=0.8, zorder=2))
+    for a, b, name in result.tree:
+        ax.plot([a[0], b[0]], [a[1], b[1]], color=(*_rgb(name), 0.18), lw=0.5, zorder=1)
+    wps = result.waypoints
+    sx, sy = model.world.robot.size[:2]
+    shown: set[str] = set()
+
+    def draw_team(k: int, _label: bool) -> None:
+        w = wps[k]
+        x = w.positions()
+        col = _rgb(w.formation)
+        for i, p in enumerate(x):
+            ax.add_patch(Rectangle((p[0] - sx / 2, p[1] - sy / 2), sx, sy, fc="#d62728" if i == 0 else col, ec="k", lw=0.5, zorder=5))
+        hull = np.asarray(w.leader) + w.offsets
+        ax.scatter(hull[:, 0], hull[:, 1], s=6, color=col, zorder=6)
+
+    if wps:
+        segs = stretches(wps)
+        for st in segs:
+            pts = np.array([wps[k].leader for k in range(max(st.first - 1, 0), st.last + 1)])
+            lab = st.formation if st.formation not in shown else None
+            shown.add(st.formation)
+            ax.plot(pts[:, 0], pts[:, 1], color=_rgb(st.formation), lw=2.4, zorder=4, label=lab)
+        draw_team(0, True)
+        for st in segs[1:]:
+            # draw the team once the switch has settled (slot error small), where the paper draws it
+            settled = next(
+                (k for k in range(st.first, st.last + 1) if float(np.abs(wps[k].positions() - (np.asarray(wps[k].leader) + wps[k].offsets)).max()) < 0.15),
+                st.first,
+            )
+            draw_team(settled, True)
+            ax.annotate(
+                f"{st.formation} x{st.scale:.2f}",
+                wps[st.first].leader,
+                textcoords="offset points",
+                xytext=(6, 10),
+                fontsize=8,
+                color=_rgb(st.formation),
+                zorder=7,
+            )
+        draw_team(len(wps) - 1, True)
+    ax.plot(*start, marker="o", ms=8, color="k", zorder=8)
+    ax.plot(*goal, marker="*", ms=14, color="gold", mec="k", zorder=8)
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    if shown:
+        ax.legend(loc="upper left", fontsize=8, title="formation", title_fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)

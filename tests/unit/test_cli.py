@@ -1,0 +1,51 @@
+"""`formation plan` end to end (in-process): summary, files, exit codes, and the recording read back."""
+
+import io
+
+import pytest
+import rerun.chunk
+
+from launcher import plan_cmd
+from launcher.cli import build_parser
+from tests.conftest import SCENARIOS
+
+
+def plan(*args):
+    out, err = io.StringIO(), io.StringIO()
+    code = plan_cmd.main(build_parser().parse_args(["plan", *args]), out, err)
+    return code, out.getvalue(), err.getvalue()
+
+
+def test_plan_prints_a_summary_and_writes_the_figure_and_the_recording(tmp_path):
+    code, out, _ = plan(str(SCENARIOS / "single_file.toml"), "--out", str(tmp_path))
+    assert code == 0
+    assert "status      ok" in out and "switch      circle x1.00 -> column x1.00" in out
+    png, rrd = tmp_path / "single_file-astar.png", tmp_path / "single_file-astar.rrd"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    paths = set(rerun.chunk.RrdReader(rrd).store().schema().entity_paths())
+    for want in (
+        "/world/obstacles",
+        "/world/bounds",
+        "/plan/team/robots",
+        "/plan/metrics/min_clearance_m",
+        "/plan/events",
+        "/plan/summary",
+    ):
+        assert want in paths, sorted(paths)
+    assert any(p.startswith("/plan/search_tree/") for p in paths)
+    assert any(p.startswith("/plan/leader_path/") for p in paths)
+
+
+def test_no_path_says_so_and_exits_1(tmp_path):
+    code, out, _ = plan(str(SCENARIOS / "no_path.toml"), "--no-files")
+    assert code == 1 and "no_path" in out and "separate the start from the goal" in out
+
+
+@pytest.mark.parametrize(("content", "message"), [(None, "no such file"), ("[team]\nn = 3\n[world]\nbounds = 1\n", "world.bounds")])
+def test_a_bad_scenario_is_a_clear_error_and_exit_2(tmp_path, content, message):
+    path = tmp_path / "bad.toml"
+    if content is not None:
+        path.write_text(content)
+    code, out, err = plan(str(path), "--no-files")
+    assert code == 2 and out == ""
+    assert err.startswith(f"error: {path}") and message in err

@@ -1,0 +1,120 @@
+import math
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+from formation.control import Model, follower_velocities, follower_velocity, potential, potential_gradient, step_followers
+from formation.geometry import Box, World
+from formation.params import ControlParams, Safety
+from formation.shapes import make
+
+WORLD = World(((0, 0), (30, 30)), (Box("a", (15, 15, 1), (3, 3, 2), 0.4), Box("b", (10, 19, 1), (2, 4, 2))))
+
+
+def _valid_state(rng, model, n, center, spread):
+    for _ in range(2000):
+        x = center + rng.uniform(-spread, spread, (n, 2))
+        d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(n) * 99
+        c = model.world.clearance(x)
+        if (
+            d.min() > model.pair_min * 1.03
+            and (d - np.eye(n) * 99).max() < model.safety.r_s * 0.98
+            and c.min() > model.clear.c_s * 1.5
+            and model.world.in_bounds(x).all()
+        ):
+            return x
+    return None
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_potential_gradient_matches_finite_differences(seed):
+    # small r_s and d_c so that connectivity and collision bands are exercised too
+    model = Model(WORLD, Safety(r_s=3.0, d_c=1.2), ControlParams(k_m=0.5, k_o=0.7, k_c=0.8))
+    rng = np.random.default_rng(seed)
+    n = 5
+    tau = make("circle", n, 1.2).offsets
+    x = _valid_state(rng, model, n, np.array([15.0, 18.0]), 1.6)
+    assert x is not None
+    g = potential_gradient(x, tau, model)
+    fd = np.zeros_like(x)
+    e = 1e-7
+    for i in range(n):
+        for k in range(2):
+            xp, xm = x.copy(), x.copy()
+            xp[i, k] += e
+            xm[i, k] -= e
+            fd[i, k] = (potential(xp, tau, model) - potential(xm, tau, model)) / (2 * e)
+    assert np.allclose(g, fd, rtol=1e-5, atol=1e-5 * (1 + np.abs(g).max()))
+
+
+def test_followers_converge_to_their_slots_in_free_space():
+    model = Model(World(((0, 0), (30, 30)), ()))
+    tau = make("hexagon", 7, 1.0).offsets
+    rng = np.random.default_rng(1)
+    x = np.array([15.0, 15.0]) + tau + rng.normal(0, 0.2, tau.shape)
+    x[0] = [15.0, 15.0]
+    for _ in range(200):
+        x = step_followers(x, tau, model)
+    assert np.abs(x - (x[0] + tau)).max() < 1e-3
+
+
+def test_velocity_is_saturated_and_the_leader_row_is_zero():
+    model = Model(World(((0, 0), (100, 100)), ()), control=ControlParams(v_max=0.5, v_leader=0.4))
+    tau = make("line", 4, 1.0).offsets
+    x = np.array([50.0, 50.0]) + tau
+    x[1:] += 10.0  # far from the slots
+    u = follower_velocities(x, tau, model)
+    assert np.allclose(u[0], 0.0)
+    assert np.all(np.linalg.norm(u[1:], axis=1) <= 0.5 + 1e-12)
+    assert np.allclose(follower_velocity(2, x, tau, model), u[2])
+    with pytest.raises(ValueError):
+        follower_velocity(0, x, tau, model)
+
+
+@given(
+    seed=st.integers(0, 10_000),
+    n=st.integers(2, 8),
+    n_obs=st.integers(0, 6),
+    dt=st.floats(0.05, 0.3),
+    v_max=st.floats(0.3, 2.0),
+    k=st.floats(0.5, 5.0),
+)
+@settings(max_examples=60, deadline=None)
+def test_no_discrete_controller_step_ever_crosses_the_safety_distances(seed, n, n_obs, dt, v_max, k):
+    rng = np.random.default_rng(seed)
+    obs = tuple(
+        Box(
+            f"o{i}",
+            (float(rng.uniform(2, 10)), float(rng.uniform(2, 10)), 1.0),
+            (float(rng.uniform(0.5, 3)), float(rng.uniform(0.5, 3)), 2.0),
+            float(rng.uniform(0, 3)),
+        )
+        for i in range(n_obs)
+    )
+    control = ControlParams(dt=dt, v_max=v_max, v_leader=v_max * 0.8, k=k)
+    model = Model(World(((0, 0), (12, 12)), obs), Safety(), control)
+    x = _valid_state(rng, model, n, np.array([6.0, 6.0]), 4.0)
+    assume(x is not None)
+    # targets deliberately through each other and into obstacles
+    tau = rng.uniform(-3, 3, (n, 2))
+    tau[0] = 0
+    c_s = model.clear.c_s
+    for _ in range(40):
+        x_new = step_followers(x, tau, model)
+        assert np.allclose(x_new[0], x[0])
+        d = np.linalg.norm(x_new[:, None] - x_new[None], axis=-1) + np.eye(n) * 99
+        assert d.min() >= model.pair_min - 1e-9
+        assert model.world.clearance(x_new).min() >= c_s - 1e-9 if n_obs else True
+        assert model.world.in_bounds(x_new).all()
+        assert np.all(np.linalg.norm(x_new - x, axis=1) <= v_max * dt + 1e-9)
+        x = x_new
+
+
+def test_clearance_threshold_keeps_a_straight_step_clear_of_convex_obstacles():
+    model = Model(WORLD)
+    cl = model.clear
+    assert cl.c_s > 0.5 * model.control.step_max
+    assert cl.c_c > cl.c_s
+    assert math.isclose(cl.c_c - cl.c_s, 0.5 * (model.safety.d_c - model.safety.d_s))

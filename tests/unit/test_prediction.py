@@ -1,0 +1,69 @@
+import itertools
+
+import numpy as np
+import pytest
+
+from formation.control import Model
+from formation.geometry import Box, World
+from formation.planning.prediction import PredictionCache, assign_slots, simulate_edge
+from formation.shapes import make
+
+FREE = Model(World(((0, 0), (60, 60)), ()))
+
+
+def test_closed_form_translation_agrees_with_the_full_controller_in_free_space():
+    tau = make("circle", 6, 1.2).offsets
+    x0 = np.array([20.0, 20.0]) + tau
+    b = np.array([20.7, 20.4])
+    fast = simulate_edge(x0, b, tau, FREE)
+    full = simulate_edge(x0, b, tau, FREE, allow_fast=False, record=True)
+    assert fast.fast and fast.ok and full.ok
+    assert np.abs(fast.x - full.x).max() <= FREE.control.settle_tol
+
+
+def test_a_cached_prediction_is_exactly_what_the_controller_computes_elsewhere():
+    world = World(((0, 0), (60, 60)), (Box("far", (50, 50, 1), (2, 2, 2)),))
+    model = Model(world)
+    old = make("circle", 6).offsets
+    new = assign_slots(np.array([10.0, 10.0]) + old, make("column", 6).offsets)
+    cache = PredictionCache()
+    a = simulate_edge(np.array([10.0, 10.0]) + old, np.array([10.0, 10.0]), new, model, cache=cache)
+    shift = np.array([7.0, -3.0])
+    b = simulate_edge(np.array([10.0, 10.0]) + shift + old, np.array([10.0, 10.0]) + shift, new, model, cache=cache)
+    direct = simulate_edge(np.array([10.0, 10.0]) + shift + old, np.array([10.0, 10.0]) + shift, new, model, allow_fast=False)
+    assert cache.hits == 1 and b.fast
+    assert a.ok and b.ok and direct.ok
+    assert np.allclose(b.x, direct.x, atol=1e-9)
+
+
+def test_the_cache_is_not_used_where_an_obstacle_would_act():
+    world = World(((0, 0), (60, 60)), (Box("near", (20.0, 11.5, 1), (2, 2, 2)),))
+    model = Model(world)
+    old = make("circle", 6).offsets
+    new = assign_slots(np.array([10.0, 10.0]) + old, make("line", 6).offsets)
+    cache = PredictionCache()
+    simulate_edge(np.array([10.0, 10.0]) + old, np.array([10.0, 10.0]), new, model, cache=cache)
+    out = simulate_edge(np.array([20.0, 9.0]) + old, np.array([20.0, 9.0]), new, model, cache=cache)
+    assert cache.hits == 0 and not out.fast
+
+
+def test_slot_assignment_minimises_squared_travel():
+    rng = np.random.default_rng(4)
+    new = make("wedge", 5).offsets
+    for _ in range(20):
+        x = rng.uniform(-3, 3, (5, 2))
+        out = assign_slots(x, new)
+        assert np.allclose(out[0], new[0])
+        assert sorted(map(tuple, np.round(out, 9))) == sorted(map(tuple, np.round(new, 9)))
+        best = min(
+            sum(np.sum((x[1 + i] - (x[0] + new[1 + p])) ** 2) for i, p in enumerate(perm)) for perm in itertools.permutations(range(4))
+        )
+        got = sum(np.sum((x[i] - (x[0] + out[i])) ** 2) for i in range(1, 5))
+        assert got == pytest.approx(best)
+
+
+def test_an_edge_into_an_obstacle_is_rejected_with_a_reason():
+    world = World(((0, 0), (30, 30)), (Box("wall", (12, 10, 1), (1, 10, 2)),))
+    tau = make("column", 3).offsets
+    out = simulate_edge(np.array([10.0, 10.0]) + tau, np.array([13.0, 10.0]), tau, Model(world))
+    assert not out.ok and "obstacle" in out.reason

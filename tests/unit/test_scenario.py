@@ -1,0 +1,79 @@
+import pytest
+
+from formation.scenario import ScenarioError, loads
+from tests.conftest import SCENARIOS, load
+
+MINIMAL = """
+[world]
+bounds = [[0, 0], [20, 10]]
+[team]
+n = 4
+[mission]
+start = [2, 5]
+goal = [18, 5]
+"""
+
+
+@pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.stem)
+def test_every_shipped_scenario_parses(path):
+    sc = load(path.stem)
+    assert sc.n >= 2 and sc.library
+    sc.problem()  # builds
+
+
+def test_narrow_passage_has_the_papers_parameters():
+    sc = load("narrow_passage")
+    s, w = sc.model.safety, sc.weights
+    assert (s.r_c, s.d_s, s.d_c, s.r_s, s.o_s) == (0.25, 0.5, 1.0, 20.0, 30.0)
+    assert (w.formation, w.obstacle) == (0.88, 0.33)
+    assert sc.n == 6 and sc.goal == (30.0, 20.0) and sc.start_formation == "circle"
+    assert sc.world.robot.size == (0.435, 0.456, 0.32)
+    assert all(b.size == (3.0, 3.0, 2.0) for b in sc.world.obstacles)
+
+
+def test_forest_is_the_same_for_the_same_seed():
+    a, b = load("forest"), load("forest")
+    assert [o.center for o in a.world.obstacles] == [o.center for o in b.world.obstacles]
+    assert len(a.world.obstacles) == 22
+
+
+def test_defaults_fill_a_minimal_scenario():
+    sc = loads(MINIMAL, "mini.toml")
+    assert sc.name == "mini" and [f.name for f in sc.library] == ["circle", "rectangle", "column"]
+
+
+@pytest.mark.parametrize(
+    ("patch", "where", "reason"),
+    [
+        (("start = [2, 5]", "start = [2]"), "mission.start", "list of 2 numbers"),
+        (("start = [2, 5]", ""), "mission.start", "list of 2 numbers"),
+        (("n = 4", "n = 1"), "team.n", "integer >= 2"),
+        (("[team]", "[team]\nrobot_size = [0.4, -1, 0.3]"), "team.robot_size", "> 0"),
+        (("[mission]", "[formations]\nallowed = ['blob']\n[mission]"), "formations.allowed", "unknown formation 'blob'"),
+        (
+            ("[mission]", "[formations]\ndefine = [{name = 'x', offsets = [[0, 0], [1, 0]]}]\nallowed = ['x']\n[mission]"),
+            "formations.define[0].offsets",
+            "must list 4",
+        ),
+        (("[mission]", "[safety]\nd_s = 2.0\n[mission]"), "safety", "d_c > d_s"),
+        (("[mission]", "[planner]\nalgorithm = 'dijkstra'\n[mission]"), "planner.algorithm", "'astar' or 'rrtstar'"),
+        (("[team]", "[world.random_boxes]\ncount = -3\n[team]"), "world.random_boxes.count", "integer"),
+        (("[team]", "[bogus]\n[team]"), "bogus", "unknown section"),
+        (
+            ("bounds = [[0, 0], [20, 10]]", "bounds = [[0, 0], [20, 10]]\nobstacles = [{id = 'a', center = [1, 1, 1], size = [1, 1, 0]}]"),
+            "world.obstacles[0].size",
+            "> 0",
+        ),
+    ],
+)
+def test_bad_scenarios_name_the_file_the_field_and_the_reason(patch, where, reason):
+    text = MINIMAL.replace(*patch)
+    with pytest.raises(ScenarioError) as e:
+        loads(text, "bad.toml")
+    msg = str(e.value)
+    assert msg.startswith("bad.toml: ") and where in msg and reason in msg, msg
+
+
+def test_invalid_toml_is_reported_with_the_file_name():
+    with pytest.raises(ScenarioError, match=r"^broken.toml: not valid TOML"):
+        loads("[world\nbounds = 3", "broken.toml")

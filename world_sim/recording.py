@@ -1,0 +1,145 @@
+"""Rerun logging of worlds and plans (rerun-sdk 0.41). Shared by `formation plan` and the recorder."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from formation.control import Model
+from formation.costs import g_formation
+from formation.geometry import World
+from formation.planning.common import PlanResult
+from formation.planning.summary import stretches
+
+APP_ID = "formation"
+
+# one colour per library shape (RGB), shared by the PNG figure
+SHAPE_COLORS: dict[str, tuple[int, int, int]] = {
+    "circle": (31, 119, 180),
+    "rectangle": (44, 160, 44),
+    "square": (148, 103, 189),
+    "grid": (140, 86, 75),
+    "star": (227, 119, 194),
+    "hexagon": (188, 189, 34),
+    "line": (23, 190, 207),
+    "column": (255, 127, 14),
+    "wedge": (214, 39, 40),
+}
+_FALLBACK = [(127, 127, 127), (174, 199, 232), (255, 187, 120), (152, 223, 138)]
+
+
+def shape_color(name: str) -> tuple[int, int, int]:
+    if name in SHAPE_COLORS:
+        return SHAPE_COLORS[name]
+    return _FALLBACK[sum(map(ord, name)) % len(_FALLBACK)]
+
+
+def open_recording(path: Path, recording_id: str | None = None, blueprint: rrb.Blueprint | None = None) -> rr.RecordingStream:
+    """A recording stream saving to `path` (parent folders created)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+    rec.save(path, default_blueprint=blueprint)
+    return rec
+
+
+def plan_blueprint(prefix: str = "plan") -> rrb.Blueprint:
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="/", name="world (top view: look down z)"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin=f"/{prefix}/metrics", name="margins along the plan"),
+                rrb.TextLogView(origin=f"/{prefix}/events", name="switches"),
+                rrb.TextDocumentView(origin=f"/{prefix}/summary", name="summary"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+def log_world(rec: rr.RecordingStream, world: World, prefix: str = "world") -> None:
+    """Obstacles as 3-D boxes and the bounds as a rectangle (static)."""
+    (x0, y0), (x1, y1) = world.bounds
+    rec.log(
+        f"{prefix}/bounds",
+        rr.LineStrips3D([[[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0], [x0, y0, 0]]], colors=[(90, 90, 90)], radii=0.03),
+        static=True,
+    )
+    if world.obstacles:
+        rec.log(
+            f"{prefix}/obstacles",
+            rr.Boxes3D(
+                centers=[b.center for b in world.obstacles],
+                sizes=[b.size for b in world.obstacles],
+                rotation_axis_angles=[rr.RotationAxisAngle(axis=[0, 0, 1], radians=b.yaw) for b in world.obstacles],
+                colors=[(120, 120, 120)] * len(world.obstacles),
+                fill_mode="solid",
+                labels=[b.id for b in world.obstacles],
+            ),
+            static=True,
+        )
+
+
+def log_plan(rec: rr.RecordingStream, result: PlanResult, model: Model, prefix: str = "plan", summary: str = "") -> None:
+    """The leader path, the formation at every waypoint (timeline `waypoint`), switch events,
+    margins as time series, and the search tree / expanded states (static)."""
+    z = model.world.robot.size[2] / 2
+    if result.tree:
+        by_shape: dict[str, list[list[list[float]]]] = {}
+        for a, b, name in result.tree:
+            by_shape.setdefault(name, []).append([[a[0], a[1], 0.02], [b[0], b[1], 0.02]])
+        for name, strips in by_shape.items():
+            c = shape_color(name)
+            rec.log(f"{prefix}/search_tree/{name}", rr.LineStrips3D(strips, colors=[(*c, 90)], radii=0.015), static=True)
+    if summary:
+        rec.log(f"{prefix}/summary", rr.TextDocument(summary, media_type="text/markdown"), static=True)
+    wps = result.waypoints
+    if not wps:
+        return
+    for st in stretches(wps):
+        pts = [[*wps[k].leader, 0.05] for k in range(max(st.first - 1, 0), st.last + 1)]
+        rec.log(
+            f"{prefix}/leader_path/{st.first:04d}_{st.formation}",
+            rr.LineStrips3D([pts], colors=[shape_color(st.formation)], radii=0.06, labels=[f"{st.formation} x{st.scale:.2f}"]),
+            static=True,
+        )
+    half = [s / 2 for s in model.world.robot.size]
+    prev = None
+    for k, w in enumerate(wps):
+        rec.set_time("waypoint", sequence=k)
+        x = w.positions()
+        col = shape_color(w.formation)
+        rec.log(
+            f"{prefix}/team/robots",
+            rr.Boxes3D(
+                centers=[[p[0], p[1], z] for p in x],
+                half_sizes=[half] * len(x),
+                colors=[(230, 60, 60)] + [col] * (len(x) - 1),
+                labels=["leader"] + [str(i) for i in range(1, len(x))],
+                fill_mode="solid",
+            ),
+        )
+        slots = np.asarray(w.leader) + w.offsets
+        rec.log(f"{prefix}/team/slots", rr.Points3D([[p[0], p[1], 0.01] for p in slots], colors=[col], radii=0.05))
+        rec.log(
+            f"{prefix}/metrics/min_clearance_m", rr.Scalars(float(model.world.clearance(x).min()) if model.world.n_obstacles else math.nan)
+        )
+        if len(x) > 1:
+            d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(len(x)) * 1e9
+            rec.log(f"{prefix}/metrics/min_pair_distance_m", rr.Scalars(float(d.min())))
+            beta = float(np.sqrt(np.mean(np.sum((w.offsets - w.offsets.mean(0)) ** 2, axis=1))))
+            rec.log(f"{prefix}/metrics/formational_error_g_f", rr.Scalars(g_formation(x, w.offsets, beta)))
+        key = (w.formation, round(w.scale, 6))
+        if prev is not None and key != prev:
+            rec.log(
+                f"{prefix}/events",
+                rr.TextLog(
+                    f"switch {prev[0]} x{prev[1]:.2f} -> {w.formation} x{w.scale:.2f} at ({w.leader[0]:.2f}, {w.leader[1]:.2f})",
+                    level="INFO",
+                ),
+            )
+        prev = key
