@@ -60,7 +60,11 @@ def plan_figure(result: PlanResult, model: Model, path: Path, title: str, start:
         for st in segs[1:]:
             # draw the team once the switch has settled (slot error small), where the paper draws it
             settled = next(
-                (k for k in range(st.first, st.last + 1) if float(np.abs(wps[k].positions() - (np.asarray(wps[k].leader) + wps[k].offsets)).max()) < 0.15),
+                (
+                    k
+                    for k in range(st.first, st.last + 1)
+                    if float(np.abs(wps[k].positions() - (np.asarray(wps[k].leader) + wps[k].offsets)).max()) < 0.15
+                ),
                 st.first,
             )
             draw_team(settled, True)
