@@ -92,7 +92,8 @@ Obs = tuple[Array, Array]  # per-obstacle clearances (N, K) and their gradients 
 
 
 def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = None) -> Array:
-    """grad_i V for every agent i, x and tau of shape (N, 2) (row 0 = leader). Returns (N, 2).
+    """grad_i V for every agent i; x and tau (..., N, 2) (row 0 = leader; leading axes batch
+    independent teams). Returns (..., N, 2).
 
     V = k_f/2 sum_i ||Y_i0||^2 + k_n/(2(N-1)) sum_{i<j, i,j>=1} ||Y_ij||^2
         + k_c sum V^c(X_ij) + k_m sum V^m(X_ij) + k_o sum_i sum_obs V^o(clearance)
@@ -102,19 +103,21 @@ def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = Non
     """
     c = model.control
     sf = model.safety
-    n = x.shape[0]
+    n = x.shape[-2]
     y = x - tau
     grad = np.zeros_like(x)
     if n > 1:
-        grad[1:] += c.k_f * (y[1:] - y[0])
-        grad[0] -= c.k_f * np.sum(y[1:] - y[0], axis=0)
+        e = y[..., 1:, :] - y[..., :1, :]
+        grad[..., 1:, :] += c.k_f * e
+        grad[..., 0, :] -= c.k_f * e.sum(axis=-2)
         if n > 2 and c.k_n > 0:
-            yf = y[1:]
-            grad[1:] += c.k_n / (n - 1) * ((n - 1) * yf - yf.sum(axis=0))
-        d = x[:, None, :] - x[None, :, :]  # X_ij
-        s = np.einsum("ijk,ijk->ij", d, d)
+            yf = y[..., 1:, :]
+            grad[..., 1:, :] += c.k_n / (n - 1) * ((n - 1) * yf - yf.sum(axis=-2, keepdims=True))
+        d = x[..., :, None, :] - x[..., None, :, :]  # X_ij
+        s = np.sum(d * d, axis=-1)
         r_a = c.r_a_frac * sf.r_s
-        np.fill_diagonal(s, 0.5 * (sf.d_c * sf.d_c + r_a * r_a))  # between both bands: no self-term
+        idx = np.arange(n)
+        s[..., idx, idx] = 0.5 * (sf.d_c * sf.d_c + r_a * r_a)  # between both bands: no self-term
         # each barrier only where some pair is inside its band (they are zero elsewhere)
         coef = None
         if c.k_c > 0 and float(s.min()) < sf.d_c * sf.d_c:
@@ -123,25 +126,38 @@ def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = Non
             cm = c.k_m * _conn_coef(s, r_a, sf.r_s)
             coef = cm if coef is None else coef + cm
         if coef is not None:
-            grad += np.einsum("ij,ijk->ik", coef, d)
+            grad += np.sum(coef[..., None] * d, axis=-2)
     if model.world.n_obstacles and c.k_o > 0:
         cl = model.clear
-        dist, g = obs if obs is not None else model.world.clearances(x)
-        if float(dist.min()) < cl.c_c:
+        dist, g = obs if obs is not None else _obstacles(x, model)
+        if dist.size and float(dist.min()) < cl.c_c:
             coef_o = np.where(dist > 0, c.k_o * _band_coef(dist * dist, cl.c_s, cl.c_c), 0.0)
             # grad of (d^2) is 2 d grad d; the band coefficient carries the factor 2 already.
-            grad += np.einsum("ik,ikc->ic", coef_o * dist, g)
+            grad += np.sum((coef_o * dist)[..., None] * g, axis=-2)
     return grad
 
 
+def _obstacles(x: Array, model: Model, only: NDArray[np.intp] | None = None) -> Obs:
+    """Per-obstacle clearances (..., N, K) and gradients (..., N, K, 2) for positions (..., N, 2)."""
+    d, g = model.world.clearances(x.reshape(-1, 2), only=only)
+    k = d.shape[1]
+    return d.reshape((*x.shape[:-1], k)), g.reshape((*x.shape[:-1], k, 2))
+
+
+def _clearance(x: Array, model: Model, only: NDArray[np.intp] | None = None) -> Array:
+    """Minimum clearance (..., N) for positions (..., N, 2) (inf without obstacles)."""
+    if not model.world.n_obstacles:
+        return np.full(x.shape[:-1], np.inf)
+    return model.world.clearance(x.reshape(-1, 2), only=only).reshape(x.shape[:-1])
+
+
 def follower_velocities(x: Array, tau: Array, model: Model, obs: Obs | None = None) -> Array:
-    """u_i = -k grad_i V, saturated at v_max per agent; row 0 (the leader) is zero. Shapes (N, 2)."""
+    """u_i = -k grad_i V, saturated at v_max per agent; row 0 (the leader) is zero. Shapes (..., N, 2)."""
     u = -model.control.k * potential_gradient(x, tau, model, obs)
-    u[0] = 0.0
-    sp = np.linalg.norm(u, axis=1)
-    over = sp > model.control.v_max
-    u[over] *= (model.control.v_max / sp[over])[:, None]
-    return u
+    u[..., 0, :] = 0.0
+    sp = np.sqrt(np.sum(u * u, axis=-1, keepdims=True))
+    v = model.control.v_max
+    return np.where(sp > v, u * (v / np.where(sp > v, sp, 1.0)), u)
 
 
 def follower_velocity(agent: int, x: Array, tau: Array, model: Model) -> Array:
@@ -152,27 +168,31 @@ def follower_velocity(agent: int, x: Array, tau: Array, model: Model) -> Array:
 
 
 def _pair_dist(x: Array) -> Array:
-    d = x[:, None] - x[None]
-    r = np.sqrt(np.einsum("ijk,ijk->ij", d, d))
-    np.fill_diagonal(r, np.inf)
+    d = x[..., :, None, :] - x[..., None, :, :]
+    r = np.sqrt(np.sum(d * d, axis=-1))
+    idx = np.arange(x.shape[-2])
+    r[..., idx, idx] = np.inf
     return r
 
 
-def unsafe_agents(x_new: Array, x_old: Array, model: Model, old: tuple[Array, Array] | None = None) -> NDArray[np.bool_]:
-    """Agents whose move x_old -> x_new breaks safety and makes it worse.
+def unsafe_agents(
+    x_new: Array, x_old: Array, model: Model, old: tuple[Array, Array] | None = None, only: NDArray[np.intp] | None = None
+) -> NDArray[np.bool_]:
+    """Agents whose move x_old -> x_new breaks safety and makes it worse; shapes (..., N, 2) -> (..., N).
 
     Unsafe: a pair closer than the pair safety distance and closer than before, a clearance below
-    c_s and lower than before, or a footprint leaving the bounds. `old` = (pair distances (N, N),
-    clearances (N,)) of x_old when the caller has them.
+    c_s and lower than before, or a footprint leaving the bounds. `old` = (pair distances (..., N, N),
+    clearances (..., N)) of x_old when the caller has them; `only` restricts the obstacles checked
+    (the caller guarantees the others are beyond c_s).
     """
     w = model.world
     if old is None:
-        old = (_pair_dist(x_old), w.clearance(x_old) if w.n_obstacles else np.full(x_old.shape[0], np.inf))
+        old = (_pair_dist(x_old), _clearance(x_old, model, only))
     do, co = old
     dn = _pair_dist(x_new)
-    bad = np.any((dn < model.pair_min) & (dn < do - 1e-12), axis=1)
+    bad = np.any((dn < model.pair_min) & (dn < do - 1e-12), axis=-1)
     if w.n_obstacles:
-        cn = w.clearance(x_new)
+        cn = _clearance(x_new, model, only)
         bad |= (cn < model.clear.c_s) & (cn < co - 1e-12)
     inb = w.in_bounds(x_new)
     if not bool(inb.all()):
@@ -181,24 +201,34 @@ def unsafe_agents(x_new: Array, x_old: Array, model: Model, old: tuple[Array, Ar
 
 
 def step_followers(x: Array, tau: Array, model: Model) -> Array:
-    """One discrete control step for agents 1..N-1 (the leader, row 0, is held where it is).
+    """One discrete control step for agents 1..N-1 (the leader, row 0, is held where it is);
+    x, tau (..., N, 2), leading axes are independent teams.
 
     Back-off (METHOD): a follower whose trial step would cross a barrier halves its step, up to
     `max_backoff` times, then holds still; repeated until no moving agent is unsafe, so no discrete
-    step ever crosses the pair safety distance or c_s.
+    step ever crosses the pair safety distance or c_s. A team that cannot be resolved holds still.
     """
     w = model.world
-    obs = w.clearances(x) if w.n_obstacles else None
+    only = None
+    if w.n_obstacles:
+        # exact pruning: a trial point lies within one step of x, and an obstacle farther than c_c
+        # from every such point neither pushes (barrier zero) nor blocks a step (c_s < c_c)
+        pts = x.reshape(-1, 2)
+        reach = model.control.step_max
+        only = w.nearby(pts.min(axis=0) - reach, pts.max(axis=0) + reach, model.clear.c_c)
+    obs = _obstacles(x, model, only) if w.n_obstacles else None
     u = follower_velocities(x, tau, model, obs)
-    old = (_pair_dist(x), obs[0].min(axis=1) if obs is not None else np.full(x.shape[0], np.inf))
-    h = np.full(x.shape[0], model.control.dt)
-    h[0] = 0.0
-    halvings = np.zeros(x.shape[0], dtype=int)
-    for _ in range(model.control.max_backoff + x.shape[0] + 1):
-        trial = x + h[:, None] * u
-        bad = unsafe_agents(trial, x, model, old) & (h > 0)
+    old = (_pair_dist(x), obs[0].min(axis=-1) if obs is not None and obs[0].shape[-1] else np.full(x.shape[:-1], np.inf))
+    h = np.full(x.shape[:-1], model.control.dt)
+    h[..., 0] = 0.0
+    halvings = np.zeros(x.shape[:-1], dtype=int)
+    for _ in range(model.control.max_backoff + x.shape[-2] + 1):
+        trial = x + h[..., None] * u
+        bad = unsafe_agents(trial, x, model, old, only) & (h > 0)
         if not bad.any():
             return trial
         halvings[bad] += 1
         h[bad] = np.where(halvings[bad] > model.control.max_backoff, 0.0, h[bad] / 2)
-    return x.copy()
+    trial = x + h[..., None] * u
+    unresolved = np.any(unsafe_agents(trial, x, model, old, only) & (h > 0), axis=-1)
+    return np.where(unresolved[..., None, None], x, trial)

@@ -80,10 +80,12 @@ class World:
     _offs: Array = field(init=False, repr=False)  # (K, 8) normal . vertex (+inf for padding)
     _dz: Array = field(init=False, repr=False)  # (K,) vertical gap robot/obstacle (0 if they overlap)
     _any_dz: bool = field(init=False, repr=False)
-    _aabb_idx: NDArray[np.intp] = field(init=False, repr=False)  # obstacles with yaw = 0 (mod pi/2)
-    _aabb_c: Array = field(init=False, repr=False)  # their centres (A, 2)
-    _aabb_h: Array = field(init=False, repr=False)  # Minkowski half-sizes (A, 2)
-    _poly_idx: NDArray[np.intp] = field(init=False, repr=False)
+    _is_aabb: NDArray[np.bool_] = field(init=False, repr=False)  # (K,) yaw = 0 (mod pi/2): closed form
+    _c: Array = field(init=False, repr=False)  # (K, 2) centres
+    _h: Array = field(init=False, repr=False)  # (K, 2) Minkowski half-sizes (axis-aligned ones)
+    _mlo: Array = field(init=False, repr=False)  # (K, 2) Minkowski polygon bounding box
+    _mhi: Array = field(init=False, repr=False)
+    _all: NDArray[np.intp] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         (x0, y0), (x1, y1) = self.bounds
@@ -113,25 +115,28 @@ class World:
             offs[i, :m] = np.sum(nrm * hull, axis=1)
             oz0, oz1 = b.center[2] - b.size[2] / 2, b.center[2] + b.size[2] / 2
             dz[i] = max(0.0, oz0 - rz1, rz0 - oz1)
-        aabb, centres, halves = [], [], []
+        is_aabb = np.zeros(k, dtype=bool)
+        centres = np.zeros((k, 2))
+        halves = np.zeros((k, 2))
         for i, b in enumerate(self.obstacles):
+            centres[i] = b.center[:2]
             quarter = (b.yaw / (math.pi / 2)) % 1.0
             if min(quarter, 1 - quarter) < 1e-12:
                 swap = round(b.yaw / (math.pi / 2)) % 2 == 1
                 sx, sy = (b.size[1], b.size[0]) if swap else (b.size[0], b.size[1])
-                aabb.append(i)
-                centres.append(b.center[:2])
-                halves.append((sx / 2 + hx, sy / 2 + hy))
-        poly = [i for i in range(k) if i not in set(aabb)]
+                is_aabb[i] = True
+                halves[i] = (sx / 2 + hx, sy / 2 + hy)
         arrays = {
             "_verts": verts,
             "_normals": normals,
             "_offs": offs,
             "_dz": dz,
-            "_aabb_idx": np.array(aabb, dtype=np.intp),
-            "_aabb_c": np.array(centres, dtype=float).reshape(-1, 2),
-            "_aabb_h": np.array(halves, dtype=float).reshape(-1, 2),
-            "_poly_idx": np.array(poly, dtype=np.intp),
+            "_is_aabb": is_aabb,
+            "_c": centres,
+            "_h": halves,
+            "_mlo": verts.min(axis=1) if k else np.zeros((0, 2)),
+            "_mhi": verts.max(axis=1) if k else np.zeros((0, 2)),
+            "_all": np.arange(k, dtype=np.intp),
         }
         for name, val in arrays.items():
             val.setflags(write=False)
@@ -152,24 +157,35 @@ class World:
         p = np.asarray(p)
         return (p[..., 0] - hx >= x0) & (p[..., 0] + hx <= x1) & (p[..., 1] - hy >= y0) & (p[..., 1] + hy <= y1)
 
-    def clearances(self, p: Array, grad: bool = True) -> tuple[Array, Array]:
+    def nearby(self, lo: Array, hi: Array, margin: float) -> NDArray[np.intp]:
+        """Obstacles that can be within `margin` of a robot whose centre lies in the box [lo, hi]
+        (every obstacle with clearance < margin at such a point is included)."""
+        gap = np.maximum(0.0, np.maximum(self._mlo - hi, lo - self._mhi))
+        near = (gap[:, 0] ** 2 + gap[:, 1] ** 2 + self._dz**2) < margin * margin
+        return self._all[near]
+
+    def clearances(self, p: Array, grad: bool = True, only: NDArray[np.intp] | None = None) -> tuple[Array, Array]:
         """Per-obstacle clearance of robot boxes at points p (M, 2) and its gradient.
 
-        Returns (d (M, K), grad (M, K, 2)): d < 0 means penetration (its depth in the plane);
-        grad is the unit direction that increases d fastest (zeros when grad=False).
-        Axis-aligned obstacles take a closed form (the Minkowski sum is a box); rotated ones the
-        convex-polygon distance.
+        Returns (d (M, K), grad (M, K, 2)) for all obstacles, or for the indices `only` in that
+        order: d < 0 means penetration (its depth in the plane); grad is the unit direction that
+        increases d fastest (zeros when grad=False). Axis-aligned obstacles take a closed form (the
+        Minkowski sum is a box); rotated ones the convex-polygon distance.
         """
         p = np.asarray(p, dtype=float).reshape(-1, 2)
-        m, k = p.shape[0], self.n_obstacles
+        sel = self._all if only is None else only
+        m, k = p.shape[0], sel.size
         d = np.empty((m, k))
         g = np.zeros((m, k, 2))
         if k == 0:
             return d, g
-        ia = self._aabb_idx
+        flags = self._is_aabb[sel]
+        ia = np.nonzero(flags)[0]  # positions within sel
+        ip = np.nonzero(~flags)[0]
         if ia.size:
-            rel = p[:, None, :] - self._aabb_c[None]
-            q = np.abs(rel) - self._aabb_h[None]
+            oa = sel[ia]
+            rel = p[:, None, :] - self._c[oa][None]
+            q = np.abs(rel) - self._h[oa][None]
             qp = np.maximum(q, 0.0)
             out = np.sqrt(np.sum(qp * qp, axis=-1))
             qmax = np.max(q, axis=-1)
@@ -181,13 +197,13 @@ class World:
                 axis_x = (q[..., 0] >= q[..., 1])[..., None]
                 g_in = sgn * np.where(axis_x, np.array([1.0, 0.0]), np.array([0.0, 1.0]))
                 g[:, ia] = np.where((out > 0)[..., None], g_out, g_in)
-        ip = self._poly_idx
         if ip.size:
-            dp, gp = _polygon_sd(p, self._verts[ip], self._normals[ip], self._offs[ip], grad)
+            op = sel[ip]
+            dp, gp = _polygon_sd(p, self._verts[op], self._normals[op], self._offs[op], grad)
             d[:, ip] = dp
             g[:, ip] = gp
         if self._any_dz:
-            dz = self._dz[None, :]
+            dz = self._dz[sel][None, :]
             d3 = np.sqrt(np.maximum(d, 0.0) ** 2 + dz * dz)
             if grad:
                 scale = np.where(d3 > 0, np.maximum(d, 0.0) / np.where(d3 > 0, d3, 1.0), 0.0)
@@ -195,9 +211,10 @@ class World:
             d = np.where(dz > 0, d3, d)
         return d, g
 
-    def clearance(self, p: Array) -> Array:
-        """Minimum clearance over obstacles for robots at p (M, 2) -> (M,) (inf with no obstacles)."""
-        d, _ = self.clearances(p, grad=False)
+    def clearance(self, p: Array, only: NDArray[np.intp] | None = None) -> Array:
+        """Minimum clearance over obstacles (or the indices `only`) for robots at p (M, 2) -> (M,);
+        inf with no obstacles."""
+        d, _ = self.clearances(p, grad=False, only=only)
         return d.min(axis=1) if d.shape[1] else np.full(d.shape[0], np.inf)
 
 

@@ -28,7 +28,7 @@ from formation.planning.common import (
     leader_cost_to_go,
     resimulate,
 )
-from formation.planning.prediction import PredictionCache, assign_slots, simulate_edge
+from formation.planning.prediction import EdgeRequest, PredictionCache, assign_slots, simulate_edge, simulate_edges
 
 Array = NDArray[np.float64]
 _Key = tuple[int, int, int]  # (cell x, cell y, formation variant)
@@ -40,6 +40,8 @@ _OCTILE_MAX = math.sqrt(4 - 2 * math.sqrt(2))  # max of octile / euclidean
 class AStarOptions:
     """resolution: grid step (m); scales: scale levels per shape from 1 down to min_scale;
     max_nodes: expansion budget; resim_retries: searches re-run after a failed final pass;
+    batch: lazy edges popped together (within batch_window of the best f) and predicted in one
+    batched controller run;
     switch_clearance: shape switches are offered where some robot is closer than this (m) to an
     obstacle, and anywhere towards a required goal formation. Decision: in open space the paper's
     costs barely tell shapes apart, so a switch there only adds w_s and triples the states.
@@ -51,6 +53,8 @@ class AStarOptions:
     progress_every: int = 50
     resim_retries: int = 3
     switch_clearance: float = 2.0
+    batch: int = 12
+    batch_window: float = 0.5
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.resolution) and self.resolution > 0):
@@ -148,36 +152,54 @@ def _search(
         if expanded >= options.max_nodes:
             status = "no_path"
             break
-        _, _, _, pid, cell, v, nid = heapq.heappop(heap)
+        f_top, _, _, pid, cell, v, nid = heapq.heappop(heap)
         key = (cell[0], cell[1], v)
         if key in closed:
             continue
-        if nid < 0:  # lazy edge: evaluate now
-            parent = nodes[pid]
-            p = start + res * np.array(cell, dtype=float)
-            switched = v != parent.v
-            if ((parent.cell[0], parent.cell[1], parent.v), key) in blocked:
-                continue
-            tau = assign_slots(parent.x, variants[v].offsets) if switched else parent.tau
-            out = simulate_edge(parent.x, p, tau, model, c_start=parent.c_o, cache=cache)
-            edges += 1
-            fast += int(out.fast)
-            if not out.ok:
-                continue
-            e = EdgeCost.of(
-                float(np.linalg.norm(p - parent.p)),
-                g_formation(out.x, tau, variants[v].beta),
-                g_obstacle(out.c_o, parent.c_o, o_s),
-                switched,
-                weights,
-            )
-            g = parent.g + e.total
-            if g >= best_g.get(key, math.inf):
-                continue
-            best_g[key] = g
-            nodes.append(_Node(cell, v, p, out.x, tau, out.c_o, g, pid, parent.cost.add(e)))
-            seq += 1
-            heapq.heappush(heap, (g + h(p, v), -g, seq, pid, cell, v, len(nodes) - 1))
+        if nid < 0:  # lazy edges: evaluate this one and the lazy edges right behind it together
+            # Evaluating an edge early only costs work, never correctness: expansions still happen in
+            # f order. Look past evaluated nodes within a small f window to fill the batch.
+            batch = [(pid, cell, v)]
+            stash = []
+            while heap and len(batch) < options.batch and heap[0][0] <= f_top + options.batch_window:
+                entry = heapq.heappop(heap)
+                if entry[6] < 0:
+                    batch.append((entry[3], entry[4], entry[5]))
+                else:
+                    stash.append(entry)
+            for entry in stash:
+                heapq.heappush(heap, entry)
+            jobs = []
+            for bpid, bcell, bv in batch:
+                bkey = (bcell[0], bcell[1], bv)
+                parent = nodes[bpid]
+                if bkey in closed or ((parent.cell[0], parent.cell[1], parent.v), bkey) in blocked:
+                    continue
+                p = start + res * np.array(bcell, dtype=float)
+                switched = bv != parent.v
+                tau = assign_slots(parent.x, variants[bv].offsets) if switched else parent.tau
+                jobs.append((bpid, bcell, bv, bkey, p, switched, tau))
+            outs = simulate_edges([EdgeRequest(nodes[j[0]].x, j[4], j[6], nodes[j[0]].c_o) for j in jobs], model, cache=cache)
+            edges += len(jobs)
+            for (bpid, bcell, bv, bkey, p, switched, tau), out in zip(jobs, outs, strict=True):
+                fast += int(out.fast)
+                if not out.ok:
+                    continue
+                parent = nodes[bpid]
+                e = EdgeCost.of(
+                    float(np.linalg.norm(p - parent.p)),
+                    g_formation(out.x, tau, variants[bv].beta),
+                    g_obstacle(out.c_o, parent.c_o, o_s),
+                    switched,
+                    weights,
+                )
+                g = parent.g + e.total
+                if g >= best_g.get(bkey, math.inf):
+                    continue
+                best_g[bkey] = g
+                nodes.append(_Node(bcell, bv, p, out.x, tau, out.c_o, g, bpid, parent.cost.add(e)))
+                seq += 1
+                heapq.heappush(heap, (g + h(p, bv), -g, seq, bpid, bcell, bv, len(nodes) - 1))
             continue
         node = nodes[nid]
         if best_g.get(key, math.inf) < node.g - 1e-12:

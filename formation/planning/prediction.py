@@ -148,6 +148,17 @@ def _free_of_obstacles(states: Array, model: Model) -> bool:
     return not w.n_obstacles or bool(float(w.clearance(pts).min()) >= model.clear.c_c)
 
 
+@dataclass(frozen=True)
+class EdgeRequest:
+    """One edge to predict: start positions x0 (N, 2) (row 0 = leader), leader target b (2,),
+    target offsets tau (N, 2), and the start's clearances c_start (N,) when known."""
+
+    x0: Array
+    b: Array
+    tau: Array
+    c_start: Array | None = None
+
+
 def simulate_edge(
     x0: Array,
     b: Array,
@@ -159,106 +170,173 @@ def simulate_edge(
     allow_fast: bool = True,
     cache: PredictionCache | None = None,
 ) -> EdgeOutcome:
-    """Move the leader from x0[0] to b (straight, at v_leader) while followers run the barrier law
-    towards leader + tau, then let them settle. x0, tau (N, 2); b (2,).
+    """Predict one edge; see `simulate_edges`."""
+    return simulate_edges(
+        [EdgeRequest(np.asarray(x0, dtype=float), np.asarray(b, dtype=float), tau, c_start)],
+        model,
+        record=record,
+        allow_fast=allow_fast,
+        cache=cache,
+    )[0]
 
-    The edge is rejected (ok=False, with a reason) when the leader's box would come within c_s of
-    an obstacle or leave the bounds, when the leader comes closer than the pair safety distance to a
+
+def simulate_edges(
+    requests: list[EdgeRequest],
+    model: Model,
+    *,
+    record: bool = False,
+    allow_fast: bool = True,
+    cache: PredictionCache | None = None,
+) -> list[EdgeOutcome]:
+    """Move each edge's leader from x0[0] to b (straight, at v_leader) while the followers run the
+    barrier law towards leader + tau, then let them settle. Edges are independent; those that need
+    the controller are stepped together (one batched step per control period), which gives exactly
+    what stepping each alone gives.
+
+    An edge is rejected (ok=False, with a reason) when the leader's box would come within c_s of an
+    obstacle or leave the bounds, when the leader comes closer than the pair safety distance to a
     follower, when a pair exceeds r_s, or when followers stall (slot error > stall_tol after settling).
     """
     w = model.world
-    x = np.array(x0, dtype=float)
-    b = np.asarray(b, dtype=float)
-    if c_start is None:
-        c_start = w.clearance(x)
-    if allow_fast and not record:
-        fast = _fast_translation(x, b, tau, c_start, model)
-        if fast is not None:
-            return fast
-    key = PredictionCache.key(x, b, tau) if cache is not None and not record else b""
-    if cache is not None and key:
-        hit = cache.lookup(key, x[0].copy(), model)
-        if hit is not None:
-            return hit
-    out = _simulate(x, b, tau, model, c_start, record or cache is not None, snap=not record)
-    if cache is not None and key:
-        cache.store(key, out, model)
-        out = EdgeOutcome(out.ok, out.reason, out.x, out.c_o, out.steps)
-    return out
+    out: list[EdgeOutcome | None] = [None] * len(requests)
+    todo: list[int] = []
+    keys: dict[int, bytes] = {}
+    reqs = []
+    for i, r in enumerate(requests):
+        x = np.array(r.x0, dtype=float)
+        c_start = w.clearance(x) if r.c_start is None else r.c_start
+        r = EdgeRequest(x, np.asarray(r.b, dtype=float), np.asarray(r.tau, dtype=float), c_start)
+        reqs.append(r)
+        if allow_fast and not record:
+            fast = _fast_translation(x, r.b, r.tau, c_start, model)
+            if fast is not None:
+                out[i] = fast
+                continue
+        if cache is not None and not record:
+            keys[i] = PredictionCache.key(x, r.b, r.tau)
+            hit = cache.lookup(keys[i], x[0].copy(), model)
+            if hit is not None:
+                out[i] = hit
+                continue
+        todo.append(i)
+    if todo:
+        sims = _simulate([reqs[i] for i in todo], model, record or cache is not None, snap=not record)
+        for i, o in zip(todo, sims, strict=True):
+            if cache is not None and i in keys:
+                cache.store(keys[i], o, model)
+                o = EdgeOutcome(o.ok, o.reason, o.x, o.c_o, o.steps, cacheable=o.cacheable)
+            out[i] = o
+    return [o for o in out if o is not None]
 
 
-def _simulate(x: Array, b: Array, tau: Array, model: Model, c_start: Array, record: bool, snap: bool) -> EdgeOutcome:
+def _simulate(reqs: list[EdgeRequest], model: Model, record: bool, snap: bool) -> list[EdgeOutcome]:
+    """The controller run behind `simulate_edges`: every edge follows the same per-edge program
+    (move phase: one leader sub-step and one control step per period; settle phase: stop when
+    settled, when 10 steps bring no 1 % progress, or after the step budget), in lock step."""
     c = model.control
     w = model.world
-    a = x[0].copy()
-    length = float(np.linalg.norm(b - a))
-    n_sub = max(1, math.ceil(length / (c.v_leader * c.dt))) if length > 0 else 0
-    states = [x.copy()] if record else []
-    steps = 0
+    m = len(reqs)
+    x = np.stack([r.x0 for r in reqs]).astype(float)  # (M, N, 2)
+    tau = np.stack([r.tau for r in reqs])
+    a = x[:, 0].copy()
+    b = np.stack([r.b for r in reqs])
+    length = np.linalg.norm(b - a, axis=1)
+    n_sub = np.where(length > 0, np.maximum(1, np.ceil(length / (c.v_leader * c.dt))), 0).astype(int)
     cs = model.clear.c_s
-    for k in range(1, n_sub + 1):
-        lead = a + (b - a) * (k / n_sub)
-        if not bool(w.in_bounds(lead[None])[0]):
-            return EdgeOutcome(
-                False,
-                f"leader leaves the world bounds at ({lead[0]:.2f}, {lead[1]:.2f})",
-                x,
-                c_start,
-                steps,
-                states=states,
-                cacheable=False,
-            )
-        if w.n_obstacles and float(w.clearance(lead[None])[0]) < cs:
-            return EdgeOutcome(
-                False,
-                f"leader within {cs:.3f} m of an obstacle at ({lead[0]:.2f}, {lead[1]:.2f})",
-                x,
-                c_start,
-                steps,
-                states=states,
-                cacheable=False,
-            )
-        x[0] = lead
-        x = step_followers(x, tau, model)
-        steps += 1
-        if not _pairs_ok(x, model):
-            return EdgeOutcome(
-                False,
-                f"robots closer than {model.pair_min:.3f} m or beyond r_s near ({lead[0]:.2f}, {lead[1]:.2f})",
-                x,
-                c_start,
-                steps,
-                states=states,
-            )
+    states: list[list[Array]] = [[x[e].copy()] if record else [] for e in range(m)]
+    result: list[EdgeOutcome | None] = [None] * m
+    steps = np.zeros(m, dtype=int)
+    k = np.zeros(m, dtype=int)  # move sub-step counter
+    settle = n_sub == 0  # phase flag
+    j = np.zeros(m, dtype=int)  # settle iterations done
+    budget = np.zeros(m, dtype=int)
+    best = np.zeros(m)
+    since = np.zeros(m, dtype=int)
+
+    def slot_err(e: NDArray[np.intp]) -> Array:
+        return np.max(np.linalg.norm(x[e] - (x[e, :1] + tau[e]), axis=-1), axis=-1)
+
+    def enter_settle(e: NDArray[np.intp]) -> None:
+        err0 = slot_err(e)
+        budget[e] = c.settle_steps + 2 * np.ceil(err0 / c.step_max).astype(int)
+        best[e] = err0
+        since[e] = 0
+        j[e] = 0
+        settle[e] = True
+
+    def fail(e: int, reason: str, cacheable: bool = True) -> None:
+        result[e] = EdgeOutcome(False, reason, x[e].copy(), reqs[e].c_start, int(steps[e]), states=states[e], cacheable=cacheable)  # type: ignore[arg-type]
+
+    def finish(e: int) -> None:
+        xe = x[e]
+        err = float(np.max(np.linalg.norm(xe - (xe[0] + tau[e]), axis=1)))
+        if err > c.stall_tol:
+            return fail(e, f"followers stalled {err:.2f} m from their slots")
+        if not _pairs_ok(xe, model):
+            return fail(e, "robots closer than the safety distance after settling")
+        if snap and err < c.settle_tol and _free_of_obstacles(np.stack([xe, xe[0] + tau[e]]), model):
+            # Free-space settling completed analytically: with no obstacle or bound in reach, the slots
+            # are the potential's only nearby equilibrium (V = 0 there), so the controller converges to them.
+            xe = xe[0] + tau[e]
+        result[e] = EdgeOutcome(True, "", xe.copy(), w.clearance(xe), int(steps[e]), states=states[e])
+
+    if np.any(settle):
+        enter_settle(np.nonzero(settle)[0])
+    active = np.ones(m, dtype=bool)
+    while active.any():
+        stepping: list[int] = []
+        mv = np.nonzero(active & ~settle)[0]
+        if mv.size:
+            k[mv] += 1
+            lead = a[mv] + (b[mv] - a[mv]) * (k[mv] / n_sub[mv])[:, None]
+            inb = w.in_bounds(lead)
+            cl = w.clearance(lead) if w.n_obstacles else np.full(mv.size, np.inf)
+            for q, e in enumerate(mv.tolist()):
+                if not inb[q]:
+                    fail(e, f"leader leaves the world bounds at ({lead[q, 0]:.2f}, {lead[q, 1]:.2f})", cacheable=False)
+                    active[e] = False
+                elif cl[q] < cs:
+                    fail(e, f"leader within {cs:.3f} m of an obstacle at ({lead[q, 0]:.2f}, {lead[q, 1]:.2f})", cacheable=False)
+                    active[e] = False
+                else:
+                    x[e, 0] = lead[q]
+                    stepping.append(int(e))
+        st = np.nonzero(active & settle)[0]
+        if st.size:
+            err = slot_err(st)
+            for q, e in enumerate(st.tolist()):
+                if j[e] >= budget[e] or err[q] < c.settle_tol:
+                    finish(int(e))
+                    active[e] = False
+                    continue
+                if err[q] < best[e] * 0.99:
+                    best[e], since[e] = err[q], 0
+                else:
+                    since[e] += 1
+                    if since[e] >= 4:  # no progress for 4 steps: settled (possibly stalled)
+                        finish(int(e))
+                        active[e] = False
+                        continue
+                j[e] += 1
+                stepping.append(int(e))
+        if not stepping:
+            continue
+        idx = np.array(stepping)
+        before = x[idx].copy()
+        x[idx] = step_followers(x[idx], tau[idx], model)
+        steps[idx] += 1
+        moved = np.max(np.abs(x[idx] - before), axis=(1, 2))
         if record:
-            states.append(x.copy())
-    err0 = float(np.max(np.linalg.norm(x - (x[0] + tau), axis=1)))
-    best, since = err0, 0
-    for _ in range(c.settle_steps + 2 * math.ceil(err0 / c.step_max)):
-        err = float(np.max(np.linalg.norm(x - (x[0] + tau), axis=1)))
-        if err < c.settle_tol:
-            break
-        if err < best * 0.99:
-            best, since = err, 0
-        else:
-            since += 1
-            if since >= 10:  # no progress for 10 steps: settled (possibly stalled)
-                break
-        nx = step_followers(x, tau, model)
-        steps += 1
-        moved = float(np.max(np.abs(nx - x)))
-        x = nx
-        if record:
-            states.append(x.copy())
-        if moved < 1e-6:
-            break
-    err = float(np.max(np.linalg.norm(x - (x[0] + tau), axis=1)))
-    if err > c.stall_tol:
-        return EdgeOutcome(False, f"followers stalled {err:.2f} m from their slots", x, c_start, steps, states=states)
-    if not _pairs_ok(x, model):
-        return EdgeOutcome(False, "robots closer than the safety distance after settling", x, c_start, steps, states=states)
-    if snap and err < c.settle_tol and _free_of_obstacles(np.stack([x, x[0] + tau]), model):
-        # Free-space settling completed analytically: with no obstacle or bound in reach, the slots are
-        # the potential's only nearby equilibrium (V = 0 there), so the controller converges to them.
-        x = x[0] + tau
-    return EdgeOutcome(True, "", x, w.clearance(x), steps, states=states)
+            for e in idx:
+                states[e].append(x[e].copy())
+        for q, e in enumerate(idx):
+            if not settle[e]:
+                if not _pairs_ok(x[e], model):
+                    fail(int(e), f"robots closer than {model.pair_min:.3f} m or beyond r_s near ({x[e, 0, 0]:.2f}, {x[e, 0, 1]:.2f})")
+                    active[e] = False
+                elif k[e] >= n_sub[e]:
+                    enter_settle(np.array([e]))
+            elif moved[q] < 1e-6:
+                finish(int(e))
+                active[e] = False
+    return [r for r in result if r is not None]

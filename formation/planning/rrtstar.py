@@ -28,12 +28,13 @@ from formation.planning.common import (
     PlanStats,
     Problem,
     Progress,
+    Waypoint,
     formation_fits,
     initial_state,
     leader_guide_path,
     resimulate,
 )
-from formation.planning.prediction import EdgeOutcome, PredictionCache, assign_slots, simulate_edge
+from formation.planning.prediction import EdgeOutcome, EdgeRequest, PredictionCache, assign_slots, simulate_edge, simulate_edges
 
 Array = NDArray[np.float64]
 
@@ -42,7 +43,10 @@ Array = NDArray[np.float64]
 class RRTStarOptions:
     """eta: steer length (m); goal_bias / clutter_bias: sampling probabilities; scales: scale
     levels per shape in [min_scale, 1]; keep_shape: probability a sample keeps its nearest node's
-    formation; max_iterations: sample budget; stop_at_first: return the first solution."""
+    formation (a random other shape is tried only where some robot is within switch_clearance of an
+    obstacle, as in A*; the clutter bias re-tries shapes anywhere); max_iterations: sample budget;
+    stop_at_first: return the first solution; retire_after: failed extensions after which a node
+    is no longer extended (it stays in the tree)."""
 
     eta: float = 2.0
     goal_bias: float = 0.1
@@ -51,8 +55,10 @@ class RRTStarOptions:
     guide_resolution: float = 0.25
     scales: int = 4
     keep_shape: float = 0.9
+    switch_clearance: float = 2.0
     max_iterations: int = 2000
     max_parent_candidates: int = 6
+    retire_after: int = 5
     stop_at_first: bool = False
     informed: bool = True
     progress_every: int = 10
@@ -120,6 +126,9 @@ def plan(
     pos = np.zeros((2 * options.max_iterations + 1, 2))
     pos[0] = start
     pool: list[Array] = []
+    fails: dict[int, int] = {}
+    resims = 0
+    retired: set[int] = set()
     goal_nodes: list[int] = []
     edges = fast = 0
     first_s: float | None = None
@@ -127,24 +136,38 @@ def plan(
     status = None
     it = 0
 
-    def edge(i: int, q: Array, v: int, tau: Array | None = None) -> tuple[EdgeOutcome, Array, EdgeCost] | None:
+    def edges_from(jobs: list[tuple[int, Array, int, Array | None]]) -> list[tuple[EdgeOutcome, Array, EdgeCost] | None]:
+        """Predict edges (from node i to q in variant v, offsets tau or assigned) in one batch."""
         nonlocal edges, fast
-        src = nodes[i]
-        if tau is None:
-            tau = src.tau if v == src.v else assign_slots(src.x, variants[v].offsets)
-        out = simulate_edge(src.x, q, tau, model, c_start=src.c_o, cache=cache)
-        edges += 1
-        fast += int(out.fast)
-        if not out.ok:
-            return None
-        e = EdgeCost.of(
-            float(np.linalg.norm(q - src.p)),
-            g_formation(out.x, tau, variants[v].beta),
-            g_obstacle(out.c_o, src.c_o, o_s),
-            variants[v].key != variants[src.v].key,
-            weights,
+        taus = []
+        for i, _, v, tau in jobs:
+            src = nodes[i]
+            if tau is None:
+                tau = src.tau if v == src.v else assign_slots(src.x, variants[v].offsets)
+            taus.append(tau)
+        outs = simulate_edges(
+            [EdgeRequest(nodes[i].x, q, t, nodes[i].c_o) for (i, q, _, _), t in zip(jobs, taus, strict=True)], model, cache=cache
         )
-        return out, tau, e
+        res: list[tuple[EdgeOutcome, Array, EdgeCost] | None] = []
+        for (i, q, v, _), tau, out in zip(jobs, taus, outs, strict=True):
+            edges += 1
+            fast += int(out.fast)
+            if not out.ok:
+                res.append(None)
+                continue
+            src = nodes[i]
+            e = EdgeCost.of(
+                float(np.linalg.norm(q - src.p)),
+                g_formation(out.x, tau, variants[v].beta),
+                g_obstacle(out.c_o, src.c_o, o_s),
+                variants[v].key != variants[src.v].key,
+                weights,
+            )
+            res.append((out, tau, e))
+        return res
+
+    def edge(i: int, q: Array, v: int, tau: Array | None = None) -> tuple[EdgeOutcome, Array, EdgeCost] | None:
+        return edges_from([(i, q, v, tau)])[0]
 
     def add_node(parent: int, q: Array, v: int, out: EdgeOutcome, tau: Array, g: float) -> int:
         k = len(nodes)
@@ -152,6 +175,34 @@ def plan(
         nodes[parent].children.add(k)
         pos[k] = q
         return k
+
+    def extract(gi: int) -> tuple[bool, str, list[Waypoint], CostBreakdown]:
+        """The path to goal node gi (plus an exact-goal tail when feasible), re-simulated."""
+        chain = []
+        i = gi
+        while i >= 0:
+            chain.append(i)
+            i = nodes[i].parent
+        chain.reverse()
+        path = [
+            PathNode(nodes[i].p, variants[nodes[i].v].name, variants[nodes[i].v].scale, nodes[i].tau, variants[nodes[i].v].beta)
+            for i in chain
+        ]
+        last = nodes[gi]
+        if float(np.linalg.norm(last.p - goal)) > 1e-9 and simulate_edge(last.x, goal, last.tau, model, c_start=last.c_o).ok:
+            path.append(PathNode(goal.copy(), path[-1].name, path[-1].scale, last.tau, path[-1].beta))
+        ok, why, wps, cost, k = resimulate(x0, path, model, weights)
+        if not ok and k >= len(chain):
+            ok, why, wps, cost, k = resimulate(x0, path[: len(chain)], model, weights)
+        if not ok and k < len(chain):
+            # the tree's stored followers were optimistic here: retire this node's subtree
+            stack = [chain[k]]
+            while stack:
+                n_ = stack.pop()
+                pos[n_] = np.inf
+                retired.add(n_)
+                stack.extend(nodes[n_].children)
+        return ok, why, wps, cost
 
     def best_goal() -> float:
         return min((nodes[i].g for i in goal_nodes), default=math.inf)
@@ -194,7 +245,9 @@ def plan(
             continue
         q = nodes[inear].p + (p - nodes[inear].p) * min(1.0, options.eta / dist)
         if v_s is None:
-            v_s = nodes[inear].v if rng.random() < options.keep_shape else int(unit_vs[int(rng.integers(len(unit_vs)))])
+            near_clutter = float(nodes[inear].c_o.min()) < options.switch_clearance
+            keep = rng.random() < options.keep_shape or not near_clutter
+            v_s = nodes[inear].v if keep else int(unit_vs[int(rng.integers(len(unit_vs)))])
         if not bool(model.world.in_bounds(q[None])[0]) or (
             model.world.n_obstacles and float(model.world.clearance(q[None])[0]) < model.clear.c_s
         ):
@@ -217,10 +270,8 @@ def plan(
 
         best: tuple[int, tuple[EdgeOutcome, Array, EdgeCost]] | None = None
         best_cost = math.inf
-        for i in sorted(near, key=lower)[: options.max_parent_candidates]:
-            if lower(i) >= best_cost:
-                break
-            res = edge(i, q, v_s)  # direction Q -> P
+        cands = sorted(near, key=lower)[: options.max_parent_candidates]
+        for i, res in zip(cands, edges_from([(i, q, v_s, None) for i in cands]), strict=True):  # direction Q -> P
             if res is not None and nodes[i].g + res[2].total < best_cost:
                 best, best_cost = (i, res), nodes[i].g + res[2].total
         if best is None and v_s != nodes[inear].v and len(nodes) + 2 <= len(pos):
@@ -233,18 +284,21 @@ def plan(
                 if res_mv is not None:
                     best, best_cost = (mid, res_mv), nodes[mid].g + res_mv[2].total
         if best is None:
+            fails[inear] = fails.get(inear, 0) + 1
+            if fails[inear] >= options.retire_after and inear != 0:
+                pos[inear] = np.inf  # a dead end (e.g. wedged in a passage mouth): stop extending it
             continue
         ip, (out, tau, _) = best
         new = add_node(ip, q, v_s, out, tau, best_cost)
         # rewire: direction P -> Q, which differs from Q -> P when the shapes differ
-        for j in near:
-            if j == ip:
-                continue
+        rewire = [
+            j
+            for j in near
+            if j != ip
+            and best_cost + weights.length * float(dq[j]) + (sw if variants[nodes[j].v].key != variants[v_s].key else 0.0) < nodes[j].g
+        ]
+        for j, res in zip(rewire, edges_from([(new, nodes[j].p, nodes[j].v, nodes[j].tau) for j in rewire]), strict=True):
             nj = nodes[j]
-            lb = best_cost + weights.length * float(dq[j]) + (sw if variants[nj.v].key != variants[v_s].key else 0.0)
-            if lb >= nj.g:
-                continue
-            res = edge(new, nj.p, nj.v, nj.tau)
             if res is None or best_cost + res[2].total >= nj.g:
                 continue
             delta = best_cost + res[2].total - nj.g
@@ -257,11 +311,16 @@ def plan(
                 nodes[k].g += delta
                 stack.extend(nodes[k].children)
         if float(np.linalg.norm(q - goal)) <= problem.goal_tolerance and v_s in goal_vs:
-            goal_nodes.append(new)
-            if first_s is None:
-                first_s, first_cost = deadline.elapsed(), best_cost
-                if options.stop_at_first:
-                    break
+            if first_s is None:  # the first solution counts once it passes the final re-simulation
+                resims += 1
+                verified = extract(new)
+                if verified[0]:
+                    first_s, first_cost = deadline.elapsed(), best_cost
+                    goal_nodes.append(new)
+                    if options.stop_at_first:
+                        break
+            else:
+                goal_nodes.append(new)
         if progress is not None and it % options.progress_every == 0:
             progress(Progress("rrtstar", len(nodes), edges, best_goal() if goal_nodes else None, deadline.elapsed()))
 
@@ -273,23 +332,11 @@ def plan(
     stats = PlanStats(deadline.elapsed(), len(nodes), edges, fast, it, first_s, first_cost)
     why = ""
     for gi in sorted(goal_nodes, key=lambda i: nodes[i].g):
-        chain = []
-        i = gi
-        while i >= 0:
-            chain.append(i)
-            i = nodes[i].parent
-        chain.reverse()
-        path = [
-            PathNode(nodes[i].p, variants[nodes[i].v].name, variants[nodes[i].v].scale, nodes[i].tau, variants[nodes[i].v].beta)
-            for i in chain
-        ]
-        last = nodes[gi]
-        if float(np.linalg.norm(last.p - goal)) > 1e-9 and simulate_edge(last.x, goal, last.tau, model, c_start=last.c_o).ok:
-            path.append(PathNode(goal.copy(), path[-1].name, path[-1].scale, last.tau, path[-1].beta))
-        ok, why, wps, cost, k = resimulate(x0, path, model, weights)
-        if not ok and k >= len(chain):
-            ok, why, wps, cost, k = resimulate(x0, path[: len(chain)], model, weights)
-        stats = PlanStats(deadline.elapsed(), len(nodes), edges, fast, it, first_s, first_cost, stats.resim_attempts + 1)
+        if gi in retired:
+            continue
+        resims += 1
+        ok, why, wps, cost = extract(gi)
+        stats = PlanStats(deadline.elapsed(), len(nodes), edges, fast, it, first_s, first_cost, resims)
         if ok:
             return PlanResult("ok", "rrtstar", "", tuple(wps), cost, stats, tree)
     if status is None:

@@ -27,7 +27,12 @@ def test_team_reaches_the_goal_switching_to_a_narrower_shape_before_the_passage(
     assert np.linalg.norm(np.subtract(r.waypoints[-1].leader, (30.0, 20.0))) <= narrow.goal_tolerance
     segs = stretches(r.waypoints)
     assert segs[0].formation == "circle"
-    in_passage = [s for s in segs if any(PASSAGE_X[0] <= r.waypoints[k].leader[0] <= PASSAGE_X[1] for k in range(s.first, s.last + 1))]
+    # a stretch is in the passage when the team (its centroid) is between the walls
+    in_passage = [
+        s
+        for s in segs
+        if any(PASSAGE_X[0] <= float(r.waypoints[k].positions()[:, 0].mean()) <= PASSAGE_X[1] for k in range(s.first, s.last + 1))
+    ]
     assert in_passage and all(s.formation != "circle" for s in in_passage)
     circle_width = np.ptp(narrow.library[0].offsets[:, 1])
     for s in in_passage:
