@@ -211,11 +211,16 @@ class World:
             d = np.where(dz > 0, d3, d)
         return d, g
 
-    def clearance(self, p: Array, only: NDArray[np.intp] | None = None) -> Array:
+    def clearance(self, p: Array, only: NDArray[np.intp] | None = None, cap: float | None = None) -> Array:
         """Minimum clearance over obstacles (or the indices `only`) for robots at p (M, 2) -> (M,);
-        inf with no obstacles."""
+        inf with no obstacles. With `cap`, the result is min(clearance, cap), computed from the
+        obstacles within cap of the points' bounding box only (exact below the cap)."""
+        p = np.asarray(p, dtype=float).reshape(-1, 2)
+        if cap is not None and only is None and self.n_obstacles:
+            only = self.nearby(p.min(axis=0), p.max(axis=0), cap)
         d, _ = self.clearances(p, grad=False, only=only)
-        return d.min(axis=1) if d.shape[1] else np.full(d.shape[0], np.inf)
+        out = d.min(axis=1) if d.shape[1] else np.full(d.shape[0], np.inf)
+        return out if cap is None else np.minimum(out, cap)
 
 
 def _polygon_sd(p: Array, verts: Array, normals: Array, offs: Array, grad: bool) -> tuple[Array, Array]:

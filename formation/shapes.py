@@ -28,8 +28,8 @@ class Formation:
 
     def __post_init__(self) -> None:
         off = np.asarray(self.offsets, dtype=float)
-        if off.ndim != 2 or off.shape[1] != 2 or off.shape[0] < 2:
-            raise ValueError(f"formation {self.name!r}: offsets must have shape (N>=2, 2), got {off.shape}")
+        if off.ndim != 2 or off.shape[1] != 2 or off.shape[0] < 1:
+            raise ValueError(f"formation {self.name!r}: offsets must have shape (N, 2), got {off.shape}")
         if not np.all(np.isfinite(off)):
             raise ValueError(f"formation {self.name!r}: offsets must be finite")
         off = off - off[0]  # leader-relative
@@ -57,6 +57,9 @@ class Formation:
         return Formation(self.name, self.offsets * s, self.scale * s)
 
     def min_pair_distance(self) -> float:
+        """Closest pair (m); inf for a one-agent formation (the leader-only baseline)."""
+        if self.n < 2:
+            return math.inf
         return float(np.min(_pair_distances(self.offsets)[np.triu_indices(self.n, 1)]))
 
     def max_pair_distance(self) -> float:
@@ -110,6 +113,8 @@ def validate(f: Formation, safety: Safety, robot: Robot | None = None) -> None:
 
 def scales_for(f: Formation, safety: Safety, robot: Robot, min_scale: float, count: int) -> list[float]:
     """Up to `count` scale factors in [min_scale, 1] (1 first) keeping every pair > the pair safety distance."""
+    if f.n < 2:
+        return [1.0]
     lo = max(min_scale, safety.pair_min(robot) / f.min_pair_distance() + 1e-6)
     if lo >= 1.0 or count <= 1:
         return [1.0]

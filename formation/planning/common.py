@@ -202,7 +202,7 @@ def formation_fits(p: Array, f: Formation, model: Model) -> bool:
     x = np.asarray(p)[None] + f.offsets
     if not bool(np.all(model.world.in_bounds(x))):
         return False
-    return not model.world.n_obstacles or float(model.world.clearance(x).min()) >= model.clear.c_s
+    return not model.world.n_obstacles or float(model.world.clearance(x, cap=model.clear.c_s).min()) >= model.clear.c_s
 
 
 def initial_state(problem: Problem) -> tuple[Array, Formation, PlanResult | None]:
@@ -249,7 +249,7 @@ def leader_can_reach(model: Model, start: Array, goal: Array, tol: float) -> boo
     """
     w = model.world
     (x0, y0), (x1, y1) = w.bounds
-    h = max(0.1, max(x1 - x0, y1 - y0) / 400)
+    h = max(0.1, max(x1 - x0, y1 - y0) / 300)
     slack = h / math.sqrt(2)
     xs = np.arange(x0, x1 + h, h)
     ys = np.arange(y0, y1 + h, h)
@@ -257,11 +257,15 @@ def leader_can_reach(model: Model, start: Array, goal: Array, tol: float) -> boo
     pts = np.stack([gx.ravel(), gy.ravel()], axis=1)
     hx, hy = w.robot.size[0] / 2, w.robot.size[1] / 2
     ok = (pts[:, 0] - hx >= x0 - slack) & (pts[:, 0] + hx <= x1 + slack) & (pts[:, 1] - hy >= y0 - slack) & (pts[:, 1] + hy <= y1 + slack)
-    if w.n_obstacles:
-        for chunk in range(0, len(pts), 20000):
-            sl = slice(chunk, chunk + 20000)
-            ok[sl] &= w.clearance(pts[sl]) >= model.clear.c_s - slack
     grid = ok.reshape(gx.shape)
+    if w.n_obstacles:
+        need = model.clear.c_s - slack
+        tile = 48
+        for i in range(0, gx.shape[0], tile):
+            for j in range(0, gx.shape[1], tile):
+                sub = np.stack([gx[i : i + tile, j : j + tile].ravel(), gy[i : i + tile, j : j + tile].ravel()], axis=1)
+                free = w.clearance(sub, cap=max(need, 0.0) + 1e-9) >= need
+                grid[i : i + tile, j : j + tile] &= free.reshape(gx[i : i + tile, j : j + tile].shape)
     near_goal = (np.hypot(gx - goal[0], gy - goal[1]) <= tol + slack) & grid
     i0 = (round((start[0] - x0) / h), round((start[1] - y0) / h))
     seen = np.zeros_like(grid)
@@ -372,7 +376,7 @@ def segment_safe(xa: Array, xb: Array, model: Model, step: float = 0.05) -> bool
         x = xa + (xb - xa) * (k / m)
         if not bool(np.all(model.world.in_bounds(x))):
             return False
-        if model.world.n_obstacles and float(model.world.clearance(x).min()) <= 0.5 * step:
+        if model.world.n_obstacles and float(model.world.clearance(x, cap=step).min()) <= 0.5 * step:
             return False
         if x.shape[0] > 1:
             d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(x.shape[0]) * 1e9

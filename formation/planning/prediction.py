@@ -145,7 +145,7 @@ def _free_of_obstacles(states: Array, model: Model) -> bool:
     pts = states.reshape(-1, 2)
     if not bool(np.all(w.in_bounds(pts))):
         return False
-    return not w.n_obstacles or bool(float(w.clearance(pts).min()) >= model.clear.c_c)
+    return not w.n_obstacles or bool(float(w.clearance(pts, cap=model.clear.c_c).min()) >= model.clear.c_c)
 
 
 @dataclass(frozen=True)
@@ -290,7 +290,7 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: bool, snap: bool) -
             k[mv] += 1
             lead = a[mv] + (b[mv] - a[mv]) * (k[mv] / n_sub[mv])[:, None]
             inb = w.in_bounds(lead)
-            cl = w.clearance(lead) if w.n_obstacles else np.full(mv.size, np.inf)
+            cl = w.clearance(lead, cap=cs) if w.n_obstacles else np.full(mv.size, np.inf)
             for q, e in enumerate(mv.tolist()):
                 if not inb[q]:
                     fail(e, f"leader leaves the world bounds at ({lead[q, 0]:.2f}, {lead[q, 1]:.2f})", cacheable=False)

@@ -1,0 +1,188 @@
+"""Planner benchmarks: `python -m bench.run [--repeats R] [--quick]`. Prints numbers; asserts nothing.
+
+1. narrow_passage: A* plan time and RRT* time to first solution (medians), each beside the
+   leader-only planner on the same world measured in the same run.
+2. Formation-aware A* against leader-only A* on the same grid for N = 6, 10, 20, 50.
+3. RRT* (leader only) against OMPL's RRT* on the leader-only version of narrow_passage: time to first
+   solution and path length after a fixed budget (needs the optional `ompl` package: pip install '.[bench]').
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from formation.control import Model
+from formation.geometry import Box, World
+from formation.params import Safety
+from formation.planning import Deadline, PlanResult, Problem, astar, rrtstar
+from formation.planning.astar import AStarOptions
+from formation.planning.rrtstar import RRTStarOptions
+from formation.planning.summary import path_length
+from formation.scenario import Scenario, loads
+from formation.shapes import from_offsets, make
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def machine() -> str:
+    cpu = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}"
+
+
+def timed(fn: Callable[[], PlanResult]) -> tuple[float, PlanResult]:
+    t0 = time.perf_counter()
+    r = fn()
+    return time.perf_counter() - t0, r
+
+
+def median_time(fn: Callable[[], PlanResult], repeats: int) -> tuple[float, PlanResult]:
+    times, last = [], None
+    for _ in range(repeats):
+        t, last = timed(fn)
+        times.append(t)
+    assert last is not None
+    return statistics.median(times), last
+
+
+def leader_only(problem: Problem) -> Problem:
+    """The same world and start/goal for the leader alone (the paper's 'A* for only the leader')."""
+    lead = from_offsets("leader", [[0.0, 0.0]])
+    return Problem(problem.model, problem.weights, (lead,), problem.start, "leader", problem.goal, None, problem.goal_tolerance)
+
+
+def load(name: str) -> Scenario:
+    path = ROOT / "scenarios" / f"{name}.toml"
+    return loads(path.read_text(), str(path))
+
+
+def deadline(s: float = 120.0) -> Deadline:
+    return Deadline(s, time.monotonic)
+
+
+def bench_narrow_passage(repeats: int) -> None:
+    sc = load("narrow_passage")
+    print("\n## narrow_passage (paper Environment 1, N = 6)")
+    t_f, r_f = median_time(lambda: astar.plan(sc.problem(), sc.planner.astar, deadline()), repeats)
+    t_l, r_l = median_time(lambda: astar.plan(leader_only(sc.problem()), sc.planner.astar, deadline()), repeats)
+    print(f"A*  formation-aware: median {t_f:.3f} s over {repeats} runs ({r_f.status}, {r_f.stats.nodes_expanded} nodes, {r_f.stats.edges_evaluated} edges)")
+    print(f"A*  leader-only:     median {t_l:.3f} s ({r_l.status}, {r_l.stats.nodes_expanded} nodes)   ratio {t_f / t_l:.1f}x   (target: A* <= 1 s)")
+    firsts, fails = [], 0
+    lead_firsts = []
+    for seed in range(repeats):
+        opts = dataclasses.replace(sc.planner.rrtstar, seed=seed, stop_at_first=True)
+        r = rrtstar.plan(sc.problem(), opts, deadline(60))
+        if r.ok and r.stats.first_solution_s is not None:
+            firsts.append(r.stats.first_solution_s)
+        else:
+            fails += 1
+        rl = rrtstar.plan(leader_only(sc.problem()), opts, deadline(60))
+        if rl.ok and rl.stats.first_solution_s is not None:
+            lead_firsts.append(rl.stats.first_solution_s)
+    med = f"median {statistics.median(firsts):.3f} s (min {min(firsts):.3f}, max {max(firsts):.3f})" if firsts else "no solution"
+    print(f"RRT* formation-aware first solution: {med} over seeds 0..{repeats - 1}; {fails} without a solution in {sc.planner.rrtstar.max_iterations} samples")
+    if lead_firsts:
+        print(f"RRT* leader-only first solution:     median {statistics.median(lead_firsts):.3f} s   (target: RRT* first solution <= 2 s)")
+
+
+def scaling_world() -> World:
+    """60 x 30 m with clutter along both sides and two boxes in the lane (a 7 m wide team fits)."""
+    rng = np.random.default_rng(11)
+    boxes = []
+    for i in range(14):
+        x = 8 + i * 3.5
+        boxes.append(Box(f"s{i}", (x, float(rng.uniform(1.5, 4.0)), 1.0), (2.0, 2.0, 2.0), float(rng.uniform(0, 1.5))))
+        boxes.append(Box(f"n{i}", (x + 1.5, float(rng.uniform(26.0, 28.5)), 1.0), (2.0, 2.0, 2.0), float(rng.uniform(0, 1.5))))
+    boxes.append(Box("lane-1", (22.0, 12.0, 1.0), (3.0, 3.0, 2.0)))
+    boxes.append(Box("lane-2", (38.0, 19.0, 1.0), (3.0, 3.0, 2.0)))
+    return World(((0.0, 0.0), (60.0, 30.0)), tuple(boxes))
+
+
+def bench_scaling(ns: list[int], repeats: int) -> None:
+    print("\n## formation-aware A* vs leader-only A* on the same grid (resolution 1 m)")
+    print("   N | formation A* (s) | leader-only A* (s) | ratio | nodes (formation / leader) | status")
+    world = scaling_world()
+    safety = Safety(r_s=120.0)  # large enough that condition 3 admits a grid of 50
+    model = Model(world, safety)
+    sc = load("narrow_passage")
+    opts = AStarOptions(resolution=1.0)
+    for n in ns:
+        lib = (make("grid", n, 1.0), make("rectangle", n, 1.0))
+        problem = Problem(model, sc.weights, lib, (10.0, 15.0), "grid", (55.0, 15.0), None, 1.0)
+        t_f, r_f = median_time(lambda p=problem: astar.plan(p, opts, deadline(600)), repeats)
+        t_l, r_l = median_time(lambda p=problem: astar.plan(leader_only(p), opts, deadline(600)), repeats)
+        print(
+            f"{n:4d} | {t_f:16.3f} | {t_l:18.3f} | {t_f / t_l:5.1f}x | {r_f.stats.nodes_expanded:>10} / {r_l.stats.nodes_expanded:<10}     | {r_f.status}"
+        )
+    print("   (paper: about 5x up to 50 agents; our goal: at most 3x at N = 50)")
+
+
+def bench_ompl(repeats: int, budget_s: float) -> None:
+    print(f"\n## leader-only RRT* vs OMPL RRT* (narrow_passage world, leader alone, budget {budget_s:.1f} s)")
+    try:
+        from bench.ompl_leader import ompl_rrtstar_leader
+    except ImportError as e:
+        print(f"skipped: OMPL is not available ({e}); install it with: pip install '.[bench]'")
+        return
+    sc = load("narrow_passage")
+    problem = leader_only(sc.problem())
+    ours_first, ours_len, om_first, om_len = [], [], [], []
+    for seed in range(repeats):
+        opts = RRTStarOptions(seed=seed, stop_at_first=True, eta=2.0)
+        r = rrtstar.plan(problem, opts, deadline(60))
+        if r.ok and r.stats.first_solution_s is not None:
+            ours_first.append(r.stats.first_solution_s)
+        r2 = rrtstar.plan(problem, dataclasses.replace(opts, stop_at_first=False, max_iterations=100_000), Deadline(budget_s, time.monotonic))
+        if r2.ok:
+            ours_len.append(path_length(r2.waypoints))
+        o = ompl_rrtstar_leader(sc.world, problem.start, problem.goal, problem.goal_tolerance, sc.model.clear.c_s, budget_s, seed)
+        if o["first_solution_s"] is not None:
+            om_first.append(o["first_solution_s"])
+        if o["cost_after_budget"] is not None:
+            om_len.append(o["cost_after_budget"])
+
+    def med(v: list[float]) -> str:
+        return f"{statistics.median(v):.3f}" if v else "n/a"
+
+    print(f"first solution (s), median of {repeats}: ours {med(ours_first)}   OMPL {med(om_first)}   ratio {_ratio(ours_first, om_first)}")
+    print(f"path length after {budget_s:.1f} s (m), median: ours {med(ours_len)}   OMPL {med(om_len)}   (straight line 26.0 m)")
+
+
+def _ratio(a: list[float], b: list[float]) -> str:
+    if not a or not b:
+        return "n/a"
+    return f"{statistics.median(a) / statistics.median(b):.1f}x"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeats", type=int, default=5, help="runs (or seeds) per measurement (default 5)")
+    ap.add_argument("--quick", action="store_true", help="fewer repeats and N = 6, 20 only")
+    ap.add_argument("--budget", type=float, default=2.0, help="RRT* budget for the OMPL comparison (s)")
+    args = ap.parse_args(argv)
+    repeats = 2 if args.quick else args.repeats
+    print(f"# planner benchmarks\nmachine: {machine()}")
+    bench_narrow_passage(repeats)
+    bench_scaling([6, 20] if args.quick else [6, 10, 20, 50], max(1, repeats // 2))
+    bench_ompl(repeats, args.budget)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
