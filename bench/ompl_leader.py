@@ -9,6 +9,7 @@ termination condition, which OMPL evaluates once per RRT* iteration, and the cos
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Sequence
@@ -37,7 +38,7 @@ class _SegmentValidator(ob.MotionValidator):
         self._world = world
         self._c_s = c_s
 
-    def checkMotion(self, s1: ob.State, s2: ob.State) -> bool:  # noqa: N802 (OMPL's name)
+    def checkMotion(self, s1: ob.State, s2: ob.State) -> bool:  # OMPL's name
         a = np.array(cast(ob.RealVectorStateType, s1)[0:2])
         b = np.array(cast(ob.RealVectorStateType, s2)[0:2])
         n = max(1, self._space.validSegmentCount(s1, s2))
@@ -161,7 +162,7 @@ def _plan(
 def _path_is_valid(world: World, path: Sequence[tuple[float, float]], c_s: float, step: float = MOTION_STEP_M) -> bool:
     """Every segment sampled at most `step` apart (end points included) is in bounds with clearance >= c_s."""
     pts = np.asarray(path, dtype=float)
-    for a, b in zip(pts[:-1], pts[1:], strict=True):
+    for a, b in itertools.pairwise(pts):
         n = max(1, math.ceil(float(np.linalg.norm(b - a)) / step))
         p = a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a)
         if not (np.all(world.in_bounds(p)) and np.all(world.clearance(p) >= c_s - 1e-9)):
@@ -180,6 +181,6 @@ if __name__ == "__main__":
     path_ = res["path"]
     assert np.allclose(path_[0], start_) and math.dist(path_[-1], goal_) <= tol_ + 1e-9, (path_[0], path_[-1])
     assert _path_is_valid(w, path_, c_s_), "path leaves the bounds or comes closer than c_s to the wall"
-    length = sum(math.dist(p, q) for p, q in zip(path_[:-1], path_[1:], strict=True))
+    length = sum(math.dist(p, q) for p, q in itertools.pairwise(path_))
     assert abs(length - res["cost_after_budget"]) < 1e-9 and length >= math.dist(start_, goal_) - tol_
     print("self-check passed")

@@ -81,8 +81,12 @@ def bench_narrow_passage(repeats: int) -> None:
     print("\n## narrow_passage (paper Environment 1, N = 6)")
     t_f, r_f = median_time(lambda: astar.plan(sc.problem(), sc.planner.astar, deadline()), repeats)
     t_l, r_l = median_time(lambda: astar.plan(leader_only(sc.problem()), sc.planner.astar, deadline()), repeats)
-    print(f"A*  formation-aware: median {t_f:.3f} s over {repeats} runs ({r_f.status}, {r_f.stats.nodes_expanded} nodes, {r_f.stats.edges_evaluated} edges)")
-    print(f"A*  leader-only:     median {t_l:.3f} s ({r_l.status}, {r_l.stats.nodes_expanded} nodes)   ratio {t_f / t_l:.1f}x   (target: A* <= 1 s)")
+    print(
+        f"A*  formation-aware: median {t_f:.3f} s over {repeats} runs"
+        f" ({r_f.status}, {r_f.stats.nodes_expanded} nodes, {r_f.stats.edges_evaluated} edges)"
+    )
+    print(f"A*  leader-only:     median {t_l:.3f} s ({r_l.status}, {r_l.stats.nodes_expanded} nodes)   ratio {t_f / t_l:.1f}x")
+    print("    (target: A* <= 1 s)")
     firsts, fails = [], 0
     lead_firsts = []
     for seed in range(repeats):
@@ -96,7 +100,8 @@ def bench_narrow_passage(repeats: int) -> None:
         if rl.ok and rl.stats.first_solution_s is not None:
             lead_firsts.append(rl.stats.first_solution_s)
     med = f"median {statistics.median(firsts):.3f} s (min {min(firsts):.3f}, max {max(firsts):.3f})" if firsts else "no solution"
-    print(f"RRT* formation-aware first solution: {med} over seeds 0..{repeats - 1}; {fails} without a solution in {sc.planner.rrtstar.max_iterations} samples")
+    print(f"RRT* formation-aware first solution: {med} over seeds 0..{repeats - 1}")
+    print(f"     {fails} seed(s) without a solution in {sc.planner.rrtstar.max_iterations} samples")
     if lead_firsts:
         print(f"RRT* leader-only first solution:     median {statistics.median(lead_firsts):.3f} s   (target: RRT* first solution <= 2 s)")
 
@@ -127,9 +132,8 @@ def bench_scaling(ns: list[int], repeats: int) -> None:
         problem = Problem(model, sc.weights, lib, (10.0, 15.0), "grid", (55.0, 15.0), None, 1.0)
         t_f, r_f = median_time(lambda p=problem: astar.plan(p, opts, deadline(600)), repeats)
         t_l, r_l = median_time(lambda p=problem: astar.plan(leader_only(p), opts, deadline(600)), repeats)
-        print(
-            f"{n:4d} | {t_f:16.3f} | {t_l:18.3f} | {t_f / t_l:5.1f}x | {r_f.stats.nodes_expanded:>10} / {r_l.stats.nodes_expanded:<10}     | {r_f.status}"
-        )
+        nodes = f"{r_f.stats.nodes_expanded:>10} / {r_l.stats.nodes_expanded:<10}"
+        print(f"{n:4d} | {t_f:16.3f} | {t_l:18.3f} | {t_f / t_l:5.1f}x | {nodes}     | {r_f.status}")
     print("   (paper: about 5x up to 50 agents; our goal: at most 3x at N = 50)")
 
 
@@ -148,7 +152,9 @@ def bench_ompl(repeats: int, budget_s: float) -> None:
         r = rrtstar.plan(problem, opts, deadline(60))
         if r.ok and r.stats.first_solution_s is not None:
             ours_first.append(r.stats.first_solution_s)
-        r2 = rrtstar.plan(problem, dataclasses.replace(opts, stop_at_first=False, max_iterations=100_000), Deadline(budget_s, time.monotonic))
+        r2 = rrtstar.plan(
+            problem, dataclasses.replace(opts, stop_at_first=False, max_iterations=100_000), Deadline(budget_s, time.monotonic)
+        )
         if r2.ok:
             ours_len.append(path_length(r2.waypoints))
         o = ompl_rrtstar_leader(sc.world, problem.start, problem.goal, problem.goal_tolerance, sc.model.clear.c_s, budget_s, seed)

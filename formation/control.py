@@ -152,7 +152,16 @@ def _clearance(x: Array, model: Model, only: NDArray[np.intp] | None = None) -> 
 
 
 def follower_velocities(x: Array, tau: Array, model: Model, obs: Obs | None = None) -> Array:
-    """u_i = -k grad_i V, saturated at v_max per agent; row 0 (the leader) is zero. Shapes (..., N, 2)."""
+    """u_i = -k grad_i V, saturated at v_max per agent; row 0 (the leader) is zero. Shapes (..., N, 2).
+
+    With control.mode == "cbf": the nominal tracking law filtered by the CBF-QP (formation.cbf)."""
+    if model.control.mode == "cbf":
+        from formation.cbf import cbf_velocities  # the filter builds on this module
+
+        flat_x, flat_t = x.reshape(-1, *x.shape[-2:]), np.broadcast_to(tau, x.shape).reshape(-1, *x.shape[-2:])
+        return np.stack([cbf_velocities(xi, ti, model, model.control.cbf_gamma) for xi, ti in zip(flat_x, flat_t, strict=True)]).reshape(
+            x.shape
+        )
     u = -model.control.k * potential_gradient(x, tau, model, obs)
     u[..., 0, :] = 0.0
     sp = np.sqrt(np.sum(u * u, axis=-1, keepdims=True))

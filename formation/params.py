@@ -90,6 +90,8 @@ class ControlParams:
     settle_tol: float = 0.05  # slot error (m) at which a prediction counts as settled
     settle_steps: int = 60  # extra steps allowed for settling after the leader stops
     stall_tol: float = 0.75  # slot error (m) after settling beyond which an edge is blocked
+    mode: str = "barrier"  # "barrier": the gradient law; "cbf": nominal tracking + CBF-QP safety filter
+    cbf_gamma: float = 5.0  # class-K gain of the CBF constraints (mode "cbf")
 
     def __post_init__(self) -> None:
         for name in ("k", "k_f", "v_max", "v_leader", "dt", "settle_tol", "stall_tol"):
@@ -99,6 +101,8 @@ class ControlParams:
             v = getattr(self, name)
             _require(math.isfinite(v) and v >= 0, f"control.{name} must be finite and >= 0, got {v}")
         _require(0 < self.r_a_frac < 1, f"control.r_a_frac must be in (0, 1), got {self.r_a_frac}")
+        _require(self.mode in ("barrier", "cbf"), f"control.mode must be 'barrier' or 'cbf', got {self.mode!r}")
+        _require(math.isfinite(self.cbf_gamma) and self.cbf_gamma > 0, f"control.cbf_gamma must be > 0, got {self.cbf_gamma}")
         _require(self.v_leader <= self.v_max, "control.v_leader must not exceed control.v_max")
         _require(self.max_backoff >= 0 and self.settle_steps >= 0, "control step counts must be >= 0")
 

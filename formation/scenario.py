@@ -247,11 +247,12 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
     dc = ControlParams()
     ckw: dict[str, Any] = {}
     for k in craw:
-        ckw[k] = (
-            r.integer(craw, k, "control.")
-            if isinstance(getattr(dc, k), int) and not isinstance(getattr(dc, k), float)
-            else r.num(craw, k, "control.")
-        )
+        if isinstance(getattr(dc, k), str):
+            ckw[k] = r.string(craw, k, "control.")
+        elif isinstance(getattr(dc, k), int):
+            ckw[k] = r.integer(craw, k, "control.")
+        else:
+            ckw[k] = r.num(craw, k, "control.")
     try:
         control = ControlParams(**ckw)
     except ValueError as e:
