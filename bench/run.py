@@ -81,12 +81,15 @@ def bench_narrow_passage(repeats: int) -> None:
     print("\n## narrow_passage (paper Environment 1, N = 6)")
     t_f, r_f = median_time(lambda: astar.plan(sc.problem(), sc.planner.astar, deadline()), repeats)
     t_l, r_l = median_time(lambda: astar.plan(leader_only(sc.problem()), sc.planner.astar, deadline()), repeats)
+    weighted = dataclasses.replace(sc.planner.astar, heuristic_weight=1.2)
+    t_w, r_w = median_time(lambda: astar.plan(sc.problem(), weighted, deadline()), repeats)
     print(
         f"A*  formation-aware: median {t_f:.3f} s over {repeats} runs"
         f" ({r_f.status}, {r_f.stats.nodes_expanded} nodes, {r_f.stats.edges_evaluated} edges)"
     )
     print(f"A*  leader-only:     median {t_l:.3f} s ({r_l.status}, {r_l.stats.nodes_expanded} nodes)   ratio {t_f / t_l:.1f}x")
-    print("    (target: A* <= 1 s)")
+    same = "the same plan" if abs(r_w.cost.total - r_f.cost.total) < 1e-6 else f"cost {r_w.cost.total:.2f} vs {r_f.cost.total:.2f}"
+    print(f"A*  weighted (epsilon 1.2): median {t_w:.3f} s ({r_w.stats.nodes_expanded} nodes; {same})   (target: A* <= 1 s)")
     firsts, fails = [], 0
     lead_firsts = []
     for seed in range(repeats):

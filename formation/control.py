@@ -6,6 +6,7 @@ One code path: the follower processes and the planner's prediction both call the
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,11 +25,11 @@ class Model:
     safety: Safety = field(default_factory=Safety)
     control: ControlParams = field(default_factory=ControlParams)
 
-    @property
+    @cached_property
     def pair_min(self) -> float:
         return self.safety.pair_min(self.world.robot)
 
-    @property
+    @cached_property
     def clear(self) -> Clearances:
         return Clearances.of(self.safety, self.control)
 
@@ -139,6 +140,8 @@ def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = Non
 
 def _obstacles(x: Array, model: Model, only: NDArray[np.intp] | None = None) -> Obs:
     """Per-obstacle clearances (..., N, K) and gradients (..., N, K, 2) for positions (..., N, 2)."""
+    if only is not None and only.size == 0:
+        return np.zeros((*x.shape[:-1], 0)), np.zeros((*x.shape[:-1], 0, 2))
     d, g = model.world.clearances(x.reshape(-1, 2), only=only)
     k = d.shape[1]
     return d.reshape((*x.shape[:-1], k)), g.reshape((*x.shape[:-1], k, 2))
@@ -209,6 +212,14 @@ def unsafe_agents(
     return bad
 
 
+def _inside(x: Array, w: World, margin: float) -> bool:
+    """Is every robot footprint at least `margin` inside the bounds?"""
+    (x0, y0), (x1, y1) = w.bounds
+    hx, hy = w.robot.size[0] / 2 + margin, w.robot.size[1] / 2 + margin
+    px, py = x[..., 0], x[..., 1]
+    return bool(px.min() - hx >= x0 and px.max() + hx <= x1 and py.min() - hy >= y0 and py.max() + hy <= y1)
+
+
 def step_followers(x: Array, tau: Array, model: Model) -> Array:
     """One discrete control step for agents 1..N-1 (the leader, row 0, is held where it is);
     x, tau (..., N, 2), leading axes are independent teams.
@@ -228,6 +239,10 @@ def step_followers(x: Array, tau: Array, model: Model) -> Array:
     obs = _obstacles(x, model, only) if w.n_obstacles else None
     u = follower_velocities(x, tau, model, obs)
     old = (_pair_dist(x), obs[0].min(axis=-1) if obs is not None and obs[0].shape[-1] else np.full(x.shape[:-1], np.inf))
+    step = model.control.step_max
+    if float(old[0].min()) >= model.pair_min + 2 * step and float(old[1].min()) >= model.clear.c_s + step and _inside(x, w, step):
+        # nothing is within reach of one step (distances are 1-Lipschitz): every trial step is safe
+        return x + model.control.dt * u
     h = np.full(x.shape[:-1], model.control.dt)
     h[..., 0] = 0.0
     halvings = np.zeros(x.shape[:-1], dtype=int)

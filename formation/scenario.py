@@ -324,7 +324,7 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
     if goal_formation is not None and goal_formation not in names:
         raise r.fail("mission.goal_formation", f"{goal_formation!r} is not an allowed formation ({', '.join(names)})")
 
-    pt = r.table(doc, "planner", "", {"algorithm", "time_limit_s", "seed", "resolution", "scales", "rrtstar"})
+    pt = r.table(doc, "planner", "", {"algorithm", "time_limit_s", "seed", "resolution", "scales", "heuristic_weight", "rrtstar"})
     algorithm = r.string(pt, "algorithm", "planner.", "astar")
     if algorithm not in ("astar", "rrtstar"):
         raise r.fail("planner.algorithm", f"must be 'astar' or 'rrtstar', got {algorithm!r}")
@@ -345,7 +345,11 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
             algorithm,
             r.num(pt, "time_limit_s", "planner.", 10.0, lo=0, lo_open=True),
             r.integer(pt, "seed", "planner.", 0),
-            AStarOptions(resolution=resolution, scales=r.integer(pt, "scales", "planner.", 1, lo=1)),
+            AStarOptions(
+                resolution=resolution,
+                scales=r.integer(pt, "scales", "planner.", 1, lo=1),
+                heuristic_weight=r.num(pt, "heuristic_weight", "planner.", 1.0, lo=1.0),
+            ),
             RRTStarOptions(**rkw),
         )
     except ValueError as e:

@@ -24,6 +24,7 @@ from formation.planning.common import (
     PlanStats,
     Problem,
     Progress,
+    formation_fits,
     initial_state,
     leader_cost_to_go,
     resimulate,
@@ -41,7 +42,8 @@ class AStarOptions:
     """resolution: grid step (m); scales: scale levels per shape from 1 down to min_scale;
     max_nodes: expansion budget; resim_retries: searches re-run after a failed final pass;
     batch: lazy edges popped together (within batch_window of the best f) and predicted in one
-    batched controller run;
+    batched controller run; heuristic_weight: epsilon of weighted A* (1 = A*; epsilon > 1 expands
+    fewer states and returns a plan costing at most epsilon times the optimum);
     switch_clearance: shape switches are offered where some robot is closer than this (m) to an
     obstacle, and anywhere towards a required goal formation. Decision: in open space the paper's
     costs barely tell shapes apart, so a switch there only adds w_s and triples the states.
@@ -54,11 +56,14 @@ class AStarOptions:
     resim_retries: int = 3
     switch_clearance: float = 2.0
     batch: int = 12
+    heuristic_weight: float = 1.0
     batch_window: float = 0.5
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.resolution) and self.resolution > 0):
             raise ValueError(f"resolution must be finite and > 0, got {self.resolution}")
+        if not (math.isfinite(self.heuristic_weight) and self.heuristic_weight >= 1.0):
+            raise ValueError(f"heuristic_weight must be >= 1, got {self.heuristic_weight}")
         if self.scales < 1 or self.max_nodes < 1:
             raise ValueError("scales and max_nodes must be >= 1")
 
@@ -130,7 +135,7 @@ def _search(
 
     def h(p: Array, v: int) -> float:
         cell = (round((p[0] - start[0]) / res), round((p[1] - start[1]) / res))
-        hv = h2d.get(cell, math.inf)
+        hv = options.heuristic_weight * h2d.get(cell, math.inf)
         if problem.goal_formation is not None and variants[v].name != problem.goal_formation:
             hv += weights.switch
         return hv
@@ -241,6 +246,8 @@ def _search(
                 continue
             if not near_clutter and variants[v2].name != problem.goal_formation:
                 continue
+            if not formation_fits(node.p, variants[v2], model):
+                continue  # switching in place into slots that collide can only stall
             g2 = node.g + weights.switch
             if g2 < best_g.get(k2, math.inf):
                 seq += 1

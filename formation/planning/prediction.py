@@ -47,11 +47,16 @@ def assign_slots(x: Array, offsets: Array) -> Array:
 
 
 def _pairs_ok(x: Array, model: Model) -> bool:
-    if x.shape[0] < 2:
+    """Every pair at least the pair safety distance apart and closer than r_s."""
+    n = x.shape[0]
+    if n < 2:
         return True
-    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
-    iu = np.triu_indices(x.shape[0], 1)
-    return bool(d[iu].min() >= model.pair_min - 1e-12 and d[iu].max() < model.safety.r_s)
+    d = x[:, None] - x[None]
+    s = np.sum(d * d, axis=-1)
+    far = float(s.max())
+    s[np.arange(n), np.arange(n)] = np.inf
+    pm = model.pair_min - 1e-12
+    return bool(float(s.min()) >= pm * pm and far < model.safety.r_s**2)
 
 
 def _fast_translation(x0: Array, b: Array, tau: Array, c_start: Array, model: Model) -> EdgeOutcome | None:
