@@ -27,9 +27,9 @@ from formation.planning.common import (
     formation_fits,
     initial_state,
     leader_cost_to_go,
-    resimulate,
+    verify_path,
 )
-from formation.planning.prediction import EdgeRequest, PredictionCache, assign_slots, simulate_edge, simulate_edges
+from formation.planning.prediction import EdgeRequest, PredictionCache, assign_slots, simulate_edges
 
 Array = NDArray[np.float64]
 _Key = tuple[int, int, int]  # (cell x, cell y, formation variant)
@@ -274,15 +274,8 @@ def _search(
         PathNode(nodes[i].p, variants[nodes[i].v].name, variants[nodes[i].v].scale, nodes[i].tau, variants[nodes[i].v].beta) for i in chain
     ]
     last = nodes[goal_id]
-    if float(np.linalg.norm(last.p - goal)) > 1e-9:
-        tail = simulate_edge(last.x, goal, last.tau, model, c_start=last.c_o)
-        if tail.ok:
-            path.append(PathNode(goal.copy(), path[-1].name, path[-1].scale, last.tau, path[-1].beta))
     stats = replace(stats, first_solution_s=deadline.elapsed(), first_solution_cost=last.g)
-    ok, why, wps, cost, k = resimulate(x0, path, model, weights)
-    if not ok and k >= len(chain):  # only the exact-goal tail failed: stop at the goal cell
-        path = path[: len(chain)]
-        ok, why, wps, cost, k = resimulate(x0, path, model, weights)
+    ok, why, wps, cost, k = verify_path(x0, path, last.x, last.c_o, goal, model, weights)
     if not ok:
         a, b = nodes[chain[k - 1]], nodes[chain[k]]
         return PlanResult("no_path", "astar", why, stats=stats, tree=tuple(tree)), (

@@ -385,6 +385,24 @@ def segment_safe(xa: Array, xb: Array, model: Model, step: float = 0.05) -> bool
     return True
 
 
+def verify_path(
+    x0: Array, path: list[PathNode], last_x: Array, last_c_o: Array, goal: Array, model: Model, weights: Weights
+) -> tuple[bool, str, list[Waypoint], CostBreakdown, int]:
+    """The final pass for a found path: append an exact-goal tail when the goal is not a node and the
+    tail is feasible, re-simulate, and drop the tail again if only the tail fails. last_x / last_c_o
+    are the last node's stored followers and clearances. Returns resimulate's tuple (the index of
+    the failing node is within the path without the tail when < len(path))."""
+    n = len(path)
+    end = path[-1]
+    full = list(path)
+    if float(np.linalg.norm(end.p - goal)) > 1e-9 and simulate_edge(last_x, goal, end.offsets, model, c_start=last_c_o).ok:
+        full.append(PathNode(goal.copy(), end.name, end.scale, end.offsets, end.beta))
+    ok, why, wps, cost, k = resimulate(x0, full, model, weights)
+    if not ok and k >= n:  # only the exact-goal tail failed: stop at the last node
+        ok, why, wps, cost, k = resimulate(x0, full[:n], model, weights)
+    return ok, why, wps, cost, k
+
+
 def _thin(states: list[Array], model: Model, spacing: float) -> list[Array]:
     """Keep states so that consecutive kept ones are <= spacing apart per robot and straight-line safe."""
     kept = [states[0]]

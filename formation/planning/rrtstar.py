@@ -32,9 +32,9 @@ from formation.planning.common import (
     formation_fits,
     initial_state,
     leader_guide_path,
-    resimulate,
+    verify_path,
 )
-from formation.planning.prediction import EdgeOutcome, EdgeRequest, PredictionCache, assign_slots, simulate_edge, simulate_edges
+from formation.planning.prediction import EdgeOutcome, EdgeRequest, PredictionCache, assign_slots, simulate_edges
 
 Array = NDArray[np.float64]
 
@@ -188,13 +188,8 @@ def plan(
             PathNode(nodes[i].p, variants[nodes[i].v].name, variants[nodes[i].v].scale, nodes[i].tau, variants[nodes[i].v].beta)
             for i in chain
         ]
-        last = nodes[gi]
-        if float(np.linalg.norm(last.p - goal)) > 1e-9 and simulate_edge(last.x, goal, last.tau, model, c_start=last.c_o).ok:
-            path.append(PathNode(goal.copy(), path[-1].name, path[-1].scale, last.tau, path[-1].beta))
-        ok, why, wps, cost, k = resimulate(x0, path, model, weights)
-        if not ok and k >= len(chain):
-            ok, why, wps, cost, k = resimulate(x0, path[: len(chain)], model, weights)
-        if not ok and k < len(chain):
+        ok, why, wps, cost, k = verify_path(x0, path, nodes[gi].x, nodes[gi].c_o, goal, model, weights)
+        if not ok:
             # the tree's stored followers were optimistic here: retire this node's subtree
             stack = [chain[k]]
             while stack:
