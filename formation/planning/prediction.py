@@ -92,11 +92,16 @@ def _fast_translation(x0: Array, b: Array, tau: Array, c_start: Array, model: Mo
         iu = np.triu_indices(n, 1)
         if float(d[iu].min()) < sf.d_c - 1e-9 or float(d[iu].max()) > r_a - length - 2 * tol:
             return None
-        # leader-follower relative position tau_i - mu delta, mu in [0, 1]: its distance to 0
+        # leader-follower relative position tau_i - s u (u = delta/|delta|), s in [0, lag]: its distance
+        # to 0. With alpha = k k_f dt <= 1 the common slot error after a leader sub-step of v_l dt
+        # never exceeds v_l dt / alpha = v_l / (k k_f) (followers then move at v_l <= v_max, unsaturated).
         t = tau[1:]
-        dd = float(delta @ delta)
-        mu = np.clip((t @ delta) / dd, 0.0, 1.0) if dd > 0 else np.zeros(n - 1)
-        closest = t - mu[:, None] * delta
+        lag = length
+        if c.k * c.k_f * c.dt <= 1.0:
+            lag = min(length, c.v_leader / (c.k * c.k_f) + tol)
+        u = delta / length if length > 0 else np.zeros(2)
+        s = np.clip(t @ u, 0.0, lag)
+        closest = t - s[:, None] * u
         if float(np.min(np.linalg.norm(closest, axis=1))) < sf.d_c - 1e-9:
             return None
     steps = max(1, math.ceil(length / (c.v_leader * c.dt))) if length > 0 else 0
