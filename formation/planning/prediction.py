@@ -208,6 +208,9 @@ def simulate_edges(
     follower, when a pair exceeds r_s, or when followers stall (slot error > stall_tol after settling).
     """
     w = model.world
+    if model.control.mode != "barrier":
+        # the shortcuts are proven for the gradient law only (a CBF pair constraint can act above d_c)
+        allow_fast, cache = False, None
     out: list[EdgeOutcome | None] = [None] * len(requests)
     todo: list[int] = []
     keys: dict[int, bytes] = {}
@@ -230,7 +233,7 @@ def simulate_edges(
                 continue
         todo.append(i)
     if todo:
-        sims = _simulate([reqs[i] for i in todo], model, record or cache is not None, snap=not record)
+        sims = _simulate([reqs[i] for i in todo], model, record or cache is not None, snap=allow_fast and not record)
         for i, o in zip(todo, sims, strict=True):
             if cache is not None and i in keys:
                 cache.store(keys[i], o, model)

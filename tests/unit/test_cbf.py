@@ -10,6 +10,7 @@ from formation.cbf import solve_qp_2d
 from formation.control import Model, step_followers
 from formation.geometry import Box, World
 from formation.params import ControlParams, Safety
+from formation.shapes import make
 
 
 @given(seed=st.integers(0, 100_000), c=st.integers(1, 7))
@@ -83,3 +84,14 @@ def test_cbf_mode_is_selected_in_scenarios():
     with pytest.raises(ValueError, match=r"control\.mode"):
         ControlParams(mode="magic")
     assert math.isclose(sc.model.control.cbf_gamma, 5.0)
+
+
+def test_the_planner_predicts_with_the_cbf_filter_when_selected():
+    from formation.planning.prediction import simulate_edge
+
+    model = Model(World(((0, 0), (40, 40)), ()), control=ControlParams(mode="cbf"))
+    tau = make("circle", 5, 1.2).offsets
+    x0 = np.array([20.0, 20.0]) + tau
+    out = simulate_edge(x0, np.array([21.0, 20.0]), tau, model)
+    assert out.ok and not out.fast  # no closed-form shortcut for the filter
+    assert np.abs(out.x - (out.x[0] + tau)).max() < model.control.settle_tol
