@@ -57,6 +57,14 @@ class EdgeCost:
         return EdgeCost(length, g_f, g_o, switched, total)
 
 
+def edge_cost(
+    length: float, x: Array, tau: Array, beta: float, c_o: Array, c_o_parent: Array, o_s: float, switched: bool, w: Weights
+) -> EdgeCost:
+    """The cost of an edge from its predicted end state: length, eq. (1) at the end, eq. (3) between
+    the parent's and the end's clearances, and the switch charge."""
+    return EdgeCost.of(length, g_formation(x, tau, beta), g_obstacle(c_o, c_o_parent, o_s), switched, w)
+
+
 @dataclass(frozen=True)
 class CostBreakdown:
     """Sums over a path: total (weighted), and the unweighted length, g_f and g_o sums."""

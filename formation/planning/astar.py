@@ -16,10 +16,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.costs import CostBreakdown, EdgeCost, g_formation, g_obstacle
+from formation.costs import CostBreakdown, edge_cost
 from formation.planning.common import (
     Deadline,
-    PathNode,
     PlanResult,
     PlanStats,
     Problem,
@@ -27,6 +26,7 @@ from formation.planning.common import (
     formation_fits,
     initial_state,
     leader_cost_to_go,
+    trace_path,
     verify_path,
 )
 from formation.planning.prediction import EdgeRequest, PredictionCache, assign_slots, simulate_edges
@@ -191,12 +191,8 @@ def _search(
                 if not out.ok:
                     continue
                 parent = nodes[bpid]
-                e = EdgeCost.of(
-                    float(np.linalg.norm(p - parent.p)),
-                    g_formation(out.x, tau, variants[bv].beta),
-                    g_obstacle(out.c_o, parent.c_o, o_s),
-                    switched,
-                    weights,
+                e = edge_cost(
+                    float(np.linalg.norm(p - parent.p)), out.x, tau, variants[bv].beta, out.c_o, parent.c_o, o_s, switched, weights
                 )
                 g = parent.g + e.total
                 if g >= best_g.get(bkey, math.inf):
@@ -264,15 +260,7 @@ def _search(
             "cancelled": "planning was cancelled",
         }[status]
         return PlanResult(status, "astar", msg, stats=stats, tree=tuple(tree)), None
-    chain = []
-    i = goal_id
-    while i >= 0:
-        chain.append(i)
-        i = nodes[i].parent
-    chain.reverse()
-    path = [
-        PathNode(nodes[i].p, variants[nodes[i].v].name, variants[nodes[i].v].scale, nodes[i].tau, variants[nodes[i].v].beta) for i in chain
-    ]
+    chain, path = trace_path(nodes, goal_id, variants)
     last = nodes[goal_id]
     stats = replace(stats, first_solution_s=deadline.elapsed(), first_solution_cost=last.g)
     ok, why, wps, cost, k = verify_path(x0, path, last.x, last.c_o, goal, model, weights)

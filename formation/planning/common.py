@@ -5,15 +5,15 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from formation.control import Model
-from formation.costs import CostBreakdown, EdgeCost, g_formation, g_obstacle
+from formation.costs import CostBreakdown, edge_cost
 from formation.params import Weights
 from formation.planning.prediction import simulate_edge
 from formation.shapes import Formation, scales_for
@@ -385,6 +385,29 @@ def segment_safe(xa: Array, xb: Array, model: Model, step: float = 0.05) -> bool
     return True
 
 
+class TreeNode(Protocol):
+    """What both planners' nodes carry: leader position, formation variant index, offsets, parent."""
+
+    p: Array
+    v: int
+    tau: Array
+    parent: int
+
+
+def trace_path(nodes: Sequence[TreeNode], last: int, variants: Sequence[Formation]) -> tuple[list[int], list[PathNode]]:
+    """Node indices from the root to `last`, and the path they form."""
+    chain = []
+    i = last
+    while i >= 0:
+        chain.append(i)
+        i = nodes[i].parent
+    chain.reverse()
+    path = [
+        PathNode(nodes[i].p, variants[nodes[i].v].name, variants[nodes[i].v].scale, nodes[i].tau, variants[nodes[i].v].beta) for i in chain
+    ]
+    return chain, path
+
+
 def verify_path(
     x0: Array, path: list[PathNode], last_x: Array, last_c_o: Array, goal: Array, model: Model, weights: Weights
 ) -> tuple[bool, str, list[Waypoint], CostBreakdown, int]:
@@ -438,12 +461,8 @@ def resimulate(
         if not out.ok:
             return False, f"edge {k} to ({node.p[0]:.2f}, {node.p[1]:.2f}) failed on re-simulation: {out.reason}", wps, cost, k
         switched = (prev.name, round(prev.scale, 6)) != (node.name, round(node.scale, 6))
-        e = EdgeCost.of(
-            float(np.linalg.norm(node.p - prev.p)),
-            g_formation(out.x, node.offsets, node.beta),
-            g_obstacle(out.c_o, c_prev, model.safety.o_s),
-            switched,
-            weights,
+        e = edge_cost(
+            float(np.linalg.norm(node.p - prev.p)), out.x, node.offsets, node.beta, out.c_o, c_prev, model.safety.o_s, switched, weights
         )
         cost = cost.add(e)
         for s in _thin(out.states, model, spacing)[1:]:

@@ -20,10 +20,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.costs import CostBreakdown, EdgeCost, g_formation, g_obstacle
+from formation.costs import CostBreakdown, EdgeCost, edge_cost
 from formation.planning.common import (
     Deadline,
-    PathNode,
     PlanResult,
     PlanStats,
     Problem,
@@ -32,6 +31,7 @@ from formation.planning.common import (
     formation_fits,
     initial_state,
     leader_guide_path,
+    trace_path,
     verify_path,
 )
 from formation.planning.prediction import EdgeOutcome, EdgeRequest, PredictionCache, assign_slots, simulate_edges
@@ -156,13 +156,8 @@ def plan(
                 res.append(None)
                 continue
             src = nodes[i]
-            e = EdgeCost.of(
-                float(np.linalg.norm(q - src.p)),
-                g_formation(out.x, tau, variants[v].beta),
-                g_obstacle(out.c_o, src.c_o, o_s),
-                variants[v].key != variants[src.v].key,
-                weights,
-            )
+            switched = variants[v].key != variants[src.v].key
+            e = edge_cost(float(np.linalg.norm(q - src.p)), out.x, tau, variants[v].beta, out.c_o, src.c_o, o_s, switched, weights)
             res.append((out, tau, e))
         return res
 
@@ -178,16 +173,7 @@ def plan(
 
     def extract(gi: int) -> tuple[bool, str, list[Waypoint], CostBreakdown]:
         """The path to goal node gi (plus an exact-goal tail when feasible), re-simulated."""
-        chain = []
-        i = gi
-        while i >= 0:
-            chain.append(i)
-            i = nodes[i].parent
-        chain.reverse()
-        path = [
-            PathNode(nodes[i].p, variants[nodes[i].v].name, variants[nodes[i].v].scale, nodes[i].tau, variants[nodes[i].v].beta)
-            for i in chain
-        ]
+        chain, path = trace_path(nodes, gi, variants)
         ok, why, wps, cost, k = verify_path(x0, path, nodes[gi].x, nodes[gi].c_o, goal, model, weights)
         if not ok:
             # the tree's stored followers were optimistic here: retire this node's subtree
