@@ -221,12 +221,18 @@ def _inside(x: Array, w: World, margin: float) -> bool:
 
 
 def step_followers(x: Array, tau: Array, model: Model) -> Array:
+    """One discrete control step for agents 1..N-1; see `step_with_clearance`."""
+    return step_with_clearance(x, tau, model)[0]
+
+
+def step_with_clearance(x: Array, tau: Array, model: Model) -> tuple[Array, Array]:
     """One discrete control step for agents 1..N-1 (the leader, row 0, is held where it is);
     x, tau (..., N, 2), leading axes are independent teams.
 
     Back-off (METHOD): a follower whose trial step would cross a barrier halves its step, up to
     `max_backoff` times, then holds still; repeated until no moving agent is unsafe, so no discrete
     step ever crosses the pair safety distance or c_s. A team that cannot be resolved holds still.
+    Also returns the clearances (..., N) of x, exact below c_c (min(clearance, c_c) or more above).
     """
     w = model.world
     only = None
@@ -242,7 +248,7 @@ def step_followers(x: Array, tau: Array, model: Model) -> Array:
     step = model.control.step_max
     if float(old[0].min()) >= model.pair_min + 2 * step and float(old[1].min()) >= model.clear.c_s + step and _inside(x, w, step):
         # nothing is within reach of one step (distances are 1-Lipschitz): every trial step is safe
-        return x + model.control.dt * u
+        return x + model.control.dt * u, old[1]
     h = np.full(x.shape[:-1], model.control.dt)
     h[..., 0] = 0.0
     halvings = np.zeros(x.shape[:-1], dtype=int)
@@ -250,9 +256,9 @@ def step_followers(x: Array, tau: Array, model: Model) -> Array:
         trial = x + h[..., None] * u
         bad = unsafe_agents(trial, x, model, old, only) & (h > 0)
         if not bad.any():
-            return trial
+            return trial, old[1]
         halvings[bad] += 1
         h[bad] = np.where(halvings[bad] > model.control.max_backoff, 0.0, h[bad] / 2)
     trial = x + h[..., None] * u
     unresolved = np.any(unsafe_agents(trial, x, model, old, only) & (h > 0), axis=-1)
-    return np.where(unresolved[..., None, None], x, trial)
+    return np.where(unresolved[..., None, None], x, trial), old[1]

@@ -86,6 +86,8 @@ class World:
     _mlo: Array = field(init=False, repr=False)  # (K, 2) Minkowski polygon bounding box
     _mhi: Array = field(init=False, repr=False)
     _all: NDArray[np.intp] = field(init=False, repr=False)
+    _in_lo: Array = field(init=False, repr=False)  # box of allowed robot centres
+    _in_hi: Array = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         (x0, y0), (x1, y1) = self.bounds
@@ -137,6 +139,8 @@ class World:
             "_mlo": verts.min(axis=1) if k else np.zeros((0, 2)),
             "_mhi": verts.max(axis=1) if k else np.zeros((0, 2)),
             "_all": np.arange(k, dtype=np.intp),
+            "_in_lo": np.array([x0 + hx, y0 + hy]),
+            "_in_hi": np.array([x1 - hx, y1 - hy]),
         }
         for name, val in arrays.items():
             val.setflags(write=False)
@@ -152,10 +156,8 @@ class World:
 
     def in_bounds(self, p: Array) -> NDArray[np.bool_]:
         """Whole robot footprint inside the bounds, for points (..., 2)."""
-        (x0, y0), (x1, y1) = self.bounds
-        hx, hy = self.robot.size[0] / 2, self.robot.size[1] / 2
         p = np.asarray(p)
-        return (p[..., 0] - hx >= x0) & (p[..., 0] + hx <= x1) & (p[..., 1] - hy >= y0) & (p[..., 1] + hy <= y1)
+        return np.all((p >= self._in_lo) & (p <= self._in_hi), axis=-1)
 
     def nearby(self, lo: Array, hi: Array, margin: float) -> NDArray[np.intp]:
         """Obstacles that can be within `margin` of a robot whose centre lies in the box [lo, hi]

@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
-from formation.control import Model, step_followers
+from formation.control import Model, step_with_clearance
 
 Array = NDArray[np.float64]
 
@@ -303,15 +303,11 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: bool, snap: bool) -
             k[mv] += 1
             lead = a[mv] + (b[mv] - a[mv]) * (k[mv] / n_sub[mv])[:, None]
             inb = w.in_bounds(lead)
-            cl = w.clearance(lead, cap=cs) if w.n_obstacles else np.full(mv.size, np.inf)
             for q, e in enumerate(mv.tolist()):
                 if not inb[q]:
                     fail(e, f"leader leaves the world bounds at ({lead[q, 0]:.2f}, {lead[q, 1]:.2f})", cacheable=False)
                     active[e] = False
-                elif cl[q] < cs:
-                    fail(e, f"leader within {cs:.3f} m of an obstacle at ({lead[q, 0]:.2f}, {lead[q, 1]:.2f})", cacheable=False)
-                    active[e] = False
-                else:
+                else:  # the leader's clearance is checked with the step's own clearances below
                     x[e, 0] = lead[q]
                     stepping.append(int(e))
         st = np.nonzero(active & settle)[0]
@@ -336,13 +332,22 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: bool, snap: bool) -
             continue
         idx = np.array(stepping)
         before = x[idx].copy()
-        x[idx] = step_followers(x[idx], tau[idx], model)
+        new, c_before = step_with_clearance(x[idx], tau[idx], model)
+        for q, e in enumerate(idx.tolist()):
+            if not settle[e] and c_before[q, 0] < cs:
+                lead_e = before[q, 0]
+                fail(e, f"leader within {cs:.3f} m of an obstacle at ({lead_e[0]:.2f}, {lead_e[1]:.2f})", cacheable=False)
+                active[e] = False
+        x[idx] = np.where(active[idx][:, None, None], new, before)
         steps[idx] += 1
         moved = np.max(np.abs(x[idx] - before), axis=(1, 2))
         if record:
             for e in idx:
-                states[e].append(x[e].copy())
+                if active[e]:
+                    states[e].append(x[e].copy())
         for q, e in enumerate(idx):
+            if not active[e]:
+                continue
             if not settle[e]:
                 if not _pairs_ok(x[e], model):
                     fail(int(e), f"robots closer than {model.pair_min:.3f} m or beyond r_s near ({x[e, 0, 0]:.2f}, {x[e, 0, 1]:.2f})")
