@@ -86,6 +86,8 @@ class World:
     _mlo: Array = field(init=False, repr=False)  # (K, 2) Minkowski polygon bounding box
     _mhi: Array = field(init=False, repr=False)
     _all: NDArray[np.intp] = field(init=False, repr=False)
+    _edges: Array = field(init=False, repr=False)  # (K, 8, 2) polygon edge vectors
+    _inv_len2: Array = field(init=False, repr=False)  # (K, 8) 1/|edge|^2, 0 for padding
     _in_lo: Array = field(init=False, repr=False)  # box of allowed robot centres
     _in_hi: Array = field(init=False, repr=False)
 
@@ -139,6 +141,8 @@ class World:
             "_mlo": verts.min(axis=1) if k else np.zeros((0, 2)),
             "_mhi": verts.max(axis=1) if k else np.zeros((0, 2)),
             "_all": np.arange(k, dtype=np.intp),
+            "_edges": (edges := np.roll(verts, -1, axis=1) - verts),
+            "_inv_len2": np.where((l2 := np.sum(edges * edges, axis=-1)) > 0, 1.0 / np.where(l2 > 0, l2, 1.0), 0.0),
             "_in_lo": np.array([x0 + hx, y0 + hy]),
             "_in_hi": np.array([x1 - hx, y1 - hy]),
         }
@@ -201,7 +205,7 @@ class World:
                 g[:, ia] = np.where((out > 0)[..., None], g_out, g_in)
         if ip.size:
             op = sel[ip]
-            dp, gp = _polygon_sd(p, self._verts[op], self._normals[op], self._offs[op], grad)
+            dp, gp = _polygon_sd(p, self._verts[op], self._edges[op], self._inv_len2[op], self._normals[op], self._offs[op], grad)
             d[:, ip] = dp
             g[:, ip] = gp
         if self._any_dz:
@@ -225,30 +229,29 @@ class World:
         return out if cap is None else np.minimum(out, cap)
 
 
-def _polygon_sd(p: Array, verts: Array, normals: Array, offs: Array, grad: bool) -> tuple[Array, Array]:
-    """Signed distance from points p (M, 2) to convex polygons (K, V, 2) (padded CCW), with gradient."""
+def _polygon_sd(p: Array, verts: Array, edges: Array, inv_len2: Array, normals: Array, offs: Array, grad: bool) -> tuple[Array, Array]:
+    """Signed distance from points p (M, 2) to convex polygons (K, V, 2) (padded CCW), with gradient.
+
+    edges (K, V, 2) = next vertex - vertex, inv_len2 (K, V) = 1/|edge|^2 (0 for padding edges).
+    """
     m, k = p.shape[0], verts.shape[0]
-    a = verts[None]
-    ab = np.roll(verts, -1, axis=1)[None] - a
-    den = np.sum(ab * ab, axis=-1)
-    q = p[:, None, None, :]
-    t = np.clip(np.sum((q - a) * ab, axis=-1) / np.where(den > 0, den, 1.0), 0.0, 1.0)
-    diff = q - (a + t[..., None] * ab)  # (M, K, V, 2)
-    dist = np.sqrt(np.sum(diff * diff, axis=-1))
+    rel = p[:, None, None, :] - verts[None]  # (M, K, V, 2)
+    t = np.clip(np.einsum("mkvc,kvc->mkv", rel, edges) * inv_len2[None], 0.0, 1.0)
+    diff = rel - t[..., None] * edges[None]
+    dist2 = np.einsum("mkvc,mkvc->mkv", diff, diff)
+    j = np.argmin(dist2, axis=-1)  # nearest edge (M, K)
+    d_out = np.sqrt(np.take_along_axis(dist2, j[..., None], axis=-1)[..., 0])
     sd_edges = np.einsum("kvc,mc->mkv", normals, p) - offs[None]
     sd_max = np.max(sd_edges, axis=-1)
     inside = sd_max <= 0.0
-    d = np.where(inside, sd_max, np.min(dist, axis=-1))
+    d = np.where(inside, sd_max, d_out)
     g = np.zeros((m, k, 2))
     if grad:
-        j = np.argmin(dist, axis=-1)
-        mi, ki = np.meshgrid(np.arange(m), np.arange(k), indexing="ij")
-        dj = diff[mi, ki, j]
-        dd = dist[mi, ki, j]
+        dj = np.take_along_axis(diff, j[..., None, None], axis=2)[:, :, 0, :]
         with np.errstate(invalid="ignore", divide="ignore"):
-            g_out = dj / np.where(dd > 0, dd, 1.0)[..., None]
+            g_out = dj / np.where(d_out > 0, d_out, 1.0)[..., None]
         e = np.argmax(sd_edges, axis=-1)
-        g_in = normals[ki, e]
+        g_in = normals[np.arange(k)[None, :], e]
         g = np.where(inside[..., None], g_in, g_out)
     return d, g
 
