@@ -132,26 +132,27 @@ def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = Non
         cl = model.clear
         dist, g = obs if obs is not None else _obstacles(x, model)
         if dist.size and float(dist.min()) < cl.c_c:
-            coef_o = np.where(dist > 0, c.k_o * _band_coef(dist * dist, cl.c_s, cl.c_c), 0.0)
+            band = (dist > 0) & (dist < cl.c_c)  # pruned pairs are inf: outside the band
+            dd = np.where(band, dist, cl.c_c)
+            coef_o = np.where(band, c.k_o * _band_coef(dd * dd, cl.c_s, cl.c_c), 0.0)
             # grad of (d^2) is 2 d grad d; the band coefficient carries the factor 2 already.
-            grad += np.sum((coef_o * dist)[..., None] * g, axis=-2)
+            grad += np.sum((coef_o * dd)[..., None] * g, axis=-2)
     return grad
 
 
-def _obstacles(x: Array, model: Model, only: NDArray[np.intp] | None = None) -> Obs:
-    """Per-obstacle clearances (..., N, K) and gradients (..., N, K, 2) for positions (..., N, 2)."""
-    if only is not None and only.size == 0:
-        return np.zeros((*x.shape[:-1], 0)), np.zeros((*x.shape[:-1], 0, 2))
-    d, g = model.world.clearances(x.reshape(-1, 2), only=only)
+def _obstacles(x: Array, model: Model, cap: float | None = None) -> Obs:
+    """Per-obstacle clearances (..., N, K) and gradients (..., N, K, 2) for positions (..., N, 2)
+    (with `cap`: pairs farther than cap are inf)."""
+    d, g = model.world.clearances(x.reshape(-1, 2), cap=cap)
     k = d.shape[1]
     return d.reshape((*x.shape[:-1], k)), g.reshape((*x.shape[:-1], k, 2))
 
 
-def _clearance(x: Array, model: Model, only: NDArray[np.intp] | None = None) -> Array:
-    """Minimum clearance (..., N) for positions (..., N, 2) (inf without obstacles)."""
+def _clearance(x: Array, model: Model, cap: float | None = None) -> Array:
+    """Minimum clearance (..., N) for positions (..., N, 2) (inf without obstacles; min(., cap) with cap)."""
     if not model.world.n_obstacles:
         return np.full(x.shape[:-1], np.inf)
-    return model.world.clearance(x.reshape(-1, 2), only=only).reshape(x.shape[:-1])
+    return model.world.clearance(x.reshape(-1, 2), cap=cap).reshape(x.shape[:-1])
 
 
 def follower_velocities(x: Array, tau: Array, model: Model, obs: Obs | None = None) -> Array:
@@ -187,24 +188,21 @@ def _pair_dist(x: Array) -> Array:
     return r
 
 
-def unsafe_agents(
-    x_new: Array, x_old: Array, model: Model, old: tuple[Array, Array] | None = None, only: NDArray[np.intp] | None = None
-) -> NDArray[np.bool_]:
+def unsafe_agents(x_new: Array, x_old: Array, model: Model, old: tuple[Array, Array] | None = None) -> NDArray[np.bool_]:
     """Agents whose move x_old -> x_new breaks safety and makes it worse; shapes (..., N, 2) -> (..., N).
 
     Unsafe: a pair closer than the pair safety distance and closer than before, a clearance below
     c_s and lower than before, or a footprint leaving the bounds. `old` = (pair distances (..., N, N),
-    clearances (..., N)) of x_old when the caller has them; `only` restricts the obstacles checked
-    (the caller guarantees the others are beyond c_s).
+    clearances (..., N), exact below c_s) of x_old when the caller has them.
     """
     w = model.world
     if old is None:
-        old = (_pair_dist(x_old), _clearance(x_old, model, only))
+        old = (_pair_dist(x_old), _clearance(x_old, model))
     do, co = old
     dn = _pair_dist(x_new)
     bad = np.any((dn < model.pair_min) & (dn < do - 1e-12), axis=-1)
     if w.n_obstacles:
-        cn = _clearance(x_new, model, only)
+        cn = _clearance(x_new, model, cap=model.clear.c_s)
         bad |= (cn < model.clear.c_s) & (cn < co - 1e-12)
     inb = w.in_bounds(x_new)
     if not bool(inb.all()):
@@ -235,14 +233,9 @@ def step_with_clearance(x: Array, tau: Array, model: Model) -> tuple[Array, Arra
     Also returns the clearances (..., N) of x, exact below c_c (min(clearance, c_c) or more above).
     """
     w = model.world
-    only = None
-    if w.n_obstacles:
-        # exact pruning: a trial point lies within one step of x, and an obstacle farther than c_c
-        # from every such point neither pushes (barrier zero) nor blocks a step (c_s < c_c)
-        pts = x.reshape(-1, 2)
-        reach = model.control.step_max
-        only = w.nearby(pts.min(axis=0) - reach, pts.max(axis=0) + reach, model.clear.c_c)
-    obs = _obstacles(x, model, only) if w.n_obstacles else None
+    # exact pruning: an obstacle farther than c_c + one step from a robot neither pushes it (barrier
+    # zero) nor blocks its trial step (c_s < c_c); such pairs are left out (clearance inf)
+    obs = _obstacles(x, model, cap=model.clear.c_c + model.control.step_max) if w.n_obstacles else None
     u = follower_velocities(x, tau, model, obs)
     old = (_pair_dist(x), obs[0].min(axis=-1) if obs is not None and obs[0].shape[-1] else np.full(x.shape[:-1], np.inf))
     step = model.control.step_max
@@ -254,11 +247,11 @@ def step_with_clearance(x: Array, tau: Array, model: Model) -> tuple[Array, Arra
     halvings = np.zeros(x.shape[:-1], dtype=int)
     for _ in range(model.control.max_backoff + x.shape[-2] + 1):
         trial = x + h[..., None] * u
-        bad = unsafe_agents(trial, x, model, old, only) & (h > 0)
+        bad = unsafe_agents(trial, x, model, old) & (h > 0)
         if not bad.any():
             return trial, old[1]
         halvings[bad] += 1
         h[bad] = np.where(halvings[bad] > model.control.max_backoff, 0.0, h[bad] / 2)
     trial = x + h[..., None] * u
-    unresolved = np.any(unsafe_agents(trial, x, model, old, only) & (h > 0), axis=-1)
+    unresolved = np.any(unsafe_agents(trial, x, model, old) & (h > 0), axis=-1)
     return np.where(unresolved[..., None, None], x, trial), old[1]

@@ -170,46 +170,73 @@ class World:
         near = (gap[:, 0] ** 2 + gap[:, 1] ** 2 + self._dz**2) < margin * margin
         return self._all[near]
 
-    def clearances(self, p: Array, grad: bool = True, only: NDArray[np.intp] | None = None) -> tuple[Array, Array]:
+    def clearances(
+        self, p: Array, grad: bool = True, only: NDArray[np.intp] | None = None, cap: float | None = None
+    ) -> tuple[Array, Array]:
         """Per-obstacle clearance of robot boxes at points p (M, 2) and its gradient.
 
         Returns (d (M, K), grad (M, K, 2)) for all obstacles, or for the indices `only` in that
         order: d < 0 means penetration (its depth in the plane); grad is the unit direction that
-        increases d fastest (zeros when grad=False). Axis-aligned obstacles take a closed form (the
-        Minkowski sum is a box); rotated ones the convex-polygon distance.
+        increases d fastest (zeros when grad=False). With `cap`, only (point, obstacle) pairs whose
+        bounding boxes are closer than cap are evaluated; the others get d = inf (so d is exact
+        wherever it is below cap). Axis-aligned obstacles take a closed form (the Minkowski sum is a
+        box); rotated ones the convex-polygon distance.
         """
         p = np.asarray(p, dtype=float).reshape(-1, 2)
         sel = self._all if only is None else only
         m, k = p.shape[0], sel.size
-        d = np.empty((m, k))
+        d = np.full((m, k), np.inf)
         g = np.zeros((m, k, 2))
-        if k == 0:
+        if k == 0 or m == 0:
             return d, g
-        flags = self._is_aabb[sel]
-        ia = np.nonzero(flags)[0]  # positions within sel
-        ip = np.nonzero(~flags)[0]
-        if ia.size:
-            oa = sel[ia]
-            rel = p[:, None, :] - self._c[oa][None]
-            q = np.abs(rel) - self._h[oa][None]
+        cols = np.arange(k)
+        if cap is not None:  # obstacles near the points' bounding box, then (if many) near each point
+            lo, hi = p.min(axis=0), p.max(axis=0)
+            gap = np.maximum(0.0, np.maximum(self._mlo[sel] - hi, lo - self._mhi[sel]))
+            cols = cols[np.sum(gap * gap, axis=-1) + self._dz[sel] ** 2 < cap * cap]
+        if cols.size == 0:
+            return d, g
+        if cap is None or m * cols.size <= 512:  # dense: every point against every kept obstacle
+            for want_aabb in (True, False):
+                cc = cols[self._is_aabb[sel[cols]] == want_aabb]
+                if cc.size:
+                    dd, gg = self._sd(p[:, None, :], sel[cc][None, :], want_aabb, grad)
+                    d[:, cc] = dd
+                    if grad:
+                        g[:, cc] = gg
+            return d, g
+        sub = sel[cols]  # sparse: only (point, obstacle) pairs within cap
+        gap = np.maximum(0.0, np.maximum(self._mlo[sub][None] - p[:, None], p[:, None] - self._mhi[sub][None]))
+        mi, ci = np.nonzero(np.sum(gap * gap, axis=-1) + self._dz[sub][None] ** 2 < cap * cap)
+        for want_aabb in (True, False):
+            keep = self._is_aabb[sub[ci]] == want_aabb
+            if keep.any():
+                dd, gg = self._sd(p[mi[keep]], sub[ci[keep]], want_aabb, grad)
+                d[mi[keep], cols[ci[keep]]] = dd
+                if grad:
+                    g[mi[keep], cols[ci[keep]]] = gg
+        return d, g
+
+    def _sd(self, pts: Array, ob: NDArray[np.intp], aabb: bool, grad: bool) -> tuple[Array, Array]:
+        """Clearance and gradient of points pts (..., 2) against obstacles ob (broadcastable to
+        pts' leading shape), all of one kind (axis-aligned or polygon)."""
+        if aabb:
+            rel = pts - self._c[ob]
+            q = np.abs(rel) - self._h[ob]
             qp = np.maximum(q, 0.0)
             out = np.sqrt(np.sum(qp * qp, axis=-1))
-            qmax = np.max(q, axis=-1)
-            d[:, ia] = out + np.minimum(qmax, 0.0)
+            d = out + np.minimum(np.max(q, axis=-1), 0.0)
+            g = np.zeros(())
             if grad:
                 sgn = np.where(rel >= 0, 1.0, -1.0)
                 with np.errstate(invalid="ignore", divide="ignore"):
                     g_out = sgn * qp / np.where(out > 0, out, 1.0)[..., None]
-                axis_x = (q[..., 0] >= q[..., 1])[..., None]
-                g_in = sgn * np.where(axis_x, np.array([1.0, 0.0]), np.array([0.0, 1.0]))
-                g[:, ia] = np.where((out > 0)[..., None], g_out, g_in)
-        if ip.size:
-            op = sel[ip]
-            dp, gp = _polygon_sd(p, self._verts[op], self._edges[op], self._inv_len2[op], self._normals[op], self._offs[op], grad)
-            d[:, ip] = dp
-            g[:, ip] = gp
+                g_in = sgn * np.where((q[..., 0] >= q[..., 1])[..., None], np.array([1.0, 0.0]), np.array([0.0, 1.0]))
+                g = np.where((out > 0)[..., None], g_out, g_in)
+        else:
+            d, g = _polygon_sd(pts, ob, self, grad)
         if self._any_dz:
-            dz = self._dz[sel][None, :]
+            dz = self._dz[ob]
             d3 = np.sqrt(np.maximum(d, 0.0) ** 2 + dz * dz)
             if grad:
                 scale = np.where(d3 > 0, np.maximum(d, 0.0) / np.where(d3 > 0, d3, 1.0), 0.0)
@@ -220,39 +247,34 @@ class World:
     def clearance(self, p: Array, only: NDArray[np.intp] | None = None, cap: float | None = None) -> Array:
         """Minimum clearance over obstacles (or the indices `only`) for robots at p (M, 2) -> (M,);
         inf with no obstacles. With `cap`, the result is min(clearance, cap), computed from the
-        obstacles within cap of the points' bounding box only (exact below the cap)."""
-        p = np.asarray(p, dtype=float).reshape(-1, 2)
-        if cap is not None and only is None and self.n_obstacles:
-            only = self.nearby(p.min(axis=0), p.max(axis=0), cap)
-        d, _ = self.clearances(p, grad=False, only=only)
+        (point, obstacle) pairs within cap only (exact below the cap)."""
+        d, _ = self.clearances(p, grad=False, only=only, cap=cap)
         out = d.min(axis=1) if d.shape[1] else np.full(d.shape[0], np.inf)
         return out if cap is None else np.minimum(out, cap)
 
 
-def _polygon_sd(p: Array, verts: Array, edges: Array, inv_len2: Array, normals: Array, offs: Array, grad: bool) -> tuple[Array, Array]:
-    """Signed distance from points p (M, 2) to convex polygons (K, V, 2) (padded CCW), with gradient.
-
-    edges (K, V, 2) = next vertex - vertex, inv_len2 (K, V) = 1/|edge|^2 (0 for padding edges).
-    """
-    m, k = p.shape[0], verts.shape[0]
-    rel = p[:, None, None, :] - verts[None]  # (M, K, V, 2)
-    t = np.clip(np.einsum("mkvc,kvc->mkv", rel, edges) * inv_len2[None], 0.0, 1.0)
-    diff = rel - t[..., None] * edges[None]
-    dist2 = np.einsum("mkvc,mkvc->mkv", diff, diff)
-    j = np.argmin(dist2, axis=-1)  # nearest edge (M, K)
-    d_out = np.sqrt(np.take_along_axis(dist2, j[..., None], axis=-1)[..., 0])
-    sd_edges = np.einsum("kvc,mc->mkv", normals, p) - offs[None]
-    sd_max = np.max(sd_edges, axis=-1)
+def _polygon_sd(pts: Array, ob: NDArray[np.intp], w: World, grad: bool) -> tuple[Array, Array]:
+    """Signed distance and gradient from points pts (..., 2) to the Minkowski polygons of obstacles
+    ob (broadcastable to pts' leading shape)."""
+    verts, edges = w._verts[ob], w._edges[ob]  # (..., V, 2)
+    rel = pts[..., None, :] - verts
+    t = np.clip(np.sum(rel * edges, axis=-1) * w._inv_len2[ob], 0.0, 1.0)
+    diff = rel - t[..., None] * edges
+    dist2 = np.sum(diff * diff, axis=-1)
+    j = np.argmin(dist2, axis=-1)[..., None]  # nearest edge
+    d_out = np.sqrt(np.take_along_axis(dist2, j, axis=-1)[..., 0])
+    normals = w._normals[ob]
+    sd_edges = np.sum(normals * pts[..., None, :], axis=-1) - w._offs[ob]
+    e = np.argmax(sd_edges, axis=-1)[..., None]
+    sd_max = np.take_along_axis(sd_edges, e, axis=-1)[..., 0]
     inside = sd_max <= 0.0
     d = np.where(inside, sd_max, d_out)
-    g = np.zeros((m, k, 2))
+    g = np.zeros(())
     if grad:
-        dj = np.take_along_axis(diff, j[..., None, None], axis=2)[:, :, 0, :]
         with np.errstate(invalid="ignore", divide="ignore"):
-            g_out = dj / np.where(d_out > 0, d_out, 1.0)[..., None]
-        e = np.argmax(sd_edges, axis=-1)
-        g_in = normals[np.arange(k)[None, :], e]
-        g = np.where(inside[..., None], g_in, g_out)
+            g_out = np.take_along_axis(diff, j[..., None], axis=-2)[..., 0, :] / np.where(d_out > 0, d_out, 1.0)[..., None]
+        n_e = np.take_along_axis(np.broadcast_to(normals, (*inside.shape, *normals.shape[-2:])), e[..., None], axis=-2)[..., 0, :]
+        g = np.where(inside[..., None], n_e, g_out)
     return d, g
 
 
