@@ -1,0 +1,52 @@
+"""Weighted A*, the no-path proof, progress reporting."""
+
+import dataclasses
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from formation.control import Model
+from formation.geometry import Box, World
+from formation.planning import astar
+from formation.planning.astar import AStarOptions
+from formation.planning.common import leader_can_reach
+from tests.conftest import load
+
+
+def test_weighted_astar_stays_within_its_bound():
+    sc = load("single_file")
+    exact = astar.plan(sc.problem(), AStarOptions(resolution=1.0))
+    fast = astar.plan(sc.problem(), AStarOptions(resolution=1.0, heuristic_weight=1.5))
+    assert exact.ok and fast.ok
+    assert fast.cost.total <= 1.5 * exact.cost.total + 1e-9
+    assert fast.stats.nodes_expanded <= exact.stats.nodes_expanded
+
+
+@given(
+    boxes=st.lists(st.tuples(st.floats(2, 18), st.floats(1, 9), st.floats(0.3, 3), st.floats(0.3, 3), st.floats(0, math.pi)), max_size=8),
+    y=st.floats(1.0, 9.0),
+)
+@settings(max_examples=60, deadline=None)
+def test_the_no_path_proof_never_rejects_a_reachable_goal(boxes, y):
+    obstacles = tuple(Box(f"b{i}", (x, yy, 1.0), (sx, sy, 2.0), yaw) for i, (x, yy, sx, sy, yaw) in enumerate(boxes))
+    model = Model(World(((0, 0), (20, 10)), obstacles))
+    start, goal = np.array([1.0, y]), np.array([19.0, y])
+    line = np.linspace(start, goal, 400)
+    if model.world.clearance(line, cap=1.0).min() > model.clear.c_s and model.world.in_bounds(line).all():
+        assert leader_can_reach(model, start, goal, 0.5)  # a free straight line exists
+
+
+def test_the_no_path_proof_sees_a_closed_wall():
+    model = Model(World(((0, 0), (20, 10)), (Box("wall", (10, 5, 1), (1, 10, 2)),)))
+    assert not leader_can_reach(model, np.array([2.0, 5.0]), np.array([18.0, 5.0]), 0.5)
+
+
+def test_progress_is_reported_while_planning():
+    sc = load("narrow_passage")
+    seen = []
+    r = astar.plan(sc.problem(), dataclasses.replace(sc.planner.astar, progress_every=20), progress=seen.append)
+    assert r.ok and len(seen) >= 5
+    assert [p.nodes for p in seen] == sorted(p.nodes for p in seen)
+    assert all(p.algorithm == "astar" for p in seen)
