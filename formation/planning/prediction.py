@@ -97,8 +97,9 @@ def _fast_translation(x0: Array, b: Array, tau: Array, c_start: Array, model: Mo
         # never exceeds v_l dt / alpha = v_l / (k k_f) (followers then move at v_l <= v_max, unsaturated).
         t = tau[1:]
         lag = length
-        if c.k * c.k_f * c.dt <= 1.0:
-            lag = min(length, c.v_leader / (c.k * c.k_f) + tol)
+        bound = c.v_leader / (c.k * c.k_f) + tol
+        if c.k * c.k_f * c.dt <= 1.0 and c.k * c.k_f * bound <= c.v_max + 1e-12:  # unsaturated, monotone
+            lag = min(length, bound)
         u = delta / length if length > 0 else np.zeros(2)
         s = np.clip(t @ u, 0.0, lag)
         closest = t - s[:, None] * u

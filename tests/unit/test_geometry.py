@@ -36,9 +36,11 @@ def test_analytic_clearance_matches_fcl_and_never_reports_free_inside(box, pts):
             assert dq <= 1e-9, f"analytic says free ({dq}) where FCL reports a collision at {q}"
             continue
         f = fw.distance(q)
-        assert dq <= f + 1e-6, "never more optimistic than FCL"
+        # FCL's GJK distance carries ~1e-6 m of numerical error (seen: a box yawed by 1e-5 rad, FCL
+        # 1.5e-6 m above the exact value), hence 1e-5
+        assert dq <= f + 1e-5, "never more optimistic than FCL"
         if dz == 0.0:
-            assert abs(dq - f) < 1e-6
+            assert abs(dq - f) < 1e-5
         else:
             # FCL's box-box distance overestimates some stacked configurations (python-fcl 0.7 returns
             # a corner-to-corner distance for boxes whose faces overlap in x-y); the exact value is at
