@@ -103,7 +103,7 @@ def plan(
     model, weights = problem.model, problem.weights
     x0, f0, bad = initial_state(problem)
     if bad is not None:
-        return PlanResult(bad.status, "rrtstar", bad.message)
+        return PlanResult(bad.status, "rrtstar", bad.message, stats=PlanStats(time_s=deadline.elapsed()))
     rng = np.random.default_rng(options.seed)
     variants = problem.variants(options.scales)
     vindex = {f.key: i for i, f in enumerate(variants)}
