@@ -33,9 +33,6 @@ class Model:
     def clear(self) -> Clearances:
         return Clearances.of(self.safety, self.control)
 
-    def with_world(self, world: World) -> Model:
-        return Model(world, self.safety, self.control)
-
 
 def _band_coef(s: Array, lo: float, hi: float) -> Array:
     """d/ds-derived coefficient of the recentred collision barrier V = (min{0, (s - hi^2)/(s - lo^2)})^2.

@@ -155,20 +155,10 @@ class World:
     def n_obstacles(self) -> int:
         return len(self.obstacles)
 
-    def with_obstacles(self, obstacles: tuple[Box, ...]) -> World:
-        return World(self.bounds, obstacles, self.robot)
-
     def in_bounds(self, p: Array) -> NDArray[np.bool_]:
         """Whole robot footprint inside the bounds, for points (..., 2)."""
         p = np.asarray(p)
         return np.all((p >= self._in_lo) & (p <= self._in_hi), axis=-1)
-
-    def nearby(self, lo: Array, hi: Array, margin: float) -> NDArray[np.intp]:
-        """Obstacles that can be within `margin` of a robot whose centre lies in the box [lo, hi]
-        (every obstacle with clearance < margin at such a point is included)."""
-        gap = np.maximum(0.0, np.maximum(self._mlo - hi, lo - self._mhi))
-        near = (gap[:, 0] ** 2 + gap[:, 1] ** 2 + self._dz**2) < margin * margin
-        return self._all[near]
 
     def clearances(
         self, p: Array, grad: bool = True, only: NDArray[np.intp] | None = None, cap: float | None = None
