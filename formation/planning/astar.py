@@ -265,6 +265,8 @@ def _search(
     stats = replace(stats, first_solution_s=deadline.elapsed(), first_solution_cost=last.g)
     ok, why, wps, cost, k = verify_path(x0, path, last.x, last.c_o, goal, model, weights)
     if not ok:
+        if not 1 <= k < len(chain):  # nothing to block: give up
+            return PlanResult("no_path", "astar", why, stats=stats, tree=tuple(tree)), None
         a, b = nodes[chain[k - 1]], nodes[chain[k]]
         return PlanResult("no_path", "astar", why, stats=stats, tree=tuple(tree)), (
             (a.cell[0], a.cell[1], a.v),

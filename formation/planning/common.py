@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 
 from formation.control import Model
 from formation.costs import CostBreakdown, edge_cost
+from formation.geometry import FclWorld
 from formation.params import Weights
 from formation.planning.prediction import simulate_edge
 from formation.shapes import Formation, scales_for
@@ -423,7 +424,23 @@ def verify_path(
     ok, why, wps, cost, k = resimulate(x0, full, model, weights)
     if not ok and k >= n:  # only the exact-goal tail failed: stop at the last node
         ok, why, wps, cost, k = resimulate(x0, full[:n], model, weights)
+    if ok:
+        bad = fcl_violation(wps, model)
+        if bad is not None:  # FCL is the source of truth; the analytic geometry should never disagree
+            return False, f"FCL rejects the plan: {bad}", wps, cost, n - 1 if n >= 2 else n  # blame the last edge
     return ok, why, wps, cost, k
+
+
+def fcl_violation(wps: list[Waypoint], model: Model) -> str | None:
+    """The first waypoint where FCL finds a robot box in an obstacle box, or None."""
+    if not model.world.n_obstacles:
+        return None
+    fw = FclWorld(model.world)
+    for i, w in enumerate(wps):
+        for a, p in enumerate(w.positions()):
+            if fw.collides(p):
+                return f"waypoint {i}: agent {a} at ({p[0]:.3f}, {p[1]:.3f}) intersects an obstacle"
+    return None
 
 
 def _thin(states: list[Array], model: Model, spacing: float) -> list[Array]:

@@ -126,3 +126,11 @@ def test_a_goal_inside_an_obstacle_is_reported(algorithm, single_file):
     problem = dataclasses.replace(single_file.problem(), goal=(17.0, 4.0))
     r = run(algorithm, problem)
     assert r.status == "infeasible_goal" and "goal" in r.message
+
+
+def test_the_final_pass_asks_fcl_and_rejects_what_it_rejects(single_file, monkeypatch):
+    import formation.planning.common as common
+
+    monkeypatch.setattr(common.FclWorld, "collides", lambda self, p: bool(p[0] > 20.0))  # FCL "sees" a wall at x = 20
+    r = astar.plan(single_file.problem(), AStarOptions(resolution=1.0, resim_retries=0))
+    assert r.status == "no_path" and "FCL rejects the plan" in r.message
