@@ -46,9 +46,8 @@ class Formation:
 
     @property
     def beta(self) -> float:
-        """Scale beta of eq. (1): RMS radius sqrt(mean_i ||tau_i - mean tau||^2) (translation-invariant)."""
-        c = self.offsets - self.offsets.mean(axis=0)
-        return float(math.sqrt(float(np.mean(np.sum(c * c, axis=1)))))
+        """Scale beta of eq. (1); see `rms_radius`."""
+        return rms_radius(self.offsets)
 
     def scaled(self, s: float) -> Formation:
         """The same shape with every offset multiplied by s (scale is cumulative)."""
@@ -64,6 +63,13 @@ class Formation:
 
     def max_pair_distance(self) -> float:
         return float(np.max(_pair_distances(self.offsets)))
+
+
+def rms_radius(offsets: Array) -> float:
+    """Scale beta of eq. (1): RMS radius sqrt(mean_i ||tau_i - mean tau||^2) of offsets (N, 2)
+    (translation-invariant, unlike a flat np.std)."""
+    c = offsets - offsets.mean(axis=0)
+    return float(math.sqrt(float(np.mean(np.sum(c * c, axis=1)))))
 
 
 def _pair_distances(p: Array) -> Array:

@@ -14,6 +14,7 @@ from formation.costs import g_formation
 from formation.geometry import World
 from formation.planning.common import PlanResult
 from formation.planning.summary import stretches
+from formation.shapes import rms_radius
 
 APP_ID = "formation"
 
@@ -131,8 +132,7 @@ def log_plan(rec: rr.RecordingStream, result: PlanResult, model: Model, prefix: 
         if len(x) > 1:
             d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(len(x)) * 1e9
             rec.log(f"{prefix}/metrics/min_pair_distance_m", rr.Scalars(float(d.min())))
-            beta = float(np.sqrt(np.mean(np.sum((w.offsets - w.offsets.mean(0)) ** 2, axis=1))))
-            rec.log(f"{prefix}/metrics/formational_error_g_f", rr.Scalars(g_formation(x, w.offsets, beta)))
+            rec.log(f"{prefix}/metrics/formational_error_g_f", rr.Scalars(g_formation(x, w.offsets, rms_radius(w.offsets))))
         key = (w.formation, round(w.scale, 6))
         if prev is not None and key != prev:
             rec.log(
