@@ -7,6 +7,9 @@ import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from launcher.roles import add_role_parsers
+    from protocol.config import add_bus_arguments
+
     p = argparse.ArgumentParser(prog="formation", description="Safe formation navigation of robot teams through clutter.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     pl = sub.add_parser("plan", help="plan a scenario offline; print a summary, write a PNG and a Rerun recording")
@@ -18,6 +21,39 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--rrd", metavar="FILE", help="Rerun recording path (default: OUT/<scenario>-<algorithm>.rrd)")
     pl.add_argument("--out", default="runs", metavar="DIR", help="folder for default output paths (default: runs)")
     pl.add_argument("--no-files", action="store_true", help="print the summary only")
+
+    run = sub.add_parser("run", help="run a scenario end to end: router and every role as separate processes")
+    run.add_argument("scenario", help="scenario TOML file (see scenarios/)")
+    run.add_argument("--endpoint", metavar="E", help="router endpoint (default tcp/127.0.0.1:7447, or a free port if that is taken)")
+    run.add_argument("--speed", type=float, default=1.0, metavar="X", help="simulated seconds per wall second (default 1)")
+    run.add_argument("--lockstep", action="store_true", help="world ticks only when every agent answered (deterministic)")
+    run.add_argument("--rrd", metavar="FILE", help="recording path (default OUT/<time>-<scenario>.rrd)")
+    run.add_argument("--out", default="runs", metavar="DIR", help="folder for the recording and the process logs (default runs)")
+    run.add_argument("--viewer", action="store_true", help="also show the run live in a Rerun viewer")
+    run.add_argument("--timeout", type=float, default=600.0, metavar="S", help="give up after S wall seconds (default 600)")
+    run.add_argument("--algorithm", choices=["astar", "rrtstar"], help="planner (default: the scenario's)")
+    run.add_argument(
+        "--replan-period", type=float, default=0.0, metavar="S", help="leader replans every S simulated seconds (0 = on changes only)"
+    )
+    run.add_argument("--fleet", default="default", metavar="NAME", help="fleet name (key prefix), to run several systems on one router")
+    run.add_argument("--png", metavar="FILE", help="also draw the run (paths, robots' tracks) to this PNG")
+    run.add_argument("-q", "--quiet", action="store_true", help="no live progress line")
+
+    ob = sub.add_parser("obstacle", help="add or remove an obstacle in a running system (triggers a replan)")
+    obs = ob.add_subparsers(dest="action", required=True, metavar="ACTION")
+    add = obs.add_parser("add", help="put a box obstacle")
+    add.add_argument("id", help="obstacle id (letters, digits, '_', '-', '.')")
+    add.add_argument("--center", type=float, nargs="+", required=True, metavar="C", help="x y [z] (z default: half the height)")
+    add.add_argument("--size", type=float, nargs="+", default=[1.0, 1.0, 2.0], metavar="S", help="sx sy [sz] (default 1 1 2)")
+    add.add_argument("--yaw", type=float, default=0.0, help="rotation about z in radians")
+    rm = obs.add_parser("remove", help="delete an obstacle")
+    rm.add_argument("id")
+    ls = obs.add_parser("list", help="list the obstacles of a running world")
+    for q in (add, rm, ls):
+        add_bus_arguments(q)
+        q.add_argument("--wait", type=float, default=5.0, metavar="S", help="wait up to S seconds for the world to confirm (default 5)")
+
+    add_role_parsers(sub)
     return p
 
 
@@ -30,7 +66,17 @@ def main(argv: list[str] | None = None) -> int:
         from launcher import plan_cmd
 
         return plan_cmd.main(args)
-    return 2
+    if args.command == "run":
+        from launcher import run_cmd
+
+        return run_cmd.main(args)
+    if args.command == "obstacle":
+        from launcher import obstacle_cmd
+
+        return obstacle_cmd.main(args)
+    from launcher.roles import run_role
+
+    return run_role(args)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ import numpy as np
 from matplotlib.patches import Polygon, Rectangle
 
 from formation.control import Model
+from formation.geometry import World
 from formation.planning.common import PlanResult
 from formation.planning.summary import stretches
 from world_sim.recording import shape_color
@@ -85,6 +86,64 @@ def plan_figure(result: PlanResult, model: Model, path: Path, title: str, start:
     ax.set_ylabel("y (m)")
     if shown:
         ax.legend(loc="upper left", fontsize=8, title="formation", title_fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def run_figure(
+    world: World,
+    initial: World,
+    plans: list[tuple[np.ndarray, list[str]]],
+    track: list[tuple[float, np.ndarray, str]],
+    path: Path,
+    title: str,
+    goal: tuple[float, float],
+) -> None:
+    """A live run drawn after the fact: obstacles (ones added during the run outlined in red), every
+    plan's leader path (earlier ones dashed), the robots' tracks, and the team at the start, at every
+    formation change and at the end, coloured by the active formation."""
+    (x0, y0), (x1, y1) = world.bounds
+    w_in = 11.0
+    h_in = max(4.0, min(11.0, w_in * (y1 - y0) / (x1 - x0) + 1.2))
+    fig, ax = plt.subplots(figsize=(w_in, h_in), dpi=120)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=1.0, ec="0.4"))
+    first = {b.id: b for b in initial.obstacles}
+    for box in world.obstacles:
+        added = first.get(box.id) != box
+        ax.add_patch(
+            Polygon(box.corners_xy(), closed=True, fc="0.55", ec="#d62728" if added else "0.3", lw=2.0 if added else 0.8, zorder=2)
+        )
+    for k, (lead, forms) in enumerate(plans):
+        last = k == len(plans) - 1
+        if not last:
+            ax.plot(lead[:, 0], lead[:, 1], ls="--", color="0.5", lw=1.0, zorder=3, label="earlier plan" if k == 0 else None)
+            continue
+        shown: set[str] = set()
+        for i in range(1, len(lead)):
+            f = forms[i]
+            ax.plot(lead[i - 1 : i + 1, 0], lead[i - 1 : i + 1, 1], color=_rgb(f), lw=2.4, zorder=4, label=f if f not in shown else None)
+            shown.add(f)
+    if track:
+        xs = np.array([x for _, x, _ in track])  # (T, N, 2)
+        for i in range(xs.shape[1]):
+            ax.plot(xs[:, i, 0], xs[:, i, 1], color="#d62728" if i == 0 else "0.25", lw=0.6, alpha=0.7, zorder=3)
+        sx, sy = world.robot.size[:2]
+        picks = [0] + [k for k in range(1, len(track)) if track[k][2] != track[k - 1][2]] + [len(track) - 1]
+        for k in sorted(set(picks)):
+            _, x, f = track[k]
+            col = _rgb(f) if f else (0.6, 0.6, 0.6)
+            for i, p in enumerate(x):
+                ax.add_patch(Rectangle((p[0] - sx / 2, p[1] - sy / 2), sx, sy, fc="#d62728" if i == 0 else col, ec="k", lw=0.5, zorder=5))
+    ax.plot(*goal, marker="*", ms=14, color="gold", mec="k", zorder=8)
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="upper left", fontsize=8, title="formation", title_fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)

@@ -1,0 +1,115 @@
+"""A follower process (agent K >= 1): the core's barrier controller, run on every world state.
+
+It tracks `leader + offset` of the waypoint the leader is heading to (from the leader's status),
+with neighbours taken from world state, so a formation switch moves each follower to the slot the
+planner assigned it (slots are assigned to minimise travel when the plan is made) while the
+barriers keep it clear of neighbours and obstacles. It holds still when the leader, its status or
+its reference is lost.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+
+from agents.common import View, arrays, check_reference
+from formation.mission import follower_command
+from formation.scenario import Scenario
+from protocol.bus import Bus
+from protocol.messages import LeaderStatus, ObstacleSet, Reference, VelocityCommand, WorldState
+
+log = logging.getLogger("formation.follower")
+LEADER_TIMEOUT_S = 1.0  # wall seconds without a leader status before the follower holds
+
+
+class Follower:
+    def __init__(self, bus: Bus, sc: Scenario, agent: int) -> None:
+        if not 1 <= agent < sc.n:
+            raise ValueError(f"follower id must be in 1..{sc.n - 1} for scenario {sc.name!r} (N = {sc.n}), got {agent}")
+        self.bus, self.sc, self.id = bus, sc, agent
+        self.view = View(sc)
+        self.ref: Reference | None = None
+        self.leader_xy: np.ndarray | None = None
+        self.offsets: np.ndarray | None = None
+        self.status: LeaderStatus | None = None
+        self.status_at = -1e9
+        self.leader_alive = False
+        self.holding_reason = "waiting for the leader"
+        self._lock = threading.Lock()
+        self.commands = 0
+        k = bus.keys
+        self.cmd_key = k.cmd(agent)
+        bus.subscribe(k.obstacle_set, ObstacleSet, lambda _k, m: self._locked(lambda: self.view.on_obstacle_set(m)))
+        bus.subscribe(k.reference, Reference, lambda _k, m: self._on_reference(m))
+        bus.subscribe(k.status, LeaderStatus, lambda _k, m: self._on_status(m))
+        bus.watch_alive(self._on_alive)
+        s = bus.get_one(k.obstacle_set, ObstacleSet, timeout_s=2.0)
+        if s is not None:
+            self._locked(lambda: self.view.on_obstacle_set(s))
+        r = bus.get_one(k.reference, Reference, timeout_s=1.0)
+        if r is not None:
+            self._on_reference(r)
+        bus.subscribe(k.state, WorldState, lambda _k, m: self._on_state(m))
+
+    def _locked(self, fn: object) -> None:
+        with self._lock:
+            fn()  # type: ignore[operator]
+
+    def _on_alive(self, role: str, ident: str, alive: bool) -> None:
+        if role == "leader":
+            self.leader_alive = alive
+            if not alive:
+                log.warning("leader lost: holding")
+
+    def _on_reference(self, ref: Reference) -> None:
+        why = check_reference(ref, self.sc.n)
+        if why:
+            return self.bus.drop(self.bus.keys.reference, why)
+        lead, offs = arrays(ref)
+        with self._lock:
+            self.ref, self.leader_xy, self.offsets = ref, lead, offs
+        log.info("reference %s: %d waypoints", ref.plan_id, len(ref.waypoints))
+
+    def _on_status(self, st: LeaderStatus) -> None:
+        with self._lock:
+            self.status, self.status_at = st, time.monotonic()
+
+    def target(self) -> np.ndarray | None:
+        """Active slots (N, 2), or None (hold) with the reason in holding_reason."""
+        st, ref = self.status, self.ref
+        if not self.leader_alive:
+            self.holding_reason = "no leader"
+            return None
+        if st is None or time.monotonic() - self.status_at > LEADER_TIMEOUT_S:
+            self.holding_reason = "no leader status"
+            return None
+        if st.state not in ("executing", "holding", "reached", "planning") or ref is None or self.offsets is None:
+            self.holding_reason = f"leader {st.state}"
+            return None
+        if st.plan_id != ref.plan_id:
+            self.holding_reason = f"reference {st.plan_id} not received yet"
+            return None
+        return self.offsets[min(st.waypoint, len(self.offsets) - 1)]
+
+    def _on_state(self, ws: WorldState) -> None:
+        with self._lock:
+            if not self.view.on_state(ws):
+                return
+            x = self.view.x
+            assert x is not None
+            tau = self.target()
+            u = np.zeros(2) if tau is None else follower_command(self.id, x, tau, self.view.model, self.view.dt)
+            tick = self.view.tick
+            plan_id = self.ref.plan_id if tau is not None and self.ref is not None else ""
+        self.bus.put(self.cmd_key, VelocityCommand(self.id, tick, (float(u[0]), float(u[1])), plan_id))
+        self.commands += 1
+
+
+def run(bus: Bus, sc: Scenario, agent: int) -> int:
+    Follower(bus, sc, agent)
+    log.info("follower %d of %r ready", agent, sc.name)
+    bus.stop.wait()
+    return 0

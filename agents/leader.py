@@ -1,0 +1,292 @@
+"""The leader process (agent 0): asks the planner, broadcasts the reference, tracks the path.
+
+It waits for the world and every follower, fetches the obstacle set, asks the planner (off the
+Zenoh threads) and publishes the Reference; on every world state it steps the core's Tracker (which
+paces the leader by the followers' slot error) and answers with its own velocity. It replans when
+the obstacle set changes in a way that affects the plan (holding still while the plan conflicts),
+when the formation is stuck, and every `replan_period_s` from where the team stands, retrying with
+backoff when the planner fails or is away. It publishes its status on every change and at >= 2 Hz.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.common import View, arrays
+from formation.geometry import World
+from formation.mission import Tracker, TrackStep, near_path, plan_conflict, safe_command
+from formation.scenario import Scenario
+from formation.shapes import from_offsets
+from protocol.bus import Bus
+from protocol.codec import decode_as, encode
+from protocol.convert import plan_request, reference_from_reply, to_obstacle
+from protocol.messages import (
+    DecodeError,
+    LeaderStatus,
+    ObstacleSet,
+    PlanError,
+    PlanReply,
+    PlanRequest,
+    Reference,
+    VelocityCommand,
+    WorldState,
+)
+
+log = logging.getLogger("formation.leader")
+
+
+@dataclass(frozen=True)
+class LeaderOptions:
+    replan_period_s: float = 0.0  # simulated seconds between replans from where the team stands; 0 = off
+    algorithm: str | None = None  # default: the scenario's
+    retry_s: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0, 8.0)  # backoff after a failed request (wall s)
+    removal_radius: float = 3.0  # a removed obstacle this close to the rest of the path triggers a replan
+    status_period_s: float = 0.4
+
+
+class Leader:
+    def __init__(self, bus: Bus, sc: Scenario, opts: LeaderOptions) -> None:
+        self.bus, self.sc, self.opts = bus, sc, opts
+        self.view = View(sc)
+        self.state = "idle"
+        self.detail = "waiting for the world and the followers"
+        self.ref: Reference | None = None
+        self.tracker: Tracker | None = None
+        self.followers_alive: set[int] = set()
+        self.world_alive = False
+        self.planner_alive = False
+        self._lock = threading.RLock()
+        self._plan_wanted = threading.Event()
+        self._plan_reason = "initial plan"
+        self._background = False  # keep executing while the requested plan is computed
+        self._conflict: str | None = None
+        self._seq = 0
+        self._last_status: tuple[str, str, int] | None = None
+        self._status_at = 0.0
+        self._last_plan_t = 0.0
+        self.plans = 0
+        k = bus.keys
+        self.ref_pub = bus.publisher(k.reference)
+        bus.queryable(k.reference, self._on_get_reference)
+        bus.watch_alive(self._on_alive)
+        bus.subscribe(k.obstacle_set, ObstacleSet, lambda _k, m: self._on_obstacle_set(m))
+        bus.subscribe(k.state, WorldState, lambda _k, m: self._on_state(m))
+        self.fetch_obstacles()
+
+    def fetch_obstacles(self) -> None:
+        s = self.bus.get_one(self.bus.keys.obstacle_set, ObstacleSet, timeout_s=2.0)
+        if s is not None:
+            self._on_obstacle_set(s)
+
+    # --- bus callbacks ---------------------------------------------------------------------------
+    def _on_alive(self, role: str, ident: str, alive: bool) -> None:
+        with self._lock:
+            if role == "follower" and ident.isdigit():
+                (self.followers_alive.add if alive else self.followers_alive.discard)(int(ident))
+            elif role == "world":
+                self.world_alive = alive
+            elif role == "planner":
+                self.planner_alive = alive
+
+    def _on_get_reference(self, query: object) -> None:
+        with query:  # type: ignore[attr-defined]
+            if self.ref is not None:
+                query.reply(self.bus.keys.reference, encode(self.ref))  # type: ignore[attr-defined]
+
+    def _on_obstacle_set(self, s: ObstacleSet) -> None:
+        with self._lock:
+            old = dict(self.view.obstacles)
+            if not self.view.on_obstacle_set(s):
+                return
+            if self.tracker is None or self.view.x is None or (old == {} and self.ref is None):
+                return
+            new = self.view.obstacles
+            changed = tuple(b for oid, b in new.items() if old.get(oid) != b)
+            removed = [b for oid, b in old.items() if oid not in new]
+            tr = self.tracker
+            if changed:
+                w = World(self.sc.world.bounds, changed, self.sc.world.robot)  # type: ignore[arg-type]
+                why = plan_conflict(tr.leader, tr.offsets, tr.index, self.view.x, w, self.view.model)
+                if why:
+                    self._conflict = why
+                    self.request_plan(f"obstacle set revision {s.revision}: {why}", background=False)
+                    return
+            for b in removed:
+                if near_path(tr.leader, tr.index, np.asarray(b.center[:2]), self.opts.removal_radius + max(b.size[:2])):  # type: ignore[attr-defined]
+                    self.request_plan(f"obstacle {b.id} removed near the path (revision {s.revision})", background=True)  # type: ignore[attr-defined]
+                    return
+
+    def request_plan(self, reason: str, background: bool) -> None:
+        with self._lock:
+            if not self._plan_wanted.is_set() or not background:
+                self._plan_reason = reason
+                self._background = background and self.tracker is not None
+            self._plan_wanted.set()
+        log.info("replan: %s", reason)
+
+    def _on_state(self, ws: WorldState) -> None:
+        with self._lock:
+            if not self.view.on_state(ws):
+                return
+            x = self.view.x
+            assert x is not None
+            u = np.zeros(2)
+            if self.state == "idle" and self._team_ready():
+                self.request_plan("initial plan", background=False)
+                self._set("planning", "initial plan")
+            holding = self.tracker is None or self._conflict is not None or (self._plan_wanted.is_set() and not self._background)
+            step: TrackStep | None = None
+            if self.tracker is not None and self.state not in ("reached", "failed"):
+                if holding:
+                    if self.state == "executing":
+                        self._set("holding", self._conflict or self._plan_reason)
+                    step = TrackStep(np.zeros(2), self.tracker.index, self.tracker.slot_error(x), "waiting")
+                else:
+                    step = self.tracker.step(x, self.view.dt)
+                    u = safe_command(0, step.u, x, self.view.model, self.view.dt)
+                    if step.state == "reached":
+                        self._set("reached", f"goal reached at ({x[0, 0]:.2f}, {x[0, 1]:.2f})")
+                    elif step.state == "stuck" and not self._plan_wanted.is_set():
+                        self.request_plan(f"formation stuck at waypoint {step.waypoint} (slot error {step.error:.2f} m)", background=False)
+                    elif self.state != "executing":
+                        self._set("executing", "")
+            period = self.opts.replan_period_s
+            if period > 0 and self.state == "executing" and self.view.t - self._last_plan_t >= period and not self._plan_wanted.is_set():
+                self.request_plan(f"periodic replan ({period:g} s)", background=True)
+            self._publish_status(step)
+            tick = self.view.tick
+            plan_id = self.ref.plan_id if self.ref is not None else ""
+        self.bus.put(self.bus.keys.cmd(0), VelocityCommand(0, tick, (float(u[0]), float(u[1])), plan_id))
+
+    def _team_ready(self) -> bool:
+        missing = set(range(1, self.sc.n)) - self.followers_alive
+        if missing:
+            self.detail = f"waiting for followers {sorted(missing)}"
+            return False
+        if not self.planner_alive:
+            self.detail = "waiting for the planner"
+            return False
+        if self.view.revision < 0:
+            self.detail = "waiting for the world's obstacle set"
+            return False
+        return self.view.x is not None
+
+    def _set(self, state: str, detail: str) -> None:
+        if state != self.state:
+            log.info("%s -> %s %s", self.state, state, detail)
+        self.state, self.detail = state, detail
+
+    def _publish_status(self, step: TrackStep | None) -> None:
+        wp = self.tracker.index if self.tracker is not None else 0
+        form = self.ref.waypoints[wp].formation if self.ref is not None else ""
+        key = (self.state, self.ref.plan_id if self.ref else "", wp)
+        now = time.monotonic()
+        if key == self._last_status and now - self._status_at < self.opts.status_period_s:
+            return
+        self._last_status, self._status_at = key, now
+        err = step.error if step is not None else 0.0
+        self.bus.put(self.bus.keys.status, LeaderStatus(self.view.t, self.state, key[1], wp, form, self.detail, err))
+
+    # --- planning (its own thread) ---------------------------------------------------------------
+    def planning_loop(self) -> None:
+        failures = 0
+        while not self.bus.stop.is_set():
+            if not self._plan_wanted.wait(0.2):
+                continue
+            with self._lock:
+                reason, background = self._plan_reason, self._background
+                if not background and self.state not in ("idle",):
+                    self._set("planning" if self.tracker is None else "holding", reason)
+                req = self._make_request()
+            if req is None:
+                self.fetch_obstacles()
+                continue
+            t0 = time.monotonic()
+            out = self._ask(req)
+            with self._lock:
+                if isinstance(out, PlanReply):
+                    failures = 0
+                    self._adopt(out, time.monotonic() - t0)
+                    self._plan_wanted.clear()
+                    continue
+                msg = out if isinstance(out, str) else f"{out.code}: {out.message}"
+                if not background:
+                    self._set("holding", f"no plan ({msg})")
+                log.warning("plan request %s failed: %s", req.request_id, msg)
+                if isinstance(out, PlanError) and out.code in ("no_path", "infeasible_goal") and self.tracker is None:
+                    self._set("failed", f"{out.code}: {out.message}")
+                    self._plan_wanted.clear()
+                    continue
+                if background:
+                    self._plan_wanted.clear()  # keep the current plan; try again at the next period
+                    continue
+            delay = self.opts.retry_s[min(failures, len(self.opts.retry_s) - 1)]
+            failures += 1
+            self.bus.stop.wait(delay)
+
+    def _make_request(self) -> PlanRequest | None:
+        x = self.view.x
+        if x is None or self.view.revision < 0:
+            return None
+        self._seq += 1
+        start_form = None
+        if self.tracker is not None and self.ref is not None:
+            wp = self.ref.waypoints[self.tracker.index]
+            start_form = from_offsets(wp.formation, np.asarray(wp.offsets))
+        obstacles = tuple(to_obstacle(b) for b in self.view.obstacles.values())  # type: ignore[arg-type]
+        return plan_request(
+            self.sc,
+            f"{self.bus.keys.fleet}-{self._seq}",
+            obstacles,
+            (float(x[0, 0]), float(x[0, 1])),
+            x[1:],
+            start_form,
+            self.opts.algorithm,
+        )
+
+    def _ask(self, req: PlanRequest) -> PlanReply | PlanError | str:
+        try:
+            replies = self.bus.session.get(self.bus.keys.plan, payload=encode(req), timeout=req.time_limit_s + 5.0)
+        except Exception as e:
+            return f"cannot reach the planner ({e})"
+        for r in replies:
+            try:
+                if r.ok is not None:
+                    return decode_as(r.ok.payload.to_bytes(), PlanReply)
+                if r.err is not None:
+                    return decode_as(r.err.payload.to_bytes(), PlanError)
+            except DecodeError as e:
+                self.bus.drop(self.bus.keys.plan, str(e))
+                return f"unreadable planner reply ({e})"
+        return "no planner answered" if not self.planner_alive else f"the planner did not answer within {req.time_limit_s + 5.0:.0f} s"
+
+    def _adopt(self, reply: PlanReply, took_s: float) -> None:
+        self.plans += 1
+        plan_id = reply.request_id
+        ref = reference_from_reply(plan_id, self.view.revision, reply)
+        lead, offs = arrays(ref)
+        self.ref = ref
+        self.tracker = Tracker(lead, offs, self.view.model, start_index=1 if len(lead) > 1 else 0)
+        self._conflict = None
+        self._last_plan_t = self.view.t
+        self.ref_pub.put(encode(ref))
+        switches = sum(
+            1 for a, b in zip(ref.waypoints, ref.waypoints[1:], strict=False) if a.formation != b.formation or a.scale != b.scale
+        )
+        log.info("plan %s adopted (%.2f s): %d waypoints, %d formation switches", plan_id, took_s, len(ref.waypoints), switches)
+        self._set("executing", f"plan {plan_id}")
+
+
+def run(bus: Bus, sc: Scenario, opts: LeaderOptions) -> int:
+    leader = Leader(bus, sc, opts)
+    th = threading.Thread(target=leader.planning_loop, name="planning", daemon=True)
+    th.start()
+    log.info("leader of %r ready (N = %d)", sc.name, sc.n)
+    bus.stop.wait()
+    th.join(timeout=2.0)
+    return 0

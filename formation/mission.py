@@ -1,0 +1,199 @@
+"""Executing a plan: the leader's path tracking with pacing, the agents' safe commands, and the
+checks that decide when a plan must be replaced. Pure (no clock, no transport); the agent shells
+call these with positions from world state.
+
+The tracker mirrors the planner's edge model (formation.planning.prediction): the leader moves in a
+straight line to the next waypoint while followers run the barrier law towards leader + that
+waypoint's offsets; where the formation changes it waits at the waypoint until the followers have
+settled, as the prediction does. Beyond the prediction, the leader paces itself by the followers'
+slot error (slows down as they fall behind, stops when they are far), so the team stays together
+under real latencies, and it passes through waypoints where the formation stays the same.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formation.control import Model, follower_velocities, unsafe_agents
+from formation.geometry import FclWorld, World
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Pacing:
+    """How the leader keeps the team together (m, s)."""
+
+    slow_error: float = 0.3  # slot error at which the leader starts to slow down
+    stop_error: float = 1.0  # slot error at which it stops and waits
+    pass_error: float = 0.4  # may pass a waypoint without stopping when the formation does not change
+    arrive_tol: float = 0.05  # leader within this of a waypoint counts as there
+    settled_error: float = 0.15  # followers within this of their slots count as settled
+    stall_s: float = 1.5  # no 1 % progress for this long while waiting counts as settled (if within stall_tol)
+    stuck_s: float = 6.0  # waiting this long without settling: the formation is stuck (replan)
+
+
+@dataclass(frozen=True)
+class TrackStep:
+    """What the leader does this tick."""
+
+    u: Array  # leader velocity (2,)
+    waypoint: int  # index of the waypoint it is heading to (its offsets are the active slots)
+    error: float  # max follower slot error (m)
+    state: str  # "executing" | "waiting" | "reached" | "stuck"
+
+
+class Tracker:
+    """Leader path tracking over a reference: waypoints leader positions (W, 2), offsets (W, N, 2)."""
+
+    def __init__(self, leader: Array, offsets: Array, model: Model, pacing: Pacing | None = None, start_index: int = 1) -> None:
+        self.leader = np.asarray(leader, dtype=float).reshape(-1, 2)
+        self.offsets = np.asarray(offsets, dtype=float)
+        if self.offsets.ndim != 3 or self.offsets.shape[0] != self.leader.shape[0] or self.offsets.shape[2] != 2:
+            raise ValueError(f"offsets must be (W, N, 2) for W = {self.leader.shape[0]} waypoints, got {self.offsets.shape}")
+        self.model = model
+        self.pacing = pacing or Pacing()
+        self.index = min(start_index, len(self.leader) - 1)
+        self._wait_t = 0.0
+        self._best = math.inf
+        self._since = 0.0
+
+    @property
+    def tau(self) -> Array:
+        """The active slots (N, 2)."""
+        return self.offsets[self.index]
+
+    def slot_error(self, x: Array) -> float:
+        return float(np.max(np.linalg.norm(x[1:] - (x[0] + self.tau[1:]), axis=-1))) if x.shape[0] > 1 else 0.0
+
+    def _switches_at(self, i: int) -> bool:
+        """Does the formation change after waypoint i (so the team must settle there)?"""
+        return i + 1 < len(self.offsets) and not np.allclose(self.offsets[i], self.offsets[i + 1], atol=1e-6)
+
+    def step(self, x: Array, dt: float) -> TrackStep:
+        """Leader command for positions x (N, 2) (row 0 the leader) over a tick of dt seconds."""
+        p = self.pacing
+        err = self.slot_error(x)
+        last = len(self.leader) - 1
+        while True:
+            b = self.leader[self.index]
+            dist = float(np.linalg.norm(b - x[0]))
+            if dist > p.arrive_tol:
+                break
+            must_settle = self.index == last or self._switches_at(self.index)
+            if not must_settle and err <= p.pass_error:
+                self.index += 1
+                self._reset_wait()
+                continue
+            # waiting at the waypoint for the followers (as the prediction's settle phase)
+            self._wait_t += dt
+            if err < self._best * 0.99:
+                self._best, self._since = err, 0.0
+            else:
+                self._since += dt
+            settled = err <= p.settled_error or (self._since >= p.stall_s and err <= self.model.control.stall_tol)
+            if settled and self.index == last:
+                return TrackStep(np.zeros(2), self.index, err, "reached")
+            if settled:
+                self.index += 1
+                self._reset_wait()
+                continue
+            state = "stuck" if self._wait_t >= p.stuck_s else "waiting"
+            return TrackStep(np.zeros(2), self.index, err, state)
+        pace = float(np.clip((p.stop_error - err) / (p.stop_error - p.slow_error), 0.0, 1.0))
+        v = min(self.model.control.v_leader * pace, dist / dt)
+        u = (b - x[0]) / dist * v
+        return TrackStep(u, self.index, err, "executing")
+
+    def _reset_wait(self) -> None:
+        self._wait_t, self._best, self._since = 0.0, math.inf, 0.0
+
+
+def safe_command(agent: int, u: Array, x: Array, model: Model, dt: float, max_backoff: int = 6) -> Array:
+    """Back off agent's velocity u (2,) (halving) until its step over dt, others held, breaks no
+    barrier (pairs >= pair safety distance, clearance >= c_s, inside bounds — or at least does not
+    make a violation worse); zero if no halving is safe. The runtime twin of the controller's
+    discrete back-off."""
+    u = np.asarray(u, dtype=float)
+    for _ in range(max_backoff + 1):
+        xn = x.copy()
+        xn[agent] = x[agent] + u * dt
+        if not unsafe_agents(xn, x, model)[agent]:
+            return u
+        u = u * 0.5
+    return np.zeros(2)
+
+
+def follower_command(agent: int, x: Array, tau: Array, model: Model, dt: float) -> Array:
+    """The follower law for one agent (the planner's prediction runs the same law), made safe for a
+    step of dt."""
+    u = follower_velocities(x, tau, model)[agent]
+    return safe_command(agent, u, x, model, dt)
+
+
+def plan_conflict(
+    leader: Array, offsets: Array, start: int, x_now: Array, world: World, model: Model, margin: float = 0.3, spacing: float = 0.1
+) -> str | None:
+    """Why the rest of a plan (waypoints start.., leader (W, 2), offsets (W, N, 2)) conflicts with the
+    obstacles of `world` (the caller passes the added or changed ones), or None. Slots are sampled
+    along every remaining leader segment (spacing m apart), from the team's current positions on, and
+    must keep the barrier's activation clearance c_c plus `margin` (room for followers' lag)."""
+    if world.n_obstacles == 0 or start >= len(leader):
+        return None
+    c_c = model.clear.c_c + margin
+    pts = [x_now]
+    prev = x_now[0]
+    for i in range(start, len(leader)):
+        seg = leader[i] - prev
+        k = max(1, math.ceil(float(np.linalg.norm(seg)) / spacing))
+        for j in range(1, k + 1):
+            pts.append(prev + seg * (j / k) + offsets[i])
+        prev = leader[i]
+    allp = np.concatenate([np.asarray(p).reshape(-1, 2) for p in pts])
+    cl = world.clearance(allp, cap=c_c)
+    if float(cl.min()) < c_c:
+        q = allp[int(np.argmin(cl))]
+        return f"the plan passes within {float(cl.min()):.2f} m of a new obstacle at ({q[0]:.2f}, {q[1]:.2f})"
+    return None
+
+
+def integrate(x: Array, u: Array, v_max: float, dt: float) -> tuple[Array, Array]:
+    """Single-integrator step with the speed limit: (new positions, applied velocities), (N, 2)."""
+    u = np.where(np.isfinite(u), u, 0.0)
+    sp = np.linalg.norm(u, axis=-1, keepdims=True)
+    u = np.where(sp > v_max, u * (v_max / np.where(sp > v_max, sp, 1.0)), u)
+    return x + u * dt, u
+
+
+def collisions(x: Array, fcl_world: FclWorld) -> list[tuple[tuple[int, ...], str]]:
+    """Ground truth by FCL: every robot box intersecting an obstacle box and every pair of robot
+    boxes intersecting, as (agents, detail)."""
+    out: list[tuple[tuple[int, ...], str]] = []
+    for i in range(x.shape[0]):
+        if fcl_world.collides(x[i]):
+            out.append(((i,), f"agent {i} at ({x[i, 0]:.2f}, {x[i, 1]:.2f}) hits an obstacle"))
+    size = np.asarray(fcl_world.world.robot.size[:2])
+    d = np.abs(x[:, None, :] - x[None, :, :])
+    close = np.argwhere(np.all(d < size + 1e-9, axis=-1))  # AABB prefilter; FCL decides
+    for i, j in close:
+        if i < j and fcl_world.robots_collide(x[i], x[j]):
+            out.append(((int(i), int(j)), f"agents {i} and {j} touch at ({x[i, 0]:.2f}, {x[i, 1]:.2f})"))
+    return out
+
+
+def near_path(leader: Array, start: int, centre: Array, radius: float) -> bool:
+    """Does the rest of the leader path (from waypoint start) pass within radius of centre (2,)?"""
+    pts = leader[max(0, start - 1) :]
+    if len(pts) == 0:
+        return False
+    if len(pts) == 1:
+        return float(np.linalg.norm(pts[0] - centre)) <= radius
+    a, b = pts[:-1], pts[1:]
+    ab = b - a
+    t = np.clip(np.sum((centre - a) * ab, axis=1) / np.maximum(np.sum(ab * ab, axis=1), 1e-12), 0.0, 1.0)
+    d = np.linalg.norm(a + t[:, None] * ab - centre, axis=1)
+    return bool(d.min() <= radius)

@@ -1,0 +1,169 @@
+"""`formation <role>`: the command line of every process (PROTOCOL.md), one function per role.
+
+Each flag is also readable from an environment variable (for containers). Exit codes: 0 clean
+shutdown, 1 runtime failure, 2 bad input (scenario, flags, config).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+from formation.scenario import Scenario, ScenarioError
+from protocol.bus import Bus, BusError, setup_logging
+from protocol.config import add_bus_arguments, bus_options
+
+EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT = 0, 1, 2
+ROLE_HELP = {
+    "router": "a Zenoh router (the embedded default; containers use the official image)",
+    "world": "the world simulator: time, physics, obstacles, ground truth, events",
+    "planner": "the planner service (a queryable on planner/plan)",
+    "leader": "the leader (agent 0): plans, broadcasts the reference, tracks the path",
+    "follower": "a follower (agent K >= 1): barrier controller on its slot",
+    "recorder": "writes the run's Rerun recording",
+}
+
+
+def _env(name: str, default: str | None = None) -> str | None:
+    v = os.environ.get(name)
+    return v if v not in (None, "") else default
+
+
+def _env_float(name: str, default: float) -> float:
+    v = _env(name)
+    if v is None:
+        return default
+    try:
+        return float(v)
+    except ValueError:
+        raise SystemExit(f"error: {name}={v!r} is not a number") from None
+
+
+def add_role_parsers(sub: argparse._SubParsersAction) -> None:
+    for role, help_ in ROLE_HELP.items():
+        p = sub.add_parser(role, help=help_, description=help_)
+        add_bus_arguments(p)
+        p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+        if role != "router" and role != "planner":
+            p.add_argument("--scenario", default=_env("FORMATION_SCENARIO"), help="scenario TOML file [FORMATION_SCENARIO]")
+        if role == "world":
+            p.add_argument(
+                "--rate", type=float, default=_env_float("FORMATION_RATE", 50.0), help="simulation rate in Hz (default 50) [FORMATION_RATE]"
+            )
+            p.add_argument(
+                "--speed",
+                type=float,
+                default=_env_float("FORMATION_SPEED", 1.0),
+                help="simulated seconds per wall second (default 1) [FORMATION_SPEED]",
+            )
+            p.add_argument(
+                "--lockstep",
+                action="store_true",
+                default=_env("FORMATION_LOCKSTEP", "0") == "1",
+                help="tick only when every agent answered [FORMATION_LOCKSTEP=1]",
+            )
+            p.add_argument(
+                "--max-time",
+                type=float,
+                default=_env_float("FORMATION_MAX_TIME", float("inf")),
+                help="stop after this many simulated seconds",
+            )
+        if role == "planner":
+            p.add_argument(
+                "--workers", type=int, default=int(_env("FORMATION_PLANNER_WORKERS", "2") or 2), help="planning threads (default 2)"
+            )
+        if role == "leader":
+            p.add_argument(
+                "--algorithm", choices=["astar", "rrtstar"], default=_env("FORMATION_ALGORITHM"), help="planner (default: the scenario's)"
+            )
+            p.add_argument(
+                "--replan-period",
+                type=float,
+                default=_env_float("FORMATION_REPLAN_PERIOD", 0.0),
+                metavar="S",
+                help="replan from where the team stands every S simulated seconds (0 = only on changes) [FORMATION_REPLAN_PERIOD]",
+            )
+        if role == "follower":
+            p.add_argument("--id", type=int, default=int(_env("FORMATION_ID", "0") or 0), help="agent id K >= 1 [FORMATION_ID]")
+        if role == "recorder":
+            p.add_argument(
+                "--rrd", default=_env("FORMATION_RRD"), help="recording file (default OUT/<time>-<scenario>.rrd) [FORMATION_RRD]"
+            )
+            p.add_argument("--out", default=_env("FORMATION_OUT", "runs"), help="folder for the default recording path [FORMATION_OUT]")
+            p.add_argument(
+                "--run-id", default=_env("FORMATION_RUN_ID"), help="Rerun recording id shared by the run's processes [FORMATION_RUN_ID]"
+            )
+            p.add_argument("--viewer", action="store_true", help="also stream to a Rerun viewer on 127.0.0.1:9876")
+
+
+def _scenario(args: argparse.Namespace) -> Scenario:
+    if not args.scenario:
+        raise ScenarioError("<none>", "", "no scenario given: pass --scenario FILE or set FORMATION_SCENARIO")
+    from launcher.plan_cmd import load_scenario
+
+    return load_scenario(args.scenario)
+
+
+def run_role(args: argparse.Namespace) -> int:
+    role = args.command
+    ident = getattr(args, "id", 0) if role == "follower" else 0
+    setup_logging(role, ident if role == "follower" else "", args.verbose)
+    log = logging.getLogger(f"formation.{role}")
+    if role == "router":
+        args.mode = "router"
+    try:
+        opts = bus_options(args)
+        sc = _scenario(args) if role not in ("router", "planner") else None
+        if role == "follower" and sc is not None and not 1 <= ident < sc.n:
+            raise ValueError(f"--id must be in 1..{sc.n - 1} for scenario {sc.name!r} (N = {sc.n}), got {ident}")
+    except (ScenarioError, ValueError) as e:
+        print(f"formation {role}: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        bus = Bus(opts, role, ident)
+    except BusError as e:
+        print(f"formation {role}: error: {e}", file=sys.stderr)
+        return EXIT_FAIL
+    bus.install_signal_handlers()
+    t0 = time.monotonic()
+    try:
+        if role == "router":
+            log.info("router listening on %s", ", ".join(opts.listen))
+            bus.stop.wait()
+            return EXIT_OK
+        if role == "planner":
+            from planner_service import service
+
+            return service.run(bus, max(1, args.workers))
+        assert sc is not None
+        if role == "world":
+            from world_sim import world
+
+            return world.run(
+                bus, sc, world.WorldOptions(rate_hz=args.rate, speed=args.speed, lockstep=args.lockstep, max_time_s=args.max_time)
+            )
+        if role == "leader":
+            from agents import leader
+
+            return leader.run(bus, sc, leader.LeaderOptions(replan_period_s=args.replan_period, algorithm=args.algorithm))
+        if role == "follower":
+            from agents import follower
+
+            return follower.run(bus, sc, ident)
+        if role == "recorder":
+            from world_sim import recorder
+
+            run_id = args.run_id or f"{time.strftime('%Y%m%d-%H%M%S')}-{sc.name}"
+            path = Path(args.rrd) if args.rrd else Path(args.out) / f"{run_id}.rrd"
+            return recorder.run(bus, sc, path, run_id, viewer=args.viewer)
+        return EXIT_BAD_INPUT
+    except ValueError as e:
+        log.error("%s", e)
+        return EXIT_BAD_INPUT
+    finally:
+        bus.close()
+        log.info("stopped after %.1f s", time.monotonic() - t0)

@@ -1,0 +1,336 @@
+"""`formation run SCENARIO`: the whole system on this machine, every role its own OS process.
+
+Starts a router on the endpoint, then world, planner, recorder, followers and leader as child
+processes connected to it; waits for their liveliness tokens (no fixed sleeps); shows live
+progress; prints a summary; exits 0 when the goal is reached with no collision, 1 with the reason
+otherwise, 2 for bad input; tears every child down on exit or Ctrl-C. Children's logs go to
+OUT/<run-id>/logs/<role>.log.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+from formation.geometry import World
+from formation.scenario import Scenario, ScenarioError
+from protocol.bus import Bus, BusError
+from protocol.config import DEFAULT_ENDPOINT, BusOptions
+from protocol.convert import reference_arrays, to_box
+from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState
+
+EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT = 0, 1, 2
+STARTUP_TIMEOUT_S = 60.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _port_free(host: str, port: int) -> bool:
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a just-closed router leaves TIME_WAIT sockets
+        try:
+            s.bind((host, port))
+            return True
+        except OSError:
+            return False
+
+
+def choose_endpoint(requested: str | None) -> tuple[str, str]:
+    """(endpoint, note): the requested one, or the default, or a free loopback port if 7447 is taken."""
+    if requested:
+        return requested, ""
+    if _port_free("127.0.0.1", 7447):
+        return DEFAULT_ENDPOINT, ""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    return ep, f"port 7447 is taken; using {ep}"
+
+
+@dataclass
+class Child:
+    name: str
+    role: str
+    proc: subprocess.Popen[bytes]
+    log_path: Path
+    log_file: IO[bytes]
+
+    def tail(self, lines: int = 15) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join("    " + ln for ln in text[-lines:])
+
+
+@dataclass
+class Watch:
+    """What the launcher sees on the bus."""
+
+    alive: set[tuple[str, str]] = field(default_factory=set)
+    status: LeaderStatus | None = None
+    events: list[WorldEvent] = field(default_factory=list)
+    plans: list[Reference] = field(default_factory=list)
+    t: float = 0.0
+    min_pair: float = float("inf")
+    min_clear: float = float("inf")
+    goal: bool = False
+    collisions: int = 0
+    track: list[tuple[float, np.ndarray, str]] = field(default_factory=list)
+    obstacles: ObstacleSet | None = None
+    changed: threading.Event = field(default_factory=threading.Event)
+
+
+class Run:
+    def __init__(self, args: argparse.Namespace, sc: Scenario, scenario_path: str) -> None:
+        self.args, self.sc, self.scenario_path = args, sc, scenario_path
+        self.endpoint, note = choose_endpoint(args.endpoint)
+        if note:
+            print(note, file=sys.stderr)
+        self.run_id = f"{time.strftime('%Y%m%d-%H%M%S')}-{sc.name}"
+        out = Path(args.out)
+        self.rrd = Path(args.rrd) if args.rrd else out / f"{self.run_id}.rrd"
+        self.log_dir = out / self.run_id / "logs"
+        self.children: list[Child] = []
+        self.watch = Watch()
+        self.fleet = args.fleet
+        self._world: World = sc.world
+
+    # --- processes ------------------------------------------------------------------------------
+    def spawn(self, name: str, role: str, *extra: str) -> Child:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        path = self.log_dir / f"{name}.log"
+        f = open(path, "wb")  # noqa: SIM115 - closed in teardown
+        flag = ["-l", self.endpoint] if role == "router" else ["-e", self.endpoint]
+        cmd = [sys.executable, "-m", "launcher.cli", role, *flag, "--fleet", self.fleet, *extra]
+        env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_TELEMETRY_ENABLED="false")
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+        c = Child(name, role, proc, path, f)
+        self.children.append(c)
+        return c
+
+    def start(self) -> None:
+        a, sc = self.args, ["--scenario", self.scenario_path]
+        self.spawn("router", "router")
+        world = [*sc, "--speed", str(a.speed)] + (["--lockstep"] if a.lockstep else [])
+        self.spawn("world", "world", *world)
+        self.spawn("planner", "planner")
+        self.spawn("recorder", "recorder", *sc, "--rrd", str(self.rrd), "--run-id", self.run_id, *(["--viewer"] if a.viewer else []))
+        for k in range(1, self.sc.n):
+            self.spawn(f"follower-{k}", "follower", *sc, "--id", str(k))
+        leader = [*sc, "--replan-period", str(a.replan_period)] + (["--algorithm", a.algorithm] if a.algorithm else [])
+        self.spawn("leader", "leader", *leader)
+
+    def expected(self) -> set[tuple[str, str]]:
+        exp = {("world", "0"), ("planner", "0"), ("recorder", "0"), ("leader", "0")}
+        return exp | {("follower", str(k)) for k in range(1, self.sc.n)}
+
+    def dead_child(self) -> Child | None:
+        for c in self.children:
+            if c.proc.poll() is not None:
+                return c
+        return None
+
+    def teardown(self) -> None:
+        order = {"leader": 0, "follower": 0, "world": 1, "planner": 1, "recorder": 2, "router": 3}
+        for stage in range(4):
+            group = [c for c in self.children if order[c.role] == stage and c.proc.poll() is None]
+            for c in group:
+                with contextlib.suppress(ProcessLookupError):
+                    c.proc.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + (8.0 if stage == 2 else 4.0)
+            for c in group:
+                try:
+                    c.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    print(f"{c.name} did not stop on SIGTERM; killing it", file=sys.stderr)
+                    c.proc.kill()
+                    c.proc.wait(timeout=5)
+        for c in self.children:
+            c.log_file.close()
+
+    # --- bus watch ------------------------------------------------------------------------------
+    def attach(self, bus: Bus) -> None:
+        w = self.watch
+        k = bus.keys
+
+        def alive(role: str, ident: str, up: bool) -> None:
+            (w.alive.add if up else w.alive.discard)((role, ident))
+            w.changed.set()
+
+        def status(_k: str, st: LeaderStatus) -> None:
+            w.status = st
+            w.changed.set()
+
+        def event(_k: str, ev: WorldEvent) -> None:
+            w.events.append(ev)
+            if ev.kind == "collision":
+                w.collisions += 1
+            if ev.kind == "goal_reached":
+                w.goal = True
+            w.changed.set()
+
+        def state(_k: str, ws: WorldState) -> None:
+            w.t = ws.t
+            x = np.array([a.p for a in ws.agents])
+            if len(x) > 1:
+                d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(len(x)) * 1e9
+                w.min_pair = min(w.min_pair, float(d.min()))
+            if self._world.n_obstacles:
+                w.min_clear = min(w.min_clear, float(self._world.clearance(x).min()))
+            if not w.track or ws.t - w.track[-1][0] >= 0.25:
+                w.track.append((ws.t, x, w.status.formation if w.status else ""))
+
+        def obstacles(_k: str, s: ObstacleSet) -> None:
+            w.obstacles = s
+            self._world = World(self.sc.world.bounds, tuple(to_box(o) for o in s.obstacles), self.sc.world.robot)
+
+        def reference(_k: str, ref: Reference) -> None:
+            w.plans.append(ref)
+
+        bus.watch_alive(alive)
+        bus.subscribe(k.status, LeaderStatus, status)
+        bus.subscribe(k.events, WorldEvent, event)
+        bus.subscribe(k.state, WorldState, state)
+        bus.subscribe(k.reference, Reference, reference)
+        bus.subscribe(k.obstacle_set, ObstacleSet, obstacles)
+
+    def progress(self, stream: IO[str], final: bool = False) -> None:
+        w = self.watch
+        st = w.status
+        if st is None:
+            msg = f"t = {w.t:6.1f} s  starting: {len(w.alive & self.expected())}/{len(self.expected())} processes up"
+        else:
+            n_wp = len(w.plans[-1].waypoints) if w.plans else 0
+            msg = (
+                f"t = {w.t:6.1f} s  leader {st.state:<9} waypoint {st.waypoint:>3}/{max(n_wp - 1, 0):<3} {st.formation:<10} "
+                f"slot error {st.error:4.2f} m  plans {len(w.plans)}  collisions {w.collisions}"
+            )
+        if stream.isatty():
+            stream.write("\r" + msg.ljust(110) + ("\n" if final else ""))
+        else:
+            stream.write(msg + "\n")
+        stream.flush()
+
+
+def _summary(run: Run, outcome: str, wall_s: float) -> str:
+    w = run.watch
+    switches = []
+    for ref in w.plans[-1:]:
+        prev = None
+        for wp in ref.waypoints:
+            if prev is not None and (wp.formation, wp.scale) != prev:
+                switches.append(f"{prev[0]} -> {wp.formation} x{wp.scale:.2f} at ({wp.leader[0]:.1f}, {wp.leader[1]:.1f})")
+            prev = (wp.formation, wp.scale)
+    lines = [
+        f"run {run.run_id}: {outcome}",
+        f"  simulated {w.t:.1f} s in {wall_s:.1f} s wall; {len(w.plans)} plan(s); collisions (world ground truth): {w.collisions}",
+        f"  min pair distance {w.min_pair:.3f} m (safety {run.sc.model.pair_min:.3f} m); min obstacle clearance {w.min_clear:.3f} m",
+        "  formation switches in the last plan: " + ("; ".join(switches) if switches else "none"),
+        f"  recording: {run.rrd}   logs: {run.log_dir}",
+        f"  endpoint: {run.endpoint} (fleet {run.fleet!r})",
+    ]
+    return "\n".join(lines)
+
+
+def main(args: argparse.Namespace) -> int:
+    from launcher.plan_cmd import load_scenario
+
+    try:
+        sc = load_scenario(args.scenario)
+        if not (args.speed > 0 and args.timeout > 0):
+            raise ValueError("--speed and --timeout must be > 0")
+    except (ScenarioError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    run = Run(args, sc, args.scenario)
+    if args.viewer:
+        try:
+            import rerun as rr
+
+            rr.spawn(connect=False)
+        except Exception as e:
+            print(f"cannot start the Rerun viewer ({e}); recording to {run.rrd} only", file=sys.stderr)
+    t0 = time.monotonic()
+    stopping = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stopping.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    outcome, code = "interrupted", EXIT_FAIL
+    try:
+        run.start()
+        try:
+            bus = Bus(BusOptions(connect=(run.endpoint,), fleet=run.fleet, connect_timeout_s=30.0), "tool")
+        except BusError as e:
+            d = run.dead_child()
+            extra = f"\n  {d.name} exited:\n{d.tail()}" if d else ""
+            print(f"error: {e}{extra}", file=sys.stderr)
+            return EXIT_FAIL
+        with bus:
+            run.attach(bus)
+            outcome, code = _supervise(run, stopping, t0)
+    finally:
+        run.teardown()
+        for s, h in old.items():
+            signal.signal(s, h)
+    print(_summary(run, outcome, time.monotonic() - t0))
+    if args.png and run.watch.plans:
+        from launcher.figure import run_figure
+
+        plans = [(reference_arrays(r)[0], [wp.formation for wp in r.waypoints]) for r in run.watch.plans]
+        title = f"{sc.name}: live run, {len(plans)} plan(s), {run.watch.collisions} collision(s), {run.watch.t:.0f} s simulated"
+        run_figure(run._world, sc.world, plans, run.watch.track, Path(args.png), title, sc.goal)
+        print(f"  figure: {args.png}")
+    return code
+
+
+def _supervise(run: Run, stopping: threading.Event, t0: float) -> tuple[str, int]:
+    w = run.watch
+    args = run.args
+    stream = sys.stderr
+    last_print = 0.0
+    started = False
+    while True:
+        w.changed.wait(0.25)
+        w.changed.clear()
+        now = time.monotonic()
+        if stopping.is_set():
+            return "interrupted (Ctrl-C)", EXIT_FAIL
+        dead = run.dead_child()
+        if dead is not None:
+            return f"failed: {dead.name} exited with code {dead.proc.returncode}\n{dead.tail()}", EXIT_FAIL
+        if not started:
+            missing = run.expected() - w.alive
+            if not missing:
+                started = True
+            elif now - t0 > STARTUP_TIMEOUT_S:
+                names = ", ".join(f"{r} {i}" for r, i in sorted(missing))
+                return f"failed: {names} did not come up within {STARTUP_TIMEOUT_S:.0f} s", EXIT_FAIL
+        st = w.status
+        if st is not None and st.state == "failed":
+            return f"failed: the leader gave up: {st.detail}", EXIT_FAIL
+        if w.goal and st is not None and st.state == "reached":
+            if w.collisions:
+                return f"goal reached, but with {w.collisions} collision(s)", EXIT_FAIL
+            return "goal reached with no collision", EXIT_OK
+        if now - t0 > args.timeout:
+            return f"failed: timeout after {args.timeout:.0f} s (leader {st.state if st else 'never reported'})", EXIT_FAIL
+        if not args.quiet and now - last_print >= (0.5 if stream.isatty() else 5.0):
+            last_print = now
+            run.progress(stream)

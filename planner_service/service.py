@@ -1,0 +1,104 @@
+"""The planner process: a Zenoh queryable on `planner/plan` around formation.planning.
+
+Requests are decoded and validated in the Zenoh callback, then planned on a worker pool, so several
+requests can be in flight and the session is never blocked (PITFALLS.md). Every query gets exactly one
+answer — a PlanReply, or a PlanError whose code and message say what to fix — and is finalised.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+from formation.planning import Deadline, astar, rrtstar
+from formation.planning.astar import AStarOptions
+from protocol.bus import Bus
+from protocol.codec import decode_as, encode
+from protocol.convert import RequestError, problem_from_request, reply_from_result
+from protocol.messages import DecodeError, PlanError, PlanReply, PlanRequest
+
+log = logging.getLogger("formation.planner")
+
+
+class PlannerService:
+    def __init__(self, bus: Bus, workers: int = 2, max_in_flight: int = 16) -> None:
+        self.bus = bus
+        self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="plan")
+        self.max_in_flight = max_in_flight
+        self._lock = threading.Lock()
+        self.in_flight = 0
+        self.served = 0
+        bus.queryable(bus.keys.plan, self._on_query)
+
+    def _on_query(self, query: Any) -> None:
+        payload = query.payload
+        if payload is None:
+            return self._error(query, PlanError("", "invalid_request", "the query carries no payload: send a msgpack PlanRequest"))
+        try:
+            req = decode_as(payload.to_bytes(), PlanRequest)
+        except DecodeError as e:
+            self.bus.drop(self.bus.keys.plan, str(e))
+            return self._error(query, PlanError("", e.code, f"refused the request: {e}"))
+        with self._lock:
+            if self.in_flight >= self.max_in_flight:
+                busy = PlanError(
+                    req.request_id,
+                    "internal",
+                    f"planner busy: {self.in_flight} requests in flight (limit {self.max_in_flight}); retry later",
+                )
+                return self._error(query, busy)
+            self.in_flight += 1
+        self.pool.submit(self._serve, query, req)
+
+    def _error(self, query: Any, err: PlanError) -> None:
+        try:
+            query.reply_err(encode(err))
+        finally:
+            query.drop()
+
+    def _serve(self, query: Any, req: PlanRequest) -> None:
+        t0 = time.monotonic()
+        try:
+            out = self.plan(req)
+            if isinstance(out, PlanReply):
+                query.reply(self.bus.keys.plan, encode(out))
+                log.info("%s: %s, %d waypoints in %.2f s", req.request_id, req.algorithm, len(out.waypoints), time.monotonic() - t0)
+            else:
+                query.reply_err(encode(out))
+                log.info("%s: %s: %s (%s)", req.request_id, req.algorithm, out.code, out.message)
+        except Exception as e:  # a bug must still answer the caller, with a code it understands
+            log.exception("%s: planning failed", req.request_id)
+            with contextlib.suppress(Exception):
+                query.reply_err(encode(PlanError(req.request_id, "internal", f"planner failed: {type(e).__name__}: {e}")))
+        finally:
+            query.drop()
+            with self._lock:
+                self.in_flight -= 1
+                self.served += 1
+
+    def plan(self, req: PlanRequest) -> PlanReply | PlanError:
+        try:
+            problem, opts = problem_from_request(req)
+        except RequestError as e:
+            return PlanError(req.request_id, e.code, str(e))
+        deadline = Deadline(req.time_limit_s, time.monotonic, cancel=self.bus.stop.is_set)
+        result = astar.plan(problem, opts, deadline) if isinstance(opts, AStarOptions) else rrtstar.plan(problem, opts, deadline)
+        return reply_from_result(req.request_id, result)
+
+    def close(self) -> None:
+        self.bus.stop.set()
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def run(bus: Bus, workers: int = 2) -> int:
+    svc = PlannerService(bus, workers)
+    log.info("planner serving %s with %d workers", bus.keys.plan, workers)
+    try:
+        bus.stop.wait()
+    finally:
+        svc.close()
+    return 0

@@ -1,0 +1,172 @@
+"""A process's connection to the bus: one Zenoh session, typed publish/subscribe with validation
+and drop counters, a liveliness token, and shutdown on SIGINT/SIGTERM.
+
+Every role uses this (PITFALLS.md): declared entities are kept referenced, the session is closed on
+the way out, bad messages are dropped, counted and logged (never fatal), and the first messages are
+not lost to a subscriber that is still being declared when a publisher waits for its match.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import signal
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from types import FrameType
+from typing import Any, TypeVar
+
+from protocol.codec import decode_as, encode
+from protocol.config import BusOptions, zenoh_config
+from protocol.keys import ROLES, Keys
+from protocol.messages import DecodeError, Message
+
+M = TypeVar("M", bound=Message)
+log = logging.getLogger("formation.bus")
+
+
+class BusError(RuntimeError):
+    """The bus cannot be used (router unreachable, bad config): says which endpoint and why."""
+
+
+class Bus:
+    def __init__(self, opts: BusOptions, role: str, ident: str | int = 0) -> None:
+        import zenoh
+
+        self.zenoh = zenoh
+        self.opts = opts
+        self.keys = Keys(opts.fleet)
+        self.role, self.ident = role, str(ident)
+        self.stop = threading.Event()
+        self.dropped: Counter[str] = Counter()
+        self._last_log: dict[str, float] = {}
+        self._entities: list[Any] = []
+        try:
+            conf = zenoh_config(opts)
+        except ValueError as e:
+            raise BusError(str(e)) from None
+        try:
+            self.session = zenoh.open(conf)
+        except Exception as e:
+            where = ", ".join(opts.connect) or ", ".join(opts.listen) or opts.config_file or "?"
+            raise BusError(f"cannot join the bus at {where} within {opts.connect_timeout_s:g} s ({e}); is the router running?") from None
+        self._token = self.session.liveliness().declare_token(self.keys.alive(role, self.ident)) if role in ROLES else None
+
+    # --- lifecycle ------------------------------------------------------------------------------
+    def install_signal_handlers(self) -> None:
+        """SIGINT/SIGTERM set `stop` (the main loop exits and closes the session)."""
+
+        def handler(signum: int, frame: FrameType | None) -> None:
+            self.stop.set()
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+    def close(self) -> None:
+        self.stop.set()
+        for e in reversed(self._entities):
+            with contextlib.suppress(Exception):  # already gone with the session
+                e.undeclare()
+        self._entities.clear()
+        if self._token is not None:
+            with contextlib.suppress(Exception):
+                self._token.undeclare()
+            self._token = None
+        with contextlib.suppress(Exception):
+            self.session.close()
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- messages -------------------------------------------------------------------------------
+    def drop(self, key: str, reason: str) -> None:
+        """Count a refused message and log it (at most once a second per key)."""
+        self.dropped[key] += 1
+        now = time.monotonic()
+        if now - self._last_log.get(key, -10.0) >= 1.0:
+            self._last_log[key] = now
+            log.warning("dropped a message on %s (%d so far): %s", key, self.dropped[key], reason)
+
+    def put(self, key: str, msg: Message) -> None:
+        self.session.put(key, encode(msg))
+
+    def delete(self, key: str) -> None:
+        self.session.delete(key)
+
+    def publisher(self, key: str, express: bool = False) -> Any:
+        pub = self.session.declare_publisher(key, express=express)
+        self._entities.append(pub)
+        return pub
+
+    def subscribe(self, key: str, cls: type[M], handler: Callable[[str, M], None], on_delete: Callable[[str], None] | None = None) -> None:
+        """Decode every sample on key as cls and call handler(key, msg); refused samples are counted.
+        A handler error is logged and counted, never propagated into Zenoh's thread."""
+        zenoh = self.zenoh
+
+        def cb(sample: Any) -> None:
+            k = str(sample.key_expr)
+            if sample.kind == zenoh.SampleKind.DELETE:
+                if on_delete is not None:
+                    self._guard(k, lambda: on_delete(k))
+                return
+            try:
+                msg = decode_as(sample.payload.to_bytes(), cls)
+            except DecodeError as e:
+                self.drop(k, str(e))
+                return
+            self._guard(k, lambda: handler(k, msg))
+
+        self._entities.append(self.session.declare_subscriber(key, cb))
+
+    def _guard(self, key: str, fn: Callable[[], None]) -> None:
+        try:
+            fn()
+        except Exception as e:  # a bug or an unusable message: keep the process alive, say so
+            self.drop(key, f"handler failed: {type(e).__name__}: {e}")
+            log.debug("handler failure", exc_info=True)
+
+    def queryable(self, key: str, handler: Callable[[Any], None]) -> None:
+        self._entities.append(self.session.declare_queryable(key, handler))
+
+    def get_one(self, key: str, cls: type[M], timeout_s: float = 2.0, payload: bytes | None = None) -> M | None:
+        """First valid reply of cls to a get on key, or None (no replier, error reply or timeout)."""
+        replies = self.session.get(key, payload=payload, timeout=timeout_s)
+        for r in replies:
+            if r.ok is None:
+                continue
+            try:
+                return decode_as(r.ok.payload.to_bytes(), cls)
+            except DecodeError as e:
+                self.drop(key, str(e))
+        return None
+
+    def watch_alive(self, handler: Callable[[str, str, bool], None]) -> None:
+        """handler(role, id, alive) for every liveliness token of the fleet, current ones first."""
+        zenoh = self.zenoh
+
+        def cb(sample: Any) -> None:
+            parsed = self.keys.parse_alive(str(sample.key_expr))
+            if parsed is not None:
+                self._guard(str(sample.key_expr), lambda: handler(parsed[0], parsed[1], sample.kind == zenoh.SampleKind.PUT))
+
+        self._entities.append(self.session.liveliness().declare_subscriber(self.keys.alive_all, cb, history=True))
+
+    def wait_matching(self, pub: Any, timeout_s: float) -> bool:
+        """Wait (bounded) until a publisher has a matching subscriber."""
+        deadline = time.monotonic() + timeout_s
+        while not pub.matching_status.matching:
+            if self.stop.wait(0.01) or time.monotonic() > deadline:
+                return bool(pub.matching_status.matching)
+        return True
+
+
+def setup_logging(role: str, ident: str | int = "", verbose: bool = False) -> None:
+    tag = f"{role}[{ident}]" if ident != "" else role
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO, format=f"%(asctime)s {tag} %(levelname)s %(message)s", datefmt="%H:%M:%S"
+    )

@@ -1,0 +1,207 @@
+"""Between wire messages and the core's objects: obstacles, plan requests/replies, references."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+
+from formation.control import Model
+from formation.geometry import Box, World
+from formation.params import ControlParams, Robot, Safety, Weights
+from formation.planning.astar import AStarOptions
+from formation.planning.common import PlanResult, Problem
+from formation.planning.rrtstar import RRTStarOptions
+from formation.scenario import Scenario
+from formation.shapes import Formation, from_offsets, validate
+from protocol.messages import (
+    CONTROL_FIELDS,
+    FormationSpec,
+    Obstacle,
+    PlanError,
+    PlanReply,
+    PlanRequest,
+    PlanWaypoint,
+    Reference,
+    RefWaypoint,
+)
+
+# The largest A* grid a request may ask for (cells): beyond it, the answer is invalid_request, not an
+# out-of-memory service.
+MAX_GRID_CELLS = 4_000_000
+
+
+def to_box(o: Obstacle) -> Box:
+    return Box(o.id, (o.center[0], o.center[1], o.center[2]), (o.size[0], o.size[1], o.size[2]), o.yaw)
+
+
+def to_obstacle(b: Box) -> Obstacle:
+    return Obstacle(b.id, tuple(float(v) for v in b.center), tuple(float(v) for v in b.size), float(b.yaw))
+
+
+def formation_spec(f: Formation) -> FormationSpec:
+    return FormationSpec(f.name, tuple((float(a), float(b)) for a, b in f.offsets))
+
+
+def plan_request(
+    sc: Scenario,
+    request_id: str,
+    obstacles: tuple[Obstacle, ...],
+    start: tuple[float, float],
+    followers: Any,
+    start_formation: Formation | None = None,
+    algorithm: str | None = None,
+    time_limit_s: float | None = None,
+) -> PlanRequest:
+    """The request the leader sends for scenario sc from where the team stands. A start formation
+    that is not in the library (a scaled copy mid-plan) travels as an extra formation."""
+    forms = [formation_spec(f) for f in sc.library]
+    start_name = sc.start_formation
+    if start_formation is not None:
+        if any(f.name == start_formation.name and np.allclose(f.offsets, start_formation.offsets) for f in sc.library):
+            start_name = start_formation.name
+        else:
+            start_name = f"{start_formation.name}-current"
+            forms.append(FormationSpec(start_name, formation_spec(start_formation).offsets))
+    algo = algorithm or sc.planner.algorithm
+    opts: Any = sc.planner.astar if algo == "astar" else sc.planner.rrtstar
+    planner_options = {k: v for k, v in dataclasses.asdict(opts).items() if isinstance(v, int | float) and not isinstance(v, bool)}
+    m = sc.model
+    return PlanRequest(
+        request_id=request_id,
+        algorithm=algo,
+        n_agents=sc.n,
+        start=(float(start[0]), float(start[1])),
+        start_formation=start_name,
+        goal=sc.goal,
+        formations=tuple(forms),
+        obstacles=obstacles,
+        bounds=(tuple(sc.world.bounds[0]), tuple(sc.world.bounds[1])),
+        robot_size=tuple(sc.world.robot.size),
+        safety={k: getattr(m.safety, k) for k in ("r_c", "d_s", "d_c", "r_s", "o_s")},
+        weights={
+            "formation": sc.weights.formation,
+            "obstacle": sc.weights.obstacle,
+            "switch": sc.weights.switch,
+            "length": sc.weights.length,
+        },
+        resolution=sc.planner.astar.resolution,
+        time_limit_s=time_limit_s or sc.planner.time_limit_s,
+        seed=sc.planner.seed,
+        followers=None if followers is None else tuple((float(a), float(b)) for a, b in np.asarray(followers).reshape(-1, 2)),
+        goal_formation=sc.goal_formation,
+        min_scale=sc.min_scale,
+        control={k: float(getattr(m.control, k)) for k in CONTROL_FIELDS},
+        goal_tolerance=sc.goal_tolerance,
+        planner_options=planner_options,
+    )
+
+
+class RequestError(ValueError):
+    """A request the planner cannot take: `code` is the PlanError code."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def problem_from_request(req: PlanRequest) -> tuple[Problem, AStarOptions | RRTStarOptions]:
+    """The core problem and planner options of a decoded request; RequestError(invalid_request)
+    naming the field and the reason when it is not a usable problem."""
+    try:
+        robot = Robot(req.robot_size)  # type: ignore[arg-type]
+        safety = Safety(**req.safety)
+        control_kw: dict[str, Any] = dict(req.control)
+        control = dataclasses.replace(ControlParams(), **control_kw)
+        w = req.weights
+        weights = Weights(w["formation"], w["obstacle"], w.get("switch", Weights().switch), w.get("length", Weights().length))
+    except (TypeError, ValueError) as e:
+        raise RequestError("invalid_request", f"parameters: {e}") from None
+    (x0, y0), (x1, y1) = req.bounds
+    cells = ((x1 - x0) / req.resolution) * ((y1 - y0) / req.resolution)
+    if req.algorithm == "astar" and cells > MAX_GRID_CELLS:
+        raise RequestError(
+            "invalid_request",
+            f"resolution {req.resolution} m gives a {cells:,.0f}-cell grid over these bounds; the limit is {MAX_GRID_CELLS:,} cells",
+        )
+    try:
+        world = World(((x0, y0), (x1, y1)), tuple(to_box(o) for o in req.obstacles), robot)
+    except ValueError as e:
+        raise RequestError("invalid_request", f"obstacles: {e}") from None
+    library = []
+    for i, f in enumerate(req.formations):
+        try:
+            form = from_offsets(f.name, np.asarray(f.offsets, dtype=float))
+            validate(form, safety, robot)
+        except ValueError as e:
+            raise RequestError("invalid_request", f"formations[{i}] ({f.name!r}): {e}") from None
+        library.append(form)
+    model = Model(world, safety, control)
+    opts_in = dict(req.planner_options)
+    base: AStarOptions | RRTStarOptions = AStarOptions() if req.algorithm == "astar" else RRTStarOptions()
+    fields = {f.name: f.type for f in dataclasses.fields(base)}
+    kw: dict[str, Any] = {}
+    for k, v in opts_in.items():
+        if k not in fields:
+            continue  # options of the other planner, or of a newer version: ignored
+        cur = getattr(base, k)
+        kw[k] = int(v) if isinstance(cur, int) and not isinstance(cur, bool) else float(v)
+    kw["resolution" if req.algorithm == "astar" else "seed"] = req.resolution if req.algorithm == "astar" else req.seed
+    try:
+        opts = dataclasses.replace(base, **kw)
+        problem = Problem(
+            model,
+            weights,
+            tuple(library),
+            req.start,  # type: ignore[arg-type]
+            req.start_formation,
+            req.goal,  # type: ignore[arg-type]
+            req.goal_formation,
+            req.goal_tolerance if req.goal_tolerance is not None else max(req.resolution, 0.5),
+            req.min_scale,
+            None if req.followers is None else np.asarray(req.followers, dtype=float),
+        )
+    except (TypeError, ValueError) as e:
+        raise RequestError("invalid_request", str(e)) from None
+    return problem, opts
+
+
+STATUS_CODES = {
+    "no_path": "no_path",
+    "timeout": "timeout",
+    "cancelled": "timeout",
+    "infeasible_start": "infeasible_start",
+    "infeasible_goal": "infeasible_goal",
+}
+
+
+def reply_from_result(request_id: str, result: PlanResult) -> PlanReply | PlanError:
+    if not result.ok:
+        return PlanError(request_id, STATUS_CODES.get(result.status, "internal"), result.message or result.status)
+    wps = tuple(
+        PlanWaypoint(
+            (float(w.leader[0]), float(w.leader[1])),
+            w.formation,
+            float(w.scale),
+            tuple((float(a), float(b)) for a, b in w.offsets),
+            tuple((float(a), float(b)) for a, b in w.followers),
+        )
+        for w in result.waypoints
+    )
+    c, s = result.cost, result.stats
+    cost = {"total": c.total, "length": c.length, "formation": c.formation, "obstacle": c.obstacle, "switches": float(c.switches)}
+    stats = {"time_s": s.time_s, "nodes_expanded": float(s.nodes_expanded), "edges_evaluated": float(s.edges_evaluated)}
+    return PlanReply(request_id, result.algorithm, wps, {k: v for k, v in cost.items() if math.isfinite(v)}, stats)
+
+
+def reference_from_reply(plan_id: str, revision: int, reply: PlanReply) -> Reference:
+    n = len(reply.waypoints[0].offsets)
+    wps = tuple(RefWaypoint(w.leader, w.formation, w.offsets, w.scale) for w in reply.waypoints)
+    return Reference(plan_id, revision, tuple(range(n)), wps)
+
+
+def reference_arrays(ref: Reference) -> tuple[np.ndarray, np.ndarray]:
+    """Leader positions (W, 2) and offsets (W, N, 2) of a reference."""
+    return np.array([w.leader for w in ref.waypoints], dtype=float), np.array([w.offsets for w in ref.waypoints], dtype=float)

@@ -1,0 +1,217 @@
+"""The recorder process: turns the bus into one Rerun recording per run.
+
+Obstacles as boxes (re-logged on every change), robots as boxes with trails, every plan's leader
+path and the formation at each waypoint, formation switches, leader states and world events as text
+entries, and time series of the formational error, the minimum pair distance, the minimum obstacle
+clearance and the robots' speeds — on the simulation timeline `sim_time`. Other processes may log
+into the same recording id. The file is flushed on SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from formation.costs import g_formation
+from formation.geometry import World
+from formation.scenario import Scenario
+from formation.shapes import rms_radius
+from protocol.bus import Bus
+from protocol.convert import reference_arrays, to_box
+from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState
+from world_sim.recording import open_recording, shape_color
+
+log = logging.getLogger("formation.recorder")
+TRAIL = 400  # samples kept per robot trail
+METRIC_PERIOD_S = 0.1  # simulated seconds between time-series samples
+
+
+def run_blueprint() -> rrb.Blueprint:
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="/", name="world"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="/metrics/formation", name="formational error g_f"),
+                rrb.TimeSeriesView(origin="/metrics/safety", name="min pair distance / obstacle clearance (m)"),
+                rrb.TimeSeriesView(origin="/metrics/speed", name="speeds (m/s)"),
+                rrb.TextLogView(origin="/log", name="events"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+class Recorder:
+    def __init__(self, bus: Bus, sc: Scenario, path: Path, recording_id: str, viewer: bool = False) -> None:
+        self.bus, self.sc, self.path = bus, sc, path
+        self.rec = open_recording(path, recording_id, run_blueprint())
+        if viewer:  # the file and a live viewer (started by `formation run --viewer`)
+            self.rec.set_sinks(rr.FileSink(str(path)), rr.GrpcSink(), default_blueprint=run_blueprint())
+        self.world = sc.world
+        self.tau: np.ndarray | None = None
+        self.offsets: np.ndarray | None = None
+        self._formation = ""
+        self.t = 0.0
+        self._last_metric = -1e9
+        self._trails: list[deque[list[float]]] = [deque(maxlen=TRAIL) for _ in range(sc.n)]
+        self._lock = threading.Lock()
+        self._status: tuple[str, str, int] | None = None
+        self.states = 0
+        self.plans = 0
+        self.events = 0
+        self.rec.set_time("sim_time", duration=0.0)
+        self._log_bounds()
+        self._log_obstacles()
+        self.rec.log("log", rr.TextLog(f"run of scenario {sc.name!r}: {sc.description}", level="INFO"))
+        k = bus.keys
+        bus.subscribe(k.state, WorldState, lambda _k, m: self._guarded(self._on_state, m))
+        bus.subscribe(k.obstacle_set, ObstacleSet, lambda _k, m: self._guarded(self._on_obstacles, m))
+        bus.subscribe(k.reference, Reference, lambda _k, m: self._guarded(self._on_reference, m))
+        bus.subscribe(k.status, LeaderStatus, lambda _k, m: self._guarded(self._on_status, m))
+        bus.subscribe(k.events, WorldEvent, lambda _k, m: self._guarded(self._on_event, m))
+
+    def _guarded(self, fn: object, msg: object) -> None:
+        with self._lock:
+            fn(msg)  # type: ignore[operator]
+
+    def _at(self, t: float) -> None:
+        self.rec.set_time("sim_time", duration=max(t, self.t))
+
+    def _log_bounds(self) -> None:
+        (x0, y0), (x1, y1) = self.world.bounds
+        self.rec.log(
+            "world/bounds",
+            rr.LineStrips3D([[[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0], [x0, y0, 0]]], colors=[(90, 90, 90)], radii=0.03),
+            static=True,
+        )
+
+    def _log_obstacles(self) -> None:
+        obs = self.world.obstacles
+        if not obs:
+            self.rec.log("world/obstacles", rr.Clear(recursive=False))
+            return
+        self.rec.log(
+            "world/obstacles",
+            rr.Boxes3D(
+                centers=[b.center for b in obs],
+                sizes=[b.size for b in obs],
+                rotation_axis_angles=[rr.RotationAxisAngle(axis=[0, 0, 1], radians=b.yaw) for b in obs],
+                colors=[(120, 120, 120)] * len(obs),
+                fill_mode="solid",
+                labels=[b.id for b in obs],
+            ),
+        )
+
+    def _on_obstacles(self, s: ObstacleSet) -> None:
+        self._at(self.t)
+        self.world = World(self.sc.world.bounds, tuple(to_box(o) for o in s.obstacles), self.sc.world.robot)
+        self._log_obstacles()
+
+    def _on_state(self, ws: WorldState) -> None:
+        self.states += 1
+        self.t = ws.t
+        self.rec.set_time("sim_time", duration=ws.t)
+        n = self.sc.n
+        x = np.zeros((n, 2))
+        v = np.zeros((n, 2))
+        for a in ws.agents:
+            if a.id < n:
+                x[a.id], v[a.id] = a.p, a.vel
+        z = self.sc.world.robot.size[2] / 2
+        half = [s / 2 for s in self.sc.world.robot.size]
+        col = shape_color(self._formation) if self.tau is not None else (160, 160, 160)
+        self.rec.log(
+            "world/robots",
+            rr.Boxes3D(
+                centers=[[p[0], p[1], z] for p in x],
+                half_sizes=[half] * n,
+                colors=[(230, 60, 60)] + [col] * (n - 1),
+                labels=["leader"] + [str(i) for i in range(1, n)],
+                fill_mode="solid",
+            ),
+        )
+        if ws.t - self._last_metric < METRIC_PERIOD_S:
+            return
+        self._last_metric = ws.t
+        for i in range(n):
+            self._trails[i].append([x[i, 0], x[i, 1], 0.02])
+        self.rec.log(
+            "world/trails",
+            rr.LineStrips3D([list(tr) for tr in self._trails], colors=[(230, 60, 60)] + [(90, 90, 200)] * (n - 1), radii=0.025),
+        )
+        if n > 1:
+            d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(n) * 1e9
+            self.rec.log("metrics/safety/min_pair_distance_m", rr.Scalars(float(d.min())))
+        if self.world.n_obstacles:
+            self.rec.log("metrics/safety/min_obstacle_clearance_m", rr.Scalars(float(self.world.clearance(x).min())))
+        if self.tau is not None:
+            self.rec.log("metrics/formation/g_f", rr.Scalars(g_formation(x, self.tau, rms_radius(self.tau))))
+        sp = np.linalg.norm(v, axis=1)
+        self.rec.log("metrics/speed/leader", rr.Scalars(float(sp[0])))
+        if n > 1:
+            self.rec.log("metrics/speed/followers_max", rr.Scalars(float(sp[1:].max())))
+
+    def _on_reference(self, ref: Reference) -> None:
+        self.plans += 1
+        self._at(self.t)
+        lead, offs = reference_arrays(ref)
+        base = f"plans/{self.plans:03d}_{ref.plan_id}"
+        self.rec.log(f"{base}/leader_path", rr.LineStrips3D([[[p[0], p[1], 0.05] for p in lead]], colors=[(230, 60, 60)], radii=0.05))
+        slots = (lead[:, None, :] + offs).reshape(-1, 2)
+        colors = [shape_color(w.formation) for w in ref.waypoints for _ in range(offs.shape[1])]
+        self.rec.log(f"{base}/slots", rr.Points3D([[p[0], p[1], 0.01] for p in slots], colors=colors, radii=0.04))
+        self.rec.log("plans/current", rr.LineStrips3D([[[p[0], p[1], 0.06] for p in lead]], colors=[(255, 200, 0)], radii=0.07))
+        self.offsets = offs
+        prev = None
+        for i, w in enumerate(ref.waypoints):
+            key = (w.formation, round(w.scale, 4))
+            if prev is not None and key != prev:
+                where = f"({w.leader[0]:.2f}, {w.leader[1]:.2f}) (waypoint {i})"
+                msg = f"plan {ref.plan_id}: switch {prev[0]} x{prev[1]:.2f} -> {w.formation} x{w.scale:.2f} at {where}"
+                self.rec.log("log", rr.TextLog(msg, level="INFO"))
+            prev = key
+        self.rec.log(
+            "log",
+            rr.TextLog(f"new plan {ref.plan_id}: {len(ref.waypoints)} waypoints (obstacle revision {ref.obstacle_revision})", level="INFO"),
+        )
+
+    def _on_status(self, st: LeaderStatus) -> None:
+        if self.offsets is not None:
+            i = min(st.waypoint, len(self.offsets) - 1)
+            self.tau = self.offsets[i]
+            self._formation = st.formation
+        key = (st.state, st.plan_id, st.waypoint)
+        if self._status is None or key[0] != self._status[0]:
+            self._at(st.t)
+            self.rec.log("log", rr.TextLog(f"leader {st.state}: {st.detail}" if st.detail else f"leader {st.state}", level="INFO"))
+        self._status = key
+
+    def _on_event(self, ev: WorldEvent) -> None:
+        self.events += 1
+        self._at(ev.t)
+        level = "ERROR" if ev.kind == "collision" else "WARN" if ev.kind == "agent_lost" else "INFO"
+        self.rec.log("log", rr.TextLog(f"world {ev.kind} {list(ev.agents)}: {ev.detail}", level=level))
+
+    def close(self) -> None:
+        with self._lock:
+            self.rec.flush(timeout_sec=5.0)
+            self.rec.disconnect()
+        log.info("recording %s written: %d states, %d plans, %d events", self.path, self.states, self.plans, self.events)
+
+
+def run(bus: Bus, sc: Scenario, path: Path, recording_id: str, viewer: bool = False) -> int:
+    r = Recorder(bus, sc, path, recording_id, viewer)
+    log.info("recording %r to %s (recording id %s)", sc.name, path, recording_id)
+    try:
+        bus.stop.wait()
+    finally:
+        bus.close()
+        r.close()
+    return 0

@@ -1,0 +1,224 @@
+"""The world process: simulated time and ground truth.
+
+Single-integrator robots with the speed limit, integrated at a fixed rate (50 Hz default) in real
+time, `speed` times faster, or in lock step (a tick only when every live agent has answered the
+last state, for deterministic tests). A robot whose command is stale is stopped. Obstacles arrive by
+put/delete on `world/obstacles/<id>`; every change republishes `world/obstacle_set` with a new
+revision. Collisions (FCL: robot boxes vs obstacle boxes and vs each other) and the goal are
+published as events.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from formation.geometry import Box, FclWorld, World
+from formation.mission import collisions, integrate
+from formation.scenario import Scenario
+from protocol.bus import Bus
+from protocol.codec import encode
+from protocol.convert import to_box, to_obstacle
+from protocol.messages import AgentState, Obstacle, ObstacleSet, VelocityCommand, WorldEvent, WorldState
+
+log = logging.getLogger("formation.world")
+
+
+@dataclass(frozen=True)
+class WorldOptions:
+    rate_hz: float = 50.0
+    speed: float = 1.0  # simulated seconds per wall second
+    lockstep: bool = False
+    stale_s: float = 0.25  # simulated seconds after which a command no longer counts
+    lockstep_wait_s: float = 2.0  # wall seconds to wait for slow agents in lock step before ticking anyway
+    max_time_s: float = math.inf  # simulated seconds, then the world exits
+
+
+class WorldSim:
+    def __init__(self, bus: Bus, sc: Scenario, opts: WorldOptions) -> None:
+        if not (opts.rate_hz > 0 and opts.speed > 0):
+            raise ValueError("rate and speed must be > 0")
+        self.bus, self.sc, self.opts = bus, sc, opts
+        self.dt = 1.0 / opts.rate_hz
+        start = sc.library[[f.name for f in sc.library].index(sc.start_formation)]
+        self.x = np.asarray(sc.start, dtype=float)[None] + start.offsets
+        self.vel = np.zeros_like(self.x)
+        self.n = self.x.shape[0]
+        self.t, self.tick = 0.0, 0
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self.cmds: dict[int, tuple[int, np.ndarray]] = {}
+        self.obstacles: dict[str, Box] = {b.id: b for b in sc.world.obstacles}
+        self.revision = 0
+        self.alive: set[int] = set()
+        self._touching: set[tuple[int, ...]] = set()
+        self.collision_count = 0
+        self.goal_reached = False
+        self._rebuild()
+        k = bus.keys
+        self.state_pub = bus.publisher(k.state, express=True)
+        bus.subscribe(k.cmd_all, VelocityCommand, self._on_cmd)
+        bus.subscribe(k.obstacles_all, Obstacle, self._on_obstacle, on_delete=self._on_obstacle_delete)
+        bus.queryable(k.obstacles_all, self._on_get_obstacles)
+        bus.queryable(k.obstacle_set, self._on_get_set)
+        bus.watch_alive(self._on_alive)
+
+    # --- obstacles ------------------------------------------------------------------------------
+    def _rebuild(self) -> None:
+        self.world = World(self.sc.world.bounds, tuple(self.obstacles.values()), self.sc.world.robot)
+        self.fcl = FclWorld(self.world)
+
+    def obstacle_set(self) -> ObstacleSet:
+        b = self.sc.world.bounds
+        return ObstacleSet(self.revision, tuple(to_obstacle(o) for o in self.obstacles.values()), ((b[0][0], b[0][1]), (b[1][0], b[1][1])))
+
+    def _changed(self, kind: str, oid: str) -> None:
+        self.revision += 1
+        self._rebuild()
+        self.bus.put(self.bus.keys.obstacle_set, self.obstacle_set())
+        under = [i for i in range(self.n) if self.fcl.collides(self.x[i])]
+        detail = f"obstacle {oid!r}, revision {self.revision}"
+        if under and kind == "obstacle_added":
+            detail += f"; it overlaps agents {under}"
+        self.event(kind, tuple(under), detail)
+        log.info("%s %s (revision %d)", kind, oid, self.revision)
+
+    def _on_obstacle(self, key: str, o: Obstacle) -> None:
+        oid = self.bus.keys.parse_obstacle(key)
+        if oid != o.id:
+            return self.bus.drop(key, f"obstacle id {o.id!r} does not match its key (expected {oid!r})")
+        try:
+            box = to_box(o)
+        except ValueError as e:
+            return self.bus.drop(key, str(e))
+        with self._lock:
+            self.obstacles[o.id] = box
+            self._changed("obstacle_added", o.id)
+
+    def _on_obstacle_delete(self, key: str) -> None:
+        oid = self.bus.keys.parse_obstacle(key)
+        with self._lock:
+            if oid is None or oid not in self.obstacles:
+                return self.bus.drop(key, f"no obstacle {oid!r} to remove")
+            del self.obstacles[oid]
+            self._changed("obstacle_removed", oid)
+
+    def _on_get_obstacles(self, query: Any) -> None:
+        with query, self._lock:
+            for o in self.obstacles.values():
+                query.reply(self.bus.keys.obstacle(o.id), encode(to_obstacle(o)))
+
+    def _on_get_set(self, query: Any) -> None:
+        with query, self._lock:
+            query.reply(self.bus.keys.obstacle_set, encode(self.obstacle_set()))
+
+    # --- agents ---------------------------------------------------------------------------------
+    def _on_cmd(self, key: str, cmd: VelocityCommand) -> None:
+        if self.bus.keys.parse_cmd(key) != cmd.id:
+            return self.bus.drop(key, f"command for agent {cmd.id} sent on another agent's key")
+        if not 0 <= cmd.id < self.n:
+            return self.bus.drop(key, f"agent {cmd.id} does not exist (this world has {self.n})")
+        with self._lock:
+            prev = self.cmds.get(cmd.id)
+            if prev is None or cmd.tick >= prev[0]:
+                self.cmds[cmd.id] = (cmd.tick, np.array(cmd.u, dtype=float))
+        self._wake.set()
+
+    def _on_alive(self, role: str, ident: str, alive: bool) -> None:
+        if role not in ("leader", "follower") or not ident.isdigit():
+            return
+        i = int(ident)
+        with self._lock:
+            if alive and i not in self.alive:
+                self.alive.add(i)
+                self.event("agent_joined", (i,), f"{role} {i}")
+            elif not alive and i in self.alive:
+                self.alive.discard(i)
+                self.event("agent_lost", (i,), f"{role} {i}")
+        self._wake.set()
+
+    def event(self, kind: str, agents: tuple[int, ...] = (), detail: str = "") -> None:
+        self.bus.put(self.bus.keys.events, WorldEvent(self.t, kind, agents, detail))
+
+    # --- simulation -----------------------------------------------------------------------------
+    def _answered(self) -> bool:
+        return all(i in self.cmds and self.cmds[i][0] >= self.tick for i in self.alive)
+
+    def step(self) -> None:
+        stale_ticks = max(1, math.ceil(self.opts.stale_s / self.dt))
+        with self._lock:
+            u = np.zeros_like(self.x)
+            for i, (tick, v) in self.cmds.items():
+                if self.tick - tick <= stale_ticks:
+                    u[i] = v
+            self.x, self.vel = integrate(self.x, u, self.sc.model.control.v_max, self.dt)
+            self.tick += 1
+            self.t = self.tick * self.dt
+            hits = collisions(self.x, self.fcl)
+            now = {a for a, _ in hits}
+            for agents, detail in hits:
+                if agents not in self._touching:
+                    self.collision_count += 1
+                    self.event("collision", agents, detail)
+                    log.warning("collision: %s", detail)
+            self._touching = now
+            if not self.goal_reached and float(np.linalg.norm(self.x[0] - np.asarray(self.sc.goal))) <= self.sc.goal_tolerance:
+                self.goal_reached = True
+                self.event("goal_reached", (0,), f"leader at ({self.x[0, 0]:.2f}, {self.x[0, 1]:.2f}), t = {self.t:.2f} s")
+            state = WorldState(self.t, self.tick, tuple(AgentState(i, tuple(self.x[i]), tuple(self.vel[i])) for i in range(self.n)))
+        self.state_pub.put(encode(state))
+
+    def run(self) -> int:
+        period = self.dt / self.opts.speed
+        self.bus.put(self.bus.keys.obstacle_set, self.obstacle_set())
+        # tick 0 is the initial state
+        with self._lock:
+            state = WorldState(0.0, 0, tuple(AgentState(i, tuple(self.x[i]), (0.0, 0.0)) for i in range(self.n)))
+        self.state_pub.put(encode(state))
+        next_t = time.monotonic() + period
+        while not self.bus.stop.is_set() and self.t < self.opts.max_time_s:
+            if self.opts.lockstep:
+                give_up = time.monotonic() + self.opts.lockstep_wait_s
+                while not self.bus.stop.is_set():
+                    with self._lock:
+                        if self._answered():
+                            break
+                    self._wake.clear()
+                    if time.monotonic() > give_up:
+                        log.warning(
+                            "lock step: agents %s did not answer tick %d in %.1f s; ticking",
+                            sorted(self._missing()),
+                            self.tick,
+                            self.opts.lockstep_wait_s,
+                        )
+                        break
+                    self._wake.wait(0.05)
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                self.bus.stop.wait(delay)
+            next_t = max(next_t + period, time.monotonic() - period)
+            self.step()
+        return 0
+
+    def _missing(self) -> set[int]:
+        return {i for i in self.alive if i not in self.cmds or self.cmds[i][0] < self.tick}
+
+
+def run(bus: Bus, sc: Scenario, opts: WorldOptions) -> int:
+    sim = WorldSim(bus, sc, opts)
+    log.info(
+        "world %r: %d agents, %d obstacles, %.0f Hz x%.1f%s",
+        sc.name,
+        sim.n,
+        len(sim.obstacles),
+        opts.rate_hz,
+        opts.speed,
+        " lock step" if opts.lockstep else "",
+    )
+    return sim.run()
