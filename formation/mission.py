@@ -70,22 +70,25 @@ class Tracker:
     def slot_error(self, x: Array) -> float:
         return float(np.max(np.linalg.norm(x[1:] - (x[0] + self.tau[1:]), axis=-1))) if x.shape[0] > 1 else 0.0
 
-    def _switches_at(self, i: int) -> bool:
-        """Does the formation change after waypoint i (so the team must settle there)?"""
-        return i + 1 < len(self.offsets) and not np.allclose(self.offsets[i], self.offsets[i + 1], atol=1e-6)
+    def _settle_at(self, i: int) -> bool:
+        """Must the team settle at waypoint i? At the goal, and on both sides of a formation change:
+        before it (the switch edge starts from a settled team, as predicted) and after it."""
+        o = self.offsets
+        if i == len(o) - 1:
+            return True
+        return not np.allclose(o[i], o[i + 1], atol=1e-6) or (i > 0 and not np.allclose(o[i], o[i - 1], atol=1e-6))
 
     def step(self, x: Array, dt: float) -> TrackStep:
         """Leader command for positions x (N, 2) (row 0 the leader) over a tick of dt seconds."""
         p = self.pacing
-        err = self.slot_error(x)
         last = len(self.leader) - 1
         while True:
+            err = self.slot_error(x)  # against the active slots, which change as the index advances
             b = self.leader[self.index]
             dist = float(np.linalg.norm(b - x[0]))
             if dist > p.arrive_tol:
                 break
-            must_settle = self.index == last or self._switches_at(self.index)
-            if not must_settle and err <= p.pass_error:
+            if not self._settle_at(self.index) and err <= p.pass_error:
                 self.index += 1
                 self._reset_wait()
                 continue

@@ -1,0 +1,118 @@
+"""Executing a plan with the runtime's own logic (Tracker, follower_command, integrate) in a pure
+closed loop: the same decisions the leader and follower processes make, without the bus."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from formation.geometry import Box, FclWorld, World
+from formation.mission import Tracker, collisions, follower_command, integrate, near_path, plan_conflict, safe_command
+from formation.planning import Deadline, astar
+from tests.conftest import load
+
+
+@pytest.fixture(scope="module")
+def narrow_plan():
+    sc = load("narrow_passage")
+    res = astar.plan(sc.problem(), sc.planner.astar, Deadline())
+    assert res.ok
+    return sc, res
+
+
+def closed_loop(sc, res, dt=0.02, max_ticks=20_000):
+    lead = np.array([w.leader for w in res.waypoints])
+    offs = np.array([w.offsets for w in res.waypoints])
+    model = sc.model
+    tr = Tracker(lead, offs, model)
+    x = res.waypoints[0].positions().copy()
+    fw = FclWorld(model.world)
+    hits, min_pair, states = [], np.inf, []
+    for _tick in range(max_ticks):
+        step = tr.step(x, dt)
+        if step.state == "reached":
+            return x, hits, min_pair, states, tr
+        u = np.zeros_like(x)
+        u[0] = safe_command(0, step.u, x, model, dt)
+        for k in range(1, x.shape[0]):
+            u[k] = follower_command(k, x, tr.tau, model, dt)
+        x, _ = integrate(x, u, model.control.v_max, dt)
+        hits += collisions(x, fw)
+        d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(len(x)) * 1e9
+        min_pair = min(min_pair, float(d.min()))
+        states.append((tr.index, x.copy()))
+    raise AssertionError(f"not reached after {max_ticks} ticks; waypoint {tr.index}/{len(lead) - 1}, state {step.state}")
+
+
+def test_the_runtime_loop_executes_the_paper_plan_safely(narrow_plan):
+    sc, res = narrow_plan
+    x, hits, min_pair, states, tr = closed_loop(sc, res)
+    assert np.linalg.norm(x[0] - np.asarray(sc.goal)) <= sc.goal_tolerance
+    assert hits == []  # FCL ground truth: no robot box touches an obstacle or another robot
+    assert min_pair >= sc.model.pair_min  # the pair safety distance holds under simultaneous moves
+    # the team really switched: while the leader crossed the wall (x in 19.5..25.5) the active slots were the rectangle's
+    names = [res.waypoints[i].formation for i, xs in states if 19.5 <= xs[0, 0] <= 25.5]
+    assert names and set(names) == {"rectangle"}
+
+
+def test_the_leader_waits_for_followers_at_a_switch(narrow_plan):
+    sc, res = narrow_plan
+    lead = np.array([w.leader for w in res.waypoints])
+    offs = np.array([w.offsets for w in res.waypoints])
+    tr = Tracker(lead, offs, sc.model)
+    i = next(k for k in range(len(offs) - 1) if not np.allclose(offs[k], offs[k + 1]))
+    tr.index = i
+    x = lead[i] + offs[i]
+    x[1:] += np.array([0.0, 0.3])  # the team at the switch waypoint, not yet settled in the old shape
+    s = tr.step(x, 0.02)
+    assert s.state == "waiting" and np.allclose(s.u, 0) and tr.index == i
+    x = lead[i] + offs[i]  # settled: the switch edge begins towards the new slots, where the team must settle again
+    s = tr.step(x, 0.02)
+    assert tr.index == i + 1 and s.state == ("waiting" if np.allclose(lead[i], lead[i + 1]) else "executing")
+    assert s.error == pytest.approx(float(np.max(np.linalg.norm(offs[i, 1:] - offs[i + 1, 1:], axis=1))))
+
+
+def test_pacing_slows_the_leader_as_followers_fall_behind(narrow_plan):
+    sc, res = narrow_plan
+    lead = np.array([w.leader for w in res.waypoints])
+    offs = np.array([w.offsets for w in res.waypoints])
+    speeds = []
+    for lag in (0.0, 0.5, 2.0):
+        tr = Tracker(lead, offs, sc.model, start_index=3)
+        x = lead[1] + offs[3]
+        x[1:] -= np.array([lag, 0.0])
+        speeds.append(float(np.linalg.norm(tr.step(x, 0.02).u)))
+    assert speeds[0] == pytest.approx(sc.model.control.v_leader)
+    assert speeds[0] > speeds[1] > 0 and speeds[2] == 0
+
+
+def test_safe_command_backs_off_before_a_neighbour():
+    sc = load("open_field")
+    model = sc.model
+    x = np.array([[5.0, 5.0], [5.0 + model.pair_min + 0.001, 5.0], [3.0, 5.0]])
+    u = safe_command(1, np.array([-1.0, 0.0]), x, model, 0.02)
+    assert float(np.linalg.norm(u)) < 0.1  # halved until the step no longer crosses the pair distance
+    assert float(np.linalg.norm(x[1] + u * 0.02 - x[0])) >= model.pair_min or np.allclose(u, 0)
+    assert np.allclose(safe_command(1, np.array([1.0, 0.0]), x, model, 0.02), [1.0, 0.0])  # moving away is fine
+
+
+def test_a_new_obstacle_on_the_path_conflicts_and_one_far_away_does_not(narrow_plan):
+    sc, res = narrow_plan
+    lead = np.array([w.leader for w in res.waypoints])
+    offs = np.array([w.offsets for w in res.waypoints])
+    x0 = res.waypoints[0].positions()
+    robot = sc.world.robot
+    on_path = World(sc.world.bounds, (Box("new", (12.0, 20.0, 1.0), (1.0, 1.0, 2.0)),), robot)
+    far = World(sc.world.bounds, (Box("new", (5.0, 12.0, 1.0), (1.0, 1.0, 2.0)),), robot)
+    why = plan_conflict(lead, offs, 1, x0, on_path, sc.model)
+    assert why is not None and "new obstacle" in why
+    assert plan_conflict(lead, offs, 1, x0, far, sc.model) is None
+    # behind the team it no longer matters
+    assert plan_conflict(lead, offs, len(lead) - 1, lead[-1] + offs[-1], on_path, sc.model) is None
+    assert near_path(lead, 1, np.array([12.0, 21.0]), 1.5) and not near_path(lead, 1, np.array([5.0, 12.0]), 1.5)
+
+
+def test_integrate_saturates_speed_and_ignores_non_finite_commands():
+    x = np.zeros((2, 2))
+    xn, u = integrate(x, np.array([[3.0, 4.0], [np.nan, 1.0]]), 1.0, 0.1)
+    assert np.allclose(u[0], [0.6, 0.8]) and np.allclose(u[1], [0.0, 1.0]) and np.allclose(xn, u * 0.1)

@@ -1,0 +1,217 @@
+"""Wire protocol v1: keys, typed messages, the validating codec, config options, conversions."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from protocol.codec import MAX_PAYLOAD, decode, decode_as, encode
+from protocol.config import DEFAULT_ENDPOINT, add_bus_arguments, bus_options
+from protocol.convert import MAX_GRID_CELLS, RequestError, plan_request, problem_from_request, reply_from_result, to_obstacle
+from protocol.keys import Keys
+from protocol.messages import (
+    AgentState,
+    DecodeError,
+    LeaderStatus,
+    Obstacle,
+    ObstacleSet,
+    PlanError,
+    PlanReply,
+    PlanRequest,
+    PlanWaypoint,
+    Reference,
+    RefWaypoint,
+    VelocityCommand,
+    WorldEvent,
+    WorldState,
+)
+from tests.conftest import load
+
+SAMPLES = [
+    Obstacle("box-1", (1.0, 2.0, 1.0), (1.0, 1.0, 2.0), 0.3),
+    ObstacleSet(3, (Obstacle("a", (0.0, 0.0, 1.0), (1.0, 1.0, 2.0)),), ((0.0, 0.0), (10.0, 5.0))),
+    WorldState(1.5, 75, (AgentState(0, (1.0, 2.0), (0.1, 0.0)), AgentState(1, (0.0, 2.0), (0.0, 0.0)))),
+    WorldEvent(2.0, "collision", (0, 1), "agents 0 and 1 touch"),
+    VelocityCommand(1, 75, (0.5, -0.5), "p-1"),
+    Reference("p-1", 2, (0, 1), (RefWaypoint((0.0, 0.0), "line", ((0.0, 0.0), (0.0, 1.0))), RefWaypoint((1.0, 0.0), "line", ((0.0, 0.0), (0.0, 1.0)), 0.9))),
+    LeaderStatus(3.0, "executing", "p-1", 4, "line", "", 0.12),
+    PlanError("r-1", "no_path", "the goal cannot be reached"),
+    PlanReply("r-1", "astar", (PlanWaypoint((0.0, 0.0), "line", 1.0, ((0.0, 0.0), (0.0, 1.0)), ((0.0, 1.0),)),), {"total": 1.0}, {"time_s": 0.1}),
+]
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: type(m).__name__)
+def test_every_message_round_trips_through_the_codec(msg):
+    data = encode(msg)
+    assert decode(data) == msg
+    assert decode_as(data, type(msg)) == msg
+    raw = msgpack.unpackb(data)
+    assert raw["v"] == 1 and raw["type"] == type(msg).__name__
+
+
+def test_a_plan_request_round_trips_and_becomes_the_same_problem():
+    sc = load("narrow_passage")
+    req = plan_request(sc, "r-7", tuple(to_obstacle(b) for b in sc.world.obstacles), sc.start, None)
+    back = decode_as(encode(req), PlanRequest)
+    assert back == req
+    problem, opts = problem_from_request(back)
+    assert problem.n == sc.n and problem.goal == sc.goal and problem.start_formation == sc.start_formation
+    assert [f.name for f in problem.library] == [f.name for f in sc.library]
+    assert all(np.allclose(a.offsets, b.offsets) for a, b in zip(problem.library, sc.library, strict=True))
+    assert problem.model.world.n_obstacles == sc.world.n_obstacles
+    assert opts.resolution == sc.planner.astar.resolution  # type: ignore[union-attr]
+
+
+def test_unknown_fields_are_ignored():
+    raw = msgpack.unpackb(encode(SAMPLES[4]))
+    raw["future_field"] = [1, 2, 3]
+    assert decode(msgpack.packb(raw)) == SAMPLES[4]
+
+
+def _mutated(msg, path, value):
+    raw = msgpack.unpackb(encode(msg))
+    d = raw
+    for k in path[:-1]:
+        d = d[k]
+    d[path[-1]] = value
+    return msgpack.packb(raw)
+
+
+@pytest.mark.parametrize(
+    ("msg", "path", "value", "says"),
+    [
+        (SAMPLES[2], ("agents", 0, "p"), [math.nan, 0.0], "finite"),
+        (SAMPLES[2], ("agents", 0, "p"), [math.inf, 0.0], "finite"),
+        (SAMPLES[2], ("agents", 0, "p"), [1.0], "expected 2 entries"),
+        (SAMPLES[2], ("tick",), -1, "out of range"),
+        (SAMPLES[2], ("tick",), "7", "integer"),
+        (SAMPLES[0], ("size",), [1.0, -1.0, 1.0], "out of range"),
+        (SAMPLES[0], ("size",), [1.0, 1e9, 1.0], "out of range"),
+        (SAMPLES[0], ("id",), "", "empty"),
+        (SAMPLES[4], ("u",), [1e300, 0.0], "out of range"),
+        (SAMPLES[5], ("waypoints", 0, "offsets"), [[0.0, 0.0]], "expected 2 entries"),
+        (SAMPLES[5], ("agents",), [1, 0], "leader"),
+        (SAMPLES[6], ("state",), "dancing", "not one of"),
+        (SAMPLES[1], ("bounds",), [[5.0, 0.0], [1.0, 5.0]], "below"),
+        (SAMPLES[1], ("v",), 2, "version"),
+        (SAMPLES[1], ("type",), "Teleport", "unknown message type"),
+    ],
+)
+def test_lies_are_refused_with_the_field_and_the_reason(msg, path, value, says):
+    with pytest.raises(DecodeError) as e:
+        decode(_mutated(msg, path, value))
+    assert says in str(e.value)
+    if path == ("v",):
+        assert e.value.code == "unsupported_version"
+
+
+def test_garbage_truncation_and_oversize_are_refused():
+    good = encode(SAMPLES[2])
+    for bad in (b"", b"\xc1", good[: len(good) // 2], b"\x92\x01\x02", good + b"\x00", msgpack.packb([1, 2])):
+        with pytest.raises(DecodeError):
+            decode(bad)
+    with pytest.raises(DecodeError, match="larger than the limit"):
+        decode(b"\x00" * (MAX_PAYLOAD + 1))
+    with pytest.raises(DecodeError, match="expected a WorldState"):
+        decode_as(encode(SAMPLES[0]), WorldState)
+
+
+@given(st.binary(max_size=512))
+def test_random_bytes_never_raise_anything_but_a_decode_error(data):
+    try:
+        decode(data)
+    except DecodeError:
+        pass
+
+
+json_like = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**63 - 1) | st.floats() | st.text(max_size=8),
+    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=8), kids, max_size=4),
+    max_leaves=20,
+)
+
+
+@given(st.sampled_from(SAMPLES), st.sampled_from(["agents", "p", "u", "waypoints", "offsets", "size", "center", "t", "tick", "id", "bounds"]), json_like)
+def test_schema_shaped_lies_are_refused_or_decoded_to_valid_messages(msg, key, value):
+    raw = msgpack.unpackb(encode(msg))
+    raw[key] = value
+    try:
+        out = decode(msgpack.packb(raw))
+    except DecodeError:
+        return
+    # whatever got through is a well-formed message: it encodes and decodes to itself
+    assert decode(encode(out)) == out
+
+
+def test_keys_are_spelled_once_and_parse_back():
+    k = Keys("alpha")
+    assert k.state == "formation/@v1/alpha/world/state"
+    assert k.cmd(3) == "formation/@v1/alpha/agent/3/cmd" and k.parse_cmd(k.cmd(3)) == 3
+    assert k.parse_cmd("formation/@v1/beta/agent/3/cmd") is None
+    assert k.parse_obstacle(k.obstacle("box-1")) == "box-1"
+    assert k.alive("follower", 2) == "@formation/v1/alpha/alive/follower/2"
+    assert k.parse_alive(k.alive("follower", 2)) == ("follower", "2")
+    for bad in ("a/b", "*", "", "x y"):
+        with pytest.raises(ValueError):
+            k.obstacle(bad)
+    with pytest.raises(ValueError):
+        Keys("fleet/**")
+
+
+def _args(*argv):
+    p = argparse.ArgumentParser()
+    add_bus_arguments(p)
+    return p.parse_args(list(argv))
+
+
+def test_bus_options_flags_win_over_the_environment_and_default_to_loopback():
+    env = {"FORMATION_CONNECT": "tcp/10.0.0.1:7447, tcp/10.0.0.2:7447", "FORMATION_FLEET": "blue", "FORMATION_MODE": "peer"}
+    o = bus_options(_args(), env)
+    assert o.connect == ("tcp/10.0.0.1:7447", "tcp/10.0.0.2:7447") and o.fleet == "blue" and o.mode == "peer"
+    o = bus_options(_args("-e", "tcp/127.0.0.1:9000", "--fleet", "red", "-m", "client"), env)
+    assert o.connect == ("tcp/127.0.0.1:9000",) and o.fleet == "red" and o.mode == "client"
+    assert bus_options(_args(), {}).connect == (DEFAULT_ENDPOINT,)
+    with pytest.raises(ValueError, match="peer or client"):
+        bus_options(_args(), {"FORMATION_MODE": "satellite"})
+
+
+def test_zenoh_config_turns_multicast_scouting_off():
+    import json
+
+    from protocol.config import BusOptions, zenoh_config
+
+    conf = json.loads(zenoh_config(BusOptions(connect=("tcp/127.0.0.1:7447",))).get_json("scouting/multicast/enabled"))
+    assert conf is False
+
+
+def test_unusable_requests_are_refused_with_a_reason():
+    sc = load("narrow_passage")
+    req = plan_request(sc, "r", (), sc.start, None)
+    raw = req.to_wire()
+    raw["formations"][0]["offsets"][1] = list(raw["formations"][0]["offsets"][2])  # two slots on one spot
+    with pytest.raises(RequestError, match="formations\\[0\\]") as e:
+        problem_from_request(PlanRequest.from_wire(raw))
+    assert e.value.code == "invalid_request"
+    raw = req.to_wire()
+    raw["resolution"] = 0.001
+    with pytest.raises(RequestError, match=f"{MAX_GRID_CELLS:,}"):
+        problem_from_request(PlanRequest.from_wire(raw))
+    raw = req.to_wire()
+    raw["followers"] = [[0.0, 0.0]]
+    with pytest.raises(DecodeError, match="followers"):
+        PlanRequest.from_wire(raw)
+
+
+def test_plan_results_become_replies_or_errors():
+    from formation.planning.common import PlanResult
+
+    err = reply_from_result("r", PlanResult("no_path", "astar", "walls everywhere"))
+    assert isinstance(err, PlanError) and err.code == "no_path" and "walls" in err.message
+    err = reply_from_result("r", PlanResult("cancelled", "rrtstar"))
+    assert isinstance(err, PlanError) and err.code == "timeout"
