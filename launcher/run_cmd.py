@@ -61,6 +61,16 @@ def choose_endpoint(requested: str | None) -> tuple[str, str]:
     return ep, f"port 7447 is taken; using {ep}"
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: ask Linux to SIGTERM it when the launcher dies (even by SIGKILL),
+    so no role outlives a killed `formation run`. Elsewhere a no-op."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        with contextlib.suppress(Exception):
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
 @dataclass
 class Child:
     name: str
@@ -118,7 +128,9 @@ class Run:
         flag = ["-l", self.endpoint] if role == "router" else ["-e", self.endpoint]
         cmd = [sys.executable, "-m", "launcher.cli", role, *flag, "--fleet", self.fleet, *extra]
         env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_TELEMETRY_ENABLED="false")
-        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+        proc = subprocess.Popen(
+            cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, start_new_session=True, preexec_fn=_die_with_parent
+        )
         c = Child(name, role, proc, path, f)
         self.children.append(c)
         return c

@@ -46,7 +46,7 @@ def closed_loop(sc, res, dt=0.02, max_ticks=20_000):
 
 def test_the_runtime_loop_executes_the_paper_plan_safely(narrow_plan):
     sc, res = narrow_plan
-    x, hits, min_pair, states, tr = closed_loop(sc, res)
+    x, hits, min_pair, states, _tr = closed_loop(sc, res)
     assert np.linalg.norm(x[0] - np.asarray(sc.goal)) <= sc.goal_tolerance
     assert hits == []  # FCL ground truth: no robot box touches an obstacle or another robot
     assert min_pair >= sc.model.pair_min  # the pair safety distance holds under simultaneous moves

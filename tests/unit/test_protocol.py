@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 
 import msgpack
@@ -39,10 +40,17 @@ SAMPLES = [
     WorldState(1.5, 75, (AgentState(0, (1.0, 2.0), (0.1, 0.0)), AgentState(1, (0.0, 2.0), (0.0, 0.0)))),
     WorldEvent(2.0, "collision", (0, 1), "agents 0 and 1 touch"),
     VelocityCommand(1, 75, (0.5, -0.5), "p-1"),
-    Reference("p-1", 2, (0, 1), (RefWaypoint((0.0, 0.0), "line", ((0.0, 0.0), (0.0, 1.0))), RefWaypoint((1.0, 0.0), "line", ((0.0, 0.0), (0.0, 1.0)), 0.9))),
+    Reference(
+        "p-1",
+        2,
+        (0, 1),
+        (RefWaypoint((0.0, 0.0), "line", ((0.0, 0.0), (0.0, 1.0))), RefWaypoint((1.0, 0.0), "line", ((0.0, 0.0), (0.0, 1.0)), 0.9)),
+    ),
     LeaderStatus(3.0, "executing", "p-1", 4, "line", "", 0.12),
     PlanError("r-1", "no_path", "the goal cannot be reached"),
-    PlanReply("r-1", "astar", (PlanWaypoint((0.0, 0.0), "line", 1.0, ((0.0, 0.0), (0.0, 1.0)), ((0.0, 1.0),)),), {"total": 1.0}, {"time_s": 0.1}),
+    PlanReply(
+        "r-1", "astar", (PlanWaypoint((0.0, 0.0), "line", 1.0, ((0.0, 0.0), (0.0, 1.0)), ((0.0, 1.0),)),), {"total": 1.0}, {"time_s": 0.1}
+    ),
 ]
 
 
@@ -124,10 +132,8 @@ def test_garbage_truncation_and_oversize_are_refused():
 
 @given(st.binary(max_size=512))
 def test_random_bytes_never_raise_anything_but_a_decode_error(data):
-    try:
+    with contextlib.suppress(DecodeError):
         decode(data)
-    except DecodeError:
-        pass
 
 
 json_like = st.recursive(
@@ -137,7 +143,11 @@ json_like = st.recursive(
 )
 
 
-@given(st.sampled_from(SAMPLES), st.sampled_from(["agents", "p", "u", "waypoints", "offsets", "size", "center", "t", "tick", "id", "bounds"]), json_like)
+@given(
+    st.sampled_from(SAMPLES),
+    st.sampled_from(["agents", "p", "u", "waypoints", "offsets", "size", "center", "t", "tick", "id", "bounds"]),
+    json_like,
+)
 def test_schema_shaped_lies_are_refused_or_decoded_to_valid_messages(msg, key, value):
     raw = msgpack.unpackb(encode(msg))
     raw[key] = value

@@ -1,0 +1,124 @@
+"""End-to-end harness: `formation run` as a user starts it, and an outside client on its endpoint."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from launcher.run_cmd import free_port
+from protocol.bus import Bus
+from protocol.config import BusOptions
+from protocol.messages import LeaderStatus, ObstacleSet, Reference, VelocityCommand, WorldEvent, WorldState
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@dataclass
+class Seen:
+    references: list[Reference] = field(default_factory=list)
+    statuses: list[LeaderStatus] = field(default_factory=list)
+    events: list[WorldEvent] = field(default_factory=list)
+    states: list[tuple[float, np.ndarray]] = field(default_factory=list)
+    cmd_plan: dict[int, tuple[str, float]] = field(default_factory=dict)  # agent -> (plan_id, wall time first seen)
+    obstacle_sets: list[ObstacleSet] = field(default_factory=list)
+
+
+class Observer:
+    """A client of a running system that records what it sees; waits are bounded."""
+
+    def __init__(self, endpoint: str, fleet: str) -> None:
+        self.bus = Bus(BusOptions(connect=(endpoint,), fleet=fleet, connect_timeout_s=30.0), "tool")
+        self.seen = Seen()
+        self.cond = threading.Condition()
+        k = self.bus.keys
+        self.bus.subscribe(k.reference, Reference, lambda _k, m: self._add(self.seen.references, m))
+        self.bus.subscribe(k.status, LeaderStatus, lambda _k, m: self._add(self.seen.statuses, m))
+        self.bus.subscribe(k.events, WorldEvent, lambda _k, m: self._add(self.seen.events, m))
+        self.bus.subscribe(k.obstacle_set, ObstacleSet, lambda _k, m: self._add(self.seen.obstacle_sets, m))
+        self.bus.subscribe(k.state, WorldState, lambda _k, m: self._add(self.seen.states, (m.t, np.array([a.p for a in m.agents]))))
+        self.bus.subscribe(k.cmd_all, VelocityCommand, self._on_cmd)
+
+    def _add(self, lst: list, item: object) -> None:
+        with self.cond:
+            lst.append(item)
+            self.cond.notify_all()
+
+    def _on_cmd(self, _k: str, c: VelocityCommand) -> None:
+        with self.cond:
+            cur = self.seen.cmd_plan.get(c.id)
+            if cur is None or cur[0] != c.plan_id:
+                self.seen.cmd_plan[c.id] = (c.plan_id, time.monotonic())
+                self.cond.notify_all()
+
+    def wait_for(self, pred: Callable[[Seen], object], timeout: float, what: str) -> object:
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while True:
+                got = pred(self.seen)
+                if got:
+                    return got
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+                self.cond.wait(min(left, 0.5))
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+class RunProcess:
+    """`formation run SCENARIO` on a free loopback port and a fresh fleet, output captured."""
+
+    def __init__(self, scenario: str, tmp: Path, *extra: str, timeout: float = 200.0) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.fleet = "e2e" + uuid.uuid4().hex[:6]
+        self.rrd = tmp / f"{self.fleet}.rrd"
+        self.out_path = tmp / f"{self.fleet}.out"
+        self._out = open(self.out_path, "wb")  # noqa: SIM115 - closed in stop()
+        cmd = [sys.executable, "-m", "launcher.cli", "run", str(ROOT / "scenarios" / f"{scenario}.toml")]
+        cmd += [
+            "--endpoint",
+            self.endpoint,
+            "--fleet",
+            self.fleet,
+            "--rrd",
+            str(self.rrd),
+            "--out",
+            str(tmp),
+            "--timeout",
+            str(timeout),
+            *extra,
+        ]
+        env = dict(os.environ, PYTHONPATH=str(ROOT), RERUN_TELEMETRY_ENABLED="false")
+        self.proc = subprocess.Popen(cmd, stdout=self._out, stderr=subprocess.STDOUT, cwd=ROOT, env=env, start_new_session=True)
+
+    def output(self) -> str:
+        self._out.flush()
+        return self.out_path.read_text(errors="replace")
+
+    def wait(self, timeout: float) -> int:
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.stop()
+            raise AssertionError(f"formation run did not finish within {timeout:.0f} s:\n{self.output()[-3000:]}") from None
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)  # the launcher tears its children down
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(timeout=10)
+        self._out.close()

@@ -1,0 +1,115 @@
+"""`formation run` end to end: every role its own OS process on localhost, observed from outside."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from formation.geometry import Box, World
+from formation.mission import plan_conflict
+from protocol.convert import reference_arrays
+from protocol.messages import Obstacle
+from tests.conftest import load
+from tests.e2e.harness import Observer, RunProcess
+
+
+def _switches(ref):
+    return [
+        (a.formation, b.formation, b.leader) for a, b in zip(ref.waypoints, ref.waypoints[1:], strict=False) if a.formation != b.formation
+    ]
+
+
+@pytest.mark.timeout(300)
+def test_narrow_passage_end_to_end(tmp_path):
+    sc = load("narrow_passage")
+    run = RunProcess("narrow_passage", tmp_path, "--speed", "6", "--lockstep", "-q", timeout=220)
+    obs = Observer(run.endpoint, run.fleet)
+    try:
+        code = run.wait(260)
+        out = run.output()
+        assert code == 0, out[-3000:]
+        assert "goal reached with no collision" in out
+        # the launcher saw the switch in the references it received, and so did we when we were in time
+        assert "circle -> rectangle" in out
+        if obs.seen.references:
+            sw = _switches(obs.seen.references[-1])
+            assert sw and all(15.0 <= p[0] <= 20.0 for _, _, p in sw)
+        kinds = [e.kind for e in obs.seen.events]
+        assert "goal_reached" in kinds and "collision" not in kinds
+        # ground truth from world state: every pair kept the safety distance
+        assert len(obs.seen.states) > 100
+        worst = min(float((np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(len(x)) * 1e9).min()) for _, x in obs.seen.states)
+        assert worst >= sc.model.pair_min
+    finally:
+        obs.close()
+        run.stop()
+    # the recording reads back with rerun's own reader and has the entities a user looks for
+    import rerun
+
+    paths = {str(p) for p in rerun.chunk.RrdReader(run.rrd).store().schema().entity_paths()}
+    for want in (
+        "/world/robots",
+        "/world/obstacles",
+        "/world/trails",
+        "/metrics/formation/g_f",
+        "/metrics/safety/min_pair_distance_m",
+        "/log",
+    ):
+        assert want in paths, sorted(paths)
+    assert any(p.startswith("/plans/") for p in paths)
+
+
+@pytest.mark.timeout(300)
+def test_an_obstacle_on_the_path_mid_run_is_replanned_around_by_every_follower(tmp_path):
+    sc = load("narrow_passage")
+    run = RunProcess("narrow_passage", tmp_path, "--speed", "3", "--lockstep", "-q", timeout=240)
+    obs = Observer(run.endpoint, run.fleet)
+    try:
+        first = obs.wait_for(lambda s: s.references[0] if s.references else None, 90, "the first plan")
+        obs.wait_for(lambda s: s.states and s.states[-1][1][0, 0] > 6.0, 60, "the leader under way")
+        box = Obstacle("dropped", (12.0, 20.0, 1.0), (1.0, 1.0, 2.0))
+        obs.bus.put(obs.bus.keys.obstacle(box.id), box)
+        new = obs.wait_for(lambda s: next((r for r in s.references if r.obstacle_revision >= 1), None), 60, "a new plan after the obstacle")
+        assert new.plan_id != first.plan_id
+        got = obs.wait_for(
+            lambda s: all(s.cmd_plan.get(k, ("",))[0] == new.plan_id for k in range(1, sc.n)) and s.cmd_plan,
+            30,
+            "every follower on the new plan",
+        )
+        assert got
+        # the new plan keeps every slot at least the planner's hard clearance c_s from the obstacle
+        lead, offs = reference_arrays(new)
+        w = World(sc.world.bounds, (Box(box.id, box.center, box.size),), sc.world.robot)  # type: ignore[arg-type]
+        c = sc.model.clear
+        assert plan_conflict(lead, offs, 1, lead[0] + offs[0], w, sc.model, margin=c.c_s - c.c_c) is None
+        code = run.wait(240)
+        assert code == 0, run.output()[-3000:]
+        kinds = [e.kind for e in obs.seen.events]
+        assert "obstacle_added" in kinds and "collision" not in kinds
+        # and nobody touched it (world state after the drop, robots' boxes vs the new box)
+        t_drop = next(e.t for e in obs.seen.events if e.kind == "obstacle_added")
+        after = [x for t, x in obs.seen.states if t >= t_drop]
+        assert after and min(float(w.clearance(x).min()) for x in after) > 0.0
+    finally:
+        obs.close()
+        run.stop()
+
+
+@pytest.mark.timeout(200)
+def test_two_runs_side_by_side_do_not_interfere(tmp_path):
+    a = RunProcess("open_field", tmp_path, "--speed", "4", "--lockstep", "-q", timeout=150)
+    b = RunProcess("open_field", tmp_path, "--speed", "4", "--lockstep", "-q", timeout=150)
+    assert a.endpoint != b.endpoint and a.fleet != b.fleet
+    oa = Observer(a.endpoint, a.fleet)
+    try:
+        leak: list[str] = []
+        oa.bus.session.declare_subscriber("formation/**", lambda s: None if a.fleet in str(s.key_expr) else leak.append(str(s.key_expr)))
+        assert a.wait(180) == 0, a.output()[-2000:]
+        assert b.wait(180) == 0, b.output()[-2000:]
+        assert "goal reached with no collision" in a.output() and "goal reached with no collision" in b.output()
+        assert leak == []
+        assert oa.seen.states and all(len(x) == 3 for _, x in oa.seen.states)
+    finally:
+        oa.close()
+        a.stop()
+        b.stop()

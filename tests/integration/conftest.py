@@ -1,0 +1,31 @@
+"""Real Zenoh on loopback, in this process: a router on a free port and client sessions."""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Iterator
+
+import pytest
+
+from launcher.run_cmd import free_port
+from protocol.bus import Bus
+from protocol.config import BusOptions
+
+
+@pytest.fixture
+def router() -> Iterator[str]:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    bus = Bus(BusOptions(listen=(ep,), mode="router"), "router")
+    try:
+        yield ep
+    finally:
+        bus.close()
+
+
+@pytest.fixture
+def fleet() -> str:
+    return "t" + uuid.uuid4().hex[:8]
+
+
+def client(endpoint: str, fleet: str, role: str = "tool", ident: int | str = 0) -> Bus:
+    return Bus(BusOptions(connect=(endpoint,), fleet=fleet, connect_timeout_s=10.0), role, ident)

@@ -1,0 +1,121 @@
+"""The planner service over real Zenoh: valid, no-path and malformed requests, concurrency."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import msgpack
+import pytest
+
+from planner_service.service import PlannerService
+from protocol.codec import decode_as, encode
+from protocol.convert import plan_request, to_obstacle
+from protocol.messages import PlanError, PlanReply, PlanRequest
+from tests.conftest import load
+from tests.integration.conftest import client
+
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture
+def service(router, fleet):
+    bus = client(router, fleet, "planner")
+    svc = PlannerService(bus, workers=2)
+    try:
+        yield svc
+    finally:
+        svc.close()
+        bus.close()
+
+
+def request_for(name: str, rid: str, **kw) -> PlanRequest:
+    sc = load(name)
+    return plan_request(sc, rid, tuple(to_obstacle(b) for b in sc.world.obstacles), sc.start, None, **kw)
+
+
+def ask(bus, payload: bytes, timeout: float = 60.0) -> PlanReply | PlanError:
+    replies = list(bus.session.get(bus.keys.plan, payload=payload, timeout=timeout))
+    assert len(replies) == 1, f"expected exactly one answer, got {len(replies)}"
+    r = replies[0]
+    if r.ok is not None:
+        return decode_as(r.ok.payload.to_bytes(), PlanReply)
+    return decode_as(r.err.payload.to_bytes(), PlanError)
+
+
+def test_a_valid_request_gets_a_plan_from_start_to_goal(router, fleet, service):
+    with client(router, fleet) as bus:
+        req = request_for("open_field", "ok-1")
+        out = ask(bus, encode(req))
+    assert isinstance(out, PlanReply), out
+    assert out.request_id == "ok-1" and out.algorithm == "astar"
+    assert out.waypoints[0].leader == pytest.approx(req.start)
+    last = out.waypoints[-1].leader
+    assert ((last[0] - req.goal[0]) ** 2 + (last[1] - req.goal[1]) ** 2) ** 0.5 <= req.resolution
+    assert all(len(w.offsets) == req.n_agents and len(w.followers) == req.n_agents - 1 for w in out.waypoints)
+    assert out.cost["total"] > 0 and out.stats["nodes_expanded"] > 0
+
+
+def test_no_path_and_infeasible_requests_get_their_codes(router, fleet, service):
+    with client(router, fleet) as bus:
+        out = ask(bus, encode(request_for("no_path", "np-1")))
+        assert isinstance(out, PlanError) and out.code == "no_path" and out.request_id == "np-1"
+        req = request_for("open_field", "inf-1")
+        raw = req.to_wire()
+        raw["start"] = [6.0, 7.5]  # inside box-a
+        out = ask(bus, msgpack.packb(raw))
+        assert isinstance(out, PlanError) and out.code == "infeasible_start" and "obstacle" in out.message
+
+
+@pytest.mark.parametrize(
+    ("payload", "code", "says"),
+    [
+        (b"\xc1garbage", "invalid_request", "MessagePack"),
+        (msgpack.packb({"v": 9, "type": "PlanRequest"}), "unsupported_version", "version"),
+        (msgpack.packb({"v": 1, "type": "PlanReply"}), "invalid_request", "expected a PlanRequest"),
+        (None, "invalid_request", "no payload"),
+    ],
+)
+def test_malformed_requests_get_a_plan_error_that_says_why(router, fleet, service, payload, code, says):
+    with client(router, fleet) as bus:
+        replies = list(bus.session.get(bus.keys.plan, payload=payload, timeout=10.0))
+    assert len(replies) == 1 and replies[0].err is not None
+    err = decode_as(replies[0].err.payload.to_bytes(), PlanError)
+    assert err.code == code and says in err.message
+
+
+def test_schema_lies_in_a_request_are_refused_naming_the_field(router, fleet, service):
+    raw = request_for("open_field", "lie-1").to_wire()
+    raw["formations"][0]["offsets"] = raw["formations"][0]["offsets"][:2]  # wrong count
+    with client(router, fleet) as bus:
+        out = ask(bus, msgpack.packb(raw))
+    assert isinstance(out, PlanError) and out.code == "invalid_request" and "formations[0]" in out.message
+
+
+def test_requests_are_served_concurrently_and_a_quick_one_is_not_stuck_behind_a_slow_one(router, fleet, service):
+    slow = request_for("narrow_passage", "slow")
+    quick = [request_for("open_field", f"quick-{i}") for i in range(3)]
+    answered: dict[str, float] = {}
+    lock = threading.Lock()
+    with client(router, fleet) as bus:
+
+        def run(req: PlanRequest) -> None:
+            out = ask(bus, encode(req))
+            assert isinstance(out, PlanReply) and out.request_id == req.request_id
+            with lock:
+                answered[req.request_id] = time.monotonic()
+
+        threads = [threading.Thread(target=run, args=(slow,))]
+        threads[0].start()
+        deadline = time.monotonic() + 20
+        while service.in_flight == 0 and time.monotonic() < deadline:  # until the slow request is being planned
+            threading.Event().wait(0.01)
+        assert service.in_flight == 1
+        threads += [threading.Thread(target=run, args=(q,)) for q in quick]
+        for t in threads[1:]:
+            t.start()
+        for t in threads:
+            t.join(timeout=100)
+    assert set(answered) == {"slow", "quick-0", "quick-1", "quick-2"}
+    assert service.served == 4
+    assert min(answered[q.request_id] for q in quick) < answered["slow"]
