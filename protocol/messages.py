@@ -282,6 +282,7 @@ class Reference(Message):
     obstacle_revision: int
     agents: tuple[int, ...]
     waypoints: tuple[RefWaypoint, ...]
+    plan_time_s: float = 0.0  # added: how long the planner took
 
     def to_wire(self) -> dict[str, Any]:
         wps = [{"leader": list(w.leader), "formation": w.formation, "offsets": _l(w.offsets), "scale": w.scale} for w in self.waypoints]
@@ -291,6 +292,7 @@ class Reference(Message):
             "obstacle_revision": self.obstacle_revision,
             "agents": list(self.agents),
             "waypoints": wps,
+            "plan_time_s": self.plan_time_s,
         }
 
     @classmethod
@@ -317,6 +319,7 @@ class Reference(Message):
             _int(_get(d, "obstacle_revision", ""), "obstacle_revision"),
             agents,
             tuple(wps),
+            _num(d.get("plan_time_s", 0.0), "plan_time_s", 0.0, 1e6),
         )
 
 
