@@ -26,6 +26,7 @@ class View:
         self.t = 0.0
         self.tick = -1
         self.dt = 0.02
+        self.horizon = 0.1  # how long a command may act (the world's command time-to-live): safety is checked over it
         self.lock = threading.Lock()
 
     def on_state(self, st: WorldState) -> bool:
@@ -44,6 +45,7 @@ class View:
         if self.tick >= 0 and st.tick > self.tick and st.t > self.t:
             self.dt = (st.t - self.t) / (st.tick - self.tick)
         self.x, self.t, self.tick = x, st.t, st.tick
+        self.horizon = max(self.dt, st.cmd_ttl_s)
         return True
 
     def on_obstacle_set(self, s: ObstacleSet) -> bool:

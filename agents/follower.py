@@ -101,7 +101,7 @@ class Follower:
             x = self.view.x
             assert x is not None
             tau = self.target()
-            u = np.zeros(2) if tau is None else follower_command(self.id, x, tau, self.view.model, self.view.dt)
+            u = np.zeros(2) if tau is None else follower_command(self.id, x, tau, self.view.model, self.view.horizon)
             tick = self.view.tick
             plan_id = self.ref.plan_id if tau is not None and self.ref is not None else ""
         self.bus.put(self.cmd_key, VelocityCommand(self.id, tick, (float(u[0]), float(u[1])), plan_id))

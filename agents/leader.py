@@ -148,7 +148,7 @@ class Leader:
                     step = TrackStep(np.zeros(2), self.tracker.index, self.tracker.slot_error(x), "waiting")
                 else:
                     step = self.tracker.step(x, self.view.dt)
-                    u = safe_command(0, step.u, x, self.view.model, self.view.dt)
+                    u = safe_command(0, step.u, x, self.view.model, self.view.horizon)
                     if step.state == "reached":
                         self._set("reached", f"goal reached at ({x[0, 0]:.2f}, {x[0, 1]:.2f})")
                     elif step.state == "stuck" and not self._plan_wanted.is_set():

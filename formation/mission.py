@@ -34,7 +34,7 @@ class Pacing:
     arrive_tol: float = 0.05  # leader within this of a waypoint counts as there
     settled_error: float = 0.15  # followers within this of their slots count as settled
     stall_s: float = 1.5  # no 1 % progress for this long while waiting counts as settled (if within stall_tol)
-    stuck_s: float = 6.0  # waiting this long without settling: the formation is stuck (replan)
+    stuck_s: float = 6.0  # waiting this long without 1 % progress (and not settled): the formation is stuck (replan)
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,6 @@ class Tracker:
         self.model = model
         self.pacing = pacing or Pacing()
         self.index = min(start_index, len(self.leader) - 1)
-        self._wait_t = 0.0
         self._best = math.inf
         self._since = 0.0
 
@@ -93,7 +92,6 @@ class Tracker:
                 self._reset_wait()
                 continue
             # waiting at the waypoint for the followers (as the prediction's settle phase)
-            self._wait_t += dt
             if err < self._best * 0.99:
                 self._best, self._since = err, 0.0
             else:
@@ -105,7 +103,9 @@ class Tracker:
                 self.index += 1
                 self._reset_wait()
                 continue
-            state = "stuck" if self._wait_t >= p.stuck_s else "waiting"
+            # stuck: no progress for stuck_s while still beyond stall_tol (slow followers that still
+            # close in are waited for, however long that takes)
+            state = "stuck" if self._since >= p.stuck_s else "waiting"
             return TrackStep(np.zeros(2), self.index, err, state)
         pace = float(np.clip((p.stop_error - err) / (p.stop_error - p.slow_error), 0.0, 1.0))
         v = min(self.model.control.v_leader * pace, dist / dt)
@@ -113,7 +113,7 @@ class Tracker:
         return TrackStep(u, self.index, err, "executing")
 
     def _reset_wait(self) -> None:
-        self._wait_t, self._best, self._since = 0.0, math.inf, 0.0
+        self._best, self._since = math.inf, 0.0
 
 
 def safe_command(agent: int, u: Array, x: Array, model: Model, dt: float, max_backoff: int = 6) -> Array:

@@ -127,6 +127,8 @@ class Bus:
         try:
             fn()
         except Exception as e:  # a bug or an unusable message: keep the process alive, say so
+            if self.stop.is_set():
+                return  # shutting down: the session is closing under the callback
             self.drop(key, f"handler failed: {type(e).__name__}: {e}")
             log.debug("handler failure", exc_info=True)
 

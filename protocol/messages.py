@@ -196,6 +196,7 @@ class WorldState(Message):
     t: float
     tick: int
     agents: tuple[AgentState, ...]
+    cmd_ttl_s: float = 0.1  # added: simulated seconds a command is applied before it counts as stale
 
     def to_wire(self) -> dict[str, Any]:
         return {
@@ -203,6 +204,7 @@ class WorldState(Message):
             "t": self.t,
             "tick": self.tick,
             "agents": [{"id": a.id, "p": list(a.p), "vel": list(a.vel)} for a in self.agents],
+            "cmd_ttl_s": self.cmd_ttl_s,
         }
 
     @classmethod
@@ -221,7 +223,12 @@ class WorldState(Message):
         ids = [a.id for a in agents]
         if len(set(ids)) != len(ids):
             raise DecodeError("agents: ids repeat")
-        return cls(_num(_get(d, "t", ""), "t", 0.0), _int(_get(d, "tick", ""), "tick"), tuple(agents))
+        return cls(
+            _num(_get(d, "t", ""), "t", 0.0),
+            _int(_get(d, "tick", ""), "tick"),
+            tuple(agents),
+            _num(d.get("cmd_ttl_s", 0.1), "cmd_ttl_s", 0.0, 10.0),
+        )
 
 
 @dataclass(frozen=True)

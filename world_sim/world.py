@@ -35,7 +35,7 @@ class WorldOptions:
     rate_hz: float = 50.0
     speed: float = 1.0  # simulated seconds per wall second
     lockstep: bool = False
-    stale_s: float = 0.25  # simulated seconds after which a command no longer counts
+    stale_s: float = 0.1  # simulated seconds a command is applied; after that the robot stops
     lockstep_wait_s: float = 2.0  # wall seconds to wait for slow agents in lock step before ticking anyway
     max_time_s: float = math.inf  # simulated seconds, then the world exits
 
@@ -155,7 +155,7 @@ class WorldSim:
         with self._lock:
             u = np.zeros_like(self.x)
             for i, (tick, v) in self.cmds.items():
-                if self.tick - tick <= stale_ticks:
+                if self.tick - tick < stale_ticks:  # applied for stale_s at most
                     u[i] = v
             self.x, self.vel = integrate(self.x, u, self.sc.model.control.v_max, self.dt)
             self.tick += 1
@@ -171,7 +171,9 @@ class WorldSim:
             if not self.goal_reached and float(np.linalg.norm(self.x[0] - np.asarray(self.sc.goal))) <= self.sc.goal_tolerance:
                 self.goal_reached = True
                 self.event("goal_reached", (0,), f"leader at ({self.x[0, 0]:.2f}, {self.x[0, 1]:.2f}), t = {self.t:.2f} s")
-            state = WorldState(self.t, self.tick, tuple(AgentState(i, tuple(self.x[i]), tuple(self.vel[i])) for i in range(self.n)))
+            state = WorldState(
+                self.t, self.tick, tuple(AgentState(i, tuple(self.x[i]), tuple(self.vel[i])) for i in range(self.n)), self.opts.stale_s
+            )
         self.state_pub.put(encode(state))
 
     def run(self) -> int:
@@ -179,7 +181,7 @@ class WorldSim:
         self.bus.put(self.bus.keys.obstacle_set, self.obstacle_set())
         # tick 0 is the initial state
         with self._lock:
-            state = WorldState(0.0, 0, tuple(AgentState(i, tuple(self.x[i]), (0.0, 0.0)) for i in range(self.n)))
+            state = WorldState(0.0, 0, tuple(AgentState(i, tuple(self.x[i]), (0.0, 0.0)) for i in range(self.n)), self.opts.stale_s)
         self.state_pub.put(encode(state))
         next_t = time.monotonic() + period
         while not self.bus.stop.is_set() and self.t < self.opts.max_time_s:

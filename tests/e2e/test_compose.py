@@ -178,9 +178,10 @@ def follower_id(svc: dict[str, Any]) -> int | None:
 # --- static checks ----------------------------------------------------------------------------------
 def test_compose_file_is_valid_against_the_compose_specification() -> None:
     schema = json.loads(SCHEMA.read_text(encoding="utf-8"))
-    cls = jsonschema.validators.validator_for(schema)
-    cls.check_schema(schema)
-    validator = cls(schema)
+    # "$schema": "https://json-schema.org/draft-07/schema" (no "#", so jsonschema would not recognise it)
+    assert "draft-07" in schema["$schema"], schema["$schema"]
+    jsonschema.Draft7Validator.check_schema(schema)
+    validator = jsonschema.Draft7Validator(schema)
     for what, doc in (("as written", load_compose()), ("interpolated with the defaults", resolved())):
         errors = sorted(validator.iter_errors(doc), key=lambda e: list(e.absolute_path))
         assert not errors, f"docker-compose.yml {what} breaks the Compose Specification:\n" + "\n".join(
@@ -196,9 +197,10 @@ def test_every_role_service_runs_the_image_built_from_the_dockerfile() -> None:
     for name, svc in agent_services(resolved()).items():
         build = svc.get("build")
         assert build is not None, f"{name}: no build section, so the image would be pulled instead of built"
-        context, dockerfile = (
-            (build, "Dockerfile") if isinstance(build, str) else (build.get("context", "."), build.get("dockerfile", "Dockerfile"))
-        )
+        if isinstance(build, str):
+            context, dockerfile = build, "Dockerfile"
+        else:
+            context, dockerfile = build.get("context", "."), build.get("dockerfile", "Dockerfile")
         assert (ROOT / context).resolve() == ROOT and (ROOT / context / dockerfile).resolve() == DOCKERFILE, f"{name}: builds {build!r}"
         assert "entrypoint" not in svc, f"{name}: overrides the image's `formation` entrypoint"
         cmd = command(svc)
@@ -307,9 +309,8 @@ def test_dockerfile_installs_the_project_as_a_non_root_formation_entrypoint() ->
     assert any(w == "WORKDIR" and r == "/app" for w, r in final)
     assert any(w == "COPY" and r.split()[-1].rstrip("/") == APP_SCENARIOS for w, r in final), f"scenarios/ is not copied to {APP_SCENARIOS}"
     installs = [r for w, r in ins if w == "RUN" and "pip install" in r]
-    assert installs and not any(re.search(r"pip install[^&|;]*(\s-e\s|--editable)", r) for r in installs), (
-        "the project must not be installed editable"
-    )
+    editable = [r for r in installs if re.search(r"pip install[^&|;]*(\s-e\s|--editable)", r)]
+    assert installs and not editable, f"the project must be installed, not editable: {installs}"
     ignored = {ln.strip().rstrip("/") for ln in DOCKERIGNORE.read_text(encoding="utf-8").splitlines()}
     for name in (".git", ".venv", "runs"):
         assert name in ignored, f".dockerignore does not exclude {name}"
@@ -406,8 +407,10 @@ def test_compose_services_run_as_local_processes_complete_the_mission(tmp_path: 
     t0 = time.monotonic()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     fleet = f"compose-{uuid.uuid4().hex[:10]}"
-    # what `FORMATION_CONNECT=... FORMATION_FLEET=... FORMATION_SPEED=4 docker compose up` would see
-    variables = {"FORMATION_CONNECT": endpoint, "FORMATION_FLEET": fleet, "FORMATION_SPEED": "4"}
+    # what `FORMATION_CONNECT=... FORMATION_FLEET=... FORMATION_SPEED=4 FORMATION_LOCKSTEP=1 docker compose up` would see
+    # (lock step, as the project's own end-to-end tests: the world ticks when every agent answered,
+    # so a loaded 2-core machine slows the run down instead of letting commands go stale)
+    variables = {"FORMATION_CONNECT": endpoint, "FORMATION_FLEET": fleet, "FORMATION_SPEED": "4", "FORMATION_LOCKSTEP": "1"}
     doc = resolved(variables)
     runs, logs = tmp_path / "runs", tmp_path / "logs"
     runs.mkdir()
