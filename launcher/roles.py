@@ -11,6 +11,7 @@ import logging
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from formation.scenario import Scenario, ScenarioError
@@ -33,14 +34,27 @@ def _env(name: str, default: str | None = None) -> str | None:
     return v if v not in (None, "") else default
 
 
-def _env_float(name: str, default: float) -> float:
-    v = _env(name)
-    if v is None:
-        return default
-    try:
-        return float(v)
-    except ValueError:
-        raise SystemExit(f"error: {name}={v!r} is not a number") from None
+def _env_flag(name: str) -> bool:
+    v = (_env(name) or "").strip().lower()
+    if v in ("", "0", "false", "no", "off"):
+        return False
+    if v in ("1", "true", "yes", "on"):
+        return True
+    raise ValueError(f"{name}={v!r}: expected 1/true/yes/on or 0/false/no/off")
+
+
+def _num(conv: type, env: str) -> Callable[[str], object]:
+    """An argparse type that converts lazily (only for the role being started) and names the
+    environment variable the value may have come from."""
+
+    def parse(v: str) -> object:
+        try:
+            return conv(v)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{v!r} is not {'an integer' if conv is int else 'a number'} (flag or {env})") from None
+
+    parse.__name__ = conv.__name__
+    return parse
 
 
 def add_role_parsers(sub: argparse._SubParsersAction) -> None:
@@ -52,29 +66,34 @@ def add_role_parsers(sub: argparse._SubParsersAction) -> None:
             p.add_argument("--scenario", default=_env("FORMATION_SCENARIO"), help="scenario TOML file [FORMATION_SCENARIO]")
         if role == "world":
             p.add_argument(
-                "--rate", type=float, default=_env_float("FORMATION_RATE", 50.0), help="simulation rate in Hz (default 50) [FORMATION_RATE]"
+                "--rate",
+                type=_num(float, "FORMATION_RATE"),
+                default=_env("FORMATION_RATE", "50.0"),
+                help="simulation rate in Hz (default 50) [FORMATION_RATE]",
             )
             p.add_argument(
                 "--speed",
-                type=float,
-                default=_env_float("FORMATION_SPEED", 1.0),
+                type=_num(float, "FORMATION_SPEED"),
+                default=_env("FORMATION_SPEED", "1.0"),
                 help="simulated seconds per wall second (default 1) [FORMATION_SPEED]",
             )
             p.add_argument(
                 "--lockstep",
                 action="store_true",
-                default=_env("FORMATION_LOCKSTEP", "0") == "1",
-                help="tick only when every agent answered [FORMATION_LOCKSTEP=1]",
+                help="tick only when every agent answered [FORMATION_LOCKSTEP=1|true]",
             )
             p.add_argument(
                 "--max-time",
-                type=float,
-                default=_env_float("FORMATION_MAX_TIME", float("inf")),
-                help="stop after this many simulated seconds",
+                type=_num(float, "FORMATION_MAX_TIME"),
+                default=_env("FORMATION_MAX_TIME", "inf"),
+                help="stop after this many simulated seconds [FORMATION_MAX_TIME]",
             )
         if role == "planner":
             p.add_argument(
-                "--workers", type=int, default=int(_env("FORMATION_PLANNER_WORKERS", "2") or 2), help="planning threads (default 2)"
+                "--workers",
+                type=_num(int, "FORMATION_PLANNER_WORKERS"),
+                default=_env("FORMATION_PLANNER_WORKERS", "2"),
+                help="planning threads (default 2) [FORMATION_PLANNER_WORKERS]",
             )
         if role == "leader":
             p.add_argument(
@@ -82,13 +101,13 @@ def add_role_parsers(sub: argparse._SubParsersAction) -> None:
             )
             p.add_argument(
                 "--replan-period",
-                type=float,
-                default=_env_float("FORMATION_REPLAN_PERIOD", 0.0),
+                type=_num(float, "FORMATION_REPLAN_PERIOD"),
+                default=_env("FORMATION_REPLAN_PERIOD", "0.0"),
                 metavar="S",
                 help="replan from where the team stands every S simulated seconds (0 = only on changes) [FORMATION_REPLAN_PERIOD]",
             )
         if role == "follower":
-            p.add_argument("--id", type=int, default=int(_env("FORMATION_ID", "0") or 0), help="agent id K >= 1 [FORMATION_ID]")
+            p.add_argument("--id", type=_num(int, "FORMATION_ID"), default=_env("FORMATION_ID", "0"), help="agent id K >= 1 [FORMATION_ID]")
         if role == "recorder":
             p.add_argument(
                 "--rrd", default=_env("FORMATION_RRD"), help="recording file (default OUT/<time>-<scenario>.rrd) [FORMATION_RRD]"
@@ -118,6 +137,7 @@ def run_role(args: argparse.Namespace) -> int:
     try:
         opts = bus_options(args)
         sc = _scenario(args) if role not in ("router", "planner") else None
+        lockstep = role == "world" and (args.lockstep or _env_flag("FORMATION_LOCKSTEP"))
         if role == "follower" and sc is not None and not 1 <= ident < sc.n:
             raise ValueError(f"--id must be in 1..{sc.n - 1} for scenario {sc.name!r} (N = {sc.n}), got {ident}")
     except (ScenarioError, ValueError) as e:
@@ -143,9 +163,7 @@ def run_role(args: argparse.Namespace) -> int:
         if role == "world":
             from world_sim import world
 
-            return world.run(
-                bus, sc, world.WorldOptions(rate_hz=args.rate, speed=args.speed, lockstep=args.lockstep, max_time_s=args.max_time)
-            )
+            return world.run(bus, sc, world.WorldOptions(rate_hz=args.rate, speed=args.speed, lockstep=lockstep, max_time_s=args.max_time))
         if role == "leader":
             from agents import leader
 

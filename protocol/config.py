@@ -65,19 +65,28 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def bus_options(args: argparse.Namespace, env: dict[str, str] | None = None, default_mode: str = "client") -> BusOptions:
-    """Flags win over environment variables; with neither, a client of the loopback default router."""
+    """Flags win over environment variables; with neither, a client of the loopback default router.
+    A router (args.mode == "router") takes its endpoints from flags and FORMATION_LISTEN only: an
+    env file shared with the agents must not make it connect to itself."""
     env = dict(os.environ) if env is None else env
-    connect = tuple(args.connect or ()) or _split(env.get(ENV["connect"]))
+    router = args.mode == "router"
+    connect = tuple(args.connect or ()) or (() if router else _split(env.get(ENV["connect"])))
     listen = tuple(args.listen or ()) or _split(env.get(ENV["listen"]))
     mode = args.mode or env.get(ENV["mode"]) or default_mode
-    if mode not in ("peer", "client", "router"):
+    if mode not in ("peer", "client") and not router:
         raise ValueError(f"{ENV['mode']}={mode!r}: expected peer or client")
     cfg = args.config or env.get(ENV["config"]) or None
     if mode == "router" and not listen and not cfg:
         listen = (DEFAULT_ENDPOINT,)
     elif mode != "router" and not connect and not listen and not cfg:
         connect = (DEFAULT_ENDPOINT,)
-    timeout = args.connect_timeout if args.connect_timeout is not None else float(env.get(ENV["connect_timeout"], "30"))
+    timeout = args.connect_timeout
+    if timeout is None:
+        raw = env.get(ENV["connect_timeout"]) or "30"
+        try:
+            timeout = float(raw)
+        except ValueError:
+            raise ValueError(f"{ENV['connect_timeout']}={raw!r} is not a number of seconds") from None
     if not timeout > 0:
         raise ValueError(f"connect timeout must be > 0 seconds, got {timeout}")
     return BusOptions(connect, listen, mode, cfg, args.fleet or env.get(ENV["fleet"]) or DEFAULT_FLEET, connect_timeout_s=timeout)

@@ -1,0 +1,122 @@
+"""The world process's behaviour over real Zenoh: obstacles by put/delete/get, commands with a
+time-to-live, ground-truth collisions and goal events, and validation of what arrives."""
+
+from __future__ import annotations
+
+import queue
+import threading
+
+import msgpack
+import numpy as np
+import pytest
+
+from protocol.codec import encode
+from protocol.messages import Obstacle, ObstacleSet, VelocityCommand, WorldEvent, WorldState
+from tests.conftest import load
+from tests.integration.conftest import client
+from world_sim.world import WorldOptions, WorldSim
+
+pytestmark = pytest.mark.timeout(60)
+
+
+class Running:
+    def __init__(self, router: str, fleet: str, scenario: str = "open_field", **opts) -> None:
+        self.sc = load(scenario)
+        self.bus = client(router, fleet, "world")
+        self.sim = WorldSim(self.bus, self.sc, WorldOptions(speed=5.0, **opts))
+        self.thread = threading.Thread(target=self.sim.run, daemon=True)
+
+    def __enter__(self) -> Running:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.bus.stop.set()
+        self.thread.join(timeout=10)
+        self.bus.close()
+
+
+def collect(bus, key, cls):
+    q: queue.Queue = queue.Queue()
+    bus.subscribe(key, cls, lambda _k, m: q.put(m))
+    return q
+
+
+def until(q: queue.Queue, pred, timeout: float = 10.0):
+    while True:
+        m = q.get(timeout=timeout)  # queue.Empty fails the test after the bound
+        if pred(m):
+            return m
+
+
+def test_obstacles_are_added_replaced_removed_and_served(router, fleet):
+    with Running(router, fleet), client(router, fleet) as c:
+        sets = collect(c, c.keys.obstacle_set, ObstacleSet)
+        events = collect(c, c.keys.events, WorldEvent)
+        first = c.get_one(c.keys.obstacle_set, ObstacleSet)
+        assert first is not None and {o.id for o in first.obstacles} == {"box-a", "box-b"}
+        rock = Obstacle("rock", (8.0, 8.0, 1.0), (1.0, 1.0, 2.0))
+        c.put(c.keys.obstacle("rock"), rock)
+        s = until(sets, lambda s: any(o.id == "rock" for o in s.obstacles))
+        assert s.revision == first.revision + 1
+        until(events, lambda e: e.kind == "obstacle_added" and "rock" in e.detail)
+        c.put(c.keys.obstacle("rock"), Obstacle("rock", (8.0, 8.5, 1.0), (1.0, 1.0, 2.0)))  # replace
+        s = until(sets, lambda s: any(o.id == "rock" and o.center[1] == 8.5 for o in s.obstacles))
+        assert s.revision == first.revision + 2
+        served = {str(r.ok.key_expr) for r in c.session.get(c.keys.obstacles_all, timeout=5.0) if r.ok is not None}
+        assert c.keys.obstacle("rock") in served and len(served) == 3
+        c.delete(c.keys.obstacle("rock"))
+        s = until(sets, lambda s: all(o.id != "rock" for o in s.obstacles))
+        assert s.revision == first.revision + 3
+
+
+def test_a_command_moves_its_robot_for_its_time_to_live_then_the_robot_stops(router, fleet):
+    with Running(router, fleet) as w, client(router, fleet) as c:
+        states = collect(c, c.keys.state, WorldState)
+        st = until(states, lambda s: s.tick >= 2)
+        p0 = np.array(st.agents[2].p)
+        c.put(c.keys.cmd(2), VelocityCommand(2, st.tick, (0.0, -1.0)))
+        moved = until(states, lambda s: s.agents[2].vel[1] < 0)
+        # it stops once the command is older than its time-to-live, without any new command
+        stopped = until(states, lambda s: s.tick > moved.tick and s.agents[2].vel == (0.0, 0.0))
+        travelled = p0[1] - stopped.agents[2].p[1]
+        assert 0 < travelled <= w.sim.opts.stale_s * 1.0 + 1e-9
+        assert stopped.cmd_ttl_s == w.sim.opts.stale_s
+
+
+def test_bad_commands_are_dropped_and_counted_without_moving_anything(router, fleet):
+    with Running(router, fleet) as w, client(router, fleet) as c:
+        states = collect(c, c.keys.state, WorldState)
+        st = until(states, lambda s: s.tick >= 2)
+        c.put(c.keys.cmd(1), VelocityCommand(2, st.tick, (1.0, 0.0)))  # agent 2's command on agent 1's key
+        c.session.put(c.keys.cmd(1), b"\x00garbage")
+        raw = msgpack.unpackb(encode(VelocityCommand(1, st.tick, (1.0, 0.0))))
+        raw["u"] = [float("nan"), 0.0]
+        c.session.put(c.keys.cmd(1), msgpack.packb(raw))
+        c.put(c.keys.cmd(9), VelocityCommand(9, st.tick, (1.0, 0.0)))  # no such agent
+        until(states, lambda s: s.tick >= st.tick + 10)
+        assert sum(w.bus.dropped.values()) == 4
+        assert all(a.vel == (0.0, 0.0) for a in until(states, lambda s: True).agents)
+
+
+def test_collisions_and_the_goal_are_reported_from_ground_truth(router, fleet):
+    with Running(router, fleet, max_time_s=30.0) as w, client(router, fleet) as c:
+        events = collect(c, c.keys.events, WorldEvent)
+        states = collect(c, c.keys.state, WorldState)
+        st = until(states, lambda s: s.tick >= 2)
+        # drive agent 1 into agent 0 and the leader to the goal, one command per tick (speed-limited)
+        goal = np.array(w.sc.goal)
+        while True:
+            p = {a.id: np.array(a.p) for a in st.agents}
+            to_goal = goal - p[0]
+            u0 = to_goal / max(np.linalg.norm(to_goal), 1e-9)
+            u1 = (p[0] - p[1]) * 5.0
+            c.put(c.keys.cmd(0), VelocityCommand(0, st.tick, (float(u0[0]), float(u0[1]))))
+            c.put(c.keys.cmd(1), VelocityCommand(1, st.tick, (float(u1[0]), float(u1[1]))))
+            st = until(states, lambda s, t=st.tick: s.tick > t)
+            if w.sim.goal_reached and w.sim.collision_count:
+                break
+        seen: list[WorldEvent] = []
+        until(events, lambda e: seen.append(e) or {"collision", "goal_reached"} <= {x.kind for x in seen})
+        hit = next(e for e in seen if e.kind == "collision")
+        assert hit.agents == (0, 1) and "touch" in hit.detail
