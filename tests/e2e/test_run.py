@@ -113,3 +113,39 @@ def test_two_runs_side_by_side_do_not_interfere(tmp_path):
         oa.close()
         a.stop()
         b.stop()
+
+
+def _processes_with(text: str) -> list[int]:
+    from pathlib import Path
+
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if text in (d / "cmdline").read_bytes().decode(errors="replace"):
+                    out.append(int(d.name))
+            except OSError:
+                continue
+    return out
+
+
+@pytest.mark.timeout(150)
+def test_ctrl_c_tears_every_child_down_and_the_recording_is_flushed(tmp_path):
+    import signal
+
+    run = RunProcess("open_field", tmp_path, "--speed", "0.5", "-q", timeout=120)
+    obs = Observer(run.endpoint, run.fleet)
+    try:
+        obs.wait_for(lambda s: any(st.state == "executing" for st in s.statuses), 90, "the leader executing")
+        assert len(_processes_with(run.fleet)) >= 7  # launcher + router, world, planner, recorder, leader, 2 followers
+        run.proc.send_signal(signal.SIGINT)
+        code = run.wait(60)
+        assert code == 1 and "interrupted" in run.output()
+        assert _processes_with(run.fleet) == []
+    finally:
+        obs.close()
+        run.stop()
+    import rerun
+
+    paths = {str(p) for p in rerun.chunk.RrdReader(run.rrd).store().schema().entity_paths()}
+    assert "/world/robots" in paths and "/metrics/safety/min_pair_distance_m" in paths
