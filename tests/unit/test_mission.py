@@ -116,3 +116,42 @@ def test_integrate_saturates_speed_and_ignores_non_finite_commands():
     x = np.zeros((2, 2))
     xn, u = integrate(x, np.array([[3.0, 4.0], [np.nan, 1.0]]), 1.0, 0.1)
     assert np.allclose(u[0], [0.6, 0.8]) and np.allclose(u[1], [0.0, 1.0]) and np.allclose(xn, u * 0.1)
+
+
+def test_late_and_sparse_commands_stay_safe_under_the_worlds_time_to_live(narrow_plan):
+    """The real-time failure mode under load, with the world's semantics (world_sim.world): agents
+    act on a state 3 ticks old, answer only every other tick, and a command is applied only while
+    the state it answers is younger than the TTL (5 ticks). The team still reaches the goal with no
+    box touching another or an obstacle (FCL) and every pair above d_s."""
+    sc, res = narrow_plan
+    dt, ttl_ticks, lag, every = 0.02, 5, 3, 2
+    lead = np.array([w.leader for w in res.waypoints])
+    offs = np.array([w.offsets for w in res.waypoints])
+    model = sc.model
+    tr = Tracker(lead, offs, model)
+    x = res.waypoints[0].positions().copy()
+    fw = FclWorld(model.world)
+    history = [x.copy()] * (lag + 1)
+    cmds = np.zeros_like(x)
+    answered = -(10**9)
+    hits: list = []
+    min_pair = np.inf
+    for tick in range(12_000):
+        if tick % every == 0:
+            old = history[-1 - lag]
+            step = tr.step(old, dt * every)
+            if step.state == "reached":
+                break
+            cmds[0] = safe_command(0, step.u, old, model, ttl_ticks * dt)
+            for k in range(1, len(x)):
+                cmds[k] = follower_command(k, old, tr.tau, model, ttl_ticks * dt)
+            answered = tick - lag
+        u = cmds if tick - answered < ttl_ticks else np.zeros_like(cmds)
+        x, _ = integrate(x, u, model.control.v_max, dt)
+        history.append(x.copy())
+        hits += collisions(x, fw)
+        min_pair = min(min_pair, float((np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(len(x)) * 1e9).min()))
+    else:
+        raise AssertionError("the goal was not reached")
+    assert hits == []
+    assert min_pair >= model.safety.d_s
