@@ -66,6 +66,8 @@ class Leader:
         self._background = False  # keep executing while the requested plan is computed
         self._conflict: str | None = None
         self._seq = 0
+        self._blocked_s = 0.0
+        self._want_gen = 0  # bumped by every request_plan: a reply only settles the requests made before it
         self._last_status: tuple[str, str, int] | None = None
         self._status_at = 0.0
         self._last_plan_t = 0.0
@@ -109,23 +111,30 @@ class Leader:
             changed = tuple(b for oid, b in new.items() if old.get(oid) != b)
             removed = [b for oid, b in old.items() if oid not in new]
             tr = self.tracker
-            if changed:
-                w = World(self.sc.world.bounds, changed, self.sc.world.robot)  # type: ignore[arg-type]
-                why = plan_conflict(tr.leader, tr.offsets, tr.index, self.view.x, w, self.view.model)
-                if why:
-                    self._conflict = why
-                    self.request_plan(f"obstacle set revision {s.revision}: {why}", background=False)
-                    return
+            why = self._conflict_with(changed)
+            if why:
+                self._conflict = why
+                self.request_plan(f"obstacle set revision {s.revision}: {why}", background=False)
+                return
             for b in removed:
                 if near_path(tr.leader, tr.index, np.asarray(b.center[:2]), self.opts.removal_radius + max(b.size[:2])):  # type: ignore[attr-defined]
                     self.request_plan(f"obstacle {b.id} removed near the path (revision {s.revision})", background=True)  # type: ignore[attr-defined]
                     return
+
+    def _conflict_with(self, boxes: tuple[object, ...]) -> str | None:
+        """Why the rest of the current plan conflicts with these (added or changed) obstacles."""
+        if not boxes or self.tracker is None or self.view.x is None:
+            return None
+        tr = self.tracker
+        w = World(self.sc.world.bounds, boxes, self.sc.world.robot)  # type: ignore[arg-type]
+        return plan_conflict(tr.leader, tr.offsets, tr.index, self.view.x, w, self.view.model)
 
     def request_plan(self, reason: str, background: bool) -> None:
         with self._lock:
             if not self._plan_wanted.is_set() or not background:
                 self._plan_reason = reason
                 self._background = background and self.tracker is not None
+            self._want_gen += 1
             self._plan_wanted.set()
         log.info("replan: %s", reason)
 
@@ -149,6 +158,14 @@ class Leader:
                 else:
                     step = self.tracker.step(x, self.view.dt)
                     u = safe_command(0, step.u, x, self.view.model, self.view.horizon)
+                    # the leader's own barrier check stopping it (something in the way the plan did not know)
+                    blocked = float(np.linalg.norm(step.u)) > 1e-6 and float(np.linalg.norm(u)) < 0.05 * float(np.linalg.norm(step.u))
+                    self._blocked_s = self._blocked_s + self.view.dt if blocked else 0.0
+                    if self._blocked_s >= self.tracker.pacing.stuck_s and not self._plan_wanted.is_set():
+                        self._blocked_s = 0.0
+                        self.request_plan(
+                            f"leader blocked at ({x[0, 0]:.2f}, {x[0, 1]:.2f}) for {self.tracker.pacing.stuck_s:g} s", background=False
+                        )
                     if step.state == "reached":
                         self._set("reached", f"goal reached at ({x[0, 0]:.2f}, {x[0, 1]:.2f})")
                     elif step.state == "stuck" and not self._plan_wanted.is_set():
@@ -203,6 +220,7 @@ class Leader:
                 if not background and self.state not in ("idle",):
                     self._set("planning" if self.tracker is None else "holding", reason)
                 req = self._make_request()
+                gen, snapshot, revision = self._want_gen, dict(self.view.obstacles), self.view.revision
             if req is None:
                 self.fetch_obstacles()
                 continue
@@ -211,8 +229,16 @@ class Leader:
             with self._lock:
                 if isinstance(out, PlanReply):
                     failures = 0
-                    self._adopt(out, time.monotonic() - t0)
-                    self._plan_wanted.clear()
+                    self._adopt(out, time.monotonic() - t0, revision)
+                    # obstacles that changed while the planner worked: the plan never saw them
+                    late = tuple(b for oid, b in self.view.obstacles.items() if snapshot.get(oid) != b)
+                    why = self._conflict_with(late)
+                    if why:
+                        self._conflict = why
+                        self._set("holding", why)
+                        self.request_plan(f"obstacles changed while planning: {why}", background=False)
+                    elif self._want_gen == gen:
+                        self._plan_wanted.clear()
                     continue
                 msg = out if isinstance(out, str) else f"{out.code}: {out.message}"
                 if not background:
@@ -265,10 +291,10 @@ class Leader:
                 return f"unreadable planner reply ({e})"
         return "no planner answered" if not self.planner_alive else f"the planner did not answer within {req.time_limit_s + 5.0:.0f} s"
 
-    def _adopt(self, reply: PlanReply, took_s: float) -> None:
+    def _adopt(self, reply: PlanReply, took_s: float, revision: int) -> None:
         self.plans += 1
         plan_id = reply.request_id
-        ref = reference_from_reply(plan_id, self.view.revision, reply)
+        ref = reference_from_reply(plan_id, revision, reply)
         lead, offs = arrays(ref)
         self.ref = ref
         self.tracker = Tracker(lead, offs, self.view.model, start_index=1 if len(lead) > 1 else 0)

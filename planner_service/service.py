@@ -11,6 +11,7 @@ import contextlib
 import logging
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -81,17 +82,22 @@ class PlannerService:
                 self.served += 1
 
     def plan(self, req: PlanRequest) -> PlanReply | PlanError:
-        try:
-            problem, opts = problem_from_request(req)
-        except RequestError as e:
-            return PlanError(req.request_id, e.code, str(e))
-        deadline = Deadline(req.time_limit_s, time.monotonic, cancel=self.bus.stop.is_set)
-        result = astar.plan(problem, opts, deadline) if isinstance(opts, AStarOptions) else rrtstar.plan(problem, opts, deadline)
-        return reply_from_result(req.request_id, result)
+        return answer(req, self.bus.stop.is_set)
 
     def close(self) -> None:
         self.bus.stop.set()
         self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def answer(req: PlanRequest, cancel: Callable[[], bool] | None = None) -> PlanReply | PlanError:
+    """Plan one decoded request: a PlanReply, or a PlanError with the code and a reason."""
+    try:
+        problem, opts = problem_from_request(req)
+    except RequestError as e:
+        return PlanError(req.request_id, e.code, str(e))
+    deadline = Deadline(req.time_limit_s, time.monotonic, cancel=cancel)
+    result = astar.plan(problem, opts, deadline) if isinstance(opts, AStarOptions) else rrtstar.plan(problem, opts, deadline)
+    return reply_from_result(req.request_id, result)
 
 
 def run(bus: Bus, workers: int = 2) -> int:

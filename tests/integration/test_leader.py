@@ -1,0 +1,66 @@
+"""The leader's replanning logic over real Zenoh, with a world in-process and a planner the test
+controls: an obstacle that lands on the path while a plan is being computed must not be ignored."""
+
+from __future__ import annotations
+
+import queue
+import threading
+
+import pytest
+
+from agents.leader import Leader, LeaderOptions
+from planner_service.service import answer
+from protocol.codec import decode_as, encode
+from protocol.messages import LeaderStatus, Obstacle, ObstacleSet, PlanRequest, Reference
+from tests.integration.conftest import client
+from tests.integration.test_world import Running, collect, until
+
+pytestmark = pytest.mark.timeout(90)
+
+
+def test_an_obstacle_added_while_planning_is_checked_when_the_plan_arrives(router, fleet):
+    requests: queue.Queue[PlanRequest] = queue.Queue()
+    release = threading.Event()
+    with Running(router, fleet) as w, client(router, fleet, "planner") as pb, client(router, fleet) as c:
+        # the real planning (planner_service.answer), but answered only when the test says so
+
+        def on_query(query):
+            req = decode_as(query.payload.to_bytes(), PlanRequest)
+            requests.put(req)
+
+            def respond():
+                release.wait(30)
+                out = answer(req)
+                query.reply(pb.keys.plan, encode(out))
+                query.drop()
+
+            threading.Thread(target=respond, daemon=True).start()
+
+        pb.queryable(pb.keys.plan, on_query)
+        followers = [client(router, fleet, "follower", k) for k in range(1, w.sc.n)]
+        lb = client(router, fleet, "leader")
+        try:
+            refs = collect(c, c.keys.reference, Reference)
+            statuses = collect(c, c.keys.status, LeaderStatus)
+            sets = collect(c, c.keys.obstacle_set, ObstacleSet)
+            leader = Leader(lb, w.sc, LeaderOptions())
+            th = threading.Thread(target=leader.planning_loop, daemon=True)
+            th.start()
+            first = requests.get(timeout=30)
+            assert {o.id for o in first.obstacles} == {"box-a", "box-b"}
+            rock = Obstacle("rock", (8.0, 5.0, 1.0), (1.0, 1.0, 2.0))  # on the straight path y = 5
+            c.put(c.keys.obstacle("rock"), rock)
+            until(sets, lambda s: any(o.id == "rock" for o in s.obstacles))
+            release.set()
+            ref1 = until(refs, lambda r: True, timeout=30)
+            assert ref1.obstacle_revision == 0  # made against the set without the rock
+            second = requests.get(timeout=30)  # ... so the leader asks again at once
+            assert "rock" in {o.id for o in second.obstacles}
+            until(statuses, lambda s: s.state == "holding" and "while planning" in s.detail, timeout=30)
+            ref2 = until(refs, lambda r: r.plan_id != ref1.plan_id, timeout=60)
+            assert ref2.obstacle_revision >= 1
+        finally:
+            release.set()
+            lb.close()
+            for f in followers:
+                f.close()
