@@ -149,3 +149,27 @@ def test_ctrl_c_tears_every_child_down_and_the_recording_is_flushed(tmp_path):
 
     paths = {str(p) for p in rerun.chunk.RrdReader(run.rrd).store().schema().entity_paths()}
     assert "/world/robots" in paths and "/metrics/safety/min_pair_distance_m" in paths
+
+
+@pytest.mark.timeout(120)
+def test_a_mission_without_a_path_fails_with_the_planners_reason(tmp_path):
+    run = RunProcess("no_path", tmp_path, "--speed", "2", "-q", timeout=90)
+    try:
+        assert run.wait(110) == 1
+        out = run.output()
+        assert "the leader gave up: no_path" in out and "separate the start from the goal" in out
+    finally:
+        run.stop()
+
+
+def test_a_bad_scenario_is_refused_before_anything_starts(tmp_path):
+    import subprocess
+    import sys
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[world]\nbounds = [[0, 0], [10, 10]]\n[team]\nn = "six"\n')
+    p = subprocess.run(
+        [sys.executable, "-m", "launcher.cli", "run", str(bad), "--out", str(tmp_path)], capture_output=True, text=True, timeout=60
+    )
+    assert p.returncode == 2 and "team.n" in p.stderr and str(bad) in p.stderr
+    assert not any(tmp_path.glob("*/logs"))  # no process was started
