@@ -64,3 +64,37 @@ def test_an_obstacle_added_while_planning_is_checked_when_the_plan_arrives(route
             lb.close()
             for f in followers:
                 f.close()
+
+
+def test_the_leader_replans_periodically_from_where_the_team_stands_and_keeps_executing(router, fleet):
+    requests: list[PlanRequest] = []
+    got = threading.Condition()
+    with Running(router, fleet) as w, client(router, fleet, "planner") as pb, client(router, fleet) as c:
+
+        def on_query(query):
+            req = decode_as(query.payload.to_bytes(), PlanRequest)
+            with got:
+                requests.append(req)
+                got.notify_all()
+            query.reply(pb.keys.plan, encode(answer(req)))
+            query.drop()
+
+        pb.queryable(pb.keys.plan, on_query)
+        followers = [client(router, fleet, "follower", k) for k in range(1, w.sc.n)]
+        lb = client(router, fleet, "leader")
+        try:
+            statuses = collect(c, c.keys.status, LeaderStatus)
+            leader = Leader(lb, w.sc, LeaderOptions(replan_period_s=1.0))
+            threading.Thread(target=leader.planning_loop, daemon=True).start()
+            with got:
+                assert got.wait_for(lambda: len(requests) >= 3, timeout=45), f"{len(requests)} requests"
+            # later requests start where the team stands and the leader never held for them
+            assert all(r.followers is not None and len(r.followers) == w.sc.n - 1 for r in requests)
+            assert requests[-1].start != requests[0].start  # the leader had moved on meanwhile
+            seen: list[str] = []
+            until(statuses, lambda s: seen.append(s.state) or seen.count("executing") >= 3)
+            assert "holding" not in seen  # background replans: the team kept executing
+        finally:
+            lb.close()
+            for f in followers:
+                f.close()
