@@ -52,7 +52,7 @@ class Follower:
         r = bus.get_one(k.reference, Reference, timeout_s=1.0)
         if r is not None:
             self._on_reference(r)
-        bus.subscribe(k.state, WorldState, lambda _k, m: self._on_state(m))
+        bus.subscribe_latest(k.state, WorldState, lambda _k, m: self._on_state(m))
 
     def _locked(self, fn: object) -> None:
         with self._lock:

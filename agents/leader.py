@@ -77,7 +77,7 @@ class Leader:
         bus.queryable(k.reference, self._on_get_reference)
         bus.watch_alive(self._on_alive)
         bus.subscribe(k.obstacle_set, ObstacleSet, lambda _k, m: self._on_obstacle_set(m))
-        bus.subscribe(k.state, WorldState, lambda _k, m: self._on_state(m))
+        bus.subscribe_latest(k.state, WorldState, lambda _k, m: self._on_state(m))
         self.fetch_obstacles()
 
     def fetch_obstacles(self) -> None:

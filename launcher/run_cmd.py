@@ -212,7 +212,8 @@ class Run:
             self._world = World(self.sc.world.bounds, tuple(to_box(o) for o in s.obstacles), self.sc.world.robot)
 
         def reference(_k: str, ref: Reference) -> None:
-            w.plans.append(ref)
+            if not any(r.plan_id == ref.plan_id for r in w.plans):
+                w.plans.append(ref)
 
         bus.watch_alive(alive)
         bus.subscribe(k.status, LeaderStatus, status)
@@ -296,7 +297,7 @@ def main(args: argparse.Namespace) -> int:
             return EXIT_FAIL
         with bus:
             run.attach(bus)
-            outcome, code = _supervise(run, stopping, t0)
+            outcome, code = _supervise(run, bus, stopping, t0)
     finally:
         run.teardown()
         for s, h in old.items():
@@ -312,16 +313,23 @@ def main(args: argparse.Namespace) -> int:
     return code
 
 
-def _supervise(run: Run, stopping: threading.Event, t0: float) -> tuple[str, int]:
+def _supervise(run: Run, bus: Bus, stopping: threading.Event, t0: float) -> tuple[str, int]:
     w = run.watch
     args = run.args
     stream = sys.stderr
-    last_print = 0.0
+    last_print = last_fetch = 0.0
     started = False
     while True:
         w.changed.wait(0.25)
         w.changed.clear()
         now = time.monotonic()
+        st = w.status
+        if st is not None and st.plan_id and not any(r.plan_id == st.plan_id for r in w.plans) and now - last_fetch > 1.0:
+            # a reference published before this client was subscribed: ask the leader for it
+            last_fetch = now
+            ref = bus.get_one(bus.keys.reference, Reference, timeout_s=1.0)
+            if ref is not None and not any(r.plan_id == ref.plan_id for r in w.plans):
+                w.plans.append(ref)
         if stopping.is_set():
             return "interrupted (Ctrl-C)", EXIT_FAIL
         dead = run.dead_child()

@@ -41,6 +41,8 @@ class Bus:
         self.role, self.ident = role, str(ident)
         self.stop = threading.Event()
         self.dropped: Counter[str] = Counter()
+        self.skipped: Counter[str] = Counter()  # overtaken samples of latest-only subscriptions
+        self._threads: list[threading.Thread] = []
         self._last_log: dict[str, float] = {}
         self._entities: list[Any] = []
         try:
@@ -66,6 +68,9 @@ class Bus:
 
     def close(self) -> None:
         self.stop.set()
+        for th in self._threads:
+            if th is not threading.current_thread():
+                th.join(timeout=2.0)
         for e in reversed(self._entities):
             with contextlib.suppress(Exception):  # already gone with the session
                 e.undeclare()
@@ -121,6 +126,42 @@ class Bus:
                 return
             self._guard(k, lambda: handler(k, msg))
 
+        self._entities.append(self.session.declare_subscriber(key, cb))
+
+    def subscribe_latest(self, key: str, cls: type[M], handler: Callable[[str, M], None]) -> None:
+        """For streams where only the newest sample matters (world state): Zenoh's callback only
+        stores the raw bytes, a worker thread decodes and handles the newest one, and samples
+        overtaken meanwhile are skipped and counted. A slow process then acts on fresh state
+        instead of working through a growing backlog."""
+        cv = threading.Condition()
+        slot: list[tuple[str, bytes] | None] = [None]
+
+        def cb(sample: Any) -> None:
+            item = (str(sample.key_expr), sample.payload.to_bytes())
+            with cv:
+                if slot[0] is not None:
+                    self.skipped[key] += 1
+                slot[0] = item
+                cv.notify()
+
+        def worker() -> None:
+            while not self.stop.is_set():
+                with cv:
+                    cv.wait_for(lambda: slot[0] is not None or self.stop.is_set(), timeout=0.5)
+                    item, slot[0] = slot[0], None
+                if item is None:
+                    continue
+                k, data = item
+                try:
+                    msg = decode_as(data, cls)
+                except DecodeError as e:
+                    self.drop(k, str(e))
+                    continue
+                self._guard(k, lambda k=k, msg=msg: handler(k, msg))  # type: ignore[misc]
+
+        th = threading.Thread(target=worker, name=f"latest:{key.rsplit('/', 1)[-1]}", daemon=True)
+        th.start()
+        self._threads.append(th)
         self._entities.append(self.session.declare_subscriber(key, cb))
 
     def _guard(self, key: str, fn: Callable[[], None]) -> None:

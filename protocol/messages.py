@@ -88,8 +88,24 @@ def _vec(v: Any, where: str, n: int, positive: bool = False) -> Vec:
     return tuple(_num(x, f"{where}[{i}]", lo=0.0 if positive else -MAX_COORD, lo_open=positive) for i, x in enumerate(items))
 
 
+def _fast_vec(x: Any, n: int) -> Vec | None:
+    """The common case without building error texts: a list of n ints/floats within ±MAX_COORD
+    (NaN fails the comparison). None sends the caller to the checking path for the exact error."""
+    if type(x) is not list or len(x) != n:
+        return None
+    for c in x:
+        t = type(c)
+        if (t is not float and t is not int) or not (-MAX_COORD <= c <= MAX_COORD):
+            return None
+    return tuple(map(float, x))
+
+
 def _vecs(v: Any, where: str, n: int, max_len: int, exact: int | None = None) -> tuple[Vec, ...]:
-    return tuple(_vec(x, f"{where}[{i}]", n) for i, x in enumerate(_list(v, where, max_len, exact)))
+    out = []
+    for i, x in enumerate(_list(v, where, max_len, exact)):
+        fast = _fast_vec(x, n)
+        out.append(fast if fast is not None else _vec(x, f"{where}[{i}]", n))
+    return tuple(out)
 
 
 def _map(v: Any, where: str) -> dict[str, Any]:

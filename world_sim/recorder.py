@@ -71,7 +71,7 @@ class Recorder:
         self._log_obstacles()
         self.rec.log("log", rr.TextLog(f"run of scenario {sc.name!r}: {sc.description}", level="INFO"))
         k = bus.keys
-        bus.subscribe(k.state, WorldState, lambda _k, m: self._guarded(self._on_state, m))
+        bus.subscribe_latest(k.state, WorldState, lambda _k, m: self._guarded(self._on_state, m))
         bus.subscribe(k.obstacle_set, ObstacleSet, lambda _k, m: self._guarded(self._on_obstacles, m))
         bus.subscribe(k.reference, Reference, lambda _k, m: self._guarded(self._on_reference, m))
         bus.subscribe(k.status, LeaderStatus, lambda _k, m: self._guarded(self._on_status, m))
