@@ -8,6 +8,7 @@ answer â€” a PlanReply, or a PlanError whose code and message say what to fix â€
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import threading
 import time
@@ -53,7 +54,7 @@ class PlannerService:
                 )
                 return self._error(query, busy)
             self.in_flight += 1
-        self.pool.submit(self._serve, query, req)
+        self.pool.submit(self._serve, query, req, time.monotonic())
 
     def _error(self, query: Any, err: PlanError) -> None:
         try:
@@ -61,10 +62,12 @@ class PlannerService:
         finally:
             query.drop()
 
-    def _serve(self, query: Any, req: PlanRequest) -> None:
+    def _serve(self, query: Any, req: PlanRequest, received: float) -> None:
         t0 = time.monotonic()
         try:
             out = self.plan(req)
+            if isinstance(out, PlanReply):  # the service's whole time: queueing, set-up, search, final pass
+                out = dataclasses.replace(out, stats={**out.stats, "service_s": time.monotonic() - received})
             if isinstance(out, PlanReply):
                 query.reply(self.bus.keys.plan, encode(out))
                 log.info("%s: %s, %d waypoints in %.2f s", req.request_id, req.algorithm, len(out.waypoints), time.monotonic() - t0)

@@ -199,7 +199,8 @@ def reply_from_result(request_id: str, result: PlanResult) -> PlanReply | PlanEr
 def reference_from_reply(plan_id: str, revision: int, reply: PlanReply) -> Reference:
     n = len(reply.waypoints[0].offsets)
     wps = tuple(RefWaypoint(w.leader, w.formation, w.offsets, w.scale) for w in reply.waypoints)
-    return Reference(plan_id, revision, tuple(range(n)), wps, float(reply.stats.get("time_s", 0.0)))
+    plan_time = reply.stats.get("service_s", reply.stats.get("time_s", 0.0))  # the planner's whole time for the request
+    return Reference(plan_id, revision, tuple(range(n)), wps, float(plan_time))
 
 
 def reference_arrays(ref: Reference) -> tuple[np.ndarray, np.ndarray]:
