@@ -160,7 +160,9 @@ def plan_conflict(
     cl = world.clearance(allp, cap=c_c)
     if float(cl.min()) < c_c:
         q = allp[int(np.argmin(cl))]
-        return f"the plan passes within {float(cl.min()):.2f} m of a new obstacle at ({q[0]:.2f}, {q[1]:.2f})"
+        d = float(cl.min())
+        near = f"overlaps a new obstacle by {-d:.2f} m" if d < 0 else f"passes within {d:.2f} m of a new obstacle"
+        return f"the plan {near} at ({q[0]:.2f}, {q[1]:.2f})"
     return None
 
 

@@ -105,7 +105,7 @@ def test_a_new_obstacle_on_the_path_conflicts_and_one_far_away_does_not(narrow_p
     on_path = World(sc.world.bounds, (Box("new", (12.0, 20.0, 1.0), (1.0, 1.0, 2.0)),), robot)
     far = World(sc.world.bounds, (Box("new", (5.0, 12.0, 1.0), (1.0, 1.0, 2.0)),), robot)
     why = plan_conflict(lead, offs, 1, x0, on_path, sc.model)
-    assert why is not None and "new obstacle" in why
+    assert why is not None and "overlaps a new obstacle" in why
     assert plan_conflict(lead, offs, 1, x0, far, sc.model) is None
     # behind the team it no longer matters
     assert plan_conflict(lead, offs, len(lead) - 1, lead[-1] + offs[-1], on_path, sc.model) is None
