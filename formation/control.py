@@ -171,10 +171,40 @@ def follower_velocities(x: Array, tau: Array, model: Model, obs: Obs | None = No
 
 
 def follower_velocity(agent: int, x: Array, tau: Array, model: Model) -> Array:
-    """The decentralised law for one follower (the same computation, its own row). Returns (2,)."""
-    if not 1 <= agent < x.shape[0]:
-        raise ValueError(f"follower index must be in 1..{x.shape[0] - 1}, got {agent}")
-    return follower_velocities(x, tau, model)[agent]
+    """The decentralised law for one follower: its own row of `follower_velocities` (the same
+    terms, tested equal), computed in O(N) from its own pairs and its own obstacle clearances —
+    what a follower process runs on every world state. x, tau (N, 2). Returns (2,)."""
+    n = x.shape[0]
+    if not 1 <= agent < n:
+        raise ValueError(f"follower index must be in 1..{n - 1}, got {agent}")
+    if model.control.mode == "cbf":
+        return follower_velocities(x, tau, model)[agent]
+    c, sf = model.control, model.safety
+    y = x - tau
+    g = c.k_f * (y[agent] - y[0])
+    if n > 2 and c.k_n > 0:
+        g = g + c.k_n / (n - 1) * ((n - 1) * y[agent] - y[1:].sum(axis=0))
+    d = x[agent] - x  # X_kj, (N, 2)
+    s = np.sum(d * d, axis=-1)
+    r_a = c.r_a_frac * sf.r_s
+    s[agent] = 0.5 * (sf.d_c * sf.d_c + r_a * r_a)  # between both bands: no self-term
+    coef = np.zeros(n)
+    if c.k_c > 0:
+        coef += c.k_c * _band_coef(s, model.pair_min, sf.d_c)
+    if c.k_m > 0:
+        coef += c.k_m * _conn_coef(s, r_a, sf.r_s)
+    g = g + np.sum(coef[:, None] * d, axis=0)
+    if model.world.n_obstacles and c.k_o > 0:
+        cl = model.clear
+        dist, og = model.world.clearances(x[agent : agent + 1], cap=cl.c_c)  # pairs beyond c_c exert nothing
+        band = (dist[0] > 0) & (dist[0] < cl.c_c)
+        if band.any():
+            dd = np.where(band, dist[0], cl.c_c)
+            coef_o = np.where(band, c.k_o * _band_coef(dd * dd, cl.c_s, cl.c_c), 0.0)
+            g = g + np.sum((coef_o * dd)[:, None] * og[0], axis=0)
+    u = -c.k * g
+    sp = float(np.hypot(u[0], u[1]))
+    return u * (c.v_max / sp) if sp > c.v_max else u
 
 
 def _pair_dist(x: Array) -> Array:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.control import Model, follower_velocities, unsafe_agents
+from formation.control import Model, follower_velocity
 from formation.geometry import FclWorld, World
 
 Array = NDArray[np.float64]
@@ -123,18 +123,34 @@ def safe_command(agent: int, u: Array, x: Array, model: Model, dt: float, max_ba
     discrete back-off."""
     u = np.asarray(u, dtype=float)
     for _ in range(max_backoff + 1):
-        xn = x.copy()
-        xn[agent] = x[agent] + u * dt
-        if not unsafe_agents(xn, x, model)[agent]:
+        if not step_unsafe(agent, x[agent] + u * dt, x, model):
             return u
         u = u * 0.5
     return np.zeros(2)
 
 
+def step_unsafe(agent: int, p_new: Array, x: Array, model: Model) -> bool:
+    """`unsafe_agents(x with x[agent] = p_new, x, model)[agent]` for one moving agent, in O(N):
+    closer than the pair safety distance and closer than before to someone, a clearance below c_s
+    and lower than before, or leaving the bounds."""
+    others = np.delete(x, agent, axis=0)
+    d_old = np.linalg.norm(others - x[agent], axis=1)
+    d_new = np.linalg.norm(others - p_new, axis=1)
+    if bool(np.any((d_new < model.pair_min) & (d_new < d_old - 1e-12))):
+        return True
+    w = model.world
+    if w.n_obstacles:
+        cs = model.clear.c_s
+        c_new = float(w.clearance(p_new[None], cap=cs)[0])
+        if c_new < cs and c_new < float(w.clearance(x[agent][None])[0]) - 1e-12:
+            return True
+    return bool(not w.in_bounds(p_new) and w.in_bounds(x[agent]))
+
+
 def follower_command(agent: int, x: Array, tau: Array, model: Model, dt: float) -> Array:
     """The follower law for one agent (the planner's prediction runs the same law), made safe for a
     step of dt."""
-    u = follower_velocities(x, tau, model)[agent]
+    u = follower_velocity(agent, x, tau, model)
     return safe_command(agent, u, x, model, dt)
 
 

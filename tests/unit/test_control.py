@@ -118,3 +118,19 @@ def test_clearance_threshold_keeps_a_straight_step_clear_of_convex_obstacles():
     assert cl.c_s > 0.5 * model.control.step_max
     assert cl.c_c > cl.c_s
     assert math.isclose(cl.c_c - cl.c_s, 0.5 * (model.safety.d_c - model.safety.d_s))
+
+
+@given(st.integers(3, 12), st.integers(0, 10_000), st.floats(0.3, 3.0))
+def test_one_followers_law_equals_its_row_of_the_team_law(n, seed, spread):
+    """follower_velocity (O(N), what a follower process runs) is exactly the row of
+    follower_velocities (what the planner predicts with), near obstacles and neighbours too."""
+    rng = np.random.default_rng(seed)
+    boxes = (Box("a", (10.0, 10.0, 1.0), (2.0, 1.0, 2.0), 0.4), Box("b", (6.0, 12.0, 1.0), (1.0, 1.0, 2.0)))
+    world = World(((0.0, 0.0), (20.0, 20.0)), boxes)
+    model = Model(world)
+    x = np.array([10.0, 12.2]) + rng.normal(0.0, spread, (n, 2))
+    tau = rng.normal(0.0, 1.5, (n, 2))
+    tau[0] = 0.0
+    full = follower_velocities(x, tau, model)
+    for k in range(1, n):
+        assert np.allclose(follower_velocity(k, x, tau, model), full[k], atol=1e-9, rtol=1e-9)

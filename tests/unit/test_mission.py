@@ -155,3 +155,26 @@ def test_late_and_sparse_commands_stay_safe_under_the_worlds_time_to_live(narrow
         raise AssertionError("the goal was not reached")
     assert hits == []
     assert min_pair >= model.safety.d_s
+
+
+def test_the_single_agent_step_check_agrees_with_the_team_check():
+    from hypothesis import given
+    from hypothesis import strategies as st
+
+    from formation.control import unsafe_agents
+    from formation.mission import step_unsafe
+
+    sc = load("open_field")
+    model = sc.model
+
+    @given(st.integers(0, 10_000), st.floats(0.05, 2.0))
+    def check(seed, spread):
+        rng = np.random.default_rng(seed)
+        x = np.array([6.0, 5.8]) + rng.normal(0.0, spread, (3, 2))
+        for k in range(3):
+            p = x[k] + rng.normal(0.0, 0.1, 2)
+            xn = x.copy()
+            xn[k] = p
+            assert step_unsafe(k, p, x, model) == bool(unsafe_agents(xn, x, model)[k])
+
+    check()
