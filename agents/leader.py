@@ -306,6 +306,7 @@ class Leader:
         )
         log.info("plan %s adopted (%.2f s): %d waypoints, %d formation switches", plan_id, took_s, len(ref.waypoints), switches)
         self._set("executing", f"plan {plan_id}")
+        self._publish_status(None)  # now, not at the next world state: followers switch to the plan at once
 
 
 def run(bus: Bus, sc: Scenario, opts: LeaderOptions) -> int:

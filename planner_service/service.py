@@ -37,6 +37,7 @@ class PlannerService:
         bus.queryable(bus.keys.plan, self._on_query)
 
     def _on_query(self, query: Any) -> None:
+        received = time.monotonic()
         payload = query.payload
         if payload is None:
             return self._error(query, PlanError("", "invalid_request", "the query carries no payload: send a msgpack PlanRequest"))
@@ -54,7 +55,7 @@ class PlannerService:
                 )
                 return self._error(query, busy)
             self.in_flight += 1
-        self.pool.submit(self._serve, query, req, time.monotonic())
+        self.pool.submit(self._serve, query, req, received)
 
     def _error(self, query: Any, err: PlanError) -> None:
         try:
@@ -66,7 +67,7 @@ class PlannerService:
         t0 = time.monotonic()
         try:
             out = self.plan(req)
-            if isinstance(out, PlanReply):  # the service's whole time: queueing, set-up, search, final pass
+            if isinstance(out, PlanReply):  # the service's whole time: decoding, queueing, set-up, search, final pass
                 out = dataclasses.replace(out, stats={**out.stats, "service_s": time.monotonic() - received})
             if isinstance(out, PlanReply):
                 query.reply(self.bus.keys.plan, encode(out))
