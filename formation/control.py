@@ -215,6 +215,11 @@ def _pair_dist(x: Array) -> Array:
     return r
 
 
+def min_pair_distance(x: Array) -> float:
+    """Smallest distance between two robots at x (N, 2); inf for fewer than two."""
+    return float(_pair_dist(x).min()) if x.shape[-2] > 1 else float("inf")
+
+
 def unsafe_agents(x_new: Array, x_old: Array, model: Model, old: tuple[Array, Array] | None = None) -> NDArray[np.bool_]:
     """Agents whose move x_old -> x_new breaks safety and makes it worse; shapes (..., N, 2) -> (..., N).
 

@@ -24,6 +24,7 @@ from typing import IO
 
 import numpy as np
 
+from formation.control import min_pair_distance
 from formation.geometry import World
 from formation.scenario import Scenario, ScenarioError
 from protocol.bus import Bus, BusError
@@ -199,9 +200,7 @@ class Run:
         def state(_k: str, ws: WorldState) -> None:
             w.t = ws.t
             x = np.array([a.p for a in ws.agents])
-            if len(x) > 1:
-                d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(len(x)) * 1e9
-                w.min_pair = min(w.min_pair, float(d.min()))
+            w.min_pair = min(w.min_pair, min_pair_distance(x))
             if self._world.n_obstacles:
                 w.min_clear = min(w.min_clear, float(self._world.clearance(x).min()))
             if not w.track or ws.t - w.track[-1][0] >= 0.25:

@@ -18,6 +18,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from formation.control import min_pair_distance
 from formation.costs import g_formation
 from formation.geometry import World
 from formation.scenario import Scenario
@@ -147,8 +148,7 @@ class Recorder:
             rr.LineStrips3D([list(tr) for tr in self._trails], colors=[(230, 60, 60)] + [(90, 90, 200)] * (n - 1), radii=0.025),
         )
         if n > 1:
-            d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(n) * 1e9
-            self.rec.log("metrics/safety/min_pair_distance_m", rr.Scalars(float(d.min())))
+            self.rec.log("metrics/safety/min_pair_distance_m", rr.Scalars(min_pair_distance(x)))
         if self.world.n_obstacles:
             self.rec.log("metrics/safety/min_obstacle_clearance_m", rr.Scalars(float(self.world.clearance(x).min())))
         if self.tau is not None:

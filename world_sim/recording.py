@@ -9,7 +9,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from formation.control import Model
+from formation.control import Model, min_pair_distance
 from formation.costs import g_formation
 from formation.geometry import World
 from formation.planning.common import PlanResult
@@ -130,8 +130,7 @@ def log_plan(rec: rr.RecordingStream, result: PlanResult, model: Model, prefix: 
             f"{prefix}/metrics/min_clearance_m", rr.Scalars(float(model.world.clearance(x).min()) if model.world.n_obstacles else math.nan)
         )
         if len(x) > 1:
-            d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(len(x)) * 1e9
-            rec.log(f"{prefix}/metrics/min_pair_distance_m", rr.Scalars(float(d.min())))
+            rec.log(f"{prefix}/metrics/min_pair_distance_m", rr.Scalars(min_pair_distance(x)))
             rec.log(f"{prefix}/metrics/formational_error_g_f", rr.Scalars(g_formation(x, w.offsets, rms_radius(w.offsets))))
         key = (w.formation, round(w.scale, 6))
         if prev is not None and key != prev:

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from formation.control import Model
+from formation.control import Model, min_pair_distance
 from formation.costs import formational_error
 from formation.planning.common import Waypoint
 
@@ -65,8 +65,6 @@ def margins(waypoints: tuple[Waypoint, ...] | list[Waypoint], model: Model) -> M
             c = model.world.clearance(x)
             if float(c.min()) < best_c:
                 best_c, best_agent = float(c.min()), int(np.argmin(c))
-        if x.shape[0] > 1:
-            d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(x.shape[0]) * 1e9
-            best_pair = min(best_pair, float(d.min()))
+        best_pair = min(best_pair, min_pair_distance(x))
         worst_e = max(worst_e, formational_error(x, w.offsets))
     return Margins(best_c, best_agent, best_pair, worst_e)

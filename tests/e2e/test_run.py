@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
+from formation.control import min_pair_distance
 from formation.geometry import Box, World
 from formation.mission import plan_conflict
 from protocol.convert import reference_arrays
@@ -38,7 +38,7 @@ def test_narrow_passage_end_to_end(tmp_path):
         assert "goal_reached" in kinds and "collision" not in kinds
         # ground truth from world state: every pair kept the safety distance
         assert len(obs.seen.states) > 100
-        worst = min(float((np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(len(x)) * 1e9).min()) for _, x in obs.seen.states)
+        worst = min(min_pair_distance(x) for _, x in obs.seen.states)
         assert worst >= sc.model.pair_min
     finally:
         obs.close()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from formation.control import min_pair_distance
 from formation.geometry import Box, FclWorld, World
 from formation.mission import Tracker, collisions, follower_command, integrate, near_path, plan_conflict, safe_command
 from formation.planning import Deadline, astar
@@ -38,8 +39,7 @@ def closed_loop(sc, res, dt=0.02, max_ticks=20_000):
             u[k] = follower_command(k, x, tr.tau, model, dt)
         x, _ = integrate(x, u, model.control.v_max, dt)
         hits += collisions(x, fw)
-        d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(len(x)) * 1e9
-        min_pair = min(min_pair, float(d.min()))
+        min_pair = min(min_pair, min_pair_distance(x))
         states.append((tr.index, x.copy()))
     raise AssertionError(f"not reached after {max_ticks} ticks; waypoint {tr.index}/{len(lead) - 1}, state {step.state}")
 
@@ -150,7 +150,7 @@ def test_late_and_sparse_commands_stay_safe_under_the_worlds_time_to_live(narrow
         x, _ = integrate(x, u, model.control.v_max, dt)
         history.append(x.copy())
         hits += collisions(x, fw)
-        min_pair = min(min_pair, float((np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(len(x)) * 1e9).min()))
+        min_pair = min(min_pair, min_pair_distance(x))
     else:
         raise AssertionError("the goal was not reached")
     assert hits == []
