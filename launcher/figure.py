@@ -10,6 +10,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
 from matplotlib.patches import Polygon, Rectangle
 
 from formation.control import Model
@@ -24,8 +26,9 @@ def _rgb(name: str) -> tuple[float, float, float]:
     return (r / 255, g / 255, b / 255)
 
 
-def plan_figure(result: PlanResult, model: Model, path: Path, title: str, start: tuple[float, float], goal: tuple[float, float]) -> None:
-    (x0, y0), (x1, y1) = model.world.bounds
+def _axes(world: World) -> tuple[Figure, Axes]:
+    """A figure sized to the world's bounds, drawn as a frame, at equal aspect."""
+    (x0, y0), (x1, y1) = world.bounds
     w_in = 11.0
     h_in = max(4.0, min(11.0, w_in * (y1 - y0) / (x1 - x0) + 1.2))
     fig, ax = plt.subplots(figsize=(w_in, h_in), dpi=120)
@@ -33,6 +36,24 @@ def plan_figure(result: PlanResult, model: Model, path: Path, title: str, start:
     ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
     ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=1.0, ec="0.4"))
+    return fig, ax
+
+
+def _finish(fig: Figure, ax: Axes, path: Path, title: str, goal: tuple[float, float], legend: bool) -> None:
+    ax.plot(*goal, marker="*", ms=14, color="gold", mec="k", zorder=8)
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    if legend:
+        ax.legend(loc="upper left", fontsize=8, title="formation", title_fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plan_figure(result: PlanResult, model: Model, path: Path, title: str, start: tuple[float, float], goal: tuple[float, float]) -> None:
+    fig, ax = _axes(model.world)
     for box in model.world.obstacles:
         ax.add_patch(Polygon(box.corners_xy(), closed=True, fc="0.55", ec="0.3", lw=0.8, zorder=2))
     for a, b, name in result.tree:
@@ -80,16 +101,7 @@ def plan_figure(result: PlanResult, model: Model, path: Path, title: str, start:
             )
         draw_team(len(wps) - 1, True)
     ax.plot(*start, marker="o", ms=8, color="k", zorder=8)
-    ax.plot(*goal, marker="*", ms=14, color="gold", mec="k", zorder=8)
-    ax.set_title(title, fontsize=10)
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    if shown:
-        ax.legend(loc="upper left", fontsize=8, title="formation", title_fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
+    _finish(fig, ax, path, title, goal, legend=bool(shown))
 
 
 def run_figure(
@@ -104,14 +116,7 @@ def run_figure(
     """A live run drawn after the fact: obstacles (ones added during the run outlined in red), every
     plan's leader path (earlier ones dashed), the robots' tracks, and the team at the start, at every
     formation change and at the end, coloured by the active formation."""
-    (x0, y0), (x1, y1) = world.bounds
-    w_in = 11.0
-    h_in = max(4.0, min(11.0, w_in * (y1 - y0) / (x1 - x0) + 1.2))
-    fig, ax = plt.subplots(figsize=(w_in, h_in), dpi=120)
-    ax.set_xlim(x0, x1)
-    ax.set_ylim(y0, y1)
-    ax.set_aspect("equal")
-    ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=1.0, ec="0.4"))
+    fig, ax = _axes(world)
     first = {b.id: b for b in initial.obstacles}
     for box in world.obstacles:
         added = first.get(box.id) != box
@@ -139,12 +144,4 @@ def run_figure(
             col = _rgb(f) if f else (0.6, 0.6, 0.6)
             for i, p in enumerate(x):
                 ax.add_patch(Rectangle((p[0] - sx / 2, p[1] - sy / 2), sx, sy, fc="#d62728" if i == 0 else col, ec="k", lw=0.5, zorder=5))
-    ax.plot(*goal, marker="*", ms=14, color="gold", mec="k", zorder=8)
-    ax.set_title(title, fontsize=10)
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.legend(loc="upper left", fontsize=8, title="formation", title_fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
+    _finish(fig, ax, path, title, goal, legend=True)
