@@ -8,9 +8,9 @@ import threading
 import numpy as np
 
 from formation.control import Model
-from formation.geometry import World
+from formation.geometry import Box, World
 from formation.scenario import Scenario
-from protocol.convert import reference_arrays, to_box
+from protocol.convert import to_box
 from protocol.messages import ObstacleSet, Reference, WorldState
 
 
@@ -21,7 +21,7 @@ class View:
         self.sc = sc
         self.model: Model = sc.model
         self.revision = -1
-        self.obstacles: dict[str, object] = {}
+        self.obstacles: dict[str, Box] = {}
         self.x: np.ndarray | None = None
         self.t = 0.0
         self.tick = -1
@@ -59,13 +59,13 @@ class View:
         self.revision = s.revision
         return True
 
+    def changed_since(self, before: dict[str, Box]) -> tuple[Box, ...]:
+        """Obstacles added or changed since the snapshot `before` (id -> box)."""
+        return tuple(b for oid, b in self.obstacles.items() if before.get(oid) != b)
+
 
 def check_reference(ref: Reference, n: int) -> str | None:
     """Why a reference cannot be used by this team, or None."""
     if len(ref.agents) != n or ref.agents != tuple(range(n)):
         return f"reference {ref.plan_id} is for agents {list(ref.agents)[:8]}..., this team is 0..{n - 1}"
     return None
-
-
-def arrays(ref: Reference) -> tuple[np.ndarray, np.ndarray]:
-    return reference_arrays(ref)

@@ -12,13 +12,15 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
-from agents.common import View, arrays, check_reference
+from agents.common import View, check_reference
 from formation.mission import follower_command
 from formation.scenario import Scenario
 from protocol.bus import Bus
+from protocol.convert import reference_arrays
 from protocol.messages import LeaderStatus, ObstacleSet, Reference, VelocityCommand, WorldState
 
 log = logging.getLogger("formation.follower")
@@ -54,9 +56,9 @@ class Follower:
             self._on_reference(r)
         bus.subscribe_latest(k.state, WorldState, lambda _k, m: self._on_state(m))
 
-    def _locked(self, fn: object) -> None:
+    def _locked(self, fn: Callable[[], object]) -> None:
         with self._lock:
-            fn()  # type: ignore[operator]
+            fn()
 
     def _on_alive(self, role: str, ident: str, alive: bool) -> None:
         if role == "leader":
@@ -68,7 +70,7 @@ class Follower:
         why = check_reference(ref, self.sc.n)
         if why:
             return self.bus.drop(self.bus.keys.reference, why)
-        lead, offs = arrays(ref)
+        lead, offs = reference_arrays(ref)
         with self._lock:
             self.ref, self.leader_xy, self.offsets = ref, lead, offs
         log.info("reference %s: %d waypoints", ref.plan_id, len(ref.waypoints))

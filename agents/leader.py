@@ -14,17 +14,18 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from agents.common import View, arrays
-from formation.geometry import World
+from agents.common import View
+from formation.geometry import Box, World
 from formation.mission import Tracker, TrackStep, near_path, plan_conflict, safe_command
 from formation.scenario import Scenario
 from formation.shapes import from_offsets
 from protocol.bus import Bus
 from protocol.codec import decode_as, encode
-from protocol.convert import plan_request, reference_from_reply, to_obstacle
+from protocol.convert import plan_request, reference_arrays, reference_from_reply, to_obstacle
 from protocol.messages import (
     DecodeError,
     LeaderStatus,
@@ -95,10 +96,10 @@ class Leader:
             elif role == "planner":
                 self.planner_alive = alive
 
-    def _on_get_reference(self, query: object) -> None:
-        with query:  # type: ignore[attr-defined]
+    def _on_get_reference(self, query: Any) -> None:
+        with query:
             if self.ref is not None:
-                query.reply(self.bus.keys.reference, encode(self.ref))  # type: ignore[attr-defined]
+                query.reply(self.bus.keys.reference, encode(self.ref))
 
     def _on_obstacle_set(self, s: ObstacleSet) -> None:
         with self._lock:
@@ -108,7 +109,7 @@ class Leader:
             if self.tracker is None or self.view.x is None or (old == {} and self.ref is None):
                 return
             new = self.view.obstacles
-            changed = tuple(b for oid, b in new.items() if old.get(oid) != b)
+            changed = self.view.changed_since(old)
             removed = [b for oid, b in old.items() if oid not in new]
             tr = self.tracker
             why = self._conflict_with(changed)
@@ -117,16 +118,16 @@ class Leader:
                 self.request_plan(f"obstacle set revision {s.revision}: {why}", background=False)
                 return
             for b in removed:
-                if near_path(tr.leader, tr.index, np.asarray(b.center[:2]), self.opts.removal_radius + max(b.size[:2])):  # type: ignore[attr-defined]
-                    self.request_plan(f"obstacle {b.id} removed near the path (revision {s.revision})", background=True)  # type: ignore[attr-defined]
+                if near_path(tr.leader, tr.index, np.asarray(b.center[:2]), self.opts.removal_radius + max(b.size[:2])):
+                    self.request_plan(f"obstacle {b.id} removed near the path (revision {s.revision})", background=True)
                     return
 
-    def _conflict_with(self, boxes: tuple[object, ...]) -> str | None:
+    def _conflict_with(self, boxes: tuple[Box, ...]) -> str | None:
         """Why the rest of the current plan conflicts with these (added or changed) obstacles."""
         if not boxes or self.tracker is None or self.view.x is None:
             return None
         tr = self.tracker
-        w = World(self.sc.world.bounds, boxes, self.sc.world.robot)  # type: ignore[arg-type]
+        w = World(self.sc.world.bounds, boxes, self.sc.world.robot)
         return plan_conflict(tr.leader, tr.offsets, tr.index, self.view.x, w, self.view.model)
 
     def request_plan(self, reason: str, background: bool) -> None:
@@ -231,7 +232,7 @@ class Leader:
                     failures = 0
                     self._adopt(out, time.monotonic() - t0, revision)
                     # obstacles that changed while the planner worked: the plan never saw them
-                    late = tuple(b for oid, b in self.view.obstacles.items() if snapshot.get(oid) != b)
+                    late = self.view.changed_since(snapshot)
                     why = self._conflict_with(late)
                     if why:
                         self._conflict = why
@@ -264,7 +265,7 @@ class Leader:
         if self.tracker is not None and self.ref is not None:
             wp = self.ref.waypoints[self.tracker.index]
             start_form = from_offsets(wp.formation, np.asarray(wp.offsets))
-        obstacles = tuple(to_obstacle(b) for b in self.view.obstacles.values())  # type: ignore[arg-type]
+        obstacles = tuple(to_obstacle(b) for b in self.view.obstacles.values())
         return plan_request(
             self.sc,
             f"{self.bus.keys.fleet}-{self._seq}",
@@ -295,7 +296,7 @@ class Leader:
         self.plans += 1
         plan_id = reply.request_id
         ref = reference_from_reply(plan_id, revision, reply)
-        lead, offs = arrays(ref)
+        lead, offs = reference_arrays(ref)
         self.ref = ref
         self.tracker = Tracker(lead, offs, self.view.model, start_index=1 if len(lead) > 1 else 0)
         self._conflict = None

@@ -150,6 +150,11 @@ class WorldSim:
     def _answered(self) -> bool:
         return all(i in self.cmds and self.cmds[i][0] >= self.tick for i in self.alive)
 
+    def state(self) -> WorldState:
+        pv = zip(self.x.tolist(), self.vel.tolist(), strict=True)
+        agents = tuple(AgentState(i, (p[0], p[1]), (v[0], v[1])) for i, (p, v) in enumerate(pv))
+        return WorldState(self.t, self.tick, agents, self.opts.stale_s)
+
     def step(self) -> None:
         stale_ticks = max(1, math.ceil(self.opts.stale_s / self.dt))
         with self._lock:
@@ -171,9 +176,7 @@ class WorldSim:
             if not self.goal_reached and float(np.linalg.norm(self.x[0] - np.asarray(self.sc.goal))) <= self.sc.goal_tolerance:
                 self.goal_reached = True
                 self.event("goal_reached", (0,), f"leader at ({self.x[0, 0]:.2f}, {self.x[0, 1]:.2f}), t = {self.t:.2f} s")
-            state = WorldState(
-                self.t, self.tick, tuple(AgentState(i, tuple(self.x[i]), tuple(self.vel[i])) for i in range(self.n)), self.opts.stale_s
-            )
+            state = self.state()
         self.state_pub.put(encode(state))
 
     def run(self) -> int:
@@ -181,7 +184,7 @@ class WorldSim:
         self.bus.put(self.bus.keys.obstacle_set, self.obstacle_set())
         # tick 0 is the initial state
         with self._lock:
-            state = WorldState(0.0, 0, tuple(AgentState(i, tuple(self.x[i]), (0.0, 0.0)) for i in range(self.n)), self.opts.stale_s)
+            state = self.state()
         self.state_pub.put(encode(state))
         next_t = time.monotonic() + period
         while not self.bus.stop.is_set() and self.t < self.opts.max_time_s:
