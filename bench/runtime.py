@@ -246,11 +246,13 @@ def sub_main(argv: list[str]) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--timeout", type=float, required=True)
     a = ap.parse_args(argv)
+    from launcher.roles import freeze_startup_heap
     from protocol.codec import decode_as
     from protocol.messages import TYPES
 
     classes = [TYPES.get(t) for t in json.loads(a.types)]
     bus = _bus(a.endpoint, a.fleet)
+    freeze_startup_heap()  # as every role does
     rec: list[tuple[int, int, float, float]] = []
     done = threading.Event()
 
@@ -297,6 +299,9 @@ def pub_main(argv: list[str]) -> int:
     a = ap.parse_args(argv)
     phases = json.loads(a.phases)
     bus = _bus(a.endpoint, a.fleet)
+    from launcher.roles import freeze_startup_heap
+
+    freeze_startup_heap()  # as every role does
     sent: list[int] = []
     drain: list[float] = []
     acks: dict[int, set[str]] = {}

@@ -7,6 +7,7 @@ shutdown, 1 runtime failure, 2 bad input (scenario, flags, config).
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import sys
@@ -151,37 +152,58 @@ def run_role(args: argparse.Namespace) -> int:
     bus.install_signal_handlers()
     t0 = time.monotonic()
     try:
-        if role == "router":
-            log.info("router listening on %s", ", ".join(opts.listen))
-            bus.stop.wait()
-            return EXIT_OK
-        if role == "planner":
-            from planner_service import service
-
-            return service.run(bus, max(1, args.workers))
-        assert sc is not None
-        if role == "world":
-            from world_sim import world
-
-            return world.run(bus, sc, world.WorldOptions(rate_hz=args.rate, speed=args.speed, lockstep=lockstep, max_time_s=args.max_time))
-        if role == "leader":
-            from agents import leader
-
-            return leader.run(bus, sc, leader.LeaderOptions(replan_period_s=args.replan_period, algorithm=args.algorithm))
-        if role == "follower":
-            from agents import follower
-
-            return follower.run(bus, sc, ident)
-        if role == "recorder":
-            from world_sim import recorder
-
-            run_id = args.run_id or f"{time.strftime('%Y%m%d-%H%M%S')}-{sc.name}"
-            path = Path(args.rrd) if args.rrd else Path(args.out) / f"{run_id}.rrd"
-            return recorder.run(bus, sc, path, run_id, viewer=args.viewer)
-        return EXIT_BAD_INPUT
+        main = _role_main(args, role, ident, bus, sc, lockstep)
+        freeze_startup_heap()
+        return main()
     except ValueError as e:
         log.error("%s", e)
         return EXIT_BAD_INPUT
     finally:
         bus.close()
         log.info("stopped after %.1f s", time.monotonic() - t0)
+
+
+def freeze_startup_heap() -> None:
+    """Everything imported and built at start-up lives for the whole process: keep it out of the
+    cyclic collector, whose full passes over it otherwise stall a message callback for ~40 ms
+    (measured: decode of a Reference max 40 ms -> 2.5 ms over 3000 decodes)."""
+    gc.collect()
+    gc.freeze()
+
+
+def _role_main(args: argparse.Namespace, role: str, ident: int, bus: Bus, sc: Scenario | None, lockstep: bool) -> Callable[[], int]:
+    """The role's main loop, with its modules imported (the caller freezes the start-up heap)."""
+    if role == "router":
+
+        def router() -> int:
+            logging.getLogger("formation.router").info("router listening on %s", ", ".join(bus.opts.listen))
+            bus.stop.wait()
+            return EXIT_OK
+
+        return router
+    if role == "planner":
+        from planner_service import service
+
+        return lambda: service.run(bus, max(1, args.workers))
+    assert sc is not None
+    if role == "world":
+        from world_sim import world
+
+        opts = world.WorldOptions(rate_hz=args.rate, speed=args.speed, lockstep=lockstep, max_time_s=args.max_time)
+        return lambda: world.run(bus, sc, opts)
+    if role == "leader":
+        from agents import leader
+
+        lopts = leader.LeaderOptions(replan_period_s=args.replan_period, algorithm=args.algorithm)
+        return lambda: leader.run(bus, sc, lopts)
+    if role == "follower":
+        from agents import follower
+
+        return lambda: follower.run(bus, sc, ident)
+    if role == "recorder":
+        from world_sim import recorder
+
+        run_id = args.run_id or f"{time.strftime('%Y%m%d-%H%M%S')}-{sc.name}"
+        path = Path(args.rrd) if args.rrd else Path(args.out) / f"{run_id}.rrd"
+        return lambda: recorder.run(bus, sc, path, run_id, viewer=args.viewer)
+    raise ValueError(f"unknown role {role!r}")

@@ -93,6 +93,10 @@ def _fast_vec(x: Any, n: int) -> Vec | None:
     (NaN fails the comparison). None sends the caller to the checking path for the exact error."""
     if type(x) is not list or len(x) != n:
         return None
+    if n == 2:  # points and offsets: most of every message
+        a, b = x
+        if type(a) is float and type(b) is float and -MAX_COORD <= a <= MAX_COORD and -MAX_COORD <= b <= MAX_COORD:
+            return (a, b)
     for c in x:
         t = type(c)
         if (t is not float and t is not int) or not (-MAX_COORD <= c <= MAX_COORD):
@@ -206,6 +210,23 @@ class AgentState:
     vel: Vec
 
 
+def _fast_agent(a: Any) -> AgentState | None:
+    """The common case of a WorldState agent without building error texts; None sends the caller
+    to `_agent` for the exact error."""
+    if type(a) is not dict:
+        return None
+    i, p, vel = a.get("id"), _fast_vec(a.get("p"), 2), _fast_vec(a.get("vel"), 2)
+    if type(i) is not int or not (0 <= i < MAX_AGENTS) or p is None or vel is None:
+        return None
+    return AgentState(i, p, vel)
+
+
+def _agent(a: Any, w: str) -> AgentState:
+    a = _map(a, w.rstrip("."))
+    ident = _int(_get(a, "id", w), f"{w}id", 0, MAX_AGENTS - 1)
+    return AgentState(ident, _vec(_get(a, "p", w), f"{w}p", 2), _vec(_get(a, "vel", w), f"{w}vel", 2))
+
+
 @dataclass(frozen=True)
 class WorldState(Message):
     TYPE: ClassVar[str] = "WorldState"
@@ -225,17 +246,7 @@ class WorldState(Message):
 
     @classmethod
     def from_wire(cls, d: dict[str, Any]) -> WorldState:
-        agents = []
-        for i, a in enumerate(_list(_get(d, "agents", ""), "agents", MAX_AGENTS)):
-            a = _map(a, f"agents[{i}]")
-            w = f"agents[{i}]."
-            agents.append(
-                AgentState(
-                    _int(_get(a, "id", w), f"{w}id", 0, MAX_AGENTS - 1),
-                    _vec(_get(a, "p", w), f"{w}p", 2),
-                    _vec(_get(a, "vel", w), f"{w}vel", 2),
-                )
-            )
+        agents = [_fast_agent(a) or _agent(a, f"agents[{i}].") for i, a in enumerate(_list(_get(d, "agents", ""), "agents", MAX_AGENTS))]
         ids = [a.id for a in agents]
         if len(set(ids)) != len(ids):
             raise DecodeError("agents: ids repeat")
@@ -325,16 +336,7 @@ class Reference(Message):
             raise DecodeError("agents: must be distinct ids starting with the leader 0")
         wps = []
         for i, w in enumerate(_list(_get(d, "waypoints", ""), "waypoints", MAX_WAYPOINTS)):
-            w = _map(w, f"waypoints[{i}]")
-            p = f"waypoints[{i}]."
-            wps.append(
-                RefWaypoint(
-                    _vec(_get(w, "leader", p), f"{p}leader", 2),
-                    _str(_get(w, "formation", p), f"{p}formation", max_len=128),
-                    _vecs(_get(w, "offsets", p), f"{p}offsets", 2, MAX_AGENTS, exact=len(agents)),
-                    _num(w.get("scale", 1.0), f"{p}scale", 0.0, 1e3, lo_open=True),
-                )
-            )
+            wps.append(_fast_waypoint(w, len(agents)) or _waypoint(w, f"waypoints[{i}].", len(agents)))
         if not wps:
             raise DecodeError("waypoints: must not be empty")
         return cls(
@@ -344,6 +346,36 @@ class Reference(Message):
             tuple(wps),
             _num(d.get("plan_time_s", 0.0), "plan_time_s", 0.0, 1e6),
         )
+
+
+def _fast_waypoint(w: Any, n: int) -> RefWaypoint | None:
+    """The common case of a Reference waypoint without building error texts (a Reference carries
+    hundreds); None sends the caller to `_waypoint` for the exact error."""
+    if type(w) is not dict:
+        return None
+    leader = _fast_vec(w.get("leader"), 2)
+    form, offs, scale = w.get("formation"), w.get("offsets"), w.get("scale", 1.0)
+    if leader is None or type(form) is not str or len(form) > 128 or type(offs) is not list or len(offs) != n:
+        return None
+    if (type(scale) is not float and type(scale) is not int) or not (0.0 < scale <= 1e3):
+        return None
+    out = []
+    for o in offs:
+        v = _fast_vec(o, 2)
+        if v is None:
+            return None
+        out.append(v)
+    return RefWaypoint(leader, form, tuple(out), float(scale))
+
+
+def _waypoint(w: Any, p: str, n: int) -> RefWaypoint:
+    w = _map(w, p.rstrip("."))
+    return RefWaypoint(
+        _vec(_get(w, "leader", p), f"{p}leader", 2),
+        _str(_get(w, "formation", p), f"{p}formation", max_len=128),
+        _vecs(_get(w, "offsets", p), f"{p}offsets", 2, MAX_AGENTS, exact=n),
+        _num(w.get("scale", 1.0), f"{p}scale", 0.0, 1e3, lo_open=True),
+    )
 
 
 @dataclass(frozen=True)
