@@ -1,4 +1,4 @@
-"""What both agent processes keep from the bus: positions, the obstacle set, the reference."""
+"""What both agent processes keep from the bus: positions, the obstacle set, the team."""
 
 from __future__ import annotations
 
@@ -10,28 +10,51 @@ import numpy as np
 from formation.control import Model
 from formation.geometry import Box, World
 from formation.scenario import Scenario
+from formation.team import robot_boxes
 from protocol.convert import to_box
 from protocol.messages import ObstacleSet, Reference, WorldState
 
+STRAY_MOVE_M = 0.02  # a robot outside the team that moved this far is re-placed in the controller's world
+
 
 class View:
-    """An agent's picture of the team and the world, updated from world state and the obstacle set."""
+    """An agent's picture of the team and the world, updated from world state and the obstacle set.
+
+    `team` lists the agents of the formation (leader first; the current plan's agents); `x` holds
+    their positions in that order and `x_all` every robot's by id. Robots outside the team (lost
+    followers, which the world keeps where they stopped) are obstacles in `model`'s world, so the
+    barrier controller keeps clear of them; `obstacles` holds only the world's obstacle set.
+    """
 
     def __init__(self, sc: Scenario) -> None:
         self.sc = sc
+        self.n = sc.n
         self.model: Model = sc.model
         self.revision = -1
+        self.obstacle_epoch = -1
         self.obstacles: dict[str, Box] = {}
+        self.team: tuple[int, ...] = tuple(range(self.n))
+        self.x_all: np.ndarray | None = None
         self.x: np.ndarray | None = None
+        self.epoch = -1
         self.t = 0.0
         self.tick = -1
         self.dt = 0.02
         self.horizon = 0.1  # how long a command may act (the world's command time-to-live): safety is checked over it
         self.lock = threading.Lock()
+        self._strays_at: np.ndarray | None = None
+
+    @property
+    def strays(self) -> tuple[int, ...]:
+        """Robots in the world that are not in the team."""
+        return tuple(i for i in range(self.n) if i not in self.team)
 
     def on_state(self, st: WorldState) -> bool:
-        """Take a world state; False when it is not usable (an older tick, or agents missing)."""
-        n = self.sc.n
+        """Take a world state; False when it is not usable (an older tick of the same world run, or
+        agents missing). A new world epoch (the world restarted) starts the tick count afresh."""
+        n = self.n
+        if st.epoch != self.epoch:
+            self.epoch, self.tick = st.epoch, -1
         if st.tick <= self.tick or len(st.agents) < n:
             return False
         x = np.zeros((n, 2))
@@ -44,20 +67,44 @@ class View:
             return False
         if self.tick >= 0 and st.tick > self.tick and st.t > self.t:
             self.dt = (st.t - self.t) / (st.tick - self.tick)
-        self.x, self.t, self.tick = x, st.t, st.tick
+        self.x_all, self.t, self.tick = x, st.t, st.tick
+        self.x = x[list(self.team)]
         self.horizon = max(self.dt, st.cmd_ttl_s)
+        strays = list(self.strays)
+        if strays and (self._strays_at is None or float(np.max(np.abs(x[strays] - self._strays_at))) > STRAY_MOVE_M):
+            self._rebuild()
         return True
+
+    def set_team(self, team: tuple[int, ...]) -> None:
+        if team == self.team:
+            return
+        self.team = team
+        if self.x_all is not None:
+            self.x = self.x_all[list(team)]
+        self._rebuild()
 
     def on_obstacle_set(self, s: ObstacleSet) -> bool:
         """Adopt a newer obstacle set (rebuilding the controller's world); False if not newer."""
-        if s.revision <= self.revision and self.revision >= 0:
+        if s.revision <= self.revision and self.revision >= 0 and s.epoch == self.obstacle_epoch:
             return False
+        self.obstacle_epoch = s.epoch  # a restarted world counts revisions afresh
         boxes = tuple(to_box(o) for o in s.obstacles)
-        world = World(self.sc.world.bounds, boxes, self.sc.world.robot)
-        self.model = dataclasses.replace(self.model, world=world)
         self.obstacles = {b.id: b for b in boxes}
         self.revision = s.revision
+        self._rebuild()
         return True
+
+    def stray_boxes(self) -> tuple[Box, ...]:
+        """The robots outside the team as obstacle boxes (where they stand now)."""
+        if self.x_all is None:
+            return ()
+        return robot_boxes(self.strays, self.x_all, self.sc.world.robot)
+
+    def _rebuild(self) -> None:
+        strays = list(self.strays)
+        self._strays_at = None if self.x_all is None or not strays else self.x_all[strays].copy()
+        world = World(self.sc.world.bounds, (*self.obstacles.values(), *self.stray_boxes()), self.sc.world.robot)
+        self.model = dataclasses.replace(self.model, world=world)
 
     def changed_since(self, before: dict[str, Box]) -> tuple[Box, ...]:
         """Obstacles added or changed since the snapshot `before` (id -> box)."""
@@ -65,7 +112,7 @@ class View:
 
 
 def check_reference(ref: Reference, n: int) -> str | None:
-    """Why a reference cannot be used by this team, or None."""
-    if len(ref.agents) != n or ref.agents != tuple(range(n)):
-        return f"reference {ref.plan_id} is for agents {list(ref.agents)[:8]}..., this team is 0..{n - 1}"
+    """Why a reference cannot be used by a team of at most n agents (ids 0..n-1), or None."""
+    if not ref.agents or ref.agents[0] != 0 or max(ref.agents) >= n:
+        return f"reference {ref.plan_id} is for agents {list(ref.agents)[:8]}, this team has ids 0..{n - 1}"
     return None

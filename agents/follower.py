@@ -94,6 +94,10 @@ class Follower:
         if st.plan_id != ref.plan_id:
             self.holding_reason = f"reference {st.plan_id} not received yet"
             return None
+        if self.id not in ref.agents:
+            self.holding_reason = f"not in the team of plan {ref.plan_id} (waiting for the leader to take me back)"
+            return None
+        self.view.set_team(ref.agents)
         return self.offsets[min(st.waypoint, len(self.offsets) - 1)]
 
     def _on_state(self, ws: WorldState) -> None:
@@ -103,7 +107,11 @@ class Follower:
             x = self.view.x
             assert x is not None
             tau = self.target()
-            u = np.zeros(2) if tau is None else follower_command(self.id, x, tau, self.view.model, self.view.horizon)
+            u = np.zeros(2)
+            if tau is not None:
+                x = self.view.x  # the team's positions: the team may have changed with the plan
+                assert x is not None
+                u = follower_command(self.view.team.index(self.id), x, tau, self.view.model, self.view.horizon)
             tick = self.view.tick
             plan_id = self.ref.plan_id if tau is not None and self.ref is not None else ""
         self.bus.put(self.cmd_key, VelocityCommand(self.id, tick, (float(u[0]), float(u[1])), plan_id))

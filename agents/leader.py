@@ -23,6 +23,7 @@ from formation.geometry import Box, World
 from formation.mission import Tracker, TrackStep, near_path, plan_conflict, safe_command
 from formation.scenario import Scenario
 from formation.shapes import from_offsets
+from formation.team import closest_formation, robot_boxes, team_of
 from protocol.bus import Bus
 from protocol.codec import decode_as, encode
 from protocol.convert import plan_request, reference_arrays, reference_from_reply, to_obstacle
@@ -39,6 +40,7 @@ from protocol.messages import (
 )
 
 log = logging.getLogger("formation.leader")
+WORLD_JUMP_M = 1.0  # a restarted world that puts a robot this far from where it was: replan from there
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,7 @@ class LeaderOptions:
     retry_s: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0, 8.0)  # backoff after a failed request (wall s)
     removal_radius: float = 3.0  # a removed obstacle this close to the rest of the path triggers a replan
     status_period_s: float = 0.4
+    join_wait_s: float = 10.0  # wall seconds the first plan waits for missing followers, then plans without them
 
 
 class Leader:
@@ -72,6 +75,11 @@ class Leader:
         self._last_status: tuple[str, str, int] | None = None
         self._status_at = 0.0
         self._last_plan_t = 0.0
+        self._retry_now = threading.Event()  # a planner came back: stop backing off
+        self._ready_since: float | None = None  # when world, planner and obstacle set were first all there
+        self._req_team: tuple[int, ...] = ()
+        # plan ids are unique across leader restarts: followers tell a new plan from one they hold
+        self._incarnation = f"{int(time.time() * 1000) % 10**8:08d}"
         self.plans = 0
         k = bus.keys
         self.ref_pub = bus.publisher(k.reference)
@@ -91,10 +99,26 @@ class Leader:
         with self._lock:
             if role == "follower" and ident.isdigit():
                 (self.followers_alive.add if alive else self.followers_alive.discard)(int(ident))
+                self._check_team(f"follower {ident} {'joined' if alive else 'lost'}", joined=alive)
             elif role == "world":
                 self.world_alive = alive
+                if alive:
+                    self._check_team("world back", joined=True)
             elif role == "planner":
                 self.planner_alive = alive
+                if alive:
+                    self._retry_now.set()
+
+    def _check_team(self, why: str, joined: bool) -> None:
+        """Replan when the live followers differ from the plan's team. Not while the world is away:
+        when everything vanishes at once it is this process's own link (or the router), not the team."""
+        if self.tracker is None or not self.world_alive or self.state in ("reached", "failed"):
+            return
+        want = team_of(self.sc.n, self.followers_alive)
+        if want != self.view.team:
+            # a lost follower stops where it is: hold until the plan for the others is there;
+            # a follower that joins stands still meanwhile: keep going and switch when the plan is ready
+            self.request_plan(f"{why}: team {list(self.view.team)} -> {list(want)}", background=joined)
 
     def _on_get_reference(self, query: Any) -> None:
         with query:
@@ -141,10 +165,16 @@ class Leader:
 
     def _on_state(self, ws: WorldState) -> None:
         with self._lock:
+            epoch, before = self.view.epoch, self.view.x
             if not self.view.on_state(ws):
                 return
             x = self.view.x
             assert x is not None
+            if epoch not in (-1, ws.epoch) and before is not None and self.tracker is not None:
+                jump = float(np.max(np.linalg.norm(x - before, axis=1)))
+                log.warning("the world restarted (epoch %d); the team is %.2f m from where it was", ws.epoch, jump)
+                if jump > WORLD_JUMP_M:
+                    self.request_plan(f"the world restarted and the team moved {jump:.1f} m", background=False)
             u = np.zeros(2)
             if self.state == "idle" and self._team_ready():
                 self.request_plan("initial plan", background=False)
@@ -182,17 +212,23 @@ class Leader:
         self.bus.put(self.bus.keys.cmd(0), VelocityCommand(0, tick, (float(u[0]), float(u[1])), plan_id))
 
     def _team_ready(self) -> bool:
-        missing = set(range(1, self.sc.n)) - self.followers_alive
-        if missing:
-            self.detail = f"waiting for followers {sorted(missing)}"
-            return False
         if not self.planner_alive:
             self.detail = "waiting for the planner"
             return False
         if self.view.revision < 0:
             self.detail = "waiting for the world's obstacle set"
             return False
-        return self.view.x is not None
+        if self.view.x is None:
+            return False
+        now = time.monotonic()
+        self._ready_since = self._ready_since or now
+        missing = set(range(1, self.sc.n)) - self.followers_alive
+        if missing and now - self._ready_since < self.opts.join_wait_s:
+            self.detail = f"waiting for followers {sorted(missing)} ({self.opts.join_wait_s - (now - self._ready_since):.0f} s more)"
+            return False
+        if missing:
+            log.warning("followers %s did not come within %.0f s: planning without them", sorted(missing), self.opts.join_wait_s)
+        return True
 
     def _set(self, state: str, detail: str) -> None:
         if state != self.state:
@@ -224,13 +260,21 @@ class Leader:
                 gen, snapshot, revision = self._want_gen, dict(self.view.obstacles), self.view.revision
             if req is None:
                 self.fetch_obstacles()
+                self.bus.stop.wait(0.2)
                 continue
+            if isinstance(req, str):  # no request possible for this team
+                with self._lock:
+                    self._set("holding", req)
+                log.warning("cannot plan: %s", req)
+                self._wait_retry(self.opts.retry_s[-1])
+                continue
+            team = self._req_team
             t0 = time.monotonic()
             out = self._ask(req)
             with self._lock:
                 if isinstance(out, PlanReply):
                     failures = 0
-                    self._adopt(out, time.monotonic() - t0, revision)
+                    self._adopt(out, time.monotonic() - t0, revision, team)
                     # obstacles that changed while the planner worked: the plan never saw them
                     late = self.view.changed_since(snapshot)
                     why = self._conflict_with(late)
@@ -254,22 +298,42 @@ class Leader:
                     continue
             delay = self.opts.retry_s[min(failures, len(self.opts.retry_s) - 1)]
             failures += 1
-            self.bus.stop.wait(delay)
+            self._wait_retry(delay)
 
-    def _make_request(self) -> PlanRequest | None:
-        x = self.view.x
-        if x is None or self.view.revision < 0:
+    def _wait_retry(self, delay: float) -> None:
+        """Back off for `delay` wall seconds, or less when a planner (re)appears or the process stops."""
+        self._retry_now.clear()
+        end = time.monotonic() + delay
+        while not self.bus.stop.is_set() and time.monotonic() < end:
+            if self._retry_now.wait(min(0.2, max(0.0, end - time.monotonic()))):
+                return
+
+    def _make_request(self) -> PlanRequest | str | None:
+        """The request for the team as it is now (leader and live followers), from where it stands;
+        None while positions or obstacles are unknown, a reason when no request is possible."""
+        x_all = self.view.x_all
+        if x_all is None or self.view.revision < 0:
             return None
+        team = team_of(self.sc.n, self.followers_alive)
+        try:
+            sc = self.sc.for_team(len(team))
+        except ValueError as e:
+            return str(e)
+        x = x_all[list(team)]
         self._seq += 1
-        start_form = None
-        if self.tracker is not None and self.ref is not None:
+        if self.tracker is not None and self.ref is not None and team == self.view.team:
             wp = self.ref.waypoints[self.tracker.index]
             start_form = from_offsets(wp.formation, np.asarray(wp.offsets))
-        obstacles = tuple(to_obstacle(b) for b in self.view.obstacles.values())
+        else:  # a new team, or a leader (re)started while the team may be under way: where they stand
+            m = sc.model
+            start_form = closest_formation(sc.library, x, m.safety, m.world.robot, sc.min_scale, sc.planner.astar.scales)
+        strays = [i for i in range(self.sc.n) if i not in team]
+        boxes = (*self.view.obstacles.values(), *robot_boxes(strays, x_all, self.sc.world.robot))
+        self._req_team = team
         return plan_request(
-            self.sc,
-            f"{self.bus.keys.fleet}-{self._seq}",
-            obstacles,
+            sc,
+            f"{self.bus.keys.fleet}-{self._incarnation}-{self._seq}",
+            tuple(to_obstacle(b) for b in boxes),
             (float(x[0, 0]), float(x[0, 1])),
             x[1:],
             start_form,
@@ -292,11 +356,14 @@ class Leader:
                 return f"unreadable planner reply ({e})"
         return "no planner answered" if not self.planner_alive else f"the planner did not answer within {req.time_limit_s + 5.0:.0f} s"
 
-    def _adopt(self, reply: PlanReply, took_s: float, revision: int) -> None:
+    def _adopt(self, reply: PlanReply, took_s: float, revision: int, team: tuple[int, ...]) -> None:
         self.plans += 1
         plan_id = reply.request_id
-        ref = reference_from_reply(plan_id, revision, reply)
+        ref = reference_from_reply(plan_id, revision, reply, team)
         lead, offs = reference_arrays(ref)
+        if team != self.view.team:
+            log.info("team is now %s", list(team))
+        self.view.set_team(team)
         self.ref = ref
         self.tracker = Tracker(lead, offs, self.view.model, start_index=1 if len(lead) > 1 else 0)
         self._conflict = None

@@ -5,6 +5,7 @@ Pure: `loads(text, source)` parses text; reading the file is the caller's job.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, field, fields
@@ -38,6 +39,25 @@ class PlannerSettings:
     rrtstar: RRTStarOptions = field(default_factory=RRTStarOptions)
 
 
+@dataclass(frozen=True)
+class Recipe:
+    """How a library formation was made, so it can be rebuilt for a smaller team: a library shape
+    (`shape`, `spacing`, `yaw`), or explicit offsets (the first m rows are kept)."""
+
+    name: str
+    shape: str | None = None
+    spacing: float = 1.0
+    yaw: float = 0.0
+    offsets: tuple[tuple[float, float], ...] = ()
+
+    def build(self, m: int) -> Formation:
+        if self.shape is not None:
+            return make(self.shape, m, self.spacing, self.yaw, name=self.name)
+        if m > len(self.offsets):
+            raise ValueError(f"formation {self.name!r} lists {len(self.offsets)} offsets, fewer than {m} agents")
+        return from_offsets(self.name, [list(o) for o in self.offsets[:m]])
+
+
 @dataclass(frozen=True, eq=False)
 class Scenario:
     name: str
@@ -52,6 +72,7 @@ class Scenario:
     goal_tolerance: float
     min_scale: float
     planner: PlannerSettings
+    recipes: tuple[Recipe, ...] = ()  # one per library formation, in library order
 
     @property
     def world(self) -> World:
@@ -60,6 +81,38 @@ class Scenario:
     @property
     def n(self) -> int:
         return self.library[0].n
+
+    def for_team(self, m: int) -> Scenario:
+        """The same mission for a team of m <= n agents (followers lost): every library formation
+        rebuilt for m agents, those no longer valid dropped. m = 1 leaves the leader alone in a
+        one-slot formation. ValueError when no formation fits m agents."""
+        if m == self.n:
+            return self
+        if not 1 <= m <= self.n:
+            raise ValueError(f"a team of {m} agents is not possible for scenario {self.name!r} (1..{self.n})")
+        if m == 1:
+            solo = from_offsets(self.start_formation, [[0.0, 0.0]])
+            return dataclasses.replace(self, library=(solo,), goal_formation=None, recipes=())
+        library, why = [], []
+        for rc in self.recipes:
+            try:
+                f = rc.build(m)
+                validate(f, self.model.safety, self.world.robot)
+                library.append(f)
+            except ValueError as e:
+                why.append(str(e))
+        if not library:
+            raise ValueError(f"no formation of scenario {self.name!r} is valid for {m} agents: {'; '.join(why) or 'no recipes'}")
+        names = [f.name for f in library]
+        start = self.start_formation if self.start_formation in names else names[0]
+        goal = self.goal_formation if self.goal_formation in names else None
+        return dataclasses.replace(
+            self,
+            library=tuple(library),
+            start_formation=start,
+            goal_formation=goal,
+            recipes=tuple(rc for rc in self.recipes if rc.name in names),
+        )
 
     def problem(self, start: tuple[float, float] | None = None, followers: Any = None) -> Problem:
         return Problem(
@@ -263,6 +316,7 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
     spacing = r.num(ft, "spacing", "formations.", safety.d_c, lo=0, lo_open=True)
     min_scale = r.num(ft, "min_scale", "formations.", 1.0, lo=0, lo_open=True, hi=1.0)
     defined: dict[str, Formation] = {}
+    recipe: dict[str, Recipe] = {}
     draw = ft.get("define", [])
     if not isinstance(draw, list):
         raise r.fail("formations.define", "must be a list of tables")
@@ -282,12 +336,14 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
                         where + ".offsets",
                         f"must list {n} [dx, dy] pairs (team.n = {n}), got {len(offs) if isinstance(offs, list) else offs!r}",
                     )
-                f = from_offsets(fname, [list(r.vec(o, 2, f"{where}.offsets")) for o in offs])
+                rows = [r.vec(o, 2, f"{where}.offsets") for o in offs]
+                f = from_offsets(fname, [list(o) for o in rows])
+                recipe[fname] = Recipe(fname, offsets=tuple((o[0], o[1]) for o in rows))
             else:
                 shape = r.string(fd, "shape", where + ".")
-                f = make(
-                    shape, n, r.num(fd, "spacing", where + ".", spacing, lo=0, lo_open=True), r.num(fd, "yaw", where + ".", 0.0), name=fname
-                )
+                sp, yaw = r.num(fd, "spacing", where + ".", spacing, lo=0, lo_open=True), r.num(fd, "yaw", where + ".", 0.0)
+                f = make(shape, n, sp, yaw, name=fname)
+                recipe[fname] = Recipe(fname, shape, sp, yaw)
         except ScenarioError:
             raise
         except ValueError as e:
@@ -302,6 +358,7 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
             f = defined[a]
         elif a in SHAPES:
             f = make(a, n, spacing)
+            recipe[a] = Recipe(a, a, spacing)
         else:
             raise r.fail(
                 "formations.allowed",
@@ -367,4 +424,5 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
         goal_tolerance,
         min_scale,
         planner,
+        tuple(recipe[f.name] for f in library),
     )

@@ -84,6 +84,12 @@ def add_role_parsers(sub: argparse._SubParsersAction) -> None:
                 help="tick only when every agent answered [FORMATION_LOCKSTEP=1|true]",
             )
             p.add_argument(
+                "--state",
+                default=_env("FORMATION_STATE"),
+                metavar="FILE",
+                help="keep a snapshot here and resume from it after a restart (delete it to start afresh) [FORMATION_STATE]",
+            )
+            p.add_argument(
                 "--max-time",
                 type=_num(float, "FORMATION_MAX_TIME"),
                 default=_env("FORMATION_MAX_TIME", "inf"),
@@ -189,7 +195,8 @@ def _role_main(args: argparse.Namespace, role: str, ident: int, bus: Bus, sc: Sc
     if role == "world":
         from world_sim import world
 
-        opts = world.WorldOptions(rate_hz=args.rate, speed=args.speed, lockstep=lockstep, max_time_s=args.max_time)
+        state = Path(args.state) if args.state else None
+        opts = world.WorldOptions(rate_hz=args.rate, speed=args.speed, lockstep=lockstep, max_time_s=args.max_time, state_file=state)
         return lambda: world.run(bus, sc, opts)
     if role == "leader":
         from agents import leader

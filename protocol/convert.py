@@ -196,11 +196,14 @@ def reply_from_result(request_id: str, result: PlanResult) -> PlanReply | PlanEr
     return PlanReply(request_id, result.algorithm, wps, {k: v for k, v in cost.items() if math.isfinite(v)}, stats)
 
 
-def reference_from_reply(plan_id: str, revision: int, reply: PlanReply) -> Reference:
+def reference_from_reply(plan_id: str, revision: int, reply: PlanReply, agents: tuple[int, ...] | None = None) -> Reference:
+    """The Reference of a plan for the team `agents` (ids in slot order, leader first; default 0..N-1)."""
     n = len(reply.waypoints[0].offsets)
+    if agents is not None and len(agents) != n:
+        raise ValueError(f"a plan for {n} agents cannot drive the team {list(agents)}")
     wps = tuple(RefWaypoint(w.leader, w.formation, w.offsets, w.scale) for w in reply.waypoints)
     plan_time = reply.stats.get("service_s", reply.stats.get("time_s", 0.0))  # the planner's whole time for the request
-    return Reference(plan_id, revision, tuple(range(n)), wps, float(plan_time))
+    return Reference(plan_id, revision, agents if agents is not None else tuple(range(n)), wps, float(plan_time))
 
 
 def reference_arrays(ref: Reference) -> tuple[np.ndarray, np.ndarray]:

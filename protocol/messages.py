@@ -190,9 +190,16 @@ class ObstacleSet(Message):
     revision: int
     obstacles: tuple[Obstacle, ...]
     bounds: tuple[Vec, Vec]
+    epoch: int = 0  # added: the world run this revision counts in (WorldState.epoch)
 
     def to_wire(self) -> dict[str, Any]:
-        return {**self._head(), "revision": self.revision, "obstacles": [o.to_wire() for o in self.obstacles], "bounds": _l(self.bounds)}
+        return {
+            **self._head(),
+            "revision": self.revision,
+            "obstacles": [o.to_wire() for o in self.obstacles],
+            "bounds": _l(self.bounds),
+            "epoch": self.epoch,
+        }
 
     @classmethod
     def from_wire(cls, d: dict[str, Any]) -> ObstacleSet:
@@ -200,6 +207,7 @@ class ObstacleSet(Message):
             _int(_get(d, "revision", ""), "revision"),
             _obstacles(_get(d, "obstacles", ""), "obstacles"),
             _bounds(_get(d, "bounds", ""), "bounds"),
+            _int(d.get("epoch", 0), "epoch"),
         )
 
 
@@ -234,6 +242,7 @@ class WorldState(Message):
     tick: int
     agents: tuple[AgentState, ...]
     cmd_ttl_s: float = 0.1  # added: simulated seconds a command is applied before it counts as stale
+    epoch: int = 0  # added: the world's run; a restarted world counts up, and its ticks start afresh
 
     def to_wire(self) -> dict[str, Any]:
         return {
@@ -242,6 +251,7 @@ class WorldState(Message):
             "tick": self.tick,
             "agents": [{"id": a.id, "p": list(a.p), "vel": list(a.vel)} for a in self.agents],
             "cmd_ttl_s": self.cmd_ttl_s,
+            "epoch": self.epoch,
         }
 
     @classmethod
@@ -255,6 +265,7 @@ class WorldState(Message):
             _int(_get(d, "tick", ""), "tick"),
             tuple(agents),
             _num(d.get("cmd_ttl_s", 0.1), "cmd_ttl_s", 0.0, 10.0),
+            _int(d.get("epoch", 0), "epoch"),
         )
 
 

@@ -4,19 +4,27 @@ Single-integrator robots with the speed limit, integrated at a fixed rate (50 Hz
 time, `speed` times faster, or in lock step (a tick only when every live agent has answered the
 last state, for deterministic tests). A robot whose command is stale is stopped. Obstacles arrive by
 put/delete on `world/obstacles/<id>`; every change republishes `world/obstacle_set` with a new
-revision. Collisions (FCL: robot boxes vs obstacle boxes and vs each other) and the goal are
-published as events.
+revision (and again every second, for late joiners). Collisions (FCL: robot boxes vs obstacle
+boxes and vs each other) and the goal are published as events.
+
+Restarts: every start is a new `epoch` (its start time in ms, carried by WorldState and
+ObstacleSet) so agents take its ticks and revisions afresh. With a state file the world saves a
+snapshot (time, tick, positions, obstacles) every few ticks and on every obstacle change, and a
+restarted world resumes from it; without one it starts from the scenario.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 
 from formation.geometry import Box, FclWorld, World
@@ -25,7 +33,7 @@ from formation.scenario import Scenario
 from protocol.bus import Bus
 from protocol.codec import encode
 from protocol.convert import to_box, to_obstacle
-from protocol.messages import AgentState, Obstacle, ObstacleSet, VelocityCommand, WorldEvent, WorldState
+from protocol.messages import AgentState, DecodeError, Obstacle, ObstacleSet, VelocityCommand, WorldEvent, WorldState
 
 log = logging.getLogger("formation.world")
 
@@ -38,6 +46,13 @@ class WorldOptions:
     stale_s: float = 0.1  # simulated seconds a command is applied; after that the robot stops
     lockstep_wait_s: float = 2.0  # wall seconds to wait for slow agents in lock step before ticking anyway
     max_time_s: float = math.inf  # simulated seconds, then the world exits
+    state_file: Path | None = None  # snapshot kept here; a restarted world resumes from it
+    snapshot_every_s: float = 0.2  # simulated seconds between snapshots
+    obstacle_set_period_s: float = 1.0  # wall seconds between republications of the obstacle set
+
+
+class SnapshotError(ValueError):
+    """A state file that cannot be resumed from (names the file and the reason)."""
 
 
 class WorldSim:
@@ -60,6 +75,10 @@ class WorldSim:
         self._touching: set[tuple[int, ...]] = set()
         self.collision_count = 0
         self.goal_reached = False
+        self.epoch = int(time.time() * 1000)
+        self.resumed = False
+        if opts.state_file is not None and opts.state_file.exists():
+            self._resume(opts.state_file)
         self._rebuild()
         k = bus.keys
         self.state_pub = bus.publisher(k.state, express=True)
@@ -76,11 +95,49 @@ class WorldSim:
 
     def obstacle_set(self) -> ObstacleSet:
         b = self.sc.world.bounds
-        return ObstacleSet(self.revision, tuple(to_obstacle(o) for o in self.obstacles.values()), ((b[0][0], b[0][1]), (b[1][0], b[1][1])))
+        obstacles = tuple(to_obstacle(o) for o in self.obstacles.values())
+        return ObstacleSet(self.revision, obstacles, ((b[0][0], b[0][1]), (b[1][0], b[1][1])), self.epoch)
+
+    # --- snapshots ------------------------------------------------------------------------------
+    def save_snapshot(self, state: WorldState | None = None) -> None:
+        """Write the state file atomically (a crash mid-write leaves the previous snapshot)."""
+        path = self.opts.state_file
+        if path is None:
+            return
+        st = state or self.state()
+        doc = {"scenario": self.sc.name, "epoch": self.epoch, "state": st.to_wire(), "obstacle_set": self.obstacle_set().to_wire()}
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_bytes(msgpack.packb(doc, use_bin_type=True))
+        os.replace(tmp, path)
+
+    def _resume(self, path: Path) -> None:
+        def bad(reason: str) -> SnapshotError:
+            return SnapshotError(f"state file {path}: {reason}; delete it to start the scenario afresh")
+
+        try:
+            doc = msgpack.unpackb(path.read_bytes(), raw=False)
+            if not isinstance(doc, dict):
+                raise bad("not a snapshot")
+            st, obs = WorldState.from_wire(doc["state"]), ObstacleSet.from_wire(doc["obstacle_set"])
+        except (OSError, ValueError, KeyError, TypeError, msgpack.UnpackException) as e:
+            raise bad(f"unreadable ({type(e).__name__}: {e})") from None
+        except DecodeError as e:
+            raise bad(str(e)) from None
+        if doc.get("scenario") != self.sc.name or len(st.agents) != self.n:
+            theirs = f"scenario {doc.get('scenario')!r} with {len(st.agents)} agents"
+            raise bad(f"it is of {theirs}, this world runs {self.sc.name!r} with {self.n}")
+        for a in st.agents:
+            self.x[a.id] = a.p
+        self.t, self.tick = st.t, st.tick
+        self.obstacles = {o.id: to_box(o) for o in obs.obstacles}
+        self.revision = obs.revision + 1
+        self.resumed = True
+        log.info("resumed from %s: t = %.2f s, tick %d, %d obstacles", path, self.t, self.tick, len(self.obstacles))
 
     def _changed(self, kind: str, oid: str) -> None:
         self.revision += 1
         self._rebuild()
+        self.save_snapshot()
         self.bus.put(self.bus.keys.obstacle_set, self.obstacle_set())
         under = [i for i in range(self.n) if self.fcl.collides(self.x[i])]
         detail = f"obstacle {oid!r}, revision {self.revision}"
@@ -125,6 +182,8 @@ class WorldSim:
         if not 0 <= cmd.id < self.n:
             return self.bus.drop(key, f"agent {cmd.id} does not exist (this world has {self.n})")
         with self._lock:
+            if cmd.tick > self.tick:  # from a world run before a restart, or a lie: never applied
+                return self.bus.drop(key, f"command of agent {cmd.id} for tick {cmd.tick}, which has not happened (now {self.tick})")
             prev = self.cmds.get(cmd.id)
             if prev is None or cmd.tick >= prev[0]:
                 self.cmds[cmd.id] = (cmd.tick, np.array(cmd.u, dtype=float))
@@ -153,7 +212,7 @@ class WorldSim:
     def state(self) -> WorldState:
         pv = zip(self.x.tolist(), self.vel.tolist(), strict=True)
         agents = tuple(AgentState(i, (p[0], p[1]), (v[0], v[1])) for i, (p, v) in enumerate(pv))
-        return WorldState(self.t, self.tick, agents, self.opts.stale_s)
+        return WorldState(self.t, self.tick, agents, self.opts.stale_s, self.epoch)
 
     def step(self) -> None:
         stale_ticks = max(1, math.ceil(self.opts.stale_s / self.dt))
@@ -177,11 +236,18 @@ class WorldSim:
                 self.goal_reached = True
                 self.event("goal_reached", (0,), f"leader at ({self.x[0, 0]:.2f}, {self.x[0, 1]:.2f}), t = {self.t:.2f} s")
             state = self.state()
+            if self.tick % self._snapshot_ticks == 0:
+                self.save_snapshot(state)
         self.state_pub.put(encode(state))
+
+    @property
+    def _snapshot_ticks(self) -> int:
+        return max(1, round(self.opts.snapshot_every_s / self.dt))
 
     def run(self) -> int:
         period = self.dt / self.opts.speed
         self.bus.put(self.bus.keys.obstacle_set, self.obstacle_set())
+        set_at = time.monotonic()
         # tick 0 is the initial state
         with self._lock:
             state = self.state()
@@ -209,6 +275,11 @@ class WorldSim:
                 self.bus.stop.wait(delay)
             next_t = max(next_t + period, time.monotonic() - period)
             self.step()
+            if time.monotonic() - set_at >= self.opts.obstacle_set_period_s:
+                set_at = time.monotonic()
+                with self._lock:
+                    s = self.obstacle_set()
+                self.bus.put(self.bus.keys.obstacle_set, s)
         return 0
 
     def _missing(self) -> set[int]:
@@ -216,7 +287,11 @@ class WorldSim:
 
 
 def run(bus: Bus, sc: Scenario, opts: WorldOptions) -> int:
-    sim = WorldSim(bus, sc, opts)
+    try:
+        sim = WorldSim(bus, sc, opts)
+    except SnapshotError as e:
+        log.error("%s", e)
+        return 2
     log.info(
         "world %r: %d agents, %d obstacles, %.0f Hz x%.1f%s",
         sc.name,

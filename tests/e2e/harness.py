@@ -31,6 +31,7 @@ class Seen:
     states: list[tuple[float, np.ndarray]] = field(default_factory=list)
     cmd_plan: dict[int, tuple[str, float]] = field(default_factory=dict)  # agent -> (plan_id, wall time first seen)
     obstacle_sets: list[ObstacleSet] = field(default_factory=list)
+    cmds: list[tuple[float, int, float]] = field(default_factory=list)  # (wall time, agent, speed commanded)
 
 
 class Observer:
@@ -55,6 +56,7 @@ class Observer:
 
     def _on_cmd(self, _k: str, c: VelocityCommand) -> None:
         with self.cond:
+            self.seen.cmds.append((time.monotonic(), c.id, float(np.hypot(*c.u))))
             cur = self.seen.cmd_plan.get(c.id)
             if cur is None or cur[0] != c.plan_id:
                 self.seen.cmd_plan[c.id] = (c.plan_id, time.monotonic())

@@ -1,0 +1,58 @@
+"""Team membership: who is in the formation, what the others are to it, and which formation the
+team stands in. Pure (no clocks, no bus).
+
+When a follower is lost its robot stays where it stopped: to the team it is an obstacle of the
+robot's size (`robot_boxes`), to the planner too. A leader that starts while the team is already
+under way plans from the formation the team stands in (`closest_formation`), not from the start
+formation of the scenario.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+
+from formation.geometry import Box
+from formation.params import Robot, Safety
+from formation.planning.prediction import assign_slots
+from formation.shapes import Formation, scales_for
+
+Array = np.ndarray
+STRAY_PREFIX = "robot-"  # obstacle ids of robots outside the team
+
+
+def robot_boxes(ids: Iterable[int], x_all: Array, robot: Robot) -> tuple[Box, ...]:
+    """The bodies of robots `ids` (positions x_all[id]) as obstacle boxes standing on the ground."""
+    h = robot.size[2]
+    return tuple(
+        Box(f"{STRAY_PREFIX}{i}", (float(x_all[i, 0]), float(x_all[i, 1]), h / 2), (robot.size[0], robot.size[1], h), 0.0) for i in ids
+    )
+
+
+def team_of(n: int, alive_followers: Iterable[int]) -> tuple[int, ...]:
+    """The leader and the live followers of a team of n, in id order."""
+    return (0, *sorted({int(i) for i in alive_followers if 1 <= int(i) < n}))
+
+
+def closest_formation(
+    library: tuple[Formation, ...], x: Array, safety: Safety, robot: Robot, min_scale: float, count: int = 5
+) -> Formation:
+    """The library formation (at one of its allowed scales) the team x (m, 2; leader first) stands
+    closest to: least sum of squared distances from each robot to its slot, slots assigned to
+    minimise that sum. Ties go to the earlier formation and the larger scale."""
+    if not library:
+        raise ValueError("an empty formation library has no closest formation")
+    x = np.asarray(x, dtype=float)
+    best: tuple[float, Formation] | None = None
+    for f in library:
+        if f.n != x.shape[0]:
+            raise ValueError(f"formation {f.name!r} has {f.n} slots, the team {x.shape[0]} robots")
+        for s in scales_for(f, safety, robot, min_scale, count):
+            g = f if s == 1.0 else f.scaled(s)
+            tau = assign_slots(x, g.offsets)
+            err = float(np.sum((x - x[0] - tau) ** 2))
+            if best is None or err < best[0] - 1e-9:
+                best = (err, g)
+    assert best is not None
+    return best[1]

@@ -1,0 +1,143 @@
+"""A system started role by role (not by `formation run`), so a test can kill any process and
+start it again with the same command line, and watch what the others do meanwhile."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from formation.scenario import Scenario
+from launcher.plan_cmd import load_scenario
+from launcher.run_cmd import _die_with_parent, free_port
+from tests.e2e.harness import ROOT, Observer
+
+ROLE_ORDER = ("router", "world", "planner", "recorder", "follower", "leader")
+
+
+class Fleet:
+    """Router, world, planner, recorder, followers and leader as separate processes on a free
+    loopback port and a fresh fleet name; `kill`/`start` by process name ("world", "follower-3")."""
+
+    def __init__(self, scenario: str, tmp: Path, speed: float = 2.0, world_state: bool = True) -> None:
+        self.path = ROOT / "scenarios" / f"{scenario}.toml"
+        self.sc: Scenario = load_scenario(str(self.path))
+        self.tmp = tmp
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.fleet = "flt" + uuid.uuid4().hex[:6]
+        self.rrd = tmp / f"{self.fleet}.rrd"
+        self.speed = speed
+        self.state_file = tmp / f"{self.fleet}-world.msgpack" if world_state else None
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.starts: dict[str, int] = {}
+        self.observer: Observer | None = None
+        self.lost: dict[tuple[str, str], float] = {}  # (role, id) -> monotonic time the observer saw the token go
+        self.joined: dict[tuple[str, str], float] = {}
+        self._lock = threading.Lock()
+
+    # --- processes ------------------------------------------------------------------------------
+    def command(self, name: str) -> list[str]:
+        role, _, ident = name.partition("-")
+        flag = ["-l", self.endpoint] if role == "router" else ["-e", self.endpoint]
+        cmd = [sys.executable, "-m", "launcher.cli", role, *flag, "--fleet", self.fleet]
+        if role not in ("router", "planner"):
+            cmd += ["--scenario", str(self.path)]
+        if role == "world":
+            cmd += ["--speed", str(self.speed)] + (["--state", str(self.state_file)] if self.state_file else [])
+        if role == "recorder":
+            cmd += ["--rrd", str(self.rrd), "--run-id", self.fleet]
+        if role == "follower":
+            cmd += ["--id", ident]
+        return cmd
+
+    def names(self) -> list[str]:
+        return ["router", "world", "planner", "recorder", *(f"follower-{k}" for k in range(1, self.sc.n)), "leader"]
+
+    def start(self, name: str) -> subprocess.Popen[bytes]:
+        n = self.starts.get(name, 0) + 1
+        self.starts[name] = n
+        log = open(self.tmp / f"{self.fleet}-{name}-{n}.log", "wb")  # noqa: SIM115 - the child owns it
+        env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1", RERUN_TELEMETRY_ENABLED="false")
+        p = subprocess.Popen(
+            self.command(name),
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            cwd=ROOT,
+            env=env,
+            start_new_session=True,
+            preexec_fn=_die_with_parent,
+        )
+        log.close()
+        self.procs[name] = p
+        return p
+
+    def start_all(self) -> Observer:
+        self.start("router")
+        self.observer = Observer(self.endpoint, self.fleet)
+        self.observer.bus.watch_alive(self._on_alive)
+        for name in self.names()[1:]:
+            self.start(name)
+        return self.observer
+
+    def _on_alive(self, role: str, ident: str, alive: bool) -> None:
+        with self._lock:
+            (self.joined if alive else self.lost)[(role, ident)] = time.monotonic()
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> float:
+        """Signal the process; returns the monotonic time it was sent."""
+        p = self.procs[name]
+        t = time.monotonic()
+        p.send_signal(sig)
+        return t
+
+    def wait_exit(self, name: str, timeout: float) -> int:
+        return self.procs[name].wait(timeout=timeout)
+
+    def log(self, name: str) -> str:
+        n = self.starts.get(name, 1)
+        return "\n".join((self.tmp / f"{self.fleet}-{name}-{i}.log").read_text(errors="replace") for i in range(1, n + 1))
+
+    def logs_tail(self, lines: int = 12) -> str:
+        out = []
+        for name in self.procs:
+            text = self.log(name).splitlines()[-lines:]
+            out.append(f"--- {name}\n" + "\n".join(text))
+        return "\n".join(out)
+
+    def close(self) -> None:
+        if self.observer is not None:
+            self.observer.close()
+        order = sorted(self.procs, key=lambda nm: -ROLE_ORDER.index(nm.partition("-")[0]))
+        for name in order:
+            p = self.procs[name]
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    p.send_signal(signal.SIGTERM)
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=5)
+
+    # --- what happened ----------------------------------------------------------------------------
+    def min_pair_distance(self) -> float:
+        """Closest pair of robot centres over every world state the observer saw (all robots,
+        in the team or not)."""
+        assert self.observer is not None
+        best = float("inf")
+        for _t, x in list(self.observer.seen.states):
+            d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+            d[np.diag_indices(len(x))] = np.inf
+            best = min(best, float(d.min()))
+        return best

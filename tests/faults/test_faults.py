@@ -1,0 +1,180 @@
+"""Faults in a running system (every role its own process): a process killed with SIGKILL or
+SIGTERM, then started again. Ground truth for safety is the world's collision events and the
+world states an observer recorded. Every wait is bounded."""
+
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from protocol.messages import Obstacle
+from tests.e2e.harness import Seen
+from tests.faults.fleet import Fleet
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def _executing_at(wp: int):
+    return lambda s: s.statuses and s.statuses[-1].state == "executing" and s.statuses[-1].waypoint >= wp
+
+
+def _collisions(s: Seen) -> list[str]:
+    return [e.detail for e in s.events if e.kind == "collision"]
+
+
+@pytest.fixture
+def fleet(tmp_path: Path):
+    f = Fleet("narrow_passage", tmp_path, speed=2.0)
+    yield f
+    f.close()
+
+
+def test_follower_killed_leader_replans_for_the_rest_and_takes_it_back(fleet: Fleet) -> None:
+    obs = fleet.start_all()
+    n = fleet.sc.n
+    obs.wait_for(_executing_at(3), 90, "the leader under way")
+    first = obs.seen.references[-1]
+    assert first.agents == tuple(range(n))
+
+    t_kill = fleet.kill("follower-3")
+    obs.wait_for(lambda s: ("follower", "3") in fleet.lost, 5, "the observer to see follower 3's token go")
+    detect = fleet.lost[("follower", "3")] - t_kill
+    assert detect < 1.0, f"loss seen after {detect:.2f} s"
+    obs.wait_for(lambda s: any(e.kind == "agent_lost" and e.agents == (3,) for e in s.events), 5, "the world's agent_lost event")
+
+    smaller = obs.wait_for(
+        lambda s: next((r for r in reversed(s.references) if 3 not in r.agents), None), 60, "a reference for the team without follower 3"
+    )
+    assert smaller.agents == tuple(i for i in range(n) if i != 3)
+    assert all(len(w.offsets) == n - 1 for w in smaller.waypoints)
+    # the others follow that plan
+    obs.wait_for(
+        lambda s: all(s.cmd_plan.get(i, ("", 0))[0] == smaller.plan_id for i in smaller.agents), 20, "every team member on the plan"
+    )
+
+    fleet.start("follower-3")
+    back = obs.wait_for(
+        lambda s: next((r for r in reversed(s.references) if r.agents == tuple(range(n)) and r.plan_id != first.plan_id), None),
+        90,
+        "a reference that takes follower 3 back",
+    )
+    obs.wait_for(lambda s: s.cmd_plan.get(3, ("", 0))[0] == back.plan_id, 20, "follower 3 on the new plan")
+
+    obs.wait_for(lambda s: any(e.kind == "goal_reached" for e in s.events), 150, "the goal")
+    assert not _collisions(obs.seen), _collisions(obs.seen)
+    d_s = fleet.sc.model.safety.d_s
+    assert fleet.min_pair_distance() >= d_s - 1e-6, f"closest pair {fleet.min_pair_distance():.3f} m < d_s {d_s}"
+
+
+def _goal_without_collision(fleet: Fleet, timeout: float = 150) -> None:
+    obs = fleet.observer
+    assert obs is not None
+    obs.wait_for(lambda s: any(e.kind == "goal_reached" for e in s.events), timeout, "the goal")
+    assert not _collisions(obs.seen), _collisions(obs.seen)
+    d_s = fleet.sc.model.safety.d_s
+    assert fleet.min_pair_distance() >= d_s - 1e-6, f"closest pair {fleet.min_pair_distance():.3f} m < d_s {d_s}"
+
+
+def test_planner_killed_the_leader_keeps_its_plan_retries_and_replans_when_a_planner_is_back(fleet: Fleet) -> None:
+    obs = fleet.start_all()
+    obs.wait_for(_executing_at(3), 90, "the leader under way")
+    plan = obs.seen.references[-1].plan_id
+    fleet.kill("planner")
+    obs.wait_for(lambda s: ("planner", "0") in fleet.lost, 5, "the planner's token to go")
+    wp = obs.seen.statuses[-1].waypoint
+    obs.wait_for(_executing_at(wp + 3), 30, "the leader to keep executing without a planner")
+    assert obs.seen.statuses[-1].plan_id == plan
+
+    # now the plan needs changing: an obstacle ahead, and no planner to ask
+    box = Obstacle("while-no-planner", (12.0, 20.0, 1.0), (1.0, 1.0, 2.0))
+    obs.bus.put(obs.bus.keys.obstacle(box.id), box)
+    obs.wait_for(
+        lambda s: s.statuses[-1].state == "holding" and "no planner" in s.statuses[-1].detail, 30, "the leader holding: no planner"
+    )
+    fleet.start("planner")
+    key = ("planner", "0")
+    obs.wait_for(lambda s: key in fleet.joined and fleet.joined[key] > fleet.lost[key], 30, "a planner")
+    new = obs.wait_for(lambda s: next((r for r in s.references if r.obstacle_revision >= 1), None), 60, "a plan around the obstacle")
+    assert new.plan_id != plan
+    assert fleet.log("leader").count("no planner answered") >= 2, "the leader did not retry while the planner was away"
+    _goal_without_collision(fleet)
+
+
+def test_leader_killed_followers_hold_within_a_second_and_a_new_leader_resumes_from_where_the_team_stands(fleet: Fleet) -> None:
+    obs = fleet.start_all()
+    n = fleet.sc.n
+    obs.wait_for(_executing_at(8), 90, "the leader well under way")
+    t_kill = fleet.kill("leader")
+
+    def all_holding(s: Seen) -> float | None:
+        last: dict[int, tuple[float, float]] = {}
+        for t, i, v in s.cmds:
+            if t >= t_kill and i != 0:
+                last[i] = (t, v)
+        if len(last) == n - 1 and all(v == 0.0 for _t, v in last.values()):
+            return max(t for t, _v in last.values())
+        return None
+
+    held_at = obs.wait_for(all_holding, 5, "every follower commanding zero")
+    assert held_at - t_kill < 1.0, f"followers still moving {held_at - t_kill:.2f} s after the leader died"
+    where = obs.seen.states[-1][1][0].copy()
+
+    n_refs = len(obs.seen.references)
+    fleet.start("leader")
+    new = obs.wait_for(lambda s: s.references[n_refs] if len(s.references) > n_refs else None, 90, "a plan of the new leader")
+    start = new.waypoints[0].leader
+    assert abs(start[0] - where[0]) < 1.0 and abs(start[1] - where[1]) < 1.0, f"the new plan starts at {start}, the team stood at {where}"
+    _goal_without_collision(fleet)
+
+
+def test_world_killed_agents_stop_commanding_and_resume_when_it_returns(fleet: Fleet) -> None:
+    obs = fleet.start_all()
+    obs.wait_for(_executing_at(5), 90, "the leader under way")
+    t_kill = fleet.kill("world")
+    obs.wait_for(lambda s: ("world", "0") in fleet.lost, 5, "the world's token to go")
+    obs.wait_for(lambda s: s.cmds and time.monotonic() - s.cmds[-1][0] > 1.0, 10, "the agents to go quiet")
+    quiet_from = obs.seen.cmds[-1][0]
+    assert quiet_from - t_kill < 1.0, f"commands {quiet_from - t_kill:.2f} s after the world died"
+    before = obs.seen.states[-1]
+
+    fleet.start("world")
+    obs.wait_for(lambda s: s.cmds and s.cmds[-1][0] > quiet_from + 1.0, 30, "commands again")
+    resumed = obs.wait_for(lambda s: next((st for st in reversed(s.states) if st is not before and st[0] > 0), None), 10, "states")
+    jump = float(np.max(np.linalg.norm(resumed[1] - before[1], axis=1)))
+    assert jump < 1.0, f"the world resumed {jump:.2f} m from where the robots were"
+    _goal_without_collision(fleet)
+
+
+def test_router_killed_everything_reconnects_when_it_is_back(fleet: Fleet) -> None:
+    obs = fleet.start_all()
+    obs.wait_for(_executing_at(3), 90, "the leader under way")
+    fleet.kill("router")
+    fleet.wait_exit("router", 5)
+    n_cmds = len(obs.seen.cmds)
+    fleet.start("router")
+    obs.wait_for(lambda s: len(s.cmds) > n_cmds + 100, 60, "commands flowing through the new router")
+    _goal_without_collision(fleet)
+
+
+@pytest.mark.parametrize("name", ["world", "planner", "recorder", "follower-2", "leader", "router"])
+def test_sigterm_exits_cleanly_within_two_seconds(tmp_path: Path, name: str) -> None:
+    f = Fleet("narrow_passage", tmp_path, speed=2.0)
+    try:
+        obs = f.start_all()
+        obs.wait_for(_executing_at(2), 90, "the leader under way")
+        t = f.kill(name, signal.SIGTERM)
+        rc = f.wait_exit(name, 10)
+        took = time.monotonic() - t
+        assert rc == 0, f"{name} exited with {rc}:\n{f.log(name)[-2000:]}"
+        assert took < 2.0, f"{name} took {took:.2f} s to exit on SIGTERM"
+        if name == "recorder":
+            import rerun.chunk
+
+            paths = {str(p) for p in rerun.chunk.RrdReader(f.rrd).store().schema().entity_paths()}
+            assert "/world/robots" in paths and "/metrics/safety/min_pair_distance_m" in paths, sorted(paths)[:20]
+    finally:
+        f.close()
