@@ -48,6 +48,7 @@ RUN groupadd --gid 1000 formation \
 COPY --from=build /opt/venv /opt/venv
 WORKDIR /app
 COPY scenarios/ /app/scenarios/
-RUN mkdir -p /app/runs && chown formation:formation /app/runs
+# /app/state: the world's snapshot (a named volume in docker-compose.yml takes this owner)
+RUN mkdir -p /app/runs /app/state && chown formation:formation /app/runs /app/state
 USER formation:formation
 ENTRYPOINT ["formation"]

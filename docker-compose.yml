@@ -21,7 +21,8 @@
 #     command: ["follower", "--id", "7"]
 #
 # and for a smaller N remove the followers with ids >= N: a follower whose id is not in 1..N-1
-# exits with code 2, and the leader waits for every follower of the scenario before it plans.
+# exits with code 2. The leader waits up to 10 s for every follower of the scenario, then plans for
+# the ones that are there and takes the others in when they come (docs/runtime.md, Faults).
 #
 # Running services on several hosts: every service only needs to reach the router. Publish the
 # router's port on the router's host (FORMATION_ROUTER_BIND=0.0.0.0 below; this opens an
@@ -75,6 +76,11 @@ services:
       <<: *formation-env
       FORMATION_SPEED: ${FORMATION_SPEED:-1}
       FORMATION_LOCKSTEP: ${FORMATION_LOCKSTEP:-0}
+      # a restarted world container resumes the run from its snapshot here;
+      # `docker compose down -v` deletes the volume, and the next `up` starts the scenario afresh
+      FORMATION_STATE: /app/state/world.msgpack
+    volumes:
+      - world-state:/app/state
 
   planner:
     <<: *formation
@@ -120,3 +126,6 @@ services:
   follower-5:
     <<: *formation
     command: ["follower", "--id", "5"]
+
+volumes:
+  world-state: {} # the world's snapshot (see the world service)

@@ -120,6 +120,7 @@ class Follower:
 
 def run(bus: Bus, sc: Scenario, agent: int) -> int:
     Follower(bus, sc, agent)
+    bus.mark_ready()
     log.info("follower %d of %r ready", agent, sc.name)
     bus.stop.wait()
     return 0

@@ -381,6 +381,7 @@ def run(bus: Bus, sc: Scenario, opts: LeaderOptions) -> int:
     leader = Leader(bus, sc, opts)
     th = threading.Thread(target=leader.planning_loop, name="planning", daemon=True)
     th.start()
+    bus.mark_ready()
     log.info("leader of %r ready (N = %d)", sc.name, sc.n)
     bus.stop.wait()
     th.join(timeout=2.0)

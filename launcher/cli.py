@@ -53,6 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
         add_bus_arguments(q)
         q.add_argument("--wait", type=float, default=5.0, metavar="S", help="wait up to S seconds for the world to confirm (default 5)")
 
+    he = sub.add_parser("health", help="list the processes of a running system and the messages each refused")
+    add_bus_arguments(he)
+    he.add_argument("--wait", type=float, default=2.0, metavar="S", help="collect answers for S seconds (default 2)")
+
     add_role_parsers(sub)
     return p
 
@@ -74,6 +78,10 @@ def main(argv: list[str] | None = None) -> int:
         from launcher import obstacle_cmd
 
         return obstacle_cmd.main(args)
+    if args.command == "health":
+        from launcher import health_cmd
+
+        return health_cmd.main(args)
     from launcher.roles import run_role
 
     return run_role(args)

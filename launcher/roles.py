@@ -183,6 +183,7 @@ def _role_main(args: argparse.Namespace, role: str, ident: int, bus: Bus, sc: Sc
 
         def router() -> int:
             logging.getLogger("formation.router").info("router listening on %s", ", ".join(bus.opts.listen))
+            bus.mark_ready()
             bus.stop.wait()
             return EXIT_OK
 

@@ -40,6 +40,7 @@ class PlannerService:
         received = time.monotonic()
         payload = query.payload
         if payload is None:
+            self.bus.drop(self.bus.keys.plan, "a plan query without a payload")
             return self._error(query, PlanError("", "invalid_request", "the query carries no payload: send a msgpack PlanRequest"))
         try:
             req = decode_as(payload.to_bytes(), PlanRequest)
@@ -106,6 +107,7 @@ def answer(req: PlanRequest, cancel: Callable[[], bool] | None = None) -> PlanRe
 
 def run(bus: Bus, workers: int = 2) -> int:
     svc = PlannerService(bus, workers)
+    bus.mark_ready()
     log.info("planner serving %s with %d workers", bus.keys.plan, workers)
     try:
         bus.stop.wait()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import signal
 import threading
 import time
@@ -21,10 +22,11 @@ from typing import Any, TypeVar
 from protocol.codec import decode_as, encode
 from protocol.config import BusOptions, zenoh_config
 from protocol.keys import ROLES, Keys
-from protocol.messages import DecodeError, Message
+from protocol.messages import DecodeError, Health, Message
 
 M = TypeVar("M", bound=Message)
 log = logging.getLogger("formation.bus")
+LOG_BURST = 5  # log lines a second per key for dropped messages
 
 
 class BusError(RuntimeError):
@@ -43,7 +45,8 @@ class Bus:
         self.dropped: Counter[str] = Counter()
         self.skipped: Counter[str] = Counter()  # overtaken samples of latest-only subscriptions
         self._threads: list[threading.Thread] = []
-        self._last_log: dict[str, float] = {}
+        self._log_window: dict[str, tuple[float, int, int]] = {}  # key -> (window start, lines logged, unlogged drops)
+        self._drop_lock = threading.Lock()
         self._entities: list[Any] = []
         try:
             conf = zenoh_config(opts)
@@ -55,6 +58,10 @@ class Bus:
             where = ", ".join(opts.connect) or ", ".join(opts.listen) or opts.config_file or "?"
             raise BusError(f"cannot join the bus at {where} within {opts.connect_timeout_s:g} s ({e}); is the router running?") from None
         self._token = self.session.liveliness().declare_token(self.keys.alive(role, self.ident)) if role in ROLES else None
+        self._started = time.monotonic()
+        self._ready = False
+        if role in ROLES:
+            self.queryable(self.keys.health(role, self.ident), self._on_health)
 
     # --- lifecycle ------------------------------------------------------------------------------
     def install_signal_handlers(self) -> None:
@@ -88,14 +95,34 @@ class Bus:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def mark_ready(self) -> None:
+        """The role has declared everything it listens to (its Health says so from now on)."""
+        self._ready = True
+
+    def health(self) -> Health:
+        up = time.monotonic() - self._started
+        return Health(self.role, self.ident, os.getpid(), up, dict(self.dropped), dict(self.skipped), self._ready)
+
+    def _on_health(self, query: Any) -> None:
+        with query:
+            query.reply(self.keys.health(self.role, self.ident), encode(self.health()))
+
     # --- messages -------------------------------------------------------------------------------
     def drop(self, key: str, reason: str) -> None:
-        """Count a refused message and log it (at most once a second per key)."""
-        self.dropped[key] += 1
-        now = time.monotonic()
-        if now - self._last_log.get(key, -10.0) >= 1.0:
-            self._last_log[key] = now
-            log.warning("dropped a message on %s (%d so far): %s", key, self.dropped[key], reason)
+        """Count a refused message and log it: every one, up to LOG_BURST a second per key (a flood
+        must not fill the disk); the next line then says how many went unlogged."""
+        with self._drop_lock:
+            self.dropped[key] += 1
+            now = time.monotonic()
+            start, logged, quiet = self._log_window.get(key, (now, 0, 0))
+            if now - start >= 1.0:
+                start, logged = now, 0
+            if logged >= LOG_BURST:
+                self._log_window[key] = (start, logged, quiet + 1)
+                return
+            self._log_window[key] = (start, logged + 1, 0)
+        more = f"; {quiet} more dropped without a log line" if quiet else ""
+        log.warning("dropped a message on %s (%d so far%s): %s", key, self.dropped[key], more, reason)
 
     def put(self, key: str, msg: Message) -> None:
         self.session.put(key, encode(msg))

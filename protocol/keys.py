@@ -38,6 +38,8 @@ class Keys:
         self.plan = f"{p}/planner/plan"
         self.alive_prefix = f"@formation/v1/{fleet}/alive"
         self.alive_all = f"{self.alive_prefix}/**"
+        self.health_prefix = f"@formation/v1/{fleet}/health"  # added: every process's counters, by get
+        self.health_all = f"{self.health_prefix}/**"
 
     def obstacle(self, obstacle_id: str) -> str:
         return f"{self.prefix}/world/obstacles/{check_chunk(obstacle_id, 'obstacle id')}"
@@ -49,6 +51,9 @@ class Keys:
         if role not in ROLES:
             raise ValueError(f"unknown role {role!r}, expected one of {ROLES}")
         return f"{self.alive_prefix}/{role}/{check_chunk(str(ident), 'process id')}"
+
+    def health(self, role: str, ident: str | int) -> str:
+        return self.alive(role, ident).replace(self.alive_prefix, self.health_prefix, 1)
 
     def parse_alive(self, key: str) -> tuple[str, str] | None:
         """(role, id) of a liveliness key of this fleet, or None."""

@@ -633,7 +633,74 @@ class PlanError(Message):
         )
 
 
+# --- every process (added) ----------------------------------------------------------------------
+
+
+def _bool(v: Any, where: str) -> bool:
+    if not isinstance(v, bool):
+        raise DecodeError(f"{where}: expected true or false, got {type(v).__name__}")
+    return v
+
+
+def _counts(v: Any, where: str) -> dict[str, int]:
+    d = _map(v, where)
+    if len(d) > MAX_OBSTACLES:
+        raise DecodeError(f"{where}: {len(d)} entries, more than the limit {MAX_OBSTACLES}")
+    return {_str(k, f"{where} key"): _int(n, f"{where}[{k}]") for k, n in d.items()}
+
+
+@dataclass(frozen=True)
+class Health(Message):
+    """A process's own account (reply to a get on its health key): who it is, how long it has
+    run, and the messages it refused (dropped) or let newer ones overtake (skipped), per key."""
+
+    TYPE: ClassVar[str] = "Health"
+    role: str
+    id: str
+    pid: int
+    uptime_s: float
+    dropped: dict[str, int] = field(default_factory=dict)
+    skipped: dict[str, int] = field(default_factory=dict)
+    ready: bool = False  # set up: everything it listens to is declared
+
+    def to_wire(self) -> dict[str, Any]:
+        return {
+            **self._head(),
+            "role": self.role,
+            "id": self.id,
+            "pid": self.pid,
+            "uptime_s": self.uptime_s,
+            "dropped": dict(self.dropped),
+            "skipped": dict(self.skipped),
+            "ready": self.ready,
+        }
+
+    @classmethod
+    def from_wire(cls, d: dict[str, Any]) -> Health:
+        return cls(
+            _str(_get(d, "role", ""), "role", max_len=64),
+            _str(_get(d, "id", ""), "id", max_len=128),
+            _int(_get(d, "pid", ""), "pid"),
+            _num(_get(d, "uptime_s", ""), "uptime_s", 0.0),
+            _counts(d.get("dropped", {}), "dropped"),
+            _counts(d.get("skipped", {}), "skipped"),
+            _bool(d.get("ready", False), "ready"),
+        )
+
+
 TYPES: dict[str, type[Message]] = {
     c.TYPE: c
-    for c in (Obstacle, ObstacleSet, WorldState, WorldEvent, VelocityCommand, Reference, LeaderStatus, PlanRequest, PlanReply, PlanError)
+    for c in (
+        Obstacle,
+        ObstacleSet,
+        WorldState,
+        WorldEvent,
+        VelocityCommand,
+        Reference,
+        LeaderStatus,
+        PlanRequest,
+        PlanReply,
+        PlanError,
+        Health,
+    )
 }

@@ -208,6 +208,7 @@ class Recorder:
 
 def run(bus: Bus, sc: Scenario, path: Path, recording_id: str, viewer: bool = False) -> int:
     r = Recorder(bus, sc, path, recording_id, viewer)
+    bus.mark_ready()
     log.info("recording %r to %s (recording id %s)", sc.name, path, recording_id)
     try:
         bus.stop.wait()

@@ -292,6 +292,7 @@ def run(bus: Bus, sc: Scenario, opts: WorldOptions) -> int:
     except SnapshotError as e:
         log.error("%s", e)
         return 2
+    bus.mark_ready()
     log.info(
         "world %r: %d agents, %d obstacles, %.0f Hz x%.1f%s",
         sc.name,

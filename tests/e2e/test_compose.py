@@ -61,7 +61,7 @@ DOCKERIGNORE = ROOT / ".dockerignore"
 SCHEMA = ROOT / "tests" / "data" / "compose-spec.json"
 SCENARIOS = ROOT / "scenarios"
 ROUTER = "router"
-APP_SCENARIOS, APP_RUNS = "/app/scenarios", "/app/runs"  # where the Dockerfile puts them
+APP_SCENARIOS, APP_RUNS, APP_STATE = "/app/scenarios", "/app/runs", "/app/state"  # where the Dockerfile puts them
 
 
 # --- reading the compose file -----------------------------------------------------------------------
@@ -153,6 +153,8 @@ def host_path(value: str, runs: Path | None = None) -> str:
         return str(SCENARIOS) + value[len(APP_SCENARIOS) :]
     if runs is not None and (value == APP_RUNS or value.startswith(APP_RUNS + "/")):
         return str(runs) + value[len(APP_RUNS) :]
+    if runs is not None and (value == APP_STATE or value.startswith(APP_STATE + "/")):
+        return str(runs.parent / "state") + value[len(APP_STATE) :]
     return value
 
 
@@ -258,6 +260,17 @@ def test_recorder_writes_the_recording_to_the_host_runs_folder() -> None:
     rrd = env.get("FORMATION_RRD", "")
     assert out == APP_RUNS or out.startswith(APP_RUNS + "/"), f"FORMATION_OUT={out!r} is not under {APP_RUNS}"
     assert not rrd or rrd.startswith(APP_RUNS + "/"), f"FORMATION_RRD={rrd!r} is not under {APP_RUNS}"
+
+
+def test_the_world_keeps_its_snapshot_on_a_named_volume_the_image_lets_it_write() -> None:
+    doc = resolved({})
+    world = doc["services"]["world"]
+    state = environment(world).get("FORMATION_STATE", "")
+    assert state.startswith(APP_STATE + "/"), f"FORMATION_STATE={state!r} is not under {APP_STATE}"
+    mounts = [v.split(":") for v in world.get("volumes", []) if isinstance(v, str)]
+    assert [APP_STATE] in [m[1:2] for m in mounts if m[0] in doc.get("volumes", {})], f"no named volume at {APP_STATE}: {mounts}"
+    assert any(i == "RUN" and APP_STATE in a and "chown formation" in a for i, a in _dockerfile_instructions())
+    assert parse_command(["world", "--state", state]).state == state
 
 
 def test_router_is_the_official_zenoh_image_with_multicast_scouting_off() -> None:
@@ -415,6 +428,7 @@ def test_compose_services_run_as_local_processes_complete_the_mission(tmp_path: 
     runs, logs = tmp_path / "runs", tmp_path / "logs"
     runs.mkdir()
     logs.mkdir()
+    (tmp_path / "state").mkdir()
     base = {k: v for k, v in os.environ.items() if not k.startswith("FORMATION_")}
     base.update(
         PYTHONPATH=os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]),

@@ -81,12 +81,13 @@ class Fleet:
         self.procs[name] = p
         return p
 
-    def start_all(self) -> Observer:
+    def start_all(self, without: tuple[str, ...] = ()) -> Observer:
         self.start("router")
         self.observer = Observer(self.endpoint, self.fleet)
         self.observer.bus.watch_alive(self._on_alive)
         for name in self.names()[1:]:
-            self.start(name)
+            if name not in without:
+                self.start(name)
         return self.observer
 
     def _on_alive(self, role: str, ident: str, alive: bool) -> None:

@@ -160,21 +160,18 @@ def test_router_killed_everything_reconnects_when_it_is_back(fleet: Fleet) -> No
     _goal_without_collision(fleet)
 
 
-@pytest.mark.parametrize("name", ["world", "planner", "recorder", "follower-2", "leader", "router"])
-def test_sigterm_exits_cleanly_within_two_seconds(tmp_path: Path, name: str) -> None:
-    f = Fleet("narrow_passage", tmp_path, speed=2.0)
-    try:
-        obs = f.start_all()
-        obs.wait_for(_executing_at(2), 90, "the leader under way")
-        t = f.kill(name, signal.SIGTERM)
-        rc = f.wait_exit(name, 10)
+def test_sigterm_makes_every_role_exit_cleanly_within_two_seconds(fleet: Fleet) -> None:
+    """One process after the other, mid-run, the recorder first (its recording must read back)."""
+    obs = fleet.start_all()
+    obs.wait_for(_executing_at(2), 90, "the leader under way")
+    for name in ("recorder", "follower-2", "planner", "world", "leader", "follower-1", "router"):
+        t = fleet.kill(name, signal.SIGTERM)
+        rc = fleet.wait_exit(name, 10)
         took = time.monotonic() - t
-        assert rc == 0, f"{name} exited with {rc}:\n{f.log(name)[-2000:]}"
+        assert rc == 0, f"{name} exited with {rc}:\n{fleet.log(name)[-2000:]}"
         assert took < 2.0, f"{name} took {took:.2f} s to exit on SIGTERM"
         if name == "recorder":
             import rerun.chunk
 
-            paths = {str(p) for p in rerun.chunk.RrdReader(f.rrd).store().schema().entity_paths()}
+            paths = {str(p) for p in rerun.chunk.RrdReader(fleet.rrd).store().schema().entity_paths()}
             assert "/world/robots" in paths and "/metrics/safety/min_pair_distance_m" in paths, sorted(paths)[:20]
-    finally:
-        f.close()

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import logging
+import os
 import threading
 
 import pytest
 
+from launcher.health_cmd import collect
+from protocol.bus import LOG_BURST
 from protocol.messages import AgentState, WorldState
 from tests.integration.conftest import client
 
@@ -52,3 +56,27 @@ def test_liveliness_tokens_are_seen_and_their_loss_too(router, fleet):
         f.close()
         with changed:
             assert changed.wait_for(lambda: ("follower", "3", False) in events, timeout=10)
+
+
+def test_every_dropped_message_is_counted_and_logged_up_to_a_burst_then_accounted_for(router, fleet, caplog):
+    with client(router, fleet, "follower", 4) as bus, caplog.at_level(logging.WARNING, logger="formation.bus"):
+        for i in range(LOG_BURST + 3):
+            bus.drop("some/key", f"reason {i}")
+        assert bus.dropped["some/key"] == LOG_BURST + 3
+        lines = [r.getMessage() for r in caplog.records if "some/key" in r.getMessage()]
+        assert len(lines) == LOG_BURST and lines[0].endswith("reason 0") and "(1 so far)" in lines[0]
+        # a second later the next line says how many went unlogged
+        bus._log_window["some/key"] = (bus._log_window["some/key"][0] - 1.0, *bus._log_window["some/key"][1:])
+        bus.drop("some/key", "later")
+        assert "3 more dropped without a log line" in caplog.records[-1].getMessage()
+
+
+def test_a_process_answers_for_its_health_with_its_counters(router, fleet):
+    with client(router, fleet, "follower", 4) as bus, client(router, fleet) as tool:
+        bus.drop(bus.keys.reference, "a test")
+        bus.skipped[bus.keys.state] += 2
+        got = collect(tool, 1.0)
+        assert [(h.role, h.id) for h in got] == [("follower", "4")]
+        h = got[0]
+        assert h.dropped == {bus.keys.reference: 1} and h.skipped == {bus.keys.state: 2} and h.uptime_s > 0
+        assert h.pid == os.getpid()

@@ -120,3 +120,52 @@ def test_collisions_and_the_goal_are_reported_from_ground_truth(router, fleet):
         until(events, lambda e: seen.append(e) or {"collision", "goal_reached"} <= {x.kind for x in seen})
         hit = next(e for e in seen if e.kind == "collision")
         assert hit.agents == (0, 1) and "touch" in hit.detail
+
+
+def test_a_command_for_a_tick_that_has_not_happened_is_dropped(router, fleet):
+    with Running(router, fleet) as w, client(router, fleet) as c:
+        states = collect(c, c.keys.state, WorldState)
+        st = until(states, lambda s: s.tick >= 2)
+        c.put(c.keys.cmd(1), VelocityCommand(1, st.tick + 10_000, (1.0, 0.0)))  # from a world run before a restart
+        until(states, lambda s: s.tick >= st.tick + 10)
+        assert sum(w.bus.dropped.values()) == 1
+        assert until(states, lambda s: True).agents[1].vel == (0.0, 0.0)
+
+
+def test_a_restarted_world_resumes_from_its_snapshot_in_a_new_epoch(router, fleet, tmp_path):
+    state = tmp_path / "world.msgpack"
+    with Running(router, fleet, state_file=state) as w, client(router, fleet) as c:
+        states = collect(c, c.keys.state, WorldState)
+        st = until(states, lambda s: s.tick >= 2)
+        c.put(c.keys.obstacle("rock"), Obstacle("rock", (8.0, 8.0, 1.0), (1.0, 1.0, 2.0)))
+        # move agent 2 for a while, one command per tick
+        while st.tick < 40:
+            c.put(c.keys.cmd(2), VelocityCommand(2, st.tick, (0.0, -1.0)))
+            st = until(states, lambda s, t=st.tick: s.tick > t)
+        until(states, lambda s: s.tick >= st.tick + 15)  # stopped, and a snapshot taken since
+        last = until(states, lambda s: True)
+        epoch, revision = w.sim.epoch, w.sim.revision
+    assert state.exists()
+    with Running(router, fleet, state_file=state) as w2, client(router, fleet) as c:
+        states = collect(c, c.keys.state, WorldState)
+        st2 = until(states, lambda s: True)
+        assert w2.sim.resumed and st2.epoch != epoch
+        assert abs(st2.agents[2].p[1] - last.agents[2].p[1]) < 0.25  # within a snapshot period of travel
+        assert st2.tick >= 40 and w2.sim.revision == revision + 1
+        s = c.get_one(c.keys.obstacle_set, ObstacleSet)
+        assert s is not None and "rock" in {o.id for o in s.obstacles} and s.epoch == st2.epoch
+
+
+def test_a_state_file_of_another_scenario_or_garbage_is_refused_with_the_reason(router, fleet, tmp_path):
+    from world_sim.world import SnapshotError
+
+    bad = tmp_path / "bad.msgpack"
+    bad.write_bytes(b"\x00 not a snapshot")
+    sc = load("open_field")
+    with client(router, fleet, "world") as bus:
+        with pytest.raises(SnapshotError, match=r"bad.msgpack: unreadable .*delete it to start the scenario afresh"):
+            WorldSim(bus, sc, WorldOptions(state_file=bad))
+        other = tmp_path / "other.msgpack"
+        WorldSim(bus, load("narrow_passage"), WorldOptions(state_file=other)).save_snapshot()
+        with pytest.raises(SnapshotError, match=r"scenario 'narrow_passage' with 6 agents, this world runs 'open_field' with 3"):
+            WorldSim(bus, sc, WorldOptions(state_file=other))

@@ -1,0 +1,51 @@
+"""`formation health`: every process of a running system, how long it has run and what it refused."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from protocol.bus import Bus, BusError
+from protocol.codec import decode_as
+from protocol.config import bus_options
+from protocol.messages import DecodeError, Health
+
+
+def collect(bus: Bus, timeout_s: float) -> list[Health]:
+    """Every process's Health reply (all repliers, not consolidated), sorted by role and id."""
+    out = []
+    replies = bus.session.get(bus.keys.health_all, timeout=timeout_s, consolidation=bus.zenoh.ConsolidationMode.NONE)
+    for r in replies:
+        if r.ok is None:
+            continue
+        try:
+            out.append(decode_as(r.ok.payload.to_bytes(), Health))
+        except DecodeError as e:
+            bus.drop(bus.keys.health_all, str(e))
+    return sorted(out, key=lambda h: (h.role, h.id.zfill(6)))
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        opts = bus_options(args)
+    except ValueError as e:
+        print(f"formation health: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        bus = Bus(opts, "tool")
+    except BusError as e:
+        print(f"formation health: error: {e}", file=sys.stderr)
+        return 1
+    with bus:
+        got = collect(bus, args.wait)
+    if not got:
+        print(f"no process of fleet {opts.fleet!r} answered within {args.wait:g} s", file=sys.stderr)
+        return 1
+    print(f"{len(got)} processes of fleet {opts.fleet!r}:")
+    for h in got:
+        state = "ready" if h.ready else "starting"
+        counts = f"dropped {sum(h.dropped.values()):<5} skipped {sum(h.skipped.values())}"
+        print(f"  {h.role:<9} {h.id:>3}  {state:<8} pid {h.pid:<7} up {h.uptime_s:8.1f} s  {counts}")
+        for key, n in sorted(h.dropped.items()):
+            print(f"      dropped {n:>6} on {key}")
+    return 0
