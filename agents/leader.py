@@ -40,6 +40,7 @@ from protocol.messages import (
 )
 
 log = logging.getLogger("formation.leader")
+HARD_FAILURES = ("no_path", "infeasible_start", "infeasible_goal")  # the planner's answer, not a transient fault
 WORLD_JUMP_M = 1.0  # a restarted world that puts a robot this far from where it was: replan from there
 
 
@@ -51,6 +52,7 @@ class LeaderOptions:
     removal_radius: float = 3.0  # a removed obstacle this close to the rest of the path triggers a replan
     status_period_s: float = 0.4
     join_wait_s: float = 10.0  # wall seconds the first plan waits for missing followers, then plans without them
+    give_up_after: int = 3  # consecutive no_path / infeasible answers before the leader reports `failed` (and holds)
 
 
 class Leader:
@@ -112,7 +114,7 @@ class Leader:
     def _check_team(self, why: str, joined: bool) -> None:
         """Replan when the live followers differ from the plan's team. Not while the world is away:
         when everything vanishes at once it is this process's own link (or the router), not the team."""
-        if self.tracker is None or not self.world_alive or self.state in ("reached", "failed"):
+        if self.tracker is None or not self.world_alive or self.state == "reached":
             return
         want = team_of(self.sc.n, self.followers_alive)
         if want != self.view.team:
@@ -129,6 +131,9 @@ class Leader:
         with self._lock:
             old = dict(self.view.obstacles)
             if not self.view.on_obstacle_set(s):
+                return
+            if self.state == "failed" and self.view.obstacles != old:
+                self.request_plan(f"obstacle set revision {s.revision} after the failure: trying again", background=False)
                 return
             if self.tracker is None or self.view.x is None or (old == {} and self.ref is None):
                 return
@@ -248,7 +253,7 @@ class Leader:
 
     # --- planning (its own thread) ---------------------------------------------------------------
     def planning_loop(self) -> None:
-        failures = 0
+        failures = hard = 0
         while not self.bus.stop.is_set():
             if not self._plan_wanted.wait(0.2):
                 continue
@@ -273,7 +278,7 @@ class Leader:
             out = self._ask(req)
             with self._lock:
                 if isinstance(out, PlanReply):
-                    failures = 0
+                    failures = hard = 0
                     self._adopt(out, time.monotonic() - t0, revision, team)
                     # obstacles that changed while the planner worked: the plan never saw them
                     late = self.view.changed_since(snapshot)
@@ -289,9 +294,13 @@ class Leader:
                 if not background:
                     self._set("holding", f"no plan ({msg})")
                 log.warning("plan request %s failed: %s", req.request_id, msg)
-                if isinstance(out, PlanError) and out.code in ("no_path", "infeasible_goal") and self.tracker is None:
-                    self._set("failed", f"{out.code}: {out.message}")
+                hard = hard + 1 if isinstance(out, PlanError) and out.code in HARD_FAILURES else 0
+                if hard and (self.tracker is None or hard >= self.opts.give_up_after):
+                    # the planner says there is no way from here: say so and hold (an obstacle
+                    # change or a team change makes the leader try again)
+                    self._set("failed", f"{out.code}: {out.message}" if isinstance(out, PlanError) else msg)
                     self._plan_wanted.clear()
+                    hard = 0
                     continue
                 if background:
                     self._plan_wanted.clear()  # keep the current plan; try again at the next period

@@ -312,6 +312,13 @@ def main(args: argparse.Namespace) -> int:
     return code
 
 
+def _world_causes(w: Watch) -> str:
+    """What the world reported that explains a failure: obstacles put onto robots, collisions."""
+    notes = [f"obstacle added onto robots: {e.detail}" for e in w.events if e.kind == "obstacle_added" and e.agents]
+    notes += [f"collision of {list(e.agents)}: {e.detail}" for e in w.events if e.kind == "collision"]
+    return "".join(f"\n  the world reported: {n}" for n in notes[-5:])
+
+
 def _supervise(run: Run, bus: Bus, stopping: threading.Event, t0: float) -> tuple[str, int]:
     w = run.watch
     args = run.args
@@ -343,7 +350,7 @@ def _supervise(run: Run, bus: Bus, stopping: threading.Event, t0: float) -> tupl
                 return f"failed: {names} did not come up within {STARTUP_TIMEOUT_S:.0f} s", EXIT_FAIL
         st = w.status
         if st is not None and st.state == "failed":
-            return f"failed: the leader gave up: {st.detail}", EXIT_FAIL
+            return f"failed: the leader gave up: {st.detail}{_world_causes(w)}", EXIT_FAIL
         if w.goal and st is not None and st.state == "reached":
             if w.collisions:
                 return f"goal reached, but with {w.collisions} collision(s)", EXIT_FAIL

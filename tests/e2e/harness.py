@@ -79,7 +79,8 @@ class Observer:
 
 
 class RunProcess:
-    """`formation run SCENARIO` on a free loopback port and a fresh fleet, output captured."""
+    """`formation run SCENARIO` (a name in scenarios/ or a .toml path) on a free loopback port and a
+    fresh fleet, output captured."""
 
     def __init__(self, scenario: str, tmp: Path, *extra: str, timeout: float = 200.0) -> None:
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -87,7 +88,8 @@ class RunProcess:
         self.rrd = tmp / f"{self.fleet}.rrd"
         self.out_path = tmp / f"{self.fleet}.out"
         self._out = open(self.out_path, "wb")  # noqa: SIM115 - closed in stop()
-        cmd = [sys.executable, "-m", "launcher.cli", "run", str(ROOT / "scenarios" / f"{scenario}.toml")]
+        path = scenario if scenario.endswith(".toml") else str(ROOT / "scenarios" / f"{scenario}.toml")
+        cmd = [sys.executable, "-m", "launcher.cli", "run", path]
         cmd += [
             "--endpoint",
             self.endpoint,
