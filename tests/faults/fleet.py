@@ -19,6 +19,7 @@ from formation.scenario import Scenario
 from launcher.plan_cmd import load_scenario
 from launcher.run_cmd import _die_with_parent, free_port
 from tests.e2e.harness import ROOT, Observer
+from tests.faults.netns import ROUTER_PORT, Hosts
 
 ROLE_ORDER = ("router", "world", "planner", "recorder", "follower", "leader")
 
@@ -27,12 +28,12 @@ class Fleet:
     """Router, world, planner, recorder, followers and leader as separate processes on a free
     loopback port and a fresh fleet name; `kill`/`start` by process name ("world", "follower-3")."""
 
-    def __init__(self, scenario: str, tmp: Path, speed: float = 2.0, world_state: bool = True) -> None:
+    def __init__(self, scenario: str, tmp: Path, speed: float = 2.0, world_state: bool = True, hosts: Hosts | None = None) -> None:
         self.path = ROOT / "scenarios" / f"{scenario}.toml"
         self.sc: Scenario = load_scenario(str(self.path))
         self.tmp = tmp
-        self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.hosts = hosts  # each process on its own network-namespace host, or all on loopback
+        self.endpoint = hosts.endpoint(None) if hosts else f"tcp/127.0.0.1:{free_port()}"
         self.fleet = "flt" + uuid.uuid4().hex[:6]
         self.rrd = tmp / f"{self.fleet}.rrd"
         self.speed = speed
@@ -47,8 +48,14 @@ class Fleet:
     # --- processes ------------------------------------------------------------------------------
     def command(self, name: str) -> list[str]:
         role, _, ident = name.partition("-")
-        flag = ["-l", self.endpoint] if role == "router" else ["-e", self.endpoint]
-        cmd = [sys.executable, "-m", "launcher.cli", role, *flag, "--fleet", self.fleet]
+        if self.hosts is None:
+            flag = ["-l", self.endpoint] if role == "router" else ["-e", self.endpoint]
+            prefix: list[str] = []
+        elif role == "router":
+            flag, prefix = ["-l", f"tcp/0.0.0.0:{ROUTER_PORT}"], self.hosts.prefix(None)
+        else:
+            flag, prefix = ["-e", self.hosts.endpoint(name)], self.hosts.prefix(name)
+        cmd = [*prefix, sys.executable, "-m", "launcher.cli", role, *flag, "--fleet", self.fleet]
         if role not in ("router", "planner"):
             cmd += ["--scenario", str(self.path)]
         if role == "world":
