@@ -31,6 +31,7 @@ from world_sim.recording import open_recording, shape_color
 log = logging.getLogger("formation.recorder")
 TRAIL = 400  # samples kept per robot trail
 METRIC_PERIOD_S = 0.1  # simulated seconds between time-series samples
+LOST_COLOR = (110, 110, 110)  # robots outside the team (lost followers, stopped where they are)
 
 
 def run_blueprint() -> rrb.Blueprint:
@@ -58,6 +59,7 @@ class Recorder:
         self.world = sc.world
         self.tau: np.ndarray | None = None
         self.offsets: np.ndarray | None = None
+        self.team: tuple[int, ...] = tuple(range(sc.n))  # the current plan's agents
         self._formation = ""
         self.t = 0.0
         self._last_metric = -1e9
@@ -128,13 +130,14 @@ class Recorder:
         z = self.sc.world.robot.size[2] / 2
         half = [s / 2 for s in self.sc.world.robot.size]
         col = shape_color(self._formation) if self.tau is not None else (160, 160, 160)
+        team = set(self.team)
         self.rec.log(
             "world/robots",
             rr.Boxes3D(
                 centers=[[p[0], p[1], z] for p in x],
                 half_sizes=[half] * n,
-                colors=[(230, 60, 60)] + [col] * (n - 1),
-                labels=["leader"] + [str(i) for i in range(1, n)],
+                colors=[(230, 60, 60)] + [col if i in team else LOST_COLOR for i in range(1, n)],
+                labels=["leader"] + [str(i) if i in team else f"{i} (not in the team)" for i in range(1, n)],
                 fill_mode="solid",
             ),
         )
@@ -151,8 +154,9 @@ class Recorder:
             self.rec.log("metrics/safety/min_pair_distance_m", rr.Scalars(min_pair_distance(x)))
         if self.world.n_obstacles:
             self.rec.log("metrics/safety/min_obstacle_clearance_m", rr.Scalars(float(self.world.clearance(x).min())))
-        if self.tau is not None:
-            self.rec.log("metrics/formation/g_f", rr.Scalars(g_formation(x, self.tau, rms_radius(self.tau))))
+        if self.tau is not None and len(self.tau) == len(self.team):
+            xt = x[list(self.team)]  # the formation error of the plan's team (lost robots are not in it)
+            self.rec.log("metrics/formation/g_f", rr.Scalars(g_formation(xt, self.tau, rms_radius(self.tau))))
         sp = np.linalg.norm(v, axis=1)
         self.rec.log("metrics/speed/leader", rr.Scalars(float(sp[0])))
         if n > 1:
@@ -169,6 +173,9 @@ class Recorder:
         self.rec.log(f"{base}/slots", rr.Points3D([[p[0], p[1], 0.01] for p in slots], colors=colors, radii=0.04))
         self.rec.log("plans/current", rr.LineStrips3D([[[p[0], p[1], 0.06] for p in lead]], colors=[(255, 200, 0)], radii=0.07))
         self.offsets = offs
+        if ref.agents != self.team:
+            self.rec.log("log", rr.TextLog(f"team is now {list(ref.agents)} (was {list(self.team)})", level="WARN"))
+            self.team = ref.agents
         prev = None
         for i, w in enumerate(ref.waypoints):
             key = (w.formation, round(w.scale, 4))
