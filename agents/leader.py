@@ -84,7 +84,6 @@ class Leader:
         self._incarnation = f"{int(time.time() * 1000) % 10**8:08d}"
         self.plans = 0
         k = bus.keys
-        self.ref_pub = bus.publisher(k.reference)
         bus.queryable(k.reference, self._on_get_reference)
         bus.watch_alive(self._on_alive)
         bus.subscribe(k.obstacle_set, ObstacleSet, lambda _k, m: self._on_obstacle_set(m))
@@ -377,7 +376,7 @@ class Leader:
         self.tracker = Tracker(lead, offs, self.view.model, start_index=1 if len(lead) > 1 else 0)
         self._conflict = None
         self._last_plan_t = self.view.t
-        self.ref_pub.put(encode(ref))
+        self.bus.put(self.bus.keys.reference, ref)
         switches = sum(
             1 for a, b in zip(ref.waypoints, ref.waypoints[1:], strict=False) if a.formation != b.formation or a.scale != b.scale
         )

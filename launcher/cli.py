@@ -57,6 +57,19 @@ def build_parser() -> argparse.ArgumentParser:
     add_bus_arguments(he)
     he.add_argument("--wait", type=float, default=2.0, metavar="S", help="collect answers for S seconds (default 2)")
 
+    sc = sub.add_parser(
+        "secure-config",
+        help="print the Zenoh router config of the secure deployment (mTLS + access control by role)",
+        description="Prints the router's JSON config: tls/ listeners that require client certificates signed by the CA, "
+        "and access-control rules that let each role (certificate common name) publish, subscribe, serve and ask only "
+        "what the protocol gives it. See docs/security.md.",
+    )
+    sc.add_argument("--ca", required=True, metavar="PEM", help="CA certificate (as the router will see the path)")
+    sc.add_argument("--cert", required=True, metavar="PEM", help="the router's certificate")
+    sc.add_argument("--key", required=True, metavar="PEM", help="the router's private key")
+    sc.add_argument("--listen", action="append", metavar="ENDPOINT", help="tls/ endpoint, repeatable (default tls/0.0.0.0:7447)")
+    sc.add_argument("--followers", type=int, default=32, metavar="N", help="certificates follower-1..N are known (default 32)")
+
     add_role_parsers(sub)
     return p
 
@@ -78,6 +91,18 @@ def main(argv: list[str] | None = None) -> int:
         from launcher import obstacle_cmd
 
         return obstacle_cmd.main(args)
+    if args.command == "secure-config":
+        import json
+
+        from protocol.security import router_config
+
+        try:
+            cfg = router_config(args.listen or ["tls/0.0.0.0:7447"], args.ca, args.cert, args.key, args.followers)
+        except ValueError as e:
+            print(f"formation secure-config: error: {e}", file=sys.stderr)
+            return 2
+        print(json.dumps(cfg, indent=2))
+        return 0
     if args.command == "health":
         from launcher import health_cmd
 

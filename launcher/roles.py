@@ -167,6 +167,10 @@ def run_role(args: argparse.Namespace) -> int:
     finally:
         bus.close()
         log.info("stopped after %.1f s", time.monotonic() - t0)
+        if not bus.closed_cleanly:  # the interpreter's exit would wait for the session's threads
+            logging.shutdown()
+            sys.stdout.flush()
+            os._exit(EXIT_FAIL)
 
 
 def freeze_startup_heap() -> None:

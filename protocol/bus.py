@@ -27,6 +27,7 @@ from protocol.messages import DecodeError, Health, Message
 M = TypeVar("M", bound=Message)
 log = logging.getLogger("formation.bus")
 LOG_BURST = 5  # log lines a second per key for dropped messages
+CLOSE_TIMEOUT_S = 3.0
 
 
 class BusError(RuntimeError):
@@ -48,6 +49,7 @@ class Bus:
         self._log_window: dict[str, tuple[float, int, int]] = {}  # key -> (window start, lines logged, unlogged drops)
         self._drop_lock = threading.Lock()
         self._entities: list[Any] = []
+        self._closed: bool | None = None  # None: open; then whether the session closed in time
         try:
             conf = zenoh_config(opts)
         except ValueError as e:
@@ -86,8 +88,24 @@ class Bus:
             with contextlib.suppress(Exception):
                 self._token.undeclare()
             self._token = None
-        with contextlib.suppress(Exception):
-            self.session.close()
+        if self._closed is None:
+            # a session close that hangs (seen once for a router whose clients were all going away
+            # at the same moment) must not keep the process from exiting: give it CLOSE_TIMEOUT_S
+            done = threading.Event()
+
+            def close() -> None:
+                with contextlib.suppress(Exception):
+                    self.session.close()
+                done.set()
+
+            threading.Thread(target=close, name="session-close", daemon=True).start()
+            self._closed = done.wait(CLOSE_TIMEOUT_S)
+            if not self._closed:
+                log.warning("the Zenoh session did not close within %.0f s; exiting without it", CLOSE_TIMEOUT_S)
+
+    @property
+    def closed_cleanly(self) -> bool:
+        return self._closed is not False
 
     def __enter__(self) -> Bus:
         return self
@@ -124,13 +142,17 @@ class Bus:
         more = f"; {quiet} more dropped without a log line" if quiet else ""
         log.warning("dropped a message on %s (%d so far%s): %s", key, self.dropped[key], more, reason)
 
-    def put(self, key: str, msg: Message) -> None:
-        self.session.put(key, encode(msg))
+    def put(self, key: str, msg: Message, express: bool = False) -> None:
+        """Publish msg on key (express: no batching, for the world state). The roles publish with
+        session puts, not declared publishers: behind a router with access control (zenoh 1.10),
+        only the first put of a declared publisher gets through (docs/security.md)."""
+        self.session.put(key, encode(msg), express=express)
 
     def delete(self, key: str) -> None:
         self.session.delete(key)
 
     def publisher(self, key: str, express: bool = False) -> Any:
+        """A declared publisher (benchmarks and tests use its matching status; see `put`)."""
         pub = self.session.declare_publisher(key, express=express)
         self._entities.append(pub)
         return pub

@@ -23,6 +23,9 @@ ENV = {
     "config": "FORMATION_ZENOH_CONFIG",
     "fleet": "FORMATION_FLEET",
     "connect_timeout": "FORMATION_CONNECT_TIMEOUT",
+    "tls_ca": "FORMATION_TLS_CA",
+    "tls_cert": "FORMATION_TLS_CERT",
+    "tls_key": "FORMATION_TLS_KEY",
 }
 
 
@@ -35,7 +38,8 @@ class BusOptions:
     fleet: str = DEFAULT_FLEET
     lease_ms: int = 3000
     connect_timeout_s: float = 30.0
-    extra: dict[str, Any] = field(default_factory=dict)  # further json5 inserts, e.g. for TLS
+    extra: dict[str, Any] = field(default_factory=dict)  # further json5 inserts
+    tls: tuple[str, str, str] | None = None  # (CA, certificate, key) files: mutual TLS on tls/ endpoints
 
 
 def _split(v: str | None) -> tuple[str, ...]:
@@ -56,6 +60,9 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("-m", "--mode", choices=["peer", "client"], help=f"zenoh mode (default client) [{ENV['mode']}]")
     g.add_argument("-c", "--config", metavar="ZENOH_JSON5", help=f"zenoh config file, applied first [{ENV['config']}]")
     g.add_argument("--fleet", metavar="NAME", help=f"fleet name, the key prefix (default {DEFAULT_FLEET}) [{ENV['fleet']}]")
+    g.add_argument("--tls-ca", metavar="PEM", help=f"CA certificate for tls/ endpoints [{ENV['tls_ca']}]")
+    g.add_argument("--tls-cert", metavar="PEM", help=f"this process's certificate (its common name is its role) [{ENV['tls_cert']}]")
+    g.add_argument("--tls-key", metavar="PEM", help=f"the certificate's private key [{ENV['tls_key']}]")
     g.add_argument(
         "--connect-timeout",
         type=float,
@@ -89,7 +96,21 @@ def bus_options(args: argparse.Namespace, env: dict[str, str] | None = None, def
             raise ValueError(f"{ENV['connect_timeout']}={raw!r} is not a number of seconds") from None
     if not timeout > 0:
         raise ValueError(f"connect timeout must be > 0 seconds, got {timeout}")
-    return BusOptions(connect, listen, mode, cfg, args.fleet or env.get(ENV["fleet"]) or DEFAULT_FLEET, connect_timeout_s=timeout)
+    tls_files = [getattr(args, f"tls_{k}", None) or env.get(ENV[f"tls_{k}"]) or None for k in ("ca", "cert", "key")]
+    tls: tuple[str, str, str] | None = None
+    if any(tls_files):
+        missing = [f"--tls-{k}" for k, v in zip(("ca", "cert", "key"), tls_files, strict=True) if not v]
+        if missing:
+            raise ValueError(f"TLS needs a CA, a certificate and its key: {', '.join(missing)} missing")
+        unreadable = [v for v in tls_files if v and not os.path.isfile(v)]
+        if unreadable:
+            raise ValueError(f"TLS file(s) not found: {', '.join(str(u) for u in unreadable)}")
+        tls = (str(tls_files[0]), str(tls_files[1]), str(tls_files[2]))
+    plain = [e for e in (*connect, *listen) if tls and not e.startswith("tls/")]
+    if plain:
+        raise ValueError(f"with TLS certificates given, use tls/ endpoints (not {', '.join(plain)})")
+    fleet = args.fleet or env.get(ENV["fleet"]) or DEFAULT_FLEET
+    return BusOptions(connect, listen, mode, cfg, fleet, connect_timeout_s=timeout, tls=tls)
 
 
 def zenoh_config(opts: BusOptions) -> Any:
@@ -104,7 +125,7 @@ def zenoh_config(opts: BusOptions) -> Any:
             raise ValueError(f"zenoh config {opts.config_file}: {e}") from None
     else:
         conf = zenoh.Config()
-        conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/multicast/enabled", "false")  # whatever a config file says: its target is not loopback
     conf.insert_json5("mode", json.dumps(opts.mode))
     if opts.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
@@ -117,6 +138,10 @@ def zenoh_config(opts: BusOptions) -> Any:
         conf.insert_json5("connect/timeout_ms", str(int(opts.connect_timeout_s * 1000)))
     # Shared memory only for puts: queries under load misbehave with it (PITFALLS.md).
     conf.insert_json5("transport/shared_memory/enabled", "false")
+    if opts.tls is not None:
+        from protocol.security import tls_block
+
+        conf.insert_json5("transport/link/tls", json.dumps(tls_block(*opts.tls, router=opts.mode == "router")))
     for k, v in opts.extra.items():
         conf.insert_json5(k, json.dumps(v))
     return conf

@@ -81,7 +81,6 @@ class WorldSim:
             self._resume(opts.state_file)
         self._rebuild()
         k = bus.keys
-        self.state_pub = bus.publisher(k.state, express=True)
         bus.subscribe(k.cmd_all, VelocityCommand, self._on_cmd)
         bus.subscribe(k.obstacles_all, Obstacle, self._on_obstacle, on_delete=self._on_obstacle_delete)
         bus.queryable(k.obstacles_all, self._on_get_obstacles)
@@ -238,7 +237,7 @@ class WorldSim:
             state = self.state()
             if self.tick % self._snapshot_ticks == 0:
                 self.save_snapshot(state)
-        self.state_pub.put(encode(state))
+        self.bus.put(self.bus.keys.state, state, express=True)
 
     @property
     def _snapshot_ticks(self) -> int:
@@ -251,7 +250,7 @@ class WorldSim:
         # tick 0 is the initial state
         with self._lock:
             state = self.state()
-        self.state_pub.put(encode(state))
+        self.bus.put(self.bus.keys.state, state, express=True)
         next_t = time.monotonic() + period
         while not self.bus.stop.is_set() and self.t < self.opts.max_time_s:
             if self.opts.lockstep:

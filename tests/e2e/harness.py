@@ -32,13 +32,14 @@ class Seen:
     cmd_plan: dict[int, tuple[str, float]] = field(default_factory=dict)  # agent -> (plan_id, wall time first seen)
     obstacle_sets: list[ObstacleSet] = field(default_factory=list)
     cmds: list[tuple[float, int, float]] = field(default_factory=list)  # (wall time, agent, speed commanded)
+    cmd_plan_ids: set[tuple[int, str]] = field(default_factory=set)  # every (agent, plan_id) a command carried
 
 
 class Observer:
     """A client of a running system that records what it sees; waits are bounded."""
 
-    def __init__(self, endpoint: str, fleet: str) -> None:
-        self.bus = Bus(BusOptions(connect=(endpoint,), fleet=fleet, connect_timeout_s=30.0), "tool")
+    def __init__(self, endpoint: str, fleet: str, tls: tuple[str, str, str] | None = None) -> None:
+        self.bus = Bus(BusOptions(connect=(endpoint,), fleet=fleet, connect_timeout_s=30.0, tls=tls), "tool")
         self.seen = Seen()
         self.cond = threading.Condition()
         k = self.bus.keys
@@ -57,6 +58,7 @@ class Observer:
     def _on_cmd(self, _k: str, c: VelocityCommand) -> None:
         with self.cond:
             self.seen.cmds.append((time.monotonic(), c.id, float(np.hypot(*c.u))))
+            self.seen.cmd_plan_ids.add((c.id, c.plan_id))
             cur = self.seen.cmd_plan.get(c.id)
             if cur is None or cur[0] != c.plan_id:
                 self.seen.cmd_plan[c.id] = (c.plan_id, time.monotonic())

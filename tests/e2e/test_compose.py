@@ -474,3 +474,32 @@ def test_compose_services_run_as_local_processes_complete_the_mission(tmp_path: 
     rrds = sorted(runs.glob("*.rrd"))
     assert len(rrds) == 1 and rrds[0].stat().st_size > 0, f"recording in {runs}: {[(r.name, r.stat().st_size) for r in rrds]}"
     print(f"mission completed in {mission_s:.1f} s wall; total {time.monotonic() - t0:.1f} s")
+
+
+# --- the secure overlay (docker-compose.secure.yml, docs/security.md) ---------------------------------
+SECURE = ROOT / "docker-compose.secure.yml"
+
+
+def test_the_secure_overlay_is_valid_and_gives_every_role_its_own_certificate_over_tls() -> None:
+    overlay = yaml.safe_load(SECURE.read_text(encoding="utf-8"))
+    errors = sorted(jsonschema.Draft7Validator(json.loads(SCHEMA.read_text(encoding="utf-8"))).iter_errors(overlay), key=str)
+    assert not errors, [e.message for e in errors]
+    base = resolved({})
+    sec = interpolated(overlay, {})
+    assert set(agent_services(base)) == set(agent_services(sec)), "the overlay must cover every role service of docker-compose.yml"
+    for name, svc in agent_services(sec).items():
+        env = environment(svc)
+        role = command(base["services"][name])[0]
+        cn = f"follower-{follower_id(base['services'][name])}" if role == "follower" else role
+        assert env["FORMATION_CONNECT"].startswith("tls/"), name
+        assert env["FORMATION_TLS_CERT"] == f"/certs/{cn}.pem" and env["FORMATION_TLS_KEY"] == f"/certs/{cn}.key", name
+        assert env["FORMATION_TLS_CA"] == "/certs/ca.pem" and "./certs:/certs:ro" in svc["volumes"], name
+        # the role's command line takes these (and refuses a tls endpoint without them)
+        assert parse_command([*command(base["services"][name]), "--tls-ca", "a", "--tls-cert", "b", "--tls-key", "c"])
+    router = sec["services"][ROUTER]
+    conf_path = router["command"][router["command"].index("--config") + 1]
+    mounts = {v.split(":")[1]: v.split(":")[0] for v in router["volumes"]}
+    assert Path(ROOT, mounts[conf_path]).resolve() == ROOT / "deploy" / "zenohd-secure.json5"
+    tls = json.loads((ROOT / "deploy" / "zenohd-secure.json5").read_text())["transport"]["link"]["tls"]
+    for k in ("root_ca_certificate", "listen_certificate", "listen_private_key"):
+        assert tls[k] in mounts, f"{k} {tls[k]} is not mounted into the router"

@@ -21,6 +21,35 @@ from launcher.run_cmd import _die_with_parent, free_port
 from tests.e2e.harness import ROOT, Observer
 from tests.faults.netns import ROUTER_PORT, Hosts
 
+
+class Secure:
+    """Certificates for every role (tests/faults/certs.py) and the secure router's config file
+    (protocol.security.router_config) on a free loopback port."""
+
+    def __init__(self, folder: Path, max_followers: int = 8) -> None:
+        import json
+
+        from protocol.security import router_config
+        from tests.faults.certs import CA
+
+        self.ca = CA(folder)
+        self.endpoint = f"tls/127.0.0.1:{free_port()}"
+        cert, key = self.ca.issue("router", server=True)
+        self.router_config = folder / "router.json5"
+        self.router_config.write_text(json.dumps(router_config([self.endpoint], str(self.ca.path), str(cert), str(key), max_followers)))
+        self._issued: dict[str, tuple[Path, Path]] = {}
+
+    def files(self, cn: str) -> tuple[str, str, str]:
+        if cn not in self._issued:
+            self._issued[cn] = self.ca.issue(cn)
+        cert, key = self._issued[cn]
+        return str(self.ca.path), str(cert), str(key)
+
+    def flags(self, name: str) -> list[str]:
+        ca, cert, key = self.files(name)  # process names are the certificates' common names
+        return ["--tls-ca", ca, "--tls-cert", cert, "--tls-key", key]
+
+
 ROLE_ORDER = ("router", "world", "planner", "recorder", "follower", "leader")
 
 
@@ -28,12 +57,21 @@ class Fleet:
     """Router, world, planner, recorder, followers and leader as separate processes on a free
     loopback port and a fresh fleet name; `kill`/`start` by process name ("world", "follower-3")."""
 
-    def __init__(self, scenario: str, tmp: Path, speed: float = 2.0, world_state: bool = True, hosts: Hosts | None = None) -> None:
+    def __init__(
+        self,
+        scenario: str,
+        tmp: Path,
+        speed: float = 2.0,
+        world_state: bool = True,
+        hosts: Hosts | None = None,
+        secure: Secure | None = None,
+    ) -> None:
         self.path = ROOT / "scenarios" / f"{scenario}.toml"
         self.sc: Scenario = load_scenario(str(self.path))
         self.tmp = tmp
         self.hosts = hosts  # each process on its own network-namespace host, or all on loopback
-        self.endpoint = hosts.endpoint(None) if hosts else f"tcp/127.0.0.1:{free_port()}"
+        self.secure = secure  # mutual TLS and access control: every process with its role's certificate
+        self.endpoint = hosts.endpoint(None) if hosts else secure.endpoint if secure else f"tcp/127.0.0.1:{free_port()}"
         self.fleet = "flt" + uuid.uuid4().hex[:6]
         self.rrd = tmp / f"{self.fleet}.rrd"
         self.speed = speed
@@ -48,9 +86,12 @@ class Fleet:
     # --- processes ------------------------------------------------------------------------------
     def command(self, name: str) -> list[str]:
         role, _, ident = name.partition("-")
-        if self.hosts is None:
-            flag = ["-l", self.endpoint] if role == "router" else ["-e", self.endpoint]
+        if self.secure is not None:
+            flag = ["-c", str(self.secure.router_config)] if role == "router" else ["-e", self.endpoint, *self.secure.flags(name)]
             prefix: list[str] = []
+        elif self.hosts is None:
+            flag = ["-l", self.endpoint] if role == "router" else ["-e", self.endpoint]
+            prefix = []
         elif role == "router":
             flag, prefix = ["-l", f"tcp/0.0.0.0:{ROUTER_PORT}"], self.hosts.prefix(None)
         else:
@@ -90,7 +131,7 @@ class Fleet:
 
     def start_all(self, without: tuple[str, ...] = ()) -> Observer:
         self.start("router")
-        self.observer = Observer(self.endpoint, self.fleet)
+        self.observer = Observer(self.endpoint, self.fleet, self.secure.files("tool") if self.secure else None)
         self.observer.bus.watch_alive(self._on_alive)
         for name in self.names()[1:]:
             if name not in without:

@@ -1,0 +1,129 @@
+"""The secure deployment's router configuration: TLS with client certificates (mTLS) and Zenoh
+access control by certificate common name, so each role may publish, subscribe, serve and ask only
+what PROTOCOL.md gives it. Pure: it builds the JSON the router reads (`formation secure-config`
+writes it; deploy/zenohd-secure.json5 is its output for the container paths).
+
+Certificate common names: `world`, `planner`, `leader`, `recorder`, `follower-<k>` (k >= 1) and
+`tool` (an operator's command-line tools and observers: `formation obstacle`, `formation health`,
+`formation run`'s watcher). A follower may command only its own robot.
+
+How Zenoh applies the rules (default deny): a message passes the router only when the sender's
+rule allows it *ingress* and the receiver's rule allows it *egress*; declarations (subscriber,
+queryable, liveliness token) need allowing too. So a role that subscribes to K gets ingress
+`declare_subscriber` and egress `put`/`delete` on K; one that serves K gets ingress
+`declare_queryable` and `reply` and egress `query` on K; one that asks K gets ingress `query` and
+egress `reply` on K.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+P = "formation/@v1/*"  # any fleet
+A = "@formation/v1/*"  # liveliness and health of any fleet
+
+
+@dataclass(frozen=True)
+class Access:
+    publish: tuple[str, ...] = ()
+    subscribe: tuple[str, ...] = ()
+    serve: tuple[str, ...] = ()
+    ask: tuple[str, ...] = ()
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def role_access(max_followers: int) -> dict[str, Access]:
+    """subject (certificate common name) -> what it may do."""
+    follower_sub = (f"{P}/world/obstacle_set", f"{P}/leader/reference", f"{P}/leader/status", f"{P}/world/state")
+    out = {
+        "world": Access(
+            publish=(f"{P}/world/state", f"{P}/world/obstacle_set", f"{P}/world/events"),
+            subscribe=(f"{P}/agent/*/cmd", f"{P}/world/obstacles/*"),
+            serve=(f"{P}/world/obstacles/*", f"{P}/world/obstacle_set"),
+        ),
+        "planner": Access(serve=(f"{P}/planner/plan",)),
+        "leader": Access(
+            publish=(f"{P}/agent/0/cmd", f"{P}/leader/reference", f"{P}/leader/status"),
+            subscribe=(f"{P}/world/obstacle_set", f"{P}/world/state"),
+            serve=(f"{P}/leader/reference",),
+            ask=(f"{P}/world/obstacle_set", f"{P}/planner/plan"),
+        ),
+        "recorder": Access(subscribe=(f"{P}/**",)),
+        "tool": Access(
+            publish=(f"{P}/world/obstacles/*",),
+            subscribe=(f"{P}/**",),
+            ask=(f"{P}/world/obstacle_set", f"{P}/world/obstacles/*", f"{P}/leader/reference", f"{P}/planner/plan", f"{A}/health/**"),
+        ),
+    }
+    for k in range(1, max_followers + 1):
+        out[f"follower-{k}"] = Access(
+            publish=(f"{P}/agent/{k}/cmd",), subscribe=follower_sub, ask=(f"{P}/world/obstacle_set", f"{P}/leader/reference")
+        )
+    return out
+
+
+def _role_of(subject: str) -> str:
+    return "follower" if subject.startswith("follower-") else subject
+
+
+def access_control(max_followers: int = 32) -> dict[str, Any]:
+    """The `access_control` block of the router's config."""
+    rules: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+
+    def rule(rid: str, messages: list[str], flow: str, keys: tuple[str, ...]) -> str:
+        rules.append({"id": rid, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": list(keys)})
+        return rid
+
+    for subject, acc in role_access(max_followers).items():
+        role = _role_of(subject)
+        ids = []
+        if acc.publish:
+            ids.append(rule(f"{subject}/publish", ["put", "delete"], "ingress", acc.publish))
+        if acc.subscribe:
+            ids.append(rule(f"{subject}/subscribe", ["declare_subscriber"], "ingress", acc.subscribe))
+            ids.append(rule(f"{subject}/receive", ["put", "delete"], "egress", acc.subscribe))
+        if acc.serve:
+            ids.append(rule(f"{subject}/serve", ["declare_queryable", "reply"], "ingress", acc.serve))
+            ids.append(rule(f"{subject}/queried", ["query"], "egress", acc.serve))
+        if acc.ask:
+            ids.append(rule(f"{subject}/ask", ["query"], "ingress", acc.ask))
+            ids.append(rule(f"{subject}/answered", ["reply"], "egress", acc.ask))
+        if role in ("world", "planner", "leader", "follower", "recorder"):
+            # its own liveliness token and health queryable
+            ident = subject.split("-", 1)[1] if role == "follower" else "*"
+            ids.append(rule(f"{subject}/alive", ["liveliness_token"], "ingress", (f"{A}/alive/{role}/{ident}",)))
+            ids.append(rule(f"{subject}/health", ["declare_queryable", "reply"], "ingress", (f"{A}/health/{role}/{ident}",)))
+            # asked by a query on health/** (`formation health`): the query's key must fall within the rule's
+            ids.append(rule(f"{subject}/health-asked", ["query"], "egress", (f"{A}/health/**",)))
+        # everyone watches everyone's liveliness
+        ids.append(rule(f"{subject}/watch", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", (f"{A}/alive/**",)))
+        ids.append(rule(f"{subject}/watched", ["liveliness_token", "reply"], "egress", (f"{A}/alive/**",)))
+        subjects.append({"id": subject, "cert_common_names": [subject]})
+        policies.append({"id": subject, "rules": ids, "subjects": [subject]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def tls_block(ca: str, cert: str, key: str, router: bool) -> dict[str, Any]:
+    """`transport/link/tls`: mutual TLS, both sides present a certificate signed by the CA."""
+    which = "listen" if router else "connect"
+    return {"root_ca_certificate": ca, f"{which}_certificate": cert, f"{which}_private_key": key, "enable_mtls": True}
+
+
+def router_config(listen: list[str], ca: str, cert: str, key: str, max_followers: int = 32) -> dict[str, Any]:
+    """A complete router config: TLS listeners with client certificates required, multicast
+    scouting off, and the access control of `access_control`."""
+    bad = [e for e in listen if not e.startswith("tls/")]
+    if bad:
+        raise ValueError(f"a secure router listens on tls/ endpoints only, got {bad}")
+    if not 1 <= max_followers <= 999:
+        raise ValueError(f"max_followers must be in 1..999, got {max_followers}")
+    return {
+        "mode": "router",
+        "listen": {"endpoints": list(listen)},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"link": {"tls": tls_block(ca, cert, key, router=True)}},
+        "access_control": access_control(max_followers),
+    }
