@@ -38,6 +38,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--fleet", default="default", metavar="NAME", help="fleet name (key prefix), to run several systems on one router")
     run.add_argument("--png", metavar="FILE", help="also draw the run (paths, robots' tracks) to this PNG")
     run.add_argument("-q", "--quiet", action="store_true", help="no live progress line")
+    run.add_argument(
+        "--restart",
+        action="store_true",
+        help="start a process that exits again (up to 3 times each) instead of ending the run: "
+        "for trying faults, e.g. kill -9 a follower and watch the team replan and take it back",
+    )
 
     ob = sub.add_parser("obstacle", help="add or remove an obstacle in a running system (triggers a replan)")
     obs = ob.add_subparsers(dest="action", required=True, metavar="ACTION")

@@ -34,6 +34,7 @@ from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, 
 
 EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT = 0, 1, 2
 STARTUP_TIMEOUT_S = 60.0
+MAX_RESTARTS = 3  # per child, with --restart
 
 
 def free_port() -> int:
@@ -62,6 +63,20 @@ def choose_endpoint(requested: str | None) -> tuple[str, str]:
     return ep, f"port 7447 is taken; using {ep}"
 
 
+def _new_run_dir(out: Path, base: str) -> str:
+    """A run id whose folder under `out` this call created (two runs started in the same second
+    get base and base-2: their logs and snapshots never mix)."""
+    out.mkdir(parents=True, exist_ok=True)
+    for k in range(1, 1000):
+        run_id = base if k == 1 else f"{base}-{k}"
+        try:
+            (out / run_id).mkdir()
+            return run_id
+        except FileExistsError:
+            continue
+    raise RuntimeError(f"cannot make a run folder for {base} in {out}")
+
+
 def _die_with_parent() -> None:
     """In the child, before exec: ask Linux to SIGTERM it when the launcher dies (even by SIGKILL),
     so no role outlives a killed `formation run`. Elsewhere a no-op."""
@@ -79,6 +94,8 @@ class Child:
     proc: subprocess.Popen[bytes]
     log_path: Path
     log_file: IO[bytes]
+    extra: tuple[str, ...] = ()
+    restarts: int = 0
 
     def tail(self, lines: int = 15) -> str:
         try:
@@ -112,34 +129,43 @@ class Run:
         self.endpoint, note = choose_endpoint(args.endpoint)
         if note:
             print(note, file=sys.stderr)
-        self.run_id = f"{time.strftime('%Y%m%d-%H%M%S')}-{sc.name}"
         out = Path(args.out)
+        self.run_id = _new_run_dir(out, f"{time.strftime('%Y%m%d-%H%M%S')}-{sc.name}")
         self.rrd = Path(args.rrd) if args.rrd else out / f"{self.run_id}.rrd"
         self.log_dir = out / self.run_id / "logs"
+        self.state_file = out / self.run_id / "world-state.msgpack"  # only for restarts during the run
         self.children: list[Child] = []
+        self.restarted: list[str] = []
         self.watch = Watch()
         self.fleet = args.fleet
         self._world: World = sc.world
 
     # --- processes ------------------------------------------------------------------------------
-    def spawn(self, name: str, role: str, *extra: str) -> Child:
+    def spawn(self, name: str, role: str, *extra: str, restarts: int = 0) -> Child:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         path = self.log_dir / f"{name}.log"
-        f = open(path, "wb")  # noqa: SIM115 - closed in teardown
+        f = open(path, "ab" if restarts else "wb")  # noqa: SIM115 - closed in teardown
         flag = ["-l", self.endpoint] if role == "router" else ["-e", self.endpoint]
         cmd = [sys.executable, "-m", "launcher.cli", role, *flag, "--fleet", self.fleet, *extra]
         env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_TELEMETRY_ENABLED="false")
         proc = subprocess.Popen(
             cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, start_new_session=True, preexec_fn=_die_with_parent
         )
-        c = Child(name, role, proc, path, f)
+        c = Child(name, role, proc, path, f, tuple(extra), restarts)
         self.children.append(c)
         return c
+
+    def restart(self, dead: Child) -> Child:
+        """Start a child that exited again, with the same command line (its log continues)."""
+        self.children.remove(dead)
+        dead.log_file.close()
+        return self.spawn(dead.name, dead.role, *dead.extra, restarts=dead.restarts + 1)
 
     def start(self) -> None:
         a, sc = self.args, ["--scenario", self.scenario_path]
         self.spawn("router", "router")
-        world = [*sc, "--speed", str(a.speed)] + (["--lockstep"] if a.lockstep else [])
+        # a world started again (--restart) resumes from its snapshot; each run has its own
+        world = [*sc, "--speed", str(a.speed), "--state", str(self.state_file)] + (["--lockstep"] if a.lockstep else [])
         self.spawn("world", "world", *world)
         self.spawn("planner", "planner")
         self.spawn("recorder", "recorder", *sc, "--rrd", str(self.rrd), "--run-id", self.run_id, *(["--viewer"] if a.viewer else []))
@@ -175,6 +201,7 @@ class Run:
                     c.proc.wait(timeout=5)
         for c in self.children:
             c.log_file.close()
+        self.state_file.unlink(missing_ok=True)
 
     # --- bus watch ------------------------------------------------------------------------------
     def attach(self, bus: Bus) -> None:
@@ -253,6 +280,7 @@ def _summary(run: Run, outcome: str, wall_s: float) -> str:
         f"  simulated {w.t:.1f} s in {wall_s:.1f} s wall; {len(w.plans)} plan(s); collisions (world ground truth): {w.collisions}",
         f"  min pair distance {w.min_pair:.3f} m (safety {run.sc.model.pair_min:.3f} m); min obstacle clearance {w.min_clear:.3f} m",
         "  formation switches in the last plan: " + ("; ".join(switches) if switches else "none"),
+        *([f"  restarted: {', '.join(run.restarted)}"] if run.restarted else []),
         f"  recording: {run.rrd}   logs: {run.log_dir}",
         f"  endpoint: {run.endpoint} (fleet {run.fleet!r})",
     ]
@@ -339,6 +367,14 @@ def _supervise(run: Run, bus: Bus, stopping: threading.Event, t0: float) -> tupl
         if stopping.is_set():
             return "interrupted (Ctrl-C)", EXIT_FAIL
         dead = run.dead_child()
+        if dead is not None and args.restart and dead.restarts < MAX_RESTARTS:
+            print(
+                f"{dead.name} exited with code {dead.proc.returncode}; starting it again ({dead.restarts + 1} of {MAX_RESTARTS})",
+                file=stream,
+            )
+            run.restarted.append(f"{dead.name} (exit {dead.proc.returncode})")
+            run.restart(dead)
+            dead = None
         if dead is not None:
             return f"failed: {dead.name} exited with code {dead.proc.returncode}\n{dead.tail()}", EXIT_FAIL
         if not started:

@@ -77,6 +77,7 @@ class WorldSim:
         self.goal_reached = False
         self.epoch = int(time.time() * 1000)
         self.resumed = False
+        self._snapshot_warned = -1e9
         if opts.state_file is not None and opts.state_file.exists():
             self._resume(opts.state_file)
         self._rebuild()
@@ -105,9 +106,15 @@ class WorldSim:
             return
         st = state or self.state()
         doc = {"scenario": self.sc.name, "epoch": self.epoch, "state": st.to_wire(), "obstacle_set": self.obstacle_set().to_wire()}
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(msgpack.packb(doc, use_bin_type=True))
-        os.replace(tmp, path)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        try:
+            tmp.write_bytes(msgpack.packb(doc, use_bin_type=True))
+            os.replace(tmp, path)
+        except OSError as e:  # a full or vanished disk must not stop the simulation
+            now = time.monotonic()
+            if now - self._snapshot_warned >= 10.0:
+                self._snapshot_warned = now
+                log.warning("cannot write the snapshot %s (%s); a restart would not resume from here", path, e)
 
     def _resume(self, path: Path) -> None:
         def bad(reason: str) -> SnapshotError:

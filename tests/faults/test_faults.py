@@ -4,6 +4,7 @@ world states an observer recorded. Every wait is bounded."""
 
 from __future__ import annotations
 
+import os
 import signal
 import time
 from pathlib import Path
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 
 from protocol.messages import Obstacle
-from tests.e2e.harness import Seen
+from tests.e2e.harness import Observer, RunProcess, Seen
 from tests.faults.fleet import Fleet
 
 pytestmark = pytest.mark.timeout(300)
@@ -175,3 +176,35 @@ def test_sigterm_makes_every_role_exit_cleanly_within_two_seconds(fleet: Fleet) 
 
             paths = {str(p) for p in rerun.chunk.RrdReader(fleet.rrd).store().schema().entity_paths()}
             assert "/world/robots" in paths and "/metrics/safety/min_pair_distance_m" in paths, sorted(paths)[:20]
+
+
+def _pid_of(fleet: str, *words: str) -> int:
+    """The process of this fleet whose command line has these words (bounded scan of /proc)."""
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            argv = (d / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        args = [a.decode(errors="replace") for a in argv]
+        if fleet in args and all(w in args for w in words):
+            return int(d.name)
+    raise AssertionError(f"no process of fleet {fleet} with {words}")
+
+
+def test_formation_run_with_restart_survives_a_killed_follower(tmp_path: Path) -> None:
+    run = RunProcess("narrow_passage", tmp_path, "--speed", "2", "--restart", "-q", timeout=200)
+    obs = Observer(run.endpoint, run.fleet)
+    try:
+        obs.wait_for(_executing_at(3), 90, "the leader under way")
+        os.kill(_pid_of(run.fleet, "follower", "--id", "2"), signal.SIGKILL)
+        obs.wait_for(lambda s: any(2 not in r.agents for r in s.references), 60, "a plan without follower 2")
+        obs.wait_for(lambda s: s.references[-1].agents == tuple(range(6)) and len(s.references) >= 3, 90, "follower 2 back in the plan")
+        assert run.wait(200) == 0, run.output()[-3000:]
+        out = run.output()
+        assert "follower-2 exited with code -9; starting it again (1 of 3)" in out and "restarted: follower-2 (exit -9)" in out
+        assert "collisions (world ground truth): 0" in out
+    finally:
+        run.stop()
+        obs.close()
