@@ -3,6 +3,8 @@ why, and `formation run` exits non-zero naming the cause."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -71,3 +73,14 @@ def test_a_start_inside_an_obstacle_fails_at_once_naming_the_agent(tmp_path: Pat
         assert "the leader gave up: infeasible_start" in out and "agent 0 at (2.50, 5.00) is inside an obstacle" in out, out[-3000:]
     finally:
         run.stop()
+
+
+def test_an_infeasible_formation_is_refused_before_anything_starts_naming_it(tmp_path: Path) -> None:
+    text = (ROOT / "scenarios" / "open_field.toml").read_text()
+    bad = tmp_path / "tight.toml"
+    bad.write_text(text.replace('allowed = ["line", "column", "wedge"]', 'allowed = ["line", "column", "wedge"]\nspacing = 0.3'))
+    cmd = [sys.executable, "-m", "launcher.cli", "run", str(bad), "--out", str(tmp_path)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert p.returncode == 2, p.stderr
+    assert str(bad) in p.stderr and "formations" in p.stderr and "apart" in p.stderr, p.stderr
+    assert not any(tmp_path.glob("*/logs"))
