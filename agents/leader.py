@@ -248,7 +248,8 @@ class Leader:
             return
         self._last_status, self._status_at = key, now
         err = step.error if step is not None else 0.0
-        self.bus.put(self.bus.keys.status, LeaderStatus(self.view.t, self.state, key[1], wp, form, self.detail, err))
+        status = LeaderStatus(self.view.t, self.state, key[1], wp, form, self.detail, err)
+        self.bus.put(self.bus.keys.status, status, must_arrive=True)
 
     # --- planning (its own thread) ---------------------------------------------------------------
     def planning_loop(self) -> None:
@@ -376,7 +377,7 @@ class Leader:
         self.tracker = Tracker(lead, offs, self.view.model, start_index=1 if len(lead) > 1 else 0)
         self._conflict = None
         self._last_plan_t = self.view.t
-        self.bus.put(self.bus.keys.reference, ref)
+        self.bus.put(self.bus.keys.reference, ref, must_arrive=True)
         switches = sum(
             1 for a, b in zip(ref.waypoints, ref.waypoints[1:], strict=False) if a.formation != b.formation or a.scale != b.scale
         )

@@ -50,7 +50,7 @@ def main(args: argparse.Namespace) -> int:
                 print(f"  {o.id:<16} center {list(o.center)}  size {list(o.size)}  yaw {o.yaw:g}")
             return 0
         if args.action == "add":
-            bus.put(bus.keys.obstacle(ob.id), ob)
+            bus.put(bus.keys.obstacle(ob.id), ob, must_arrive=True)
         else:
             bus.delete(bus.keys.obstacle(args.id))
 

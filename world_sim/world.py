@@ -144,7 +144,7 @@ class WorldSim:
         self.revision += 1
         self._rebuild()
         self.save_snapshot()
-        self.bus.put(self.bus.keys.obstacle_set, self.obstacle_set())
+        self.bus.put(self.bus.keys.obstacle_set, self.obstacle_set(), must_arrive=True)
         under = [i for i in range(self.n) if self.fcl.collides(self.x[i])]
         detail = f"obstacle {oid!r}, revision {self.revision}"
         if under and kind == "obstacle_added":
@@ -209,7 +209,7 @@ class WorldSim:
         self._wake.set()
 
     def event(self, kind: str, agents: tuple[int, ...] = (), detail: str = "") -> None:
-        self.bus.put(self.bus.keys.events, WorldEvent(self.t, kind, agents, detail))
+        self.bus.put(self.bus.keys.events, WorldEvent(self.t, kind, agents, detail), must_arrive=True)
 
     # --- simulation -----------------------------------------------------------------------------
     def _answered(self) -> bool:
@@ -252,7 +252,7 @@ class WorldSim:
 
     def run(self) -> int:
         period = self.dt / self.opts.speed
-        self.bus.put(self.bus.keys.obstacle_set, self.obstacle_set())
+        self.bus.put(self.bus.keys.obstacle_set, self.obstacle_set(), must_arrive=True)
         set_at = time.monotonic()
         # tick 0 is the initial state
         with self._lock:
@@ -285,7 +285,7 @@ class WorldSim:
                 set_at = time.monotonic()
                 with self._lock:
                     s = self.obstacle_set()
-                self.bus.put(self.bus.keys.obstacle_set, s)
+                self.bus.put(self.bus.keys.obstacle_set, s, must_arrive=True)
         return 0
 
     def _missing(self) -> set[int]:
