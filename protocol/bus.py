@@ -59,7 +59,7 @@ class Bus:
         except Exception as e:
             where = ", ".join(opts.connect) or ", ".join(opts.listen) or opts.config_file or "?"
             raise BusError(f"cannot join the bus at {where} within {opts.connect_timeout_s:g} s ({e}); is the router running?") from None
-        self._token = self.session.liveliness().declare_token(self.keys.alive(role, self.ident)) if role in ROLES else None
+        self._token: Any = None  # declared by mark_ready: a live token means the process listens
         self._started = time.monotonic()
         self._ready = False
         if role in ROLES:
@@ -114,7 +114,10 @@ class Bus:
         self.close()
 
     def mark_ready(self) -> None:
-        """The role has declared everything it listens to (its Health says so from now on)."""
+        """The role has declared everything it listens to: declare its liveliness token (so anyone
+        who waits for a role's token may talk to it at once) and say so in its Health."""
+        if self._token is None and self.role in ROLES:
+            self._token = self.session.liveliness().declare_token(self.keys.alive(self.role, self.ident))
         self._ready = True
 
     def health(self) -> Health:

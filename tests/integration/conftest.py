@@ -28,4 +28,7 @@ def fleet() -> str:
 
 
 def client(endpoint: str, fleet: str, role: str = "tool", ident: int | str = 0) -> Bus:
-    return Bus(BusOptions(connect=(endpoint,), fleet=fleet, connect_timeout_s=10.0), role, ident)
+    """A session as `role` (a stand-in for that process: its liveliness token is declared at once)."""
+    bus = Bus(BusOptions(connect=(endpoint,), fleet=fleet, connect_timeout_s=10.0), role, ident)
+    bus.mark_ready()
+    return bus
