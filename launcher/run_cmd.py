@@ -340,11 +340,21 @@ def main(args: argparse.Namespace) -> int:
     return code
 
 
-def _world_causes(w: Watch) -> str:
-    """What the world reported that explains a failure: obstacles put onto robots, collisions."""
+def _world_causes(w: Watch, run: Run, bus: Bus) -> str:
+    """What explains a failure on the world's side: obstacles put onto robots and collisions it
+    reported, and (asked now, so it does not depend on events this watcher may have missed) the
+    obstacles that robots stand in."""
     notes = [f"obstacle added onto robots: {e.detail}" for e in w.events if e.kind == "obstacle_added" and e.agents]
     notes += [f"collision of {list(e.agents)}: {e.detail}" for e in w.events if e.kind == "collision"]
-    return "".join(f"\n  the world reported: {n}" for n in notes[-5:])
+    current = bus.get_one(bus.keys.obstacle_set, ObstacleSet, timeout_s=2.0)
+    if current is not None and w.track:
+        x = w.track[-1][1]
+        for o in current.obstacles:
+            one = World(run.sc.world.bounds, (to_box(o),), run.sc.world.robot)
+            inside = [i for i, c in enumerate(one.clearance(x)) if c <= 0.0]
+            if inside:
+                notes.append(f"obstacle {o.id!r} is on robots {inside}")
+    return "".join(f"\n  the world reported: {n}" for n in dict.fromkeys(notes[-6:]))
 
 
 def _supervise(run: Run, bus: Bus, stopping: threading.Event, t0: float) -> tuple[str, int]:
@@ -386,7 +396,7 @@ def _supervise(run: Run, bus: Bus, stopping: threading.Event, t0: float) -> tupl
                 return f"failed: {names} did not come up within {STARTUP_TIMEOUT_S:.0f} s", EXIT_FAIL
         st = w.status
         if st is not None and st.state == "failed":
-            return f"failed: the leader gave up: {st.detail}{_world_causes(w)}", EXIT_FAIL
+            return f"failed: the leader gave up: {st.detail}{_world_causes(w, run, bus)}", EXIT_FAIL
         if w.goal and st is not None and st.state == "reached":
             if w.collisions:
                 return f"goal reached, but with {w.collisions} collision(s)", EXIT_FAIL
