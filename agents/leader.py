@@ -384,9 +384,7 @@ class Leader:
         log.info("plan %s adopted (%.2f s): %d waypoints, %d formation switches", plan_id, took_s, len(ref.waypoints), switches)
         self._set("executing", f"plan {plan_id}")
         self._publish_status(None)  # now, not at the next world state: followers switch to the plan at once
-        want = team_of(self.sc.n, self.followers_alive)
-        if want != team and self.world_alive:  # a follower came or went while the planner worked
-            self.request_plan(f"team changed while planning: {list(team)} -> {list(want)}", background=True)
+        self._check_team("team changed while planning", joined=True)  # a follower came or went meanwhile
 
 
 def run(bus: Bus, sc: Scenario, opts: LeaderOptions) -> int:

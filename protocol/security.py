@@ -17,7 +17,7 @@ egress `reply` on K.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 P = "formation/@v1/*"  # any fleet
@@ -30,7 +30,6 @@ class Access:
     subscribe: tuple[str, ...] = ()
     serve: tuple[str, ...] = ()
     ask: tuple[str, ...] = ()
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def role_access(max_followers: int) -> dict[str, Access]:
