@@ -206,6 +206,12 @@ def collisions(x: Array, fcl_world: FclWorld) -> list[tuple[tuple[int, ...], str
     return out
 
 
+def obstacles_on_robots(x: Array, world: World) -> list[tuple[str, list[int]]]:
+    """(obstacle id, robots it overlaps) for every obstacle some robot box at x (N, 2) penetrates."""
+    d, _ = world.clearances(x, grad=False)
+    return [(b.id, [int(i) for i in np.flatnonzero(d[:, k] <= 0.0)]) for k, b in enumerate(world.obstacles) if bool((d[:, k] <= 0.0).any())]
+
+
 def near_path(leader: Array, start: int, centre: Array, radius: float) -> bool:
     """Does the rest of the leader path (from waypoint start) pass within radius of centre (2,)?"""
     pts = leader[max(0, start - 1) :]

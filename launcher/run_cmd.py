@@ -26,6 +26,7 @@ import numpy as np
 
 from formation.control import min_pair_distance
 from formation.geometry import World
+from formation.mission import obstacles_on_robots
 from formation.scenario import Scenario, ScenarioError
 from protocol.bus import Bus, BusError
 from protocol.config import DEFAULT_ENDPOINT, BusOptions
@@ -348,12 +349,8 @@ def _world_causes(w: Watch, run: Run, bus: Bus) -> str:
     notes += [f"collision of {list(e.agents)}: {e.detail}" for e in w.events if e.kind == "collision"]
     current = bus.get_one(bus.keys.obstacle_set, ObstacleSet, timeout_s=2.0)
     if current is not None and w.track:
-        x = w.track[-1][1]
-        for o in current.obstacles:
-            one = World(run.sc.world.bounds, (to_box(o),), run.sc.world.robot)
-            inside = [i for i, c in enumerate(one.clearance(x)) if c <= 0.0]
-            if inside:
-                notes.append(f"obstacle {o.id!r} is on robots {inside}")
+        world = World(run.sc.world.bounds, tuple(to_box(o) for o in current.obstacles), run.sc.world.robot)
+        notes += [f"obstacle {oid!r} is on robots {inside}" for oid, inside in obstacles_on_robots(w.track[-1][1], world)]
     return "".join(f"\n  the world reported: {n}" for n in dict.fromkeys(notes[-6:]))
 
 

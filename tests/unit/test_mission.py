@@ -8,7 +8,17 @@ import pytest
 
 from formation.control import min_pair_distance
 from formation.geometry import Box, FclWorld, World
-from formation.mission import Tracker, collisions, follower_command, integrate, near_path, plan_conflict, safe_command
+from formation.mission import (
+    Tracker,
+    collisions,
+    follower_command,
+    integrate,
+    near_path,
+    obstacles_on_robots,
+    plan_conflict,
+    safe_command,
+)
+from formation.params import Robot
 from formation.planning import Deadline, astar
 from tests.conftest import load
 
@@ -178,3 +188,11 @@ def test_the_single_agent_step_check_agrees_with_the_team_check():
             assert step_unsafe(k, p, x, model) == bool(unsafe_agents(xn, x, model)[k])
 
     check()
+
+
+def test_obstacles_on_robots_names_each_obstacle_with_the_robots_it_overlaps() -> None:
+    boxes = (Box("a", (2.0, 2.0, 1.0), (1.0, 1.0, 2.0)), Box("b", (8.0, 8.0, 1.0), (1.0, 1.0, 2.0)))
+    world = World(((0.0, 0.0), (10.0, 10.0)), boxes, Robot())
+    x = np.array([[2.0, 2.0], [2.6, 2.0], [5.0, 5.0]])  # robot 1's box reaches into a; nobody near b
+    assert obstacles_on_robots(x, world) == [("a", [0, 1])]
+    assert obstacles_on_robots(np.array([[5.0, 5.0]]), world) == []
