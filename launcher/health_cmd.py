@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from protocol.bus import Bus, BusError
+from launcher import tool
+from protocol.bus import Bus
 from protocol.codec import decode_as
-from protocol.config import bus_options
 from protocol.messages import DecodeError, Health
 
 
@@ -26,15 +26,11 @@ def collect(bus: Bus, timeout_s: float) -> list[Health]:
 
 
 def main(args: argparse.Namespace) -> int:
-    try:
-        opts = bus_options(args)
-    except ValueError as e:
-        print(f"formation health: error: {e}", file=sys.stderr)
+    opts = tool.options(args, "health")
+    if opts is None:
         return 2
-    try:
-        bus = Bus(opts, "tool")
-    except BusError as e:
-        print(f"formation health: error: {e}", file=sys.stderr)
+    bus = tool.connect(opts, "health")
+    if bus is None:
         return 1
     with bus:
         got = collect(bus, args.wait)

@@ -7,7 +7,7 @@ import queue
 import sys
 import time
 
-from protocol.bus import Bus, BusError
+from launcher import tool
 from protocol.config import bus_options
 from protocol.messages import Obstacle, ObstacleSet
 
@@ -32,10 +32,8 @@ def main(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"formation obstacle: error: {e}", file=sys.stderr)
         return 2
-    try:
-        bus = Bus(opts, "tool")
-    except BusError as e:
-        print(f"formation obstacle: error: {e}", file=sys.stderr)
+    bus = tool.connect(opts, "obstacle")
+    if bus is None:
         return 1
     with bus:
         sets: queue.Queue[ObstacleSet] = queue.Queue()

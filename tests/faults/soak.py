@@ -96,11 +96,8 @@ def one_round(tmp: Path, fault: str, speed: float, period_s: float = 3.0, timeou
                 elif faulted and not restarted and k == 3:
                     fleet.start(fault)
                     restarted = True
-            obs.cond.acquire()
-            try:
+            with obs.cond:
                 obs.cond.wait(0.2)  # woken by anything the observer records
-            finally:
-                obs.cond.release()
         else:
             r.outcome = "goal reached"
         r.wall_s = time.monotonic() - t0

@@ -8,7 +8,6 @@ import re
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
@@ -66,13 +65,6 @@ def _send_each(fleet: Fleet, key: str, payloads: list[tuple[str, bytes]], receiv
 
 def _logged(fleet: Fleet, name: str, key: str) -> int:
     return len(re.findall(rf"dropped a message on {re.escape(key)} ", fleet.log(name)))
-
-
-@pytest.fixture
-def fleet(tmp_path: Path):
-    f = Fleet("narrow_passage", tmp_path, speed=2.0)
-    yield f
-    f.close()
 
 
 def test_bad_messages_on_every_subscribed_key_are_refused_counted_and_logged_and_change_nothing(fleet: Fleet) -> None:

@@ -27,13 +27,6 @@ def _collisions(s: Seen) -> list[str]:
     return [e.detail for e in s.events if e.kind == "collision"]
 
 
-@pytest.fixture
-def fleet(tmp_path: Path):
-    f = Fleet("narrow_passage", tmp_path, speed=2.0)
-    yield f
-    f.close()
-
-
 def test_follower_killed_leader_replans_for_the_rest_and_takes_it_back(fleet: Fleet) -> None:
     obs = fleet.start_all()
     n = fleet.sc.n
