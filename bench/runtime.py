@@ -7,7 +7,7 @@ Every role is its own OS process on loopback, as `formation run` starts them.
    for N = 6, a synthetic 20-agent one of the same length) at 20 Hz beside a tiny VelocityCommand at
    20 Hz as the baseline. The send time (CLOCK_MONOTONIC, system-wide on Linux) travels in the
    attachment; each subscriber records the latency at the start of its callback ("transport") and
-   after decoding and validating the message as the roles do ("decoded").
+   after the roles' path: queued to the bus's dispatcher thread, decoded and validated ("decoded").
 2. World-state fan-out at 50 Hz (express publisher, as the world): a WorldState of 6 agents to 5
    subscribers and of 20 agents to 19; delivered vs. sent per subscriber and latency, beside a tiny
    payload at 50 Hz. Phases are interleaved and repeated R times; each figure is the median over the
@@ -256,12 +256,7 @@ def sub_main(argv: list[str]) -> int:
     rec: list[tuple[int, int, float, float]] = []
     done = threading.Event()
 
-    def cb(sample: Any) -> None:
-        t = time.monotonic()
-        att = sample.attachment
-        if att is None:
-            return
-        phase, seq, t_send = ATT.unpack(att.to_bytes())
+    def handle(t: float, phase: int, seq: int, t_send: float, data: bytes) -> None:
         if phase == END_PHASE:
             done.set()
             return
@@ -270,8 +265,17 @@ def sub_main(argv: list[str]) -> int:
             return
         cls = classes[phase] if 0 <= phase < len(classes) else None
         if cls is not None:
-            decode_as(sample.payload.to_bytes(), cls)
+            decode_as(data, cls)
         rec.append((phase, seq, t - t_send, time.monotonic() - t_send))
+
+    def cb(sample: Any) -> None:
+        t = time.monotonic()
+        att = sample.attachment
+        if att is None:
+            return
+        phase, seq, t_send = ATT.unpack(att.to_bytes())
+        # the roles' path (Bus.subscribe): the callback queues, the bus's dispatcher thread decodes
+        bus._queue(a.key, handle, (t, phase, seq, t_send, sample.payload.to_bytes()))
 
     try:
         _sub = bus.session.declare_subscriber(a.key, cb)

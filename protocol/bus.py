@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import queue
 import signal
 import threading
 import time
@@ -28,6 +29,7 @@ M = TypeVar("M", bound=Message)
 log = logging.getLogger("formation.bus")
 LOG_BURST = 5  # log lines a second per key for dropped messages
 CLOSE_TIMEOUT_S = 3.0
+MAX_BACKLOG = 10_000  # received messages waiting for this process's handlers; beyond, new ones are dropped
 
 
 class BusError(RuntimeError):
@@ -50,6 +52,10 @@ class Bus:
         self._drop_lock = threading.Lock()
         self._entities: list[Any] = []
         self._closed: bool | None = None  # None: open; then whether the session closed in time
+        # Zenoh's callbacks only queue what arrived; one thread runs the handlers, in arrival order
+        # (a slow handler in Zenoh's thread would stall the router's queue towards this process)
+        self._inbox: queue.Queue[tuple[Callable[..., None], tuple[Any, ...]] | None] = queue.Queue(MAX_BACKLOG)
+        self._dispatcher = threading.Thread(target=self._dispatch, name="bus-dispatch", daemon=True)
         try:
             conf = zenoh_config(opts)
         except ValueError as e:
@@ -59,6 +65,7 @@ class Bus:
         except Exception as e:
             where = ", ".join(opts.connect) or ", ".join(opts.listen) or opts.config_file or "?"
             raise BusError(f"cannot join the bus at {where} within {opts.connect_timeout_s:g} s ({e}); is the router running?") from None
+        self._dispatcher.start()
         self._token: Any = None  # declared by mark_ready: a live token means the process listens
         self._started = time.monotonic()
         self._ready = False
@@ -84,6 +91,10 @@ class Bus:
             with contextlib.suppress(Exception):  # already gone with the session
                 e.undeclare()
         self._entities.clear()
+        if self._dispatcher is not threading.current_thread():
+            with contextlib.suppress(queue.Full):
+                self._inbox.put(None, timeout=1.0)
+            self._dispatcher.join(timeout=2.0)
         if self._token is not None:
             with contextlib.suppress(Exception):
                 self._token.undeclare()
@@ -166,25 +177,59 @@ class Bus:
         self._entities.append(pub)
         return pub
 
-    def subscribe(self, key: str, cls: type[M], handler: Callable[[str, M], None], on_delete: Callable[[str], None] | None = None) -> None:
+    def subscribe(
+        self,
+        key: str,
+        cls: type[M],
+        handler: Callable[[str, M], None],
+        on_delete: Callable[[str], None] | None = None,
+        inline: bool = False,
+    ) -> None:
         """Decode every sample on key as cls and call handler(key, msg); refused samples are counted.
-        A handler error is logged and counted, never propagated into Zenoh's thread."""
+        A handler error is logged and counted, never propagated into Zenoh's thread.
+
+        Handlers run on this bus's dispatcher thread, one at a time in arrival order (liveliness
+        changes included); Zenoh's callback only queues the bytes (up to MAX_BACKLOG, then drops and
+        counts). Zenoh feeds each callback through a channel of 256 samples: a handler that falls
+        that far behind blocks Zenoh's receiving, the router's queue towards this process fills,
+        and the router then drops the 50 Hz streams and, with must-arrive messages waiting, closes
+        the link -- the events sent meanwhile are lost (tests/integration/test_bus.py shows it).
+        inline=True runs the handler in Zenoh's callback thread instead, for a handler that only
+        stores the message (the world's commands: no extra thread hop in the lockstep loop)."""
         zenoh = self.zenoh
 
-        def cb(sample: Any) -> None:
-            k = str(sample.key_expr)
-            if sample.kind == zenoh.SampleKind.DELETE:
+        def handle(k: str, kind: Any, data: bytes) -> None:
+            if kind == zenoh.SampleKind.DELETE:
                 if on_delete is not None:
                     self._guard(k, lambda: on_delete(k))
                 return
             try:
-                msg = decode_as(sample.payload.to_bytes(), cls)
+                msg = decode_as(data, cls)
             except DecodeError as e:
                 self.drop(k, str(e))
                 return
             self._guard(k, lambda: handler(k, msg))
 
+        def cb(sample: Any) -> None:
+            args = (str(sample.key_expr), sample.kind, sample.payload.to_bytes())
+            if inline:
+                handle(*args)
+            else:
+                self._queue(args[0], handle, args)
+
         self._entities.append(self.session.declare_subscriber(key, cb))
+
+    def _queue(self, key: str, fn: Callable[..., None], args: tuple[Any, ...]) -> None:
+        """Hand a received sample to the dispatcher thread."""
+        try:
+            self._inbox.put_nowait((fn, args))
+        except queue.Full:
+            self.drop(key, f"this process's handlers are {MAX_BACKLOG} messages behind")
+
+    def _dispatch(self) -> None:
+        while (item := self._inbox.get()) is not None:
+            fn, args = item
+            fn(*args)
 
     def subscribe_latest(self, key: str, cls: type[M], handler: Callable[[str, M], None]) -> None:
         """For streams where only the newest sample matters (world state): Zenoh's callback only
@@ -247,13 +292,18 @@ class Bus:
         return None
 
     def watch_alive(self, handler: Callable[[str, str, bool], None]) -> None:
-        """handler(role, id, alive) for every liveliness token of the fleet, current ones first."""
+        """handler(role, id, alive) for every liveliness token of the fleet, current ones first;
+        on the dispatcher thread, in order with the messages (see `subscribe`)."""
         zenoh = self.zenoh
 
-        def cb(sample: Any) -> None:
-            parsed = self.keys.parse_alive(str(sample.key_expr))
+        def handle(k: str, up: bool) -> None:
+            parsed = self.keys.parse_alive(k)
             if parsed is not None:
-                self._guard(str(sample.key_expr), lambda: handler(parsed[0], parsed[1], sample.kind == zenoh.SampleKind.PUT))
+                self._guard(k, lambda: handler(parsed[0], parsed[1], up))
+
+        def cb(sample: Any) -> None:
+            k = str(sample.key_expr)
+            self._queue(k, handle, (k, sample.kind == zenoh.SampleKind.PUT))
 
         self._entities.append(self.session.liveliness().declare_subscriber(self.keys.alive_all, cb, history=True))
 

@@ -10,7 +10,7 @@ import pytest
 
 from launcher.health_cmd import collect
 from protocol.bus import LOG_BURST
-from protocol.messages import AgentState, WorldState
+from protocol.messages import AgentState, WorldEvent, WorldState
 from tests.integration.conftest import client
 
 pytestmark = pytest.mark.timeout(60)
@@ -37,6 +37,43 @@ def test_a_slow_handler_of_a_latest_only_subscription_gets_the_newest_state_and_
         # ... and every earlier one was either handled or counted as overtaken (they arrive in order)
         assert seen[-1] == 49 and seen == sorted(seen)
         assert sub.skipped[sub.keys.state] > 0 and len(seen) + sub.skipped[sub.keys.state] == 50
+
+
+def test_a_handler_that_hangs_neither_stalls_the_publisher_nor_other_receivers_nor_loses_what_waits(router, fleet):
+    """A handler that hangs must not cost messages: Zenoh feeds a callback through a channel of 256
+    samples, and once it is full the router's queue towards the process fills and the router cuts
+    the link, losing what it held. The bus's dispatcher queue takes them instead (MAX_BACKLOG)."""
+    n = 3000
+    release, all_in = threading.Event(), threading.Event()
+    got: list[int] = []
+    other: list[int] = []
+    handled = threading.Condition()
+    with client(router, fleet) as stuck, client(router, fleet) as fine, client(router, fleet) as pub:
+
+        def hang(_k: str, ev: WorldEvent) -> None:
+            release.wait(30)
+            with handled:
+                got.append(int(ev.t))
+                handled.notify_all()
+
+        def keep(_k: str, ev: WorldEvent) -> None:
+            other.append(int(ev.t))
+            if len(other) == n:
+                all_in.set()
+
+        stuck.subscribe(stuck.keys.events, WorldEvent, hang)
+        fine.subscribe(fine.keys.events, WorldEvent, keep)
+        p = pub.publisher(pub.keys.events)
+        assert pub.wait_matching(p, 10)
+        filler = "x" * 2000  # 6 MB in all: far more than the link's queues hold
+        for i in range(n):
+            pub.put(pub.keys.events, WorldEvent(float(i), "info", (), filler), must_arrive=True)
+        assert all_in.wait(20), f"the other receiver got {len(other)} of {n} while one handler hung"
+        assert other == list(range(n))
+        release.set()  # the hung process then handles everything that waited, in order
+        with handled:
+            assert handled.wait_for(lambda: len(got) == n, timeout=20), f"{len(got)} of {n} handled"
+        assert got == list(range(n)) and not stuck.dropped
 
 
 def test_liveliness_tokens_are_seen_and_their_loss_too(router, fleet):
