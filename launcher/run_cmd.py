@@ -220,12 +220,17 @@ class Run:
         def event(_k: str, ev: WorldEvent) -> None:
             w.events.append(ev)
             if ev.kind == "collision":
-                w.collisions += 1
+                w.collisions = max(w.collisions, sum(e.kind == "collision" for e in w.events))
             if ev.kind == "goal_reached":
                 w.goal = True
             w.changed.set()
 
         def state(_k: str, ws: WorldState) -> None:
+            # the world's running totals: right even when this watcher missed an event
+            w.collisions = max(w.collisions, ws.collisions)
+            if ws.goal_reached and not w.goal:
+                w.goal = True
+                w.changed.set()
             w.t = ws.t
             x = np.array([a.p for a in ws.agents])
             w.min_pair = min(w.min_pair, min_pair_distance(x))
@@ -245,7 +250,7 @@ class Run:
         bus.watch_alive(alive)
         bus.subscribe(k.status, LeaderStatus, status)
         bus.subscribe(k.events, WorldEvent, event)
-        bus.subscribe(k.state, WorldState, state)
+        bus.subscribe_latest(k.state, WorldState, state)  # the newest only: its clearance check never builds a backlog
         bus.subscribe(k.reference, Reference, reference)
         bus.subscribe(k.obstacle_set, ObstacleSet, obstacles)
 

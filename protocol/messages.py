@@ -243,6 +243,9 @@ class WorldState(Message):
     agents: tuple[AgentState, ...]
     cmd_ttl_s: float = 0.1  # added: simulated seconds a command is applied before it counts as stale
     epoch: int = 0  # added: the world's run; a restarted world counts up, and its ticks start afresh
+    # added: the world's running totals, so a receiver that missed an event still knows
+    collisions: int = 0  # collision contacts since the scenario started (kept across a world restart)
+    goal_reached: bool = False  # the leader has been within the goal tolerance
 
     def to_wire(self) -> dict[str, Any]:
         return {
@@ -252,6 +255,8 @@ class WorldState(Message):
             "agents": [{"id": a.id, "p": list(a.p), "vel": list(a.vel)} for a in self.agents],
             "cmd_ttl_s": self.cmd_ttl_s,
             "epoch": self.epoch,
+            "collisions": self.collisions,
+            "goal_reached": self.goal_reached,
         }
 
     @classmethod
@@ -266,6 +271,8 @@ class WorldState(Message):
             tuple(agents),
             _num(d.get("cmd_ttl_s", 0.1), "cmd_ttl_s", 0.0, 10.0),
             _int(d.get("epoch", 0), "epoch"),
+            _int(d.get("collisions", 0), "collisions"),
+            _bool(d.get("goal_reached", False), "goal_reached"),
         )
 
 

@@ -82,7 +82,7 @@ class WorldSim:
             self._resume(opts.state_file)
         self._rebuild()
         k = bus.keys
-        bus.subscribe(k.cmd_all, VelocityCommand, self._on_cmd)
+        bus.subscribe(k.cmd_all, VelocityCommand, self._on_cmd, inline=True)
         bus.subscribe(k.obstacles_all, Obstacle, self._on_obstacle, on_delete=self._on_obstacle_delete)
         bus.queryable(k.obstacles_all, self._on_get_obstacles)
         bus.queryable(k.obstacle_set, self._on_get_set)
@@ -135,6 +135,7 @@ class WorldSim:
         for a in st.agents:
             self.x[a.id] = a.p
         self.t, self.tick = st.t, st.tick
+        self.collision_count, self.goal_reached = st.collisions, st.goal_reached
         self.obstacles = {o.id: to_box(o) for o in obs.obstacles}
         self.revision = obs.revision + 1
         self.resumed = True
@@ -218,7 +219,7 @@ class WorldSim:
     def state(self) -> WorldState:
         pv = zip(self.x.tolist(), self.vel.tolist(), strict=True)
         agents = tuple(AgentState(i, (p[0], p[1]), (v[0], v[1])) for i, (p, v) in enumerate(pv))
-        return WorldState(self.t, self.tick, agents, self.opts.stale_s, self.epoch)
+        return WorldState(self.t, self.tick, agents, self.opts.stale_s, self.epoch, self.collision_count, self.goal_reached)
 
     def step(self) -> None:
         stale_ticks = max(1, math.ceil(self.opts.stale_s / self.dt))

@@ -33,6 +33,14 @@ class Seen:
     obstacle_sets: list[ObstacleSet] = field(default_factory=list)
     cmds: list[tuple[float, int, float]] = field(default_factory=list)  # (wall time, agent, speed commanded)
     cmd_plan_ids: set[tuple[int, str]] = field(default_factory=set)  # every (agent, plan_id) a command carried
+    world_collisions: int = 0  # the world's running total from its states: right even if an event was missed
+
+    def collisions(self) -> list[str]:
+        """Every collision: the events' details, and a line for those the world counted but whose
+        event this observer did not receive."""
+        details = [e.detail for e in self.events if e.kind == "collision"]
+        missed = self.world_collisions - len(details)
+        return details + ([f"{missed} more counted by the world (their events were not received)"] if missed > 0 else [])
 
 
 class Observer:
@@ -47,12 +55,18 @@ class Observer:
         self.bus.subscribe(k.status, LeaderStatus, lambda _k, m: self._add(self.seen.statuses, m))
         self.bus.subscribe(k.events, WorldEvent, lambda _k, m: self._add(self.seen.events, m))
         self.bus.subscribe(k.obstacle_set, ObstacleSet, lambda _k, m: self._add(self.seen.obstacle_sets, m))
-        self.bus.subscribe(k.state, WorldState, lambda _k, m: self._add(self.seen.states, (m.t, np.array([a.p for a in m.agents]))))
+        self.bus.subscribe(k.state, WorldState, self._on_state)
         self.bus.subscribe(k.cmd_all, VelocityCommand, self._on_cmd)
 
     def _add(self, lst: list, item: object) -> None:
         with self.cond:
             lst.append(item)
+            self.cond.notify_all()
+
+    def _on_state(self, _k: str, m: WorldState) -> None:
+        with self.cond:
+            self.seen.world_collisions = max(self.seen.world_collisions, m.collisions)
+            self.seen.states.append((m.t, np.array([a.p for a in m.agents])))
             self.cond.notify_all()
 
     def _on_cmd(self, _k: str, c: VelocityCommand) -> None:
@@ -73,7 +87,9 @@ class Observer:
                     return got
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+                    st = self.seen.statuses[-1] if self.seen.statuses else None
+                    last = f"; the leader's last status: {st.state}, {st.detail!r}" if st else "; no leader status seen"
+                    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}{last}")
                 self.cond.wait(min(left, 0.5))
 
     def close(self) -> None:

@@ -35,7 +35,7 @@ def test_narrow_passage_end_to_end(tmp_path):
             sw = _switches(obs.seen.references[-1])
             assert sw and all(15.0 <= p[0] <= 20.0 for _, _, p in sw)
         kinds = [e.kind for e in obs.seen.events]
-        assert "goal_reached" in kinds and "collision" not in kinds
+        assert "goal_reached" in kinds and not obs.seen.collisions()
         # ground truth from world state: every pair kept the safety distance
         assert len(obs.seen.states) > 100
         worst = min(min_pair_distance(x) for _, x in obs.seen.states)
@@ -85,7 +85,7 @@ def test_an_obstacle_on_the_path_mid_run_is_replanned_around_by_every_follower(t
         code = run.wait(240)
         assert code == 0, run.output()[-3000:]
         kinds = [e.kind for e in obs.seen.events]
-        assert "obstacle_added" in kinds and "collision" not in kinds
+        assert "obstacle_added" in kinds and not obs.seen.collisions()
         # and nobody touched it (world state after the drop, robots' boxes vs the new box)
         t_drop = next(e.t for e in obs.seen.events if e.kind == "obstacle_added")
         after = [x for t, x in obs.seen.states if t >= t_drop]

@@ -102,7 +102,7 @@ def one_round(tmp: Path, fault: str, speed: float, period_s: float = 3.0, timeou
             r.outcome = "goal reached"
         r.wall_s = time.monotonic() - t0
         seen = obs.seen
-        r.collisions = sum(1 for e in seen.events if e.kind == "collision")
+        r.collisions = len(seen.collisions())
         r.replans = max(0, len({ref.plan_id for ref in seen.references}) - 1)
         ticks = [t for t, _x in seen.states]
         r.missed_states = _missed(ticks)

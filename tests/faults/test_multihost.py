@@ -45,7 +45,7 @@ def test_the_mission_runs_across_hosts_and_survives_a_cut_link(tmp_path: Path, h
             "follower 4 taken back after its link returned",
         )
         obs.wait_for(lambda s: any(e.kind == "goal_reached" for e in s.events), 150, "the goal")
-        collisions = [e.detail for e in obs.seen.events if e.kind == "collision"]
+        collisions = obs.seen.collisions()
         assert not collisions, collisions
         d_s = fleet.sc.model.safety.d_s
         assert fleet.min_pair_distance() >= d_s - 1e-6

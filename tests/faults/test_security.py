@@ -105,7 +105,7 @@ def test_only_certified_roles_join_and_no_role_can_fake_another(tmp_path: Path) 
         assert {r.plan_id for r in obs.seen.references} >= plans
 
         obs.wait_for(lambda s: any(e.kind == "goal_reached" for e in s.events), 150, "the goal")
-        assert not [e for e in obs.seen.events if e.kind == "collision"]
+        assert not obs.seen.collisions()
     finally:
         fleet.close()
 

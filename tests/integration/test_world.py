@@ -120,6 +120,9 @@ def test_collisions_and_the_goal_are_reported_from_ground_truth(router, fleet):
         until(events, lambda e: seen.append(e) or {"collision", "goal_reached"} <= {x.kind for x in seen})
         hit = next(e for e in seen if e.kind == "collision")
         assert hit.agents == (0, 1) and "touch" in hit.detail
+        # and the world's running totals travel in every state from then on
+        now = until(states, lambda s: s.tick > st.tick)
+        assert now.collisions == w.sim.collision_count >= 1 and now.goal_reached
 
 
 def test_a_command_for_a_tick_that_has_not_happened_is_dropped(router, fleet):
@@ -142,6 +145,7 @@ def test_a_restarted_world_resumes_from_its_snapshot_in_a_new_epoch(router, flee
         while st.tick < 40:
             c.put(c.keys.cmd(2), VelocityCommand(2, st.tick, (0.0, -1.0)))
             st = until(states, lambda s, t=st.tick: s.tick > t)
+        w.sim.collision_count = 3  # as if three contacts had happened: the snapshot keeps the count
         until(states, lambda s: s.tick >= st.tick + 15)  # stopped, and a snapshot taken since
         last = until(states, lambda s: True)
         epoch, revision = w.sim.epoch, w.sim.revision
@@ -152,6 +156,7 @@ def test_a_restarted_world_resumes_from_its_snapshot_in_a_new_epoch(router, flee
         assert w2.sim.resumed and st2.epoch != epoch
         assert abs(st2.agents[2].p[1] - last.agents[2].p[1]) < 0.25  # within a snapshot period of travel
         assert st2.tick >= 40 and w2.sim.revision == revision + 1
+        assert st2.collisions == 3 and not st2.goal_reached
         s = c.get_one(c.keys.obstacle_set, ObstacleSet)
         assert s is not None and "rock" in {o.id for o in s.obstacles} and s.epoch == st2.epoch
 

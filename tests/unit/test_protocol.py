@@ -37,7 +37,7 @@ from tests.conftest import load
 SAMPLES = [
     Obstacle("box-1", (1.0, 2.0, 1.0), (1.0, 1.0, 2.0), 0.3),
     ObstacleSet(3, (Obstacle("a", (0.0, 0.0, 1.0), (1.0, 1.0, 2.0)),), ((0.0, 0.0), (10.0, 5.0))),
-    WorldState(1.5, 75, (AgentState(0, (1.0, 2.0), (0.1, 0.0)), AgentState(1, (0.0, 2.0), (0.0, 0.0)))),
+    WorldState(1.5, 75, (AgentState(0, (1.0, 2.0), (0.1, 0.0)), AgentState(1, (0.0, 2.0), (0.0, 0.0))), 0.1, 7, 2, True),
     WorldEvent(2.0, "collision", (0, 1), "agents 0 and 1 touch"),
     VelocityCommand(1, 75, (0.5, -0.5), "p-1"),
     Reference(
@@ -99,6 +99,8 @@ def _mutated(msg, path, value):
         (SAMPLES[2], ("agents", 0, "p"), [1.0], "expected 2 entries"),
         (SAMPLES[2], ("tick",), -1, "out of range"),
         (SAMPLES[2], ("tick",), "7", "integer"),
+        (SAMPLES[2], ("collisions",), -2, "out of range"),
+        (SAMPLES[2], ("goal_reached",), 1, "true or false"),
         (SAMPLES[0], ("size",), [1.0, -1.0, 1.0], "out of range"),
         (SAMPLES[0], ("size",), [1.0, 1e9, 1.0], "out of range"),
         (SAMPLES[0], ("id",), "", "empty"),
