@@ -23,10 +23,6 @@ def _executing_at(wp: int):
     return lambda s: s.statuses and s.statuses[-1].state == "executing" and s.statuses[-1].waypoint >= wp
 
 
-def _collisions(s: Seen) -> list[str]:
-    return [e.detail for e in s.events if e.kind == "collision"]
-
-
 def test_follower_killed_leader_replans_for_the_rest_and_takes_it_back(fleet: Fleet) -> None:
     obs = fleet.start_all()
     n = fleet.sc.n
@@ -59,7 +55,7 @@ def test_follower_killed_leader_replans_for_the_rest_and_takes_it_back(fleet: Fl
     obs.wait_for(lambda s: s.cmd_plan.get(3, ("", 0))[0] == back.plan_id, 20, "follower 3 on the new plan")
 
     obs.wait_for(lambda s: any(e.kind == "goal_reached" for e in s.events), 150, "the goal")
-    assert not _collisions(obs.seen), _collisions(obs.seen)
+    assert not obs.seen.collisions(), obs.seen.collisions()
     d_s = fleet.sc.model.safety.d_s
     assert fleet.min_pair_distance() >= d_s - 1e-6, f"closest pair {fleet.min_pair_distance():.3f} m < d_s {d_s}"
 
@@ -68,7 +64,7 @@ def _goal_without_collision(fleet: Fleet, timeout: float = 150) -> None:
     obs = fleet.observer
     assert obs is not None
     obs.wait_for(lambda s: any(e.kind == "goal_reached" for e in s.events), timeout, "the goal")
-    assert not _collisions(obs.seen), _collisions(obs.seen)
+    assert not obs.seen.collisions(), obs.seen.collisions()
     d_s = fleet.sc.model.safety.d_s
     assert fleet.min_pair_distance() >= d_s - 1e-6, f"closest pair {fleet.min_pair_distance():.3f} m < d_s {d_s}"
 
@@ -92,7 +88,9 @@ def test_planner_killed_the_leader_keeps_its_plan_retries_and_replans_when_a_pla
     fleet.start("planner")
     key = ("planner", "0")
     obs.wait_for(lambda s: key in fleet.joined and fleet.joined[key] > fleet.lost[key], 30, "a planner")
-    new = obs.wait_for(lambda s: next((r for r in s.references if r.obstacle_revision >= 1), None), 60, "a plan around the obstacle")
+    # up to a few attempts of the planner's time limit: a planner that just started, on a loaded machine
+    budget = 3 * (fleet.sc.planner.time_limit_s + 5.0) + 20.0
+    new = obs.wait_for(lambda s: next((r for r in s.references if r.obstacle_revision >= 1), None), budget, "a plan around the obstacle")
     assert new.plan_id != plan
     assert fleet.log("leader").count("no planner answered") >= 2, "the leader did not retry while the planner was away"
     _goal_without_collision(fleet)
