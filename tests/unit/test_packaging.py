@@ -24,3 +24,14 @@ def test_core_imports_no_transport_or_recording_library():
             if s.startswith(("import ", "from ")):
                 mod = s.split()[1].split(".")[0]
                 assert mod not in banned, f"{path.name}: {s}"
+
+
+def test_only_the_bus_declares_zenoh_subscribers_so_every_handler_runs_on_its_dispatcher():
+    # a handler in Zenoh's callback thread that falls 256 samples behind makes the router cut the
+    # link and lose must-arrive messages (protocol.bus.Bus.subscribe; docs/runtime.md)
+    for pkg in ("agents", "launcher", "planner_service", "world_sim", "protocol"):
+        for path in (ROOT / pkg).rglob("*.py"):
+            if path.name == "bus.py" and pkg == "protocol":
+                continue
+            text = path.read_text()
+            assert ".declare_subscriber(" not in text and ".declare_queryable(" not in text, f"{pkg}/{path.name}"
