@@ -229,7 +229,10 @@ class Bus:
     def _dispatch(self) -> None:
         while (item := self._inbox.get()) is not None:
             fn, args = item
-            fn(*args)
+            try:
+                fn(*args)
+            except Exception:  # the handlers guard themselves; this thread must outlive any surprise
+                log.exception("dispatching a message on %s failed", args[0] if args else "?")
 
     def subscribe_latest(self, key: str, cls: type[M], handler: Callable[[str, M], None]) -> None:
         """For streams where only the newest sample matters (world state): Zenoh's callback only
