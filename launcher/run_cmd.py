@@ -118,10 +118,16 @@ class Watch:
     min_pair: float = float("inf")
     min_clear: float = float("inf")
     goal: bool = False
-    collisions: int = 0
+    world_collisions: int = 0  # the world's running total, from its states
     track: list[tuple[float, np.ndarray, str]] = field(default_factory=list)
     obstacles: ObstacleSet | None = None
     changed: threading.Event = field(default_factory=threading.Event)
+
+    @property
+    def collisions(self) -> int:
+        """The world's count, or the collision events seen if more (right even when an event or
+        a state was missed)."""
+        return max(self.world_collisions, sum(e.kind == "collision" for e in self.events))
 
 
 class Run:
@@ -219,15 +225,12 @@ class Run:
 
         def event(_k: str, ev: WorldEvent) -> None:
             w.events.append(ev)
-            if ev.kind == "collision":
-                w.collisions = max(w.collisions, sum(e.kind == "collision" for e in w.events))
             if ev.kind == "goal_reached":
                 w.goal = True
             w.changed.set()
 
         def state(_k: str, ws: WorldState) -> None:
-            # the world's running totals: right even when this watcher missed an event
-            w.collisions = max(w.collisions, ws.collisions)
+            w.world_collisions = max(w.world_collisions, ws.collisions)
             if ws.goal_reached and not w.goal:
                 w.goal = True
                 w.changed.set()
