@@ -275,7 +275,7 @@ def sub_main(argv: list[str]) -> int:
             return
         phase, seq, t_send = ATT.unpack(att.to_bytes())
         # the roles' path (Bus.subscribe): the callback queues, the bus's dispatcher thread decodes
-        bus._queue(a.key, handle, (t, phase, seq, t_send, sample.payload.to_bytes()))
+        bus.dispatch(a.key, handle, (t, phase, seq, t_send, sample.payload.to_bytes()))
 
     try:
         _sub = bus.session.declare_subscriber(a.key, cb)

@@ -215,12 +215,13 @@ class Bus:
             if inline:
                 handle(*args)
             else:
-                self._queue(args[0], handle, args)
+                self.dispatch(args[0], handle, args)
 
         self._entities.append(self.session.declare_subscriber(key, cb))
 
-    def _queue(self, key: str, fn: Callable[..., None], args: tuple[Any, ...]) -> None:
-        """Hand a received sample to the dispatcher thread."""
+    def dispatch(self, key: str, fn: Callable[..., None], args: tuple[Any, ...]) -> None:
+        """Run fn(*args) on the dispatcher thread, after what arrived before (a received sample of
+        key; the subscriptions use it, and so may a caller with its own Zenoh entity: the benchmark)."""
         try:
             self._inbox.put_nowait((fn, args))
         except queue.Full:
@@ -306,7 +307,7 @@ class Bus:
 
         def cb(sample: Any) -> None:
             k = str(sample.key_expr)
-            self._queue(k, handle, (k, sample.kind == zenoh.SampleKind.PUT))
+            self.dispatch(k, handle, (k, sample.kind == zenoh.SampleKind.PUT))
 
         self._entities.append(self.session.liveliness().declare_subscriber(self.keys.alive_all, cb, history=True))
 
