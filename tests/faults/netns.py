@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import shutil
 import subprocess
 import uuid
@@ -39,11 +40,22 @@ def check_available() -> None:
         subprocess.run(["ip", "netns", "del", probe], capture_output=True, timeout=10)
 
 
+def _free_net(rng: random.Random) -> int:
+    """A 10.<net>.0.0/16 no interface here uses: the links of a run that was killed before its
+    teardown stay behind, and a new run on the same /16 would route to their dead namespace."""
+    r = subprocess.run(["ip", "-o", "-4", "addr", "show"], capture_output=True, text=True, timeout=10)
+    used = {int(m) for m in re.findall(r"inet 10\.(\d+)\.", r.stdout)}
+    free = [n for n in range(100, 200) if n not in used]
+    if not free:
+        raise NetnsUnavailable("every 10.100-199.0.0/16 is in use here (links left by killed runs? `ip netns list`)")
+    return rng.choice(free)
+
+
 class Hosts:
     def __init__(self, hosts: list[str]) -> None:
         check_available()
         self.tag = uuid.uuid4().hex[:4]
-        self.net = random.Random(self.tag).randrange(100, 200)  # 10.<net>.0.0/16, private to this test
+        self.net = _free_net(random.Random(self.tag))  # 10.<net>.0.0/16, private to this test
         self.router_ns = f"fr{self.tag}"
         self.index = {h: i + 1 for i, h in enumerate(hosts)}
         self.ns = {h: f"fh{self.tag}{i}" for h, i in self.index.items()}
