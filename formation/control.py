@@ -34,6 +34,24 @@ class Model:
         return Clearances.of(self.safety, self.control)
 
 
+def pair_sq(x: Array) -> Array:
+    """Squared distances ||x_i - x_j||^2 (..., N, N) for positions x (..., N, 2).
+
+    Per coordinate rather than a sum over a length-2 axis: numpy reduces short trailing axes slowly,
+    and this is the controller's hottest array at large N (the result is bit-identical)."""
+    dx = x[..., :, None, 0] - x[..., None, :, 0]
+    dy = x[..., :, None, 1] - x[..., None, :, 1]
+    return dx * dx + dy * dy
+
+
+def _pair_sum(coef: Array, x: Array) -> Array:
+    """sum_j coef_ij (x_i - x_j) for a symmetric coef (..., N, N) with a zero diagonal: x_i sum_j coef_ij
+    - (coef x)_i, one matrix product instead of an (..., N, N, 2) temporary. Positions are taken
+    relative to agent 0, so the cancellation error does not grow with the distance from the origin."""
+    xr = x - x[..., :1, :]
+    return xr * coef.sum(axis=-1)[..., None] - coef @ xr
+
+
 def _band_coef(s: Array, lo: float, hi: float) -> Array:
     """d/ds-derived coefficient of the recentred collision barrier V = (min{0, (s - hi^2)/(s - lo^2)})^2.
 
@@ -73,8 +91,7 @@ def potential(x: Array, tau: Array, model: Model) -> float:
             yf = y[1:]
             dyf = yf[:, None] - yf[None]
             v += 0.5 * c.k_n / (n - 1) * float(np.sum(dyf**2)) / 2
-        d = x[:, None, :] - x[None, :, :]
-        s = np.sum(d * d, axis=-1)[iu]
+        s = pair_sq(x)[iu]
         v += c.k_c * float(np.sum(_band_value(s, model.pair_min, sf.d_c)))
         a, b = (c.r_a_frac * sf.r_s) ** 2, sf.r_s**2
         sm = np.minimum(s, b * (1 - 1e-4))
@@ -89,9 +106,9 @@ def potential(x: Array, tau: Array, model: Model) -> float:
 Obs = tuple[Array, Array]  # per-obstacle clearances (N, K) and their gradients (N, K, 2)
 
 
-def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = None) -> Array:
+def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = None, sq: Array | None = None) -> Array:
     """grad_i V for every agent i; x and tau (..., N, 2) (row 0 = leader; leading axes batch
-    independent teams). Returns (..., N, 2).
+    independent teams). Returns (..., N, 2). `sq`: `pair_sq(x)` when the caller has it.
 
     V = k_f/2 sum_i ||Y_i0||^2 + k_n/(2(N-1)) sum_{i<j, i,j>=1} ||Y_ij||^2
         + k_c sum V^c(X_ij) + k_m sum V^m(X_ij) + k_o sum_i sum_obs V^o(clearance)
@@ -111,8 +128,7 @@ def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = Non
         if n > 2 and c.k_n > 0:
             yf = y[..., 1:, :]
             grad[..., 1:, :] += c.k_n / (n - 1) * ((n - 1) * yf - yf.sum(axis=-2, keepdims=True))
-        d = x[..., :, None, :] - x[..., None, :, :]  # X_ij
-        s = np.sum(d * d, axis=-1)
+        s = pair_sq(x) if sq is None else sq.copy()  # ||X_ij||^2
         r_a = c.r_a_frac * sf.r_s
         idx = np.arange(n)
         s[..., idx, idx] = 0.5 * (sf.d_c * sf.d_c + r_a * r_a)  # between both bands: no self-term
@@ -124,7 +140,7 @@ def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = Non
             cm = c.k_m * _conn_coef(s, r_a, sf.r_s)
             coef = cm if coef is None else coef + cm
         if coef is not None:
-            grad += np.sum(coef[..., None] * d, axis=-2)
+            grad += _pair_sum(coef, x)
     if model.world.n_obstacles and c.k_o > 0:
         cl = model.clear
         dist, g = obs if obs is not None else _obstacles(x, model)
@@ -152,7 +168,7 @@ def _clearance(x: Array, model: Model, cap: float | None = None) -> Array:
     return model.world.clearance(x.reshape(-1, 2), cap=cap).reshape(x.shape[:-1])
 
 
-def follower_velocities(x: Array, tau: Array, model: Model, obs: Obs | None = None) -> Array:
+def follower_velocities(x: Array, tau: Array, model: Model, obs: Obs | None = None, sq: Array | None = None) -> Array:
     """u_i = -k grad_i V, saturated at v_max per agent; row 0 (the leader) is zero. Shapes (..., N, 2).
 
     With control.mode == "cbf": the nominal tracking law filtered by the CBF-QP (formation.cbf)."""
@@ -163,7 +179,7 @@ def follower_velocities(x: Array, tau: Array, model: Model, obs: Obs | None = No
         return np.stack([cbf_velocities(xi, ti, model, model.control.cbf_gamma) for xi, ti in zip(flat_x, flat_t, strict=True)]).reshape(
             x.shape
         )
-    u = -model.control.k * potential_gradient(x, tau, model, obs)
+    u = -model.control.k * potential_gradient(x, tau, model, obs, sq)
     u[..., 0, :] = 0.0
     sp = np.sqrt(np.sum(u * u, axis=-1, keepdims=True))
     v = model.control.v_max
@@ -193,7 +209,7 @@ def follower_velocity(agent: int, x: Array, tau: Array, model: Model) -> Array:
         coef += c.k_c * _band_coef(s, model.pair_min, sf.d_c)
     if c.k_m > 0:
         coef += c.k_m * _conn_coef(s, r_a, sf.r_s)
-    g = g + np.sum(coef[:, None] * d, axis=0)
+    g = g + coef @ d
     if model.world.n_obstacles and c.k_o > 0:
         cl = model.clear
         dist, og = model.world.clearances(x[agent : agent + 1], cap=cl.c_c)  # pairs beyond c_c exert nothing
@@ -207,9 +223,9 @@ def follower_velocity(agent: int, x: Array, tau: Array, model: Model) -> Array:
     return u * (c.v_max / sp) if sp > c.v_max else u
 
 
-def _pair_dist(x: Array) -> Array:
-    d = x[..., :, None, :] - x[..., None, :, :]
-    r = np.sqrt(np.sum(d * d, axis=-1))
+def _pair_dist(x: Array, sq: Array | None = None) -> Array:
+    """Pair distances (..., N, N), inf on the diagonal; `sq`: `pair_sq(x)` when the caller has it."""
+    r = np.sqrt(pair_sq(x) if sq is None else sq)
     idx = np.arange(x.shape[-2])
     r[..., idx, idx] = np.inf
     return r
@@ -268,8 +284,9 @@ def step_with_clearance(x: Array, tau: Array, model: Model) -> tuple[Array, Arra
     # exact pruning: an obstacle farther than c_c + one step from a robot neither pushes it (barrier
     # zero) nor blocks its trial step (c_s < c_c); such pairs are left out (clearance inf)
     obs = _obstacles(x, model, cap=model.clear.c_c + model.control.step_max) if w.n_obstacles else None
-    u = follower_velocities(x, tau, model, obs)
-    old = (_pair_dist(x), obs[0].min(axis=-1) if obs is not None and obs[0].shape[-1] else np.full(x.shape[:-1], np.inf))
+    sq = pair_sq(x)
+    u = follower_velocities(x, tau, model, obs, sq)
+    old = (_pair_dist(x, sq), obs[0].min(axis=-1) if obs is not None and obs[0].shape[-1] else np.full(x.shape[:-1], np.inf))
     step = model.control.step_max
     if float(old[0].min()) >= model.pair_min + 2 * step and float(old[1].min()) >= model.clear.c_s + step and _inside(x, w, step):
         # nothing is within reach of one step (distances are 1-Lipschitz): every trial step is safe

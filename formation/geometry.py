@@ -183,7 +183,7 @@ class World:
         if cap is not None:  # obstacles near the points' bounding box, then (if many) near each point
             lo, hi = p.min(axis=0), p.max(axis=0)
             gap = np.maximum(0.0, np.maximum(self._mlo[sel] - hi, lo - self._mhi[sel]))
-            cols = cols[np.sum(gap * gap, axis=-1) + self._dz[sel] ** 2 < cap * cap]
+            cols = cols[_sq(gap) + self._dz[sel] ** 2 < cap * cap]
         if cols.size == 0:
             return d, g
         if cap is None or m * cols.size <= 512:  # dense: every point against every kept obstacle
@@ -197,7 +197,7 @@ class World:
             return d, g
         sub = sel[cols]  # sparse: only (point, obstacle) pairs within cap
         gap = np.maximum(0.0, np.maximum(self._mlo[sub][None] - p[:, None], p[:, None] - self._mhi[sub][None]))
-        mi, ci = np.nonzero(np.sum(gap * gap, axis=-1) + self._dz[sub][None] ** 2 < cap * cap)
+        mi, ci = np.nonzero(_sq(gap) + self._dz[sub][None] ** 2 < cap * cap)
         for want_aabb in (True, False):
             keep = self._is_aabb[sub[ci]] == want_aabb
             if keep.any():
@@ -214,8 +214,8 @@ class World:
             rel = pts - self._c[ob]
             q = np.abs(rel) - self._h[ob]
             qp = np.maximum(q, 0.0)
-            out = np.sqrt(np.sum(qp * qp, axis=-1))
-            d = out + np.minimum(np.max(q, axis=-1), 0.0)
+            out = np.sqrt(_sq(qp))
+            d = out + np.minimum(np.maximum(q[..., 0], q[..., 1]), 0.0)
             g = np.zeros(())
             if grad:
                 sgn = np.where(rel >= 0, 1.0, -1.0)
@@ -243,24 +243,34 @@ class World:
         return out if cap is None else np.minimum(out, cap)
 
 
+def _dot(a: Array, b: Array) -> Array:
+    """Dot products over the last axis of length 2 (per coordinate: numpy reduces a length-2 axis slowly)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
+def _sq(a: Array) -> Array:
+    """Squared norms over the last axis of length 2."""
+    return a[..., 0] * a[..., 0] + a[..., 1] * a[..., 1]
+
+
 def _polygon_sd(pts: Array, ob: NDArray[np.intp], w: World, grad: bool) -> tuple[Array, Array]:
     """Signed distance and gradient from points pts (..., 2) to the Minkowski polygons of obstacles
     ob (broadcastable to pts' leading shape)."""
     verts, edges = w._verts[ob], w._edges[ob]  # (..., V, 2)
     rel = pts[..., None, :] - verts
-    t = np.clip(np.sum(rel * edges, axis=-1) * w._inv_len2[ob], 0.0, 1.0)
+    t = np.clip(_dot(rel, edges) * w._inv_len2[ob], 0.0, 1.0)
     diff = rel - t[..., None] * edges
-    dist2 = np.sum(diff * diff, axis=-1)
-    j = np.argmin(dist2, axis=-1)[..., None]  # nearest edge
-    d_out = np.sqrt(np.take_along_axis(dist2, j, axis=-1)[..., 0])
+    dist2 = _sq(diff)
+    d_out = np.sqrt(dist2.min(axis=-1))
     normals = w._normals[ob]
-    sd_edges = np.sum(normals * pts[..., None, :], axis=-1) - w._offs[ob]
-    e = np.argmax(sd_edges, axis=-1)[..., None]
-    sd_max = np.take_along_axis(sd_edges, e, axis=-1)[..., 0]
+    sd_edges = _dot(normals, pts[..., None, :]) - w._offs[ob]
+    sd_max = sd_edges.max(axis=-1)
     inside = sd_max <= 0.0
     d = np.where(inside, sd_max, d_out)
     g = np.zeros(())
     if grad:
+        j = np.argmin(dist2, axis=-1)[..., None]  # nearest edge
+        e = np.argmax(sd_edges, axis=-1)[..., None]  # edge of the least penetration
         with np.errstate(invalid="ignore", divide="ignore"):
             g_out = np.take_along_axis(diff, j[..., None], axis=-2)[..., 0, :] / np.where(d_out > 0, d_out, 1.0)[..., None]
         n_e = np.take_along_axis(np.broadcast_to(normals, (*inside.shape, *normals.shape[-2:])), e[..., None], axis=-2)[..., 0, :]

@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
-from formation.control import Model, step_with_clearance
+from formation.control import Model, pair_sq, step_with_clearance
 
 Array = NDArray[np.float64]
 
@@ -51,8 +51,7 @@ def _pairs_ok(x: Array, model: Model) -> bool:
     n = x.shape[0]
     if n < 2:
         return True
-    d = x[:, None] - x[None]
-    s = np.sum(d * d, axis=-1)
+    s = pair_sq(x)
     far = float(s.max())
     s[np.arange(n), np.arange(n)] = np.inf
     pm = model.pair_min - 1e-12

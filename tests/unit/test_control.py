@@ -134,3 +134,21 @@ def test_one_followers_law_equals_its_row_of_the_team_law(n, seed, spread):
     full = follower_velocities(x, tau, model)
     for k in range(1, n):
         assert np.allclose(follower_velocity(k, x, tau, model), full[k], atol=1e-9, rtol=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_pair_terms_do_not_depend_on_where_the_team_stands(seed):
+    """Without obstacles the law is translation-invariant (the prediction cache relies on it); the
+    batched pair sums must keep that far from the origin, where a naive x_i sum - C x loses digits."""
+    model = Model(World(((-1e4, -1e4), (1e4, 1e4)), ()), Safety(r_s=3.0, d_c=1.2), ControlParams(k_m=0.5, k_c=0.8))
+    rng = np.random.default_rng(seed)
+    n = 6
+    tau = make("circle", n, 1.2).offsets
+    x = _valid_state(rng, model, n, np.array([0.0, 0.0]), 1.4)
+    assert x is not None
+    shift = np.array([7321.25, -4410.5])
+    batch = np.stack([x, x + shift])  # one batched call: both teams on the same code path
+    g = potential_gradient(batch, np.stack([tau, tau]), model)
+    assert np.abs(g[0]).max() > 0.1  # the pair barriers are active in this state
+    assert np.allclose(g[1], g[0], rtol=0, atol=1e-9 * (1 + np.abs(g[0]).max()))
+    assert np.allclose(g[0], potential_gradient(x, tau, model), rtol=0, atol=1e-12 * (1 + np.abs(g[0]).max()))
