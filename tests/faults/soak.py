@@ -41,6 +41,7 @@ class Round:
     obstacle_changes: int = 0
     replans: int = 0
     dropped: dict[str, int] = field(default_factory=dict)
+    dropped_keys: dict[str, int] = field(default_factory=dict)  # "process key" -> refused there
     skipped: dict[str, int] = field(default_factory=dict)
     rss_growth_mb: dict[str, float] = field(default_factory=dict)
 
@@ -109,6 +110,7 @@ def one_round(tmp: Path, fault: str, speed: float, period_s: float = 3.0, timeou
         for h in collect(obs.bus, 1.0):
             name = f"{h.role}-{h.id}" if h.role == "follower" else h.role
             r.dropped[name] = sum(h.dropped.values())
+            r.dropped_keys.update({f"{name} {key}": n for key, n in h.dropped.items() if n})
             r.skipped[name] = sum(h.skipped.values())
         for name, p in fleet.procs.items():
             before, after = rss0.get(name), _rss_mb(p.pid)
@@ -129,15 +131,21 @@ def _missed(times: list[float], dt: float = 0.02) -> int:
     return missed
 
 
+def _row(i: int, r: Round) -> str:
+    growth = ", ".join(f"{k} {v:+.0f}" for k, v in sorted(r.rss_growth_mb.items()))
+    return (
+        f"{i:5d} | {r.fault:<10} | {r.outcome[:14]:<14} | {r.wall_s:6.1f} | {r.collisions:10d} | {r.missed_states:13d} | "
+        f"{r.obstacle_changes:16d} | {r.replans:7d} | {sum(r.dropped.values())} / {sum(r.skipped.values())} | {growth}"
+    )
+
+
 def report(rounds: list[Round]) -> str:
     head = "round | fault      | outcome        | wall s | collisions | missed states | obstacle changes | replans | dropped / skipped"
     lines = [head + " | RSS growth (MB)"]
+    lines += [_row(i, r) for i, r in enumerate(rounds, 1)]
     for i, r in enumerate(rounds, 1):
-        growth = ", ".join(f"{k} {v:+.0f}" for k, v in sorted(r.rss_growth_mb.items()))
-        lines.append(
-            f"{i:5d} | {r.fault:<10} | {r.outcome[:14]:<14} | {r.wall_s:6.1f} | {r.collisions:10d} | {r.missed_states:13d} | "
-            f"{r.obstacle_changes:16d} | {r.replans:7d} | {sum(r.dropped.values())} / {sum(r.skipped.values())} | {growth}"
-        )
+        if r.dropped_keys:  # refusals in a run without bad input: say where, so they can be explained
+            lines.append(f"round {i} refused: " + ", ".join(f"{k}: {n}" for k, n in sorted(r.dropped_keys.items())))
     total = sum(r.collisions for r in rounds)
     lines.append(f"collisions over {len(rounds)} round(s): {total} (must be 0)")
     return "\n".join(lines)
@@ -155,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
             d = Path(tmp) / f"round-{i + 1}"
             d.mkdir()
             rounds.append(one_round(d, FAULTS[i % len(FAULTS)], a.speed))
-            print(report(rounds).splitlines()[-2], flush=True)
+            print(_row(i + 1, rounds[-1]), flush=True)
     print(report(rounds))
     if a.json:
         Path(a.json).write_text(json.dumps([asdict(r) for r in rounds], indent=1))
