@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +28,7 @@ from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, 
 from world_sim.recording import open_recording, shape_color
 
 log = logging.getLogger("formation.recorder")
-TRAIL = 400  # samples kept per robot trail
+TRAIL_S = 40.0  # simulated seconds of trail the viewer shows behind each robot
 METRIC_PERIOD_S = 0.1  # simulated seconds between time-series samples
 LOST_COLOR = (110, 110, 110)  # robots outside the team (lost followers, stopped where they are)
 
@@ -37,7 +36,20 @@ LOST_COLOR = (110, 110, 110)  # robots outside the team (lost followers, stopped
 def run_blueprint() -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(origin="/", name="world"),
+            # trails: one segment per robot per sample, accumulated by the viewer over the last TRAIL_S
+            rrb.Spatial3DView(
+                origin="/",
+                name="world",
+                overrides={
+                    "/world/trails": rrb.VisibleTimeRanges(
+                        rrb.VisibleTimeRange(
+                            "sim_time",
+                            start=rrb.TimeRangeBoundary.cursor_relative(seconds=-TRAIL_S),
+                            end=rrb.TimeRangeBoundary.cursor_relative(),
+                        )
+                    )
+                },
+            ),
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="/metrics/formation", name="formational error g_f"),
                 rrb.TimeSeriesView(origin="/metrics/safety", name="min pair distance / obstacle clearance (m)"),
@@ -63,7 +75,7 @@ class Recorder:
         self._formation = ""
         self.t = 0.0
         self._last_metric = -1e9
-        self._trails: list[deque[list[float]]] = [deque(maxlen=TRAIL) for _ in range(sc.n)]
+        self._last_sample: np.ndarray | None = None  # robot positions at the last trail sample
         self._lock = threading.Lock()
         self._status: tuple[str, str, int] | None = None
         self.states = 0
@@ -144,12 +156,12 @@ class Recorder:
         if ws.t - self._last_metric < METRIC_PERIOD_S:
             return
         self._last_metric = ws.t
-        for i in range(n):
-            self._trails[i].append([x[i, 0], x[i, 1], 0.02])
-        self.rec.log(
-            "world/trails",
-            rr.LineStrips3D([list(tr) for tr in self._trails], colors=[(230, 60, 60)] + [(90, 90, 200)] * (n - 1), radii=0.025),
-        )
+        if self._last_sample is not None:
+            # only the newest segment of each trail: re-logging whole trails made the recording and the
+            # recorder's memory grow with the trail length at every sample
+            segs = [[[a[0], a[1], 0.02], [b[0], b[1], 0.02]] for a, b in zip(self._last_sample, x, strict=True)]
+            self.rec.log("world/trails", rr.LineStrips3D(segs, colors=[(230, 60, 60)] + [(90, 90, 200)] * (n - 1), radii=0.025))
+        self._last_sample = x
         if n > 1:
             self.rec.log("metrics/safety/min_pair_distance_m", rr.Scalars(min_pair_distance(x)))
         if self.world.n_obstacles:
