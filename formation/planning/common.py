@@ -12,7 +12,7 @@ from typing import Literal, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.control import Model
+from formation.control import Model, pair_sq
 from formation.costs import CostBreakdown, edge_cost
 from formation.geometry import FclWorld
 from formation.params import Weights
@@ -369,20 +369,21 @@ class PathNode:
 
 def segment_safe(xa: Array, xb: Array, model: Model, step: float = 0.05) -> bool:
     """Is straight-line motion of every robot from xa to xb (N, 2) collision-free (boxes vs obstacles,
-    boxes vs boxes, inside the bounds)? Sampled finely with a convexity margin."""
+    boxes vs boxes, inside the bounds)? Sampled finely with a convexity margin (all samples at once)."""
     span = float(np.max(np.linalg.norm(xb - xa, axis=1)))
     m = max(1, math.ceil(span / step))
-    diag = model.world.robot.diagonal
-    for k in range(m + 1):
-        x = xa + (xb - xa) * (k / m)
-        if not bool(np.all(model.world.in_bounds(x))):
+    x = xa[None] + (xb - xa)[None] * (np.arange(m + 1, dtype=float) / m)[:, None, None]  # (m + 1, N, 2)
+    if not bool(np.all(model.world.in_bounds(x))):
+        return False
+    if model.world.n_obstacles and float(model.world.clearance(x.reshape(-1, 2), cap=step).min()) <= 0.5 * step:
+        return False
+    n = x.shape[1]
+    if n > 1:
+        sq = pair_sq(x)
+        sq[:, np.arange(n), np.arange(n)] = np.inf
+        diag = model.world.robot.diagonal
+        if float(sq.min()) < diag * diag:
             return False
-        if model.world.n_obstacles and float(model.world.clearance(x, cap=step).min()) <= 0.5 * step:
-            return False
-        if x.shape[0] > 1:
-            d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(x.shape[0]) * 1e9
-            if float(d.min()) < diag:
-                return False
     return True
 
 

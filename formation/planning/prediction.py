@@ -46,16 +46,17 @@ def assign_slots(x: Array, offsets: Array) -> Array:
     return out
 
 
-def _pairs_ok(x: Array, model: Model) -> bool:
-    """Every pair at least the pair safety distance apart and closer than r_s."""
-    n = x.shape[0]
+def _pairs_ok(x: Array, model: Model) -> NDArray[np.bool_]:
+    """Every pair at least the pair safety distance apart and closer than r_s, per team: x (..., N, 2)
+    -> (...,)."""
+    n = x.shape[-2]
     if n < 2:
-        return True
+        return np.ones(x.shape[:-2], dtype=bool)
     s = pair_sq(x)
-    far = float(s.max())
-    s[np.arange(n), np.arange(n)] = np.inf
+    far = s.max(axis=(-2, -1))
+    s[..., np.arange(n), np.arange(n)] = np.inf
     pm = model.pair_min - 1e-12
-    return bool(float(s.min()) >= pm * pm and far < model.safety.r_s**2)
+    return (s.min(axis=(-2, -1)) >= pm * pm) & (far < model.safety.r_s**2)
 
 
 def _fast_translation(x0: Array, b: Array, tau: Array, c_start: Array, model: Model) -> EdgeOutcome | None:
@@ -285,7 +286,7 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: bool, snap: bool) -
         err = float(np.max(np.linalg.norm(xe - (xe[0] + tau[e]), axis=1)))
         if err > c.stall_tol:
             return fail(e, f"followers stalled {err:.2f} m from their slots")
-        if not _pairs_ok(xe, model):
+        if not bool(_pairs_ok(xe, model)):
             return fail(e, "robots closer than the safety distance after settling")
         if snap and err < c.settle_tol and _free_of_obstacles(np.stack([xe, xe[0] + tau[e]]), model):
             # Free-space settling completed analytically: with no obstacle or bound in reach, the slots
@@ -345,16 +346,17 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: bool, snap: bool) -
             for e in idx:
                 if active[e]:
                     states[e].append(x[e].copy())
-        for q, e in enumerate(idx):
+        pairs_ok = _pairs_ok(x[idx], model)
+        for q, e in enumerate(idx.tolist()):
             if not active[e]:
                 continue
             if not settle[e]:
-                if not _pairs_ok(x[e], model):
-                    fail(int(e), f"robots closer than {model.pair_min:.3f} m or beyond r_s near ({x[e, 0, 0]:.2f}, {x[e, 0, 1]:.2f})")
+                if not pairs_ok[q]:
+                    fail(e, f"robots closer than {model.pair_min:.3f} m or beyond r_s near ({x[e, 0, 0]:.2f}, {x[e, 0, 1]:.2f})")
                     active[e] = False
                 elif k[e] >= n_sub[e]:
                     enter_settle(np.array([e]))
             elif moved[q] < 1e-6:
-                finish(int(e))
+                finish(e)
                 active[e] = False
     return [r for r in result if r is not None]
