@@ -42,8 +42,11 @@ class AStarOptions:
     """resolution: grid step (m); scales: scale levels per shape from 1 down to min_scale;
     max_nodes: expansion budget; resim_retries: searches re-run after a failed final pass;
     batch: lazy edges popped together (within batch_window of the best f) and predicted in one
-    batched controller run; heuristic_weight: epsilon of weighted A* (1 = A*; epsilon > 1 expands
-    fewer states and returns a plan costing at most epsilon times the optimum);
+    batched controller run; expand_batch: nodes expanded together (within batch_window of the
+    best f), so that their successors share one batched run (a batched controller step costs
+    little more than a single one; nodes closed early are re-opened by a cheaper path);
+    heuristic_weight: epsilon of weighted A* (1 = A*; epsilon > 1 expands fewer states and
+    returns a plan costing at most epsilon times the optimum);
     switch_clearance: shape switches are offered where some robot is closer than this (m) to an
     obstacle, and anywhere towards a required goal formation. Decision: in open space the paper's
     costs barely tell shapes apart, so a switch there only adds w_s and triples the states.
@@ -55,17 +58,18 @@ class AStarOptions:
     progress_every: int = 50
     resim_retries: int = 3
     switch_clearance: float = 2.0
-    batch: int = 12
+    batch: int = 48
     heuristic_weight: float = 1.0
     batch_window: float = 0.5
+    expand_batch: int = 4
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.resolution) and self.resolution > 0):
             raise ValueError(f"resolution must be finite and > 0, got {self.resolution}")
         if not (math.isfinite(self.heuristic_weight) and self.heuristic_weight >= 1.0):
             raise ValueError(f"heuristic_weight must be >= 1, got {self.heuristic_weight}")
-        if self.scales < 1 or self.max_nodes < 1:
-            raise ValueError("scales and max_nodes must be >= 1")
+        if self.scales < 1 or self.max_nodes < 1 or self.batch < 1 or self.expand_batch < 1:
+            raise ValueError("scales, max_nodes, batch and expand_batch must be >= 1")
 
 
 @dataclass
@@ -141,13 +145,96 @@ def _search(
         return hv
 
     nodes = [_Node((0, 0), vindex[f0.key], start, x0, np.array(f0.offsets), model.world.clearance(x0), 0.0, -1, CostBreakdown())]
-    best_g: dict[tuple[int, int, int], float] = {(0, 0, nodes[0].v): 0.0}
-    closed: set[tuple[int, int, int]] = set()
+    best_g: dict[_Key, float] = {(0, 0, nodes[0].v): 0.0}
+    # key -> g when expanded; a key is expanded again only when a cheaper path to it turns up (possible
+    # because a round expands nodes a little above the minimum f, see below)
+    closed: dict[_Key, float] = {}
+
+    def is_closed(key: _Key, g: float) -> bool:
+        return closed.get(key, math.inf) <= g + 1e-12
+
     seq = 0
     # heap entries: (f, -g, seq, parent_id, child cell, child variant, evaluated node id or -1); ties go deeper
     heap: list[tuple[float, float, int, int, tuple[int, int], int, int]] = [(h(start, nodes[0].v), 0.0, 0, -1, (0, 0), nodes[0].v, 0)]
     expanded = edges = fast = 0
     tree: list[tuple[tuple[float, float], tuple[float, float], str]] = []
+
+    def is_goal(node: _Node) -> bool:
+        return float(np.linalg.norm(node.p - goal)) <= problem.goal_tolerance and (
+            problem.goal_formation is None or variants[node.v].name == problem.goal_formation
+        )
+
+    def stale(nid: int) -> bool:
+        node = nodes[nid]
+        key = (node.cell[0], node.cell[1], node.v)
+        return best_g.get(key, math.inf) < node.g - 1e-12 or is_closed(key, node.g)
+
+    def evaluate(batch: list[tuple[int, tuple[int, int], int, float]]) -> None:
+        """Predict the lazy edges (parent id, child cell, child variant, lower-bound g) in one batched
+        controller run and queue the children that improve on what is known."""
+        nonlocal edges, fast, seq
+        jobs = []
+        for bpid, bcell, bv, g_lb in batch:
+            bkey = (bcell[0], bcell[1], bv)
+            parent = nodes[bpid]
+            if is_closed(bkey, g_lb) or ((parent.cell[0], parent.cell[1], parent.v), bkey) in blocked:
+                continue
+            p = start + res * np.array(bcell, dtype=float)
+            switched = bv != parent.v
+            tau = assign_slots(parent.x, variants[bv].offsets) if switched else parent.tau
+            jobs.append((bpid, bcell, bv, bkey, p, switched, tau))
+        outs = simulate_edges([EdgeRequest(nodes[j[0]].x, j[4], j[6], nodes[j[0]].c_o) for j in jobs], model, cache=cache)
+        edges += len(jobs)
+        for (bpid, bcell, bv, bkey, p, switched, tau), out in zip(jobs, outs, strict=True):
+            fast += int(out.fast)
+            if not out.ok:
+                continue
+            parent = nodes[bpid]
+            e = edge_cost(float(np.linalg.norm(p - parent.p)), out.x, tau, variants[bv].beta, out.c_o, parent.c_o, o_s, switched, weights)
+            g = parent.g + e.total
+            if g >= best_g.get(bkey, math.inf) or is_closed(bkey, g):
+                continue
+            best_g[bkey] = g
+            nodes.append(_Node(bcell, bv, p, out.x, tau, out.c_o, g, bpid, parent.cost.add(e)))
+            seq += 1
+            heapq.heappush(heap, (g + h(p, bv), -g, seq, bpid, bcell, bv, len(nodes) - 1))
+
+    def expand(nid: int) -> None:
+        """Close a node and queue its successors lazily: 8 moves in the same formation, and switches in place."""
+        nonlocal expanded, seq
+        node = nodes[nid]
+        cell = node.cell
+        closed[(cell[0], cell[1], node.v)] = node.g
+        expanded += 1
+        if node.parent >= 0:
+            parent = nodes[node.parent]
+            tree.append(((float(parent.p[0]), float(parent.p[1])), (float(node.p[0]), float(node.p[1])), variants[node.v].name))
+        if progress is not None and expanded % options.progress_every == 0:
+            progress(Progress("astar", expanded, edges, None, deadline.elapsed()))
+        for dx, dy in _MOVES:
+            c2 = (cell[0] + dx, cell[1] + dy)
+            k2 = (c2[0], c2[1], node.v)
+            g2 = node.g + weights.length * res * math.hypot(dx, dy)
+            if is_closed(k2, g2) or g2 >= best_g.get(k2, math.inf):
+                continue
+            p2 = start + res * np.array(c2, dtype=float)
+            if not bool(model.world.in_bounds(p2[None])[0]):
+                continue
+            seq += 1
+            heapq.heappush(heap, (g2 + h(p2, node.v), -g2, seq, nid, c2, node.v, -1))
+        near_clutter = float(node.c_o.min()) < options.switch_clearance
+        for v2 in range(len(variants)):
+            k2 = (cell[0], cell[1], v2)
+            g2 = node.g + weights.switch
+            if v2 == node.v or is_closed(k2, g2) or g2 >= best_g.get(k2, math.inf):
+                continue
+            if not near_clutter and variants[v2].name != problem.goal_formation:
+                continue
+            if not formation_fits(node.p, variants[v2], model):
+                continue  # switching in place into slots that collide can only stall
+            seq += 1
+            heapq.heappush(heap, (g2 + h(node.p, v2), -g2, seq, nid, cell, v2, -1))
+
     status = None
     goal_id = -1
     while heap:
@@ -157,97 +244,45 @@ def _search(
         if expanded >= options.max_nodes:
             status = "no_path"
             break
-        f_top, _, _, pid, cell, v, nid = heapq.heappop(heap)
-        key = (cell[0], cell[1], v)
-        if key in closed:
-            continue
+        f_top, neg_g, _, pid, cell, v, nid = heapq.heappop(heap)
+        window = f_top + options.batch_window
         if nid < 0:  # lazy edges: evaluate this one and the lazy edges right behind it together
             # Evaluating an edge early only costs work, never correctness: expansions still happen in
             # f order. Look past evaluated nodes within a small f window to fill the batch.
-            batch = [(pid, cell, v)]
+            if is_closed((cell[0], cell[1], v), -neg_g):
+                continue
+            batch = [(pid, cell, v, -neg_g)]
             stash = []
-            while heap and len(batch) < options.batch and heap[0][0] <= f_top + options.batch_window:
+            while heap and len(batch) < options.batch and heap[0][0] <= window:
                 entry = heapq.heappop(heap)
                 if entry[6] < 0:
-                    batch.append((entry[3], entry[4], entry[5]))
+                    batch.append((entry[3], entry[4], entry[5], -entry[1]))
                 else:
                     stash.append(entry)
             for entry in stash:
                 heapq.heappush(heap, entry)
-            jobs = []
-            for bpid, bcell, bv in batch:
-                bkey = (bcell[0], bcell[1], bv)
-                parent = nodes[bpid]
-                if bkey in closed or ((parent.cell[0], parent.cell[1], parent.v), bkey) in blocked:
-                    continue
-                p = start + res * np.array(bcell, dtype=float)
-                switched = bv != parent.v
-                tau = assign_slots(parent.x, variants[bv].offsets) if switched else parent.tau
-                jobs.append((bpid, bcell, bv, bkey, p, switched, tau))
-            outs = simulate_edges([EdgeRequest(nodes[j[0]].x, j[4], j[6], nodes[j[0]].c_o) for j in jobs], model, cache=cache)
-            edges += len(jobs)
-            for (bpid, bcell, bv, bkey, p, switched, tau), out in zip(jobs, outs, strict=True):
-                fast += int(out.fast)
-                if not out.ok:
-                    continue
-                parent = nodes[bpid]
-                e = edge_cost(
-                    float(np.linalg.norm(p - parent.p)), out.x, tau, variants[bv].beta, out.c_o, parent.c_o, o_s, switched, weights
-                )
-                g = parent.g + e.total
-                if g >= best_g.get(bkey, math.inf):
-                    continue
-                best_g[bkey] = g
-                nodes.append(_Node(bcell, bv, p, out.x, tau, out.c_o, g, bpid, parent.cost.add(e)))
-                seq += 1
-                heapq.heappush(heap, (g + h(p, bv), -g, seq, bpid, bcell, bv, len(nodes) - 1))
+            evaluate(batch)
             continue
-        node = nodes[nid]
-        if best_g.get(key, math.inf) < node.g - 1e-12:
+        if stale(nid):
             continue
-        closed.add(key)
-        expanded += 1
-        if node.parent >= 0:
-            tree.append(
-                (
-                    (float(nodes[node.parent].p[0]), float(nodes[node.parent].p[1])),
-                    (float(node.p[0]), float(node.p[1])),
-                    variants[node.v].name,
-                )
-            )
-        if progress is not None and expanded % options.progress_every == 0:
-            progress(Progress("astar", expanded, edges, None, deadline.elapsed()))
-        if float(np.linalg.norm(node.p - goal)) <= problem.goal_tolerance and (
-            problem.goal_formation is None or variants[node.v].name == problem.goal_formation
-        ):
+        if is_goal(nodes[nid]):  # the goal is accepted only as the minimum of the queue
             goal_id = nid
             break
-        # successors: 8 moves in the same formation, and switches in place
-        for dx, dy in _MOVES:
-            c2 = (cell[0] + dx, cell[1] + dy)
-            k2 = (c2[0], c2[1], node.v)
-            if k2 in closed:
-                continue
-            p2 = start + res * np.array(c2, dtype=float)
-            if not bool(model.world.in_bounds(p2[None])[0]):
-                continue
-            g2 = node.g + weights.length * res * math.hypot(dx, dy)
-            if g2 < best_g.get(k2, math.inf):
-                seq += 1
-                heapq.heappush(heap, (g2 + h(p2, node.v), -g2, seq, nid, c2, node.v, -1))
-        near_clutter = float(node.c_o.min()) < options.switch_clearance
-        for v2 in range(len(variants)):
-            k2 = (cell[0], cell[1], v2)
-            if v2 == node.v or k2 in closed:
-                continue
-            if not near_clutter and variants[v2].name != problem.goal_formation:
-                continue
-            if not formation_fits(node.p, variants[v2], model):
-                continue  # switching in place into slots that collide can only stall
-            g2 = node.g + weights.switch
-            if g2 < best_g.get(k2, math.inf):
-                seq += 1
-                heapq.heappush(heap, (g2 + h(node.p, v2), -g2, seq, nid, cell, v2, -1))
+        # Expand the evaluated nodes within the window together (up to expand_batch), so their lazy
+        # children are predicted in one batched run. Expanding a node early never loses the optimum:
+        # a cheaper path found later re-opens it, and the goal is only taken as the queue's minimum.
+        group = [nid]
+        stash = []
+        while heap and len(group) < options.expand_batch and heap[0][0] <= window:
+            entry = heapq.heappop(heap)
+            if entry[6] < 0 or is_goal(nodes[entry[6]]):
+                stash.append(entry)
+            elif not stale(entry[6]):
+                group.append(entry[6])
+        for entry in stash:
+            heapq.heappush(heap, entry)
+        for g_nid in group:
+            expand(g_nid)
     else:
         status = "no_path"
     stats = PlanStats(time_s=deadline.elapsed(), nodes_expanded=expanded, edges_evaluated=edges, fast_edges=fast)

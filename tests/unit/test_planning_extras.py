@@ -24,6 +24,19 @@ def test_weighted_astar_stays_within_its_bound():
     assert fast.stats.nodes_expanded <= exact.stats.nodes_expanded
 
 
+def test_expanding_nodes_in_groups_finds_the_same_optimum():
+    # Grouped expansion closes some nodes before they are the queue's minimum; re-opening must keep
+    # the search exact: the same search cost as one node at a time. (On this map, without re-opening
+    # the grouped search returns a path costing 102.86 instead of 101.62.)
+    sc = load("zigzag")
+    one = astar.plan(sc.problem(), AStarOptions(resolution=1.0, expand_batch=1, batch=12))
+    grouped = astar.plan(sc.problem(), AStarOptions(resolution=1.0, expand_batch=64, batch=200, batch_window=1.0))
+    assert one.ok and grouped.ok
+    assert grouped.stats.first_solution_cost is not None and one.stats.first_solution_cost is not None
+    assert math.isclose(grouped.stats.first_solution_cost, one.stats.first_solution_cost, rel_tol=1e-9)
+    assert grouped.stats.nodes_expanded > one.stats.nodes_expanded  # the groups did expand early
+
+
 @given(
     boxes=st.lists(st.tuples(st.floats(2, 18), st.floats(1, 9), st.floats(0.3, 3), st.floats(0.3, 3), st.floats(0, math.pi)), max_size=8),
     y=st.floats(1.0, 9.0),
