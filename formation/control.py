@@ -44,12 +44,32 @@ def pair_sq(x: Array) -> Array:
     return dx * dx + dy * dy
 
 
-def _pair_sum(coef: Array, x: Array) -> Array:
-    """sum_j coef_ij (x_i - x_j) for a symmetric coef (..., N, N) with a zero diagonal: x_i sum_j coef_ij
-    - (coef x)_i, one matrix product instead of an (..., N, N, 2) temporary. Positions are taken
-    relative to agent 0, so the cancellation error does not grow with the distance from the origin."""
-    xr = x - x[..., :1, :]
-    return xr * coef.sum(axis=-1)[..., None] - coef @ xr
+def _pair_terms(s: Array, x: Array, model: Model) -> Array | None:
+    """sum_j coef_ij (x_i - x_j) of the collision and connectivity barriers (..., N, 2), or None when
+    no pair is inside either band. s: squared pair distances (..., N, N) with the diagonal between
+    both bands. Only the pairs inside a band are visited: the barriers are zero elsewhere, and at
+    large N most pairs are in neither band."""
+    c, sf = model.control, model.safety
+    n = x.shape[-2]
+    flat = s.reshape(-1, n, n)
+    r_a = c.r_a_frac * sf.r_s
+    found = []
+    if c.k_c > 0 and float(flat.min()) < sf.d_c * sf.d_c:
+        near = np.nonzero(flat < sf.d_c * sf.d_c)
+        found.append((near, c.k_c * _band_coef(flat[near], model.pair_min, sf.d_c)))
+    if c.k_m > 0 and float(flat.max()) > r_a * r_a:
+        far = np.nonzero(flat > r_a * r_a)
+        found.append((far, c.k_m * _conn_coef(flat[far], r_a, sf.r_s)))
+    if not found:
+        return None
+    b, i, j = (np.concatenate([f[0][q] for f in found]) for q in range(3))
+    coef = np.concatenate([f[1] for f in found])
+    xf = x.reshape(-1, n, 2)
+    d = xf[b, i] - xf[b, j]
+    row = b * n + i
+    size = xf.shape[0] * n
+    out: Array = np.stack([np.bincount(row, coef * d[:, 0], size), np.bincount(row, coef * d[:, 1], size)], axis=-1)
+    return out.reshape(x.shape)
 
 
 def _band_coef(s: Array, lo: float, hi: float) -> Array:
@@ -132,15 +152,9 @@ def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = Non
         r_a = c.r_a_frac * sf.r_s
         idx = np.arange(n)
         s[..., idx, idx] = 0.5 * (sf.d_c * sf.d_c + r_a * r_a)  # between both bands: no self-term
-        # each barrier only where some pair is inside its band (they are zero elsewhere)
-        coef = None
-        if c.k_c > 0 and float(s.min()) < sf.d_c * sf.d_c:
-            coef = c.k_c * _band_coef(s, model.pair_min, sf.d_c)
-        if c.k_m > 0 and float(s.max()) > r_a * r_a:
-            cm = c.k_m * _conn_coef(s, r_a, sf.r_s)
-            coef = cm if coef is None else coef + cm
-        if coef is not None:
-            grad += _pair_sum(coef, x)
+        terms = _pair_terms(s, x, model)
+        if terms is not None:
+            grad += terms
     if model.world.n_obstacles and c.k_o > 0:
         cl = model.clear
         dist, g = obs if obs is not None else _obstacles(x, model)
@@ -223,9 +237,9 @@ def follower_velocity(agent: int, x: Array, tau: Array, model: Model) -> Array:
     return u * (c.v_max / sp) if sp > c.v_max else u
 
 
-def _pair_dist(x: Array, sq: Array | None = None) -> Array:
-    """Pair distances (..., N, N), inf on the diagonal; `sq`: `pair_sq(x)` when the caller has it."""
-    r = np.sqrt(pair_sq(x) if sq is None else sq)
+def _pair_dist(x: Array) -> Array:
+    """Pair distances (..., N, N), inf on the diagonal."""
+    r = np.sqrt(pair_sq(x))
     idx = np.arange(x.shape[-2])
     r[..., idx, idx] = np.inf
     return r
@@ -271,6 +285,54 @@ def step_followers(x: Array, tau: Array, model: Model) -> Array:
     return step_with_clearance(x, tau, model)[0]
 
 
+class _StepGuard:
+    """`unsafe_agents(trial, x, model)` for trial steps from x of at most `reach` per robot, visiting
+    only what one such step can bring to a limit: pairs closer than pair_min + 2 reach, clearances
+    below c_s + reach, and the bounds when a footprint is within reach of them (distances and
+    clearances are 1-Lipschitz). At large N that is a handful of pairs instead of N^2 (tested equal
+    to `unsafe_agents`)."""
+
+    def __init__(self, x: Array, sq: Array, clear: Array, reach: float, model: Model) -> None:
+        """sq: squared pair distances of x with an inf diagonal; clear: clearances of x, exact below
+        c_s + reach."""
+        self.model = model
+        self.shape = x.shape[:-1]
+        n = self.n = x.shape[-2]
+        flat = sq.reshape(-1, n, n)
+        lim = (model.pair_min + 2 * reach) ** 2
+        self.b = self.i = self.j = self.rows = np.zeros(0, dtype=np.intp)
+        if n > 1 and float(flat.min()) < lim:
+            self.b, self.i, self.j = np.nonzero(flat < lim)
+            self.d_old = np.sqrt(flat[self.b, self.i, self.j])
+        cf = clear.reshape(-1)
+        c_lim = model.clear.c_s + reach
+        if float(cf.min()) < c_lim:
+            self.rows = np.nonzero(cf < c_lim)[0]
+            self.c_old = cf[self.rows]
+        w = model.world
+        self.inside = _inside(x, w, reach)
+        self.inb_old = w.in_bounds(x) if not self.inside else None
+        self.idle = not self.b.size and not self.rows.size and self.inside
+
+    def unsafe(self, trial: Array) -> NDArray[np.bool_]:
+        model, n = self.model, self.n
+        bad = np.zeros(int(np.prod(self.shape)), dtype=bool)
+        if self.b.size:
+            tf = trial.reshape(-1, n, 2)
+            d = tf[self.b, self.i] - tf[self.b, self.j]
+            dn = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+            hit = (dn < model.pair_min) & (dn < self.d_old - 1e-12)
+            bad[(self.b * n + self.i)[hit]] = True
+        if self.rows.size:
+            cs = model.clear.c_s
+            cn = model.world.clearance(trial.reshape(-1, 2)[self.rows], cap=cs)
+            bad[self.rows[(cn < cs) & (cn < self.c_old - 1e-12)]] = True
+        out = bad.reshape(self.shape)
+        if self.inb_old is not None:
+            out |= ~model.world.in_bounds(trial) & self.inb_old
+        return out
+
+
 def step_with_clearance(x: Array, tau: Array, model: Model) -> tuple[Array, Array]:
     """One discrete control step for agents 1..N-1 (the leader, row 0, is held where it is);
     x, tau (..., N, 2), leading axes are independent teams.
@@ -285,22 +347,25 @@ def step_with_clearance(x: Array, tau: Array, model: Model) -> tuple[Array, Arra
     # zero) nor blocks its trial step (c_s < c_c); such pairs are left out (clearance inf)
     obs = _obstacles(x, model, cap=model.clear.c_c + model.control.step_max) if w.n_obstacles else None
     sq = pair_sq(x)
+    idx = np.arange(x.shape[-2])
+    sq[..., idx, idx] = np.inf  # no self-pairs (potential_gradient sets its own diagonal)
     u = follower_velocities(x, tau, model, obs, sq)
-    old = (_pair_dist(x, sq), obs[0].min(axis=-1) if obs is not None and obs[0].shape[-1] else np.full(x.shape[:-1], np.inf))
-    step = model.control.step_max
-    if float(old[0].min()) >= model.pair_min + 2 * step and float(old[1].min()) >= model.clear.c_s + step and _inside(x, w, step):
-        # nothing is within reach of one step (distances are 1-Lipschitz): every trial step is safe
-        return x + model.control.dt * u, old[1]
-    h = np.full(x.shape[:-1], model.control.dt)
+    clear = obs[0].min(axis=-1) if obs is not None and obs[0].shape[-1] else np.full(x.shape[:-1], np.inf)
+    dt = model.control.dt
+    reach = dt * float(np.sqrt(np.max(u[..., 0] * u[..., 0] + u[..., 1] * u[..., 1]))) * (1 + 1e-9) + 1e-12
+    guard = _StepGuard(x, sq, clear, reach, model)
+    if guard.idle:  # no trial step can reach a limit
+        return x + dt * u, clear
+    h = np.full(x.shape[:-1], dt)
     h[..., 0] = 0.0
     halvings = np.zeros(x.shape[:-1], dtype=int)
     for _ in range(model.control.max_backoff + x.shape[-2] + 1):
         trial = x + h[..., None] * u
-        bad = unsafe_agents(trial, x, model, old) & (h > 0)
+        bad = guard.unsafe(trial) & (h > 0)
         if not bad.any():
-            return trial, old[1]
+            return trial, clear
         halvings[bad] += 1
         h[bad] = np.where(halvings[bad] > model.control.max_backoff, 0.0, h[bad] / 2)
     trial = x + h[..., None] * u
-    unresolved = np.any(unsafe_agents(trial, x, model, old) & (h > 0), axis=-1)
-    return np.where(unresolved[..., None, None], x, trial), old[1]
+    unresolved = np.any(guard.unsafe(trial) & (h > 0), axis=-1)
+    return np.where(unresolved[..., None, None], x, trial), clear

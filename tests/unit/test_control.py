@@ -5,7 +5,17 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from formation.control import Model, follower_velocities, follower_velocity, potential, potential_gradient, step_followers
+from formation.control import (
+    Model,
+    _StepGuard,
+    follower_velocities,
+    follower_velocity,
+    pair_sq,
+    potential,
+    potential_gradient,
+    step_followers,
+    unsafe_agents,
+)
 from formation.geometry import Box, World
 from formation.params import ControlParams, Safety
 from formation.shapes import make
@@ -110,6 +120,33 @@ def test_no_discrete_controller_step_ever_crosses_the_safety_distances(seed, n, 
         assert model.world.in_bounds(x_new).all()
         assert np.all(np.linalg.norm(x_new - x, axis=1) <= v_max * dt + 1e-9)
         x = x_new
+
+
+def test_the_step_guard_flags_exactly_the_agents_the_full_check_flags():
+    # The back-off checks only the pairs, clearances and bounds one step can reach; over crowded
+    # scenes near obstacles and the bounds it must flag exactly what the full check flags.
+    model = Model(WORLD)
+    dt = model.control.dt
+    flagged = 0
+    for seed in range(200):
+        rng = np.random.default_rng(seed)
+        m, n = int(rng.integers(1, 4)), int(rng.integers(2, 14))
+        centre = np.array([[13.0, 15.0], [10.0, 16.6], [1.0, 5.0]][seed % 3])  # by a rotated box, a box, the bounds
+        x = centre + rng.uniform(-1.6, 1.6, (m, n, 2))
+        speed = rng.uniform(0, model.control.v_max, (m, n, 1))
+        ang = rng.uniform(0, 2 * math.pi, (m, n))
+        u = speed * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+        h = rng.choice([0.0, dt / 4, dt / 2, dt], (m, n))
+        trial = x + h[..., None] * u
+        clear = model.world.clearances(x.reshape(-1, 2), grad=False, cap=model.clear.c_c + model.control.step_max)[0].min(axis=1)
+        reach = dt * float(np.linalg.norm(u, axis=-1).max()) * (1 + 1e-9) + 1e-12
+        sq = pair_sq(x)
+        sq[:, np.arange(n), np.arange(n)] = np.inf
+        guard = _StepGuard(x, sq, clear.reshape(m, n), reach, model)
+        want = unsafe_agents(trial, x, model)
+        assert np.array_equal(guard.unsafe(trial), want), seed
+        flagged += int(want.sum())
+    assert flagged > 100  # the scenes do put agents at the limits
 
 
 def test_clearance_threshold_keeps_a_straight_step_clear_of_convex_obstacles():
