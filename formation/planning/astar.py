@@ -58,10 +58,10 @@ class AStarOptions:
     progress_every: int = 50
     resim_retries: int = 3
     switch_clearance: float = 2.0
-    batch: int = 48
+    batch: int = 200
     heuristic_weight: float = 1.0
     batch_window: float = 0.5
-    expand_batch: int = 4
+    expand_batch: int = 32
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.resolution) and self.resolution > 0):

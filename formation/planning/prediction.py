@@ -234,6 +234,12 @@ def simulate_edges(
                 continue
         todo.append(i)
     if todo:
+        doomed = _doomed([reqs[i] for i in todo], model)
+        for i, why in zip(todo, doomed, strict=True):
+            if why is not None:
+                out[i] = EdgeOutcome(False, why, reqs[i].x0.copy(), reqs[i].c_start, 0, cacheable=False)  # type: ignore[arg-type]
+        todo = [i for i, why in zip(todo, doomed, strict=True) if why is None]
+    if todo:
         sims = _simulate([reqs[i] for i in todo], model, record or cache is not None, snap=allow_fast and not record)
         for i, o in zip(todo, sims, strict=True):
             if cache is not None and i in keys:
@@ -241,6 +247,47 @@ def simulate_edges(
                 o = EdgeOutcome(o.ok, o.reason, o.x, o.c_o, o.steps, cacheable=o.cacheable)
             out[i] = o
     return [o for o in out if o is not None]
+
+
+def _doomed(reqs: list[EdgeRequest], model: Model) -> list[str | None]:
+    """Edges certain to fail before any controller step is taken (the reason), else None. Sound:
+
+    - The leader's sub-step positions are fixed; the run fails where one has clearance below c_s.
+    - A follower never ends with clearance below min(c_s, its start clearance) (the back-off), and
+      clearance is 1-Lipschitz, so its final slot error is at least that floor minus the slot's
+      clearance. A slot deeper in an obstacle than stall_tol beyond the floor means a stall.
+    """
+    w = model.world
+    out: list[str | None] = [None] * len(reqs)
+    if not w.n_obstacles or not reqs:
+        return out
+    c, cs = model.control, model.clear.c_s
+    n = reqs[0].tau.shape[0]
+    if n > 1:
+        slots = np.stack([r.b + r.tau for r in reqs])  # (M, N, 2)
+        floor = np.minimum(cs, np.stack([np.asarray(r.c_start, dtype=float) for r in reqs]))
+        cl = w.clearance(slots.reshape(-1, 2), cap=cs).reshape(floor.shape)
+        gap = floor[:, 1:] - cl[:, 1:]
+        for m in np.nonzero(gap.max(axis=1) > c.stall_tol)[0].tolist():
+            i = int(np.argmax(gap[m])) + 1
+            p = slots[m, i]
+            out[m] = f"followers stall: agent {i}'s slot at ({p[0]:.2f}, {p[1]:.2f}) is {-cl[m, i]:.2f} m deep in an obstacle"
+    legs, owner = [], []
+    for m, r in enumerate(reqs):
+        a = r.x0[0]
+        length = float(np.linalg.norm(r.b - a))
+        if out[m] is None and length > 0:
+            k = max(1, math.ceil(length / (c.v_leader * c.dt)))
+            legs.append(a + (r.b - a) * (np.arange(1, k + 1) / k)[:, None])
+            owner.append(np.full(k, m))
+    if legs:
+        pts, who = np.concatenate(legs), np.concatenate(owner)
+        low = w.clearance(pts, cap=cs) < cs
+        for q in np.nonzero(low)[0].tolist():
+            m = int(who[q])
+            if out[m] is None:
+                out[m] = f"leader within {cs:.3f} m of an obstacle at ({pts[q, 0]:.2f}, {pts[q, 1]:.2f})"
+    return out
 
 
 def _simulate(reqs: list[EdgeRequest], model: Model, record: bool, snap: bool) -> list[EdgeOutcome]:

@@ -5,7 +5,7 @@ import pytest
 
 from formation.control import Model
 from formation.geometry import Box, World
-from formation.planning.prediction import PredictionCache, assign_slots, simulate_edge
+from formation.planning.prediction import EdgeRequest, PredictionCache, _doomed, _simulate, assign_slots, simulate_edge
 from formation.shapes import make
 
 FREE = Model(World(((0, 0), (60, 60)), ()))
@@ -67,3 +67,32 @@ def test_an_edge_into_an_obstacle_is_rejected_with_a_reason():
     tau = make("column", 3).offsets
     out = simulate_edge(np.array([10.0, 10.0]) + tau, np.array([13.0, 10.0]), tau, Model(world))
     assert not out.ok and "obstacle" in out.reason
+
+
+def test_edges_rejected_before_stepping_also_fail_when_stepped():
+    # The shortcut rejects an edge whose leader path touches an obstacle or whose slot lies too deep
+    # in one; running the controller on every such edge must fail as well.
+    world = World(
+        ((0, 0), (30, 30)), (Box("a", (15, 15, 1), (3, 3, 2), 0.4), Box("b", (10, 19, 1), (2, 4, 2)), Box("c", (19, 9, 1), (4, 1, 2)))
+    )
+    model = Model(world)
+    rng = np.random.default_rng(3)
+    shapes = [make("circle", 6).offsets, make("grid", 9, 1.2).offsets, make("line", 5).offsets]
+    doomed_edges = []
+    while len(doomed_edges) < 40:
+        tau = shapes[len(doomed_edges) % 3]
+        a = rng.uniform(6, 24, 2)
+        x0 = a + tau
+        if not (world.in_bounds(x0).all() and world.clearance(x0).min() >= model.clear.c_s):
+            continue
+        b = a + rng.uniform(-1.5, 1.5, 2)
+        req = EdgeRequest(x0, b, tau, world.clearance(x0))
+        why = _doomed([req], model)[0]
+        if why is not None:
+            doomed_edges.append((req, why))
+    reasons = {why.split(" ")[0] for _, why in doomed_edges}
+    assert reasons == {"leader", "followers"}, reasons
+    runs = [_simulate([r], model, record=False, snap=False)[0] for r, _ in doomed_edges]
+    assert [o.ok for o in runs] == [False] * len(doomed_edges), [
+        (why, o.reason) for (_, why), o in zip(doomed_edges, runs, strict=True) if o.ok
+    ]
