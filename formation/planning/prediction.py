@@ -59,54 +59,65 @@ def _pairs_ok(x: Array, model: Model) -> NDArray[np.bool_]:
     return (s.min(axis=(-2, -1)) >= pm * pm) & (far < model.safety.r_s**2)
 
 
-def _fast_translation(x0: Array, b: Array, tau: Array, c_start: Array, model: Model) -> EdgeOutcome | None:
-    """Closed-form prediction in free space, or None when its preconditions fail.
+def _fast_translations(reqs: list[EdgeRequest], model: Model) -> list[EdgeOutcome | None]:
+    """Closed-form predictions in free space for edges (all of one team size): each an outcome, or
+    None where its preconditions fail.
 
     Proposition (why this is the controller's answer): if every follower starts in its slot (error
     <= settle_tol) and no barrier can become active on the way, the slot errors are identical, the
     follower-follower terms vanish, and all followers move rigidly along the leader's displacement,
     settling in their slots. Barriers stay inactive when every robot's clearance at both ends exceeds
-    c_c + L/2 (+ tolerance; clearance is convex along a segment), every leader-follower distance over
-    the lag stays >= d_c, follower pairs are >= d_c, and all pairs stay below r_a.
+    c_c + L/2 (+ tolerance; clearance is 1-Lipschitz), every leader-follower distance over the lag
+    stays >= d_c, follower pairs are >= d_c, and all pairs stay below r_a.
     """
-    c = model.control
-    sf = model.safety
-    a = x0[0]
-    delta = b - a
-    length = float(np.linalg.norm(delta))
+    out: list[EdgeOutcome | None] = [None] * len(reqs)
+    if not reqs:
+        return out
+    c, sf, w = model.control, model.safety, model.world
     tol = c.settle_tol
-    if float(np.max(np.linalg.norm(x0 - (a + tau), axis=1))) > tol:
-        return None
-    x1 = b + tau
-    w = model.world
-    if not (bool(np.all(w.in_bounds(x0))) and bool(np.all(w.in_bounds(x1)))):
-        return None
-    c_end = w.clearance(x1)
-    need = model.clear.c_c + 0.5 * length + tol
-    if w.n_obstacles and (float(np.min(c_start)) <= need or float(np.min(c_end)) <= need):
-        return None
-    n = x0.shape[0]
-    if n > 1:
+    x0 = np.stack([r.x0 for r in reqs])  # (M, N, 2)
+    b = np.stack([r.b for r in reqs])
+    tau = np.stack([r.tau for r in reqs])
+    a = x0[:, 0]
+    delta = b - a
+    length = np.sqrt(delta[:, 0] * delta[:, 0] + delta[:, 1] * delta[:, 1])
+    x1 = b[:, None] + tau
+    err = x0 - (a[:, None] + tau)
+    ok = np.max(err[..., 0] * err[..., 0] + err[..., 1] * err[..., 1], axis=1) <= tol * tol
+    ok &= np.all(w.in_bounds(x0), axis=1) & np.all(w.in_bounds(x1), axis=1)
+    n = x0.shape[1]
+    if n > 1 and ok.any():
+        d = np.sqrt(pair_sq(tau))
+        d[:, np.arange(n), np.arange(n)] = np.nan
         r_a = c.r_a_frac * sf.r_s
-        d = np.linalg.norm(tau[:, None] - tau[None], axis=-1)
-        iu = np.triu_indices(n, 1)
-        if float(d[iu].min()) < sf.d_c - 1e-9 or float(d[iu].max()) > r_a - length - 2 * tol:
-            return None
+        ok &= (np.nanmin(d, axis=(1, 2)) >= sf.d_c - 1e-9) & (np.nanmax(d, axis=(1, 2)) <= r_a - length - 2 * tol)
         # leader-follower relative position tau_i - s u (u = delta/|delta|), s in [0, lag]: its distance
         # to 0. With alpha = k k_f dt <= 1 the common slot error after a leader sub-step of v_l dt
         # never exceeds v_l dt / alpha = v_l / (k k_f) (followers then move at v_l <= v_max, unsaturated).
-        t = tau[1:]
         lag = length
         bound = c.v_leader / (c.k * c.k_f) + tol
         if c.k * c.k_f * c.dt <= 1.0 and c.k * c.k_f * bound <= c.v_max + 1e-12:  # unsaturated, monotone
-            lag = min(length, bound)
-        u = delta / length if length > 0 else np.zeros(2)
-        s = np.clip(t @ u, 0.0, lag)
-        closest = t - s[:, None] * u
-        if float(np.min(np.linalg.norm(closest, axis=1))) < sf.d_c - 1e-9:
-            return None
-    steps = max(1, math.ceil(length / (c.v_leader * c.dt))) if length > 0 else 0
-    return EdgeOutcome(True, "", x1, c_end, steps, fast=True)
+            lag = np.minimum(length, bound)
+        u = delta / np.where(length > 0, length, 1.0)[:, None]
+        t = tau[:, 1:]
+        s_ = np.clip(np.einsum("mnk,mk->mn", t, u), 0.0, lag[:, None])
+        closest = t - s_[..., None] * u[:, None]
+        ok &= np.min(closest[..., 0] * closest[..., 0] + closest[..., 1] * closest[..., 1], axis=1) >= (sf.d_c - 1e-9) ** 2
+    idx = np.nonzero(ok)[0]
+    if not idx.size:
+        return out
+    c_end = w.clearance(x1[idx].reshape(-1, 2)).reshape(idx.size, n)
+    if w.n_obstacles:
+        need = model.clear.c_c + 0.5 * length[idx] + tol
+        c_start = np.stack([np.asarray(reqs[m].c_start, dtype=float) for m in idx.tolist()])
+        free = (c_start.min(axis=1) > need) & (c_end.min(axis=1) > need)
+    else:
+        free = np.ones(idx.size, dtype=bool)
+    steps = np.where(length > 0, np.maximum(1, np.ceil(length / (c.v_leader * c.dt))), 0).astype(int)
+    for q, m in enumerate(idx.tolist()):
+        if free[q]:
+            out[m] = EdgeOutcome(True, "", x1[m], c_end[q], int(steps[m]), fast=True)
+    return out
 
 
 class PredictionCache:
@@ -216,16 +227,16 @@ def simulate_edges(
     todo: list[int] = []
     keys: dict[int, bytes] = {}
     reqs = []
-    for i, r in enumerate(requests):
+    for r in requests:
         x = np.array(r.x0, dtype=float)
         c_start = w.clearance(x) if r.c_start is None else r.c_start
-        r = EdgeRequest(x, np.asarray(r.b, dtype=float), np.asarray(r.tau, dtype=float), c_start)
-        reqs.append(r)
-        if allow_fast and not record:
-            fast = _fast_translation(x, r.b, r.tau, c_start, model)
-            if fast is not None:
-                out[i] = fast
-                continue
+        reqs.append(EdgeRequest(x, np.asarray(r.b, dtype=float), np.asarray(r.tau, dtype=float), c_start))
+    if allow_fast and not record:
+        out = _fast_translations(reqs, model)
+    for i, r in enumerate(reqs):
+        x = r.x0
+        if out[i] is not None:
+            continue
         if cache is not None and not record:
             keys[i] = PredictionCache.key(x, r.b, r.tau)
             hit = cache.lookup(keys[i], x[0].copy(), model)
