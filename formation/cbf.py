@@ -17,7 +17,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.control import Model, _obstacles
+from formation.control import Model
 
 Array = NDArray[np.float64]
 
@@ -90,7 +90,7 @@ def cbf_velocities(x: Array, tau: Array, model: Model, gamma: float = 5.0, rotat
     rows_b.append(b_pair)
     # obstacles
     if model.world.n_obstacles:
-        dist, g = _obstacles(x, model)
+        dist, g = model.world.clearances(x)
         cs = model.clear.c_s
         h_o = dist * dist - cs * cs
         rows_a.append(-2.0 * dist[..., None] * g)

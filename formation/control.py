@@ -123,7 +123,7 @@ def potential(x: Array, tau: Array, model: Model) -> float:
     return v
 
 
-Obs = tuple[Array, Array]  # per-obstacle clearances (N, K) and their gradients (N, K, 2)
+Obs = tuple[NDArray[np.intp], Array, Array]  # sparse (robot row, clearance, gradient), see _obstacles
 
 
 def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = None, sq: Array | None = None) -> Array:
@@ -157,22 +157,22 @@ def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = Non
             grad += terms
     if model.world.n_obstacles and c.k_o > 0:
         cl = model.clear
-        dist, g = obs if obs is not None else _obstacles(x, model)
-        if dist.size and float(dist.min()) < cl.c_c:
-            band = (dist > 0) & (dist < cl.c_c)  # pruned pairs are inf: outside the band
-            dd = np.where(band, dist, cl.c_c)
-            coef_o = np.where(band, c.k_o * _band_coef(dd * dd, cl.c_s, cl.c_c), 0.0)
+        rows, dist, g = obs if obs is not None else _obstacles(x, model, cl.c_c)
+        band = (dist > 0) & (dist < cl.c_c)
+        if band.any():
+            dd = dist[band]
             # grad of (d^2) is 2 d grad d; the band coefficient carries the factor 2 already.
-            grad += np.sum((coef_o * dd)[..., None] * g, axis=-2)
+            v = (c.k_o * _band_coef(dd * dd, cl.c_s, cl.c_c) * dd)[:, None] * g[band]
+            size = grad.size // 2
+            r = rows[band]
+            grad += np.stack([np.bincount(r, v[:, 0], size), np.bincount(r, v[:, 1], size)], axis=-1).reshape(grad.shape)
     return grad
 
 
-def _obstacles(x: Array, model: Model, cap: float | None = None) -> Obs:
-    """Per-obstacle clearances (..., N, K) and gradients (..., N, K, 2) for positions (..., N, 2)
-    (with `cap`: pairs farther than cap are inf)."""
-    d, g = model.world.clearances(x.reshape(-1, 2), cap=cap)
-    k = d.shape[1]
-    return d.reshape((*x.shape[:-1], k)), g.reshape((*x.shape[:-1], k, 2))
+def _obstacles(x: Array, model: Model, cap: float) -> Obs:
+    """The (robot, obstacle) pairs within cap for positions x (..., N, 2), sparse: robot row in
+    x.reshape(-1, 2), clearance and its gradient. Every clearance below cap is among the pairs."""
+    return model.world.near(x.reshape(-1, 2), cap, grad=True)
 
 
 def _clearance(x: Array, model: Model, cap: float | None = None) -> Array:
@@ -345,12 +345,14 @@ def step_with_clearance(x: Array, tau: Array, model: Model) -> tuple[Array, Arra
     w = model.world
     # exact pruning: an obstacle farther than c_c + one step from a robot neither pushes it (barrier
     # zero) nor blocks its trial step (c_s < c_c); such pairs are left out (clearance inf)
-    obs = _obstacles(x, model, cap=model.clear.c_c + model.control.step_max) if w.n_obstacles else None
+    obs = _obstacles(x, model, model.clear.c_c + model.control.step_max) if w.n_obstacles else None
     sq = pair_sq(x)
     idx = np.arange(x.shape[-2])
     sq[..., idx, idx] = np.inf  # no self-pairs (potential_gradient sets its own diagonal)
     u = follower_velocities(x, tau, model, obs, sq)
-    clear = obs[0].min(axis=-1) if obs is not None and obs[0].shape[-1] else np.full(x.shape[:-1], np.inf)
+    clear = np.full(x.shape[:-1], np.inf)
+    if obs is not None:
+        np.minimum.at(clear.reshape(-1), obs[0], obs[1])
     dt = model.control.dt
     reach = dt * float(np.sqrt(np.max(u[..., 0] * u[..., 0] + u[..., 1] * u[..., 1]))) * (1 + 1e-9) + 1e-12
     guard = _StepGuard(x, sq, clear, reach, model)

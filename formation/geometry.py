@@ -161,7 +161,7 @@ class World:
         return np.all((p >= self._in_lo) & (p <= self._in_hi), axis=-1)
 
     def clearances(
-        self, p: Array, grad: bool = True, only: NDArray[np.intp] | None = None, cap: float | None = None
+        self, p: Array, grad: bool = True, only: NDArray[np.intp] | None = None, cap: float | Array | None = None
     ) -> tuple[Array, Array]:
         """Per-obstacle clearance of robot boxes at points p (M, 2) and its gradient.
 
@@ -169,42 +169,67 @@ class World:
         order: d < 0 means penetration (its depth in the plane); grad is the unit direction that
         increases d fastest (zeros when grad=False). With `cap`, only (point, obstacle) pairs whose
         bounding boxes are closer than cap are evaluated; the others get d = inf (so d is exact
-        wherever it is below cap). Axis-aligned obstacles take a closed form (the Minkowski sum is a
-        box); rotated ones the convex-polygon distance.
+        wherever it is below cap); cap may also be one value per point (M,). Axis-aligned obstacles
+        take a closed form (the Minkowski sum is a box); rotated ones the convex-polygon distance.
         """
         p = np.asarray(p, dtype=float).reshape(-1, 2)
         sel = self._all if only is None else only
         m, k = p.shape[0], sel.size
         d = np.full((m, k), np.inf)
         g = np.zeros((m, k, 2))
-        if k == 0 or m == 0:
-            return d, g
+        mi, ci = self._candidates(p, sel, cap)
+        if mi.size:
+            dd, gg = self.measure(p[mi], sel[ci], grad)
+            d[mi, ci] = dd
+            if grad:
+                g[mi, ci] = gg
+        return d, g
+
+    def near(self, p: Array, cap: float, grad: bool = False) -> tuple[NDArray[np.intp], Array, Array]:
+        """The (point, obstacle) pairs whose bounding boxes are closer than cap, for points p (M, 2):
+        point indices (ascending), clearances and gradients (zeros when grad=False). Every clearance
+        below cap is among them."""
+        p = np.asarray(p, dtype=float).reshape(-1, 2)
+        mi, ci = self._candidates(p, self._all, cap)
+        d, g = self.measure(p[mi], ci, grad)
+        return mi, d, g
+
+    def _candidates(self, p: Array, sel: NDArray[np.intp], cap: float | Array | None) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+        """(point index, index into sel) of the pairs to measure: all, or with `cap` those whose
+        bounding boxes are closer than cap (the team's box first, then, if many, each point's)."""
+        m, k = p.shape[0], sel.size
         cols = np.arange(k)
-        if cap is not None:  # obstacles near the points' bounding box, then (if many) near each point
+        if k == 0 or m == 0:
+            return cols[:0], cols[:0]
+        if cap is not None:
             lo, hi = p.min(axis=0), p.max(axis=0)
             gap = np.maximum(0.0, np.maximum(self._mlo[sel] - hi, lo - self._mhi[sel]))
-            cols = cols[_sq(gap) + self._dz[sel] ** 2 < cap * cap]
-        if cols.size == 0:
-            return d, g
-        if cap is None or m * cols.size <= 512:  # dense: every point against every kept obstacle
-            for want_aabb in (True, False):
-                cc = cols[self._is_aabb[sel[cols]] == want_aabb]
-                if cc.size:
-                    dd, gg = self._sd(p[:, None, :], sel[cc][None, :], want_aabb, grad)
-                    d[:, cc] = dd
-                    if grad:
-                        g[:, cc] = gg
-            return d, g
-        sub = sel[cols]  # sparse: only (point, obstacle) pairs within cap
-        gap = np.maximum(0.0, np.maximum(self._mlo[sub][None] - p[:, None], p[:, None] - self._mhi[sub][None]))
-        mi, ci = np.nonzero(_sq(gap) + self._dz[sub][None] ** 2 < cap * cap)
+            top = float(np.max(cap))
+            cols = cols[_sq(gap) + self._dz[sel] ** 2 < top * top]
+            if m * cols.size > 512:
+                sub = sel[cols]
+                gap = np.maximum(0.0, np.maximum(self._mlo[sub][None] - p[:, None], p[:, None] - self._mhi[sub][None]))
+                c2 = np.asarray(cap, dtype=float)[:, None] ** 2 if np.ndim(cap) else float(cap) ** 2
+                mi, cj = np.nonzero(_sq(gap) + self._dz[sub][None] ** 2 < c2)
+                return mi, cols[cj]
+        return np.repeat(np.arange(m), cols.size), np.tile(cols, m)
+
+    def measure(self, pts: Array, ob: NDArray[np.intp], grad: bool = True) -> tuple[Array, Array]:
+        """Clearance (Q,) and gradient (Q, 2) (zeros when grad=False) of points pts (Q, 2) against
+        obstacles ob (Q,), pair by pair."""
+        d = np.empty(ob.size)
+        g = np.zeros((ob.size, 2))
+        kind = self._is_aabb[ob]
         for want_aabb in (True, False):
-            keep = self._is_aabb[sub[ci]] == want_aabb
+            keep = kind == want_aabb
+            if keep.all():
+                dd, gg = self._sd(pts, ob, want_aabb, grad)
+                return dd, (gg if grad else g)
             if keep.any():
-                dd, gg = self._sd(p[mi[keep]], sub[ci[keep]], want_aabb, grad)
-                d[mi[keep], cols[ci[keep]]] = dd
+                dd, gg = self._sd(pts[keep], ob[keep], want_aabb, grad)
+                d[keep] = dd
                 if grad:
-                    g[mi[keep], cols[ci[keep]]] = gg
+                    g[keep] = gg
         return d, g
 
     def _sd(self, pts: Array, ob: NDArray[np.intp], aabb: bool, grad: bool) -> tuple[Array, Array]:
@@ -238,6 +263,15 @@ class World:
         """Minimum clearance over obstacles (or the indices `only`) for robots at p (M, 2) -> (M,);
         inf with no obstacles. With `cap`, the result is min(clearance, cap), computed from the
         (point, obstacle) pairs within cap only (exact below the cap)."""
+        p = np.asarray(p, dtype=float).reshape(-1, 2)
+        if cap is None and only is None and self.n_obstacles > 2 and p.shape[0] * self.n_obstacles > 512:
+            # exact, from the pairs that can hold the minimum: a point's clearance to an obstacle is at
+            # least the distance to the obstacle's bounding box, so after measuring the nearest box's
+            # obstacle exactly (u), only obstacles whose box is nearer than u need measuring
+            gap = np.maximum(0.0, np.maximum(self._mlo[None] - p[:, None], p[:, None] - self._mhi[None]))
+            u = self.measure(p, np.argmin(_sq(gap) + self._dz[None] ** 2, axis=1), False)[0]
+            d, _ = self.clearances(p, grad=False, cap=np.maximum(u, 0.0) + 1e-9)
+            return d.min(axis=1)
         d, _ = self.clearances(p, grad=False, only=only, cap=cap)
         out = d.min(axis=1) if d.shape[1] else np.full(d.shape[0], np.inf)
         return out if cap is None else np.minimum(out, cap)

@@ -87,10 +87,12 @@ def _fast_translations(reqs: list[EdgeRequest], model: Model) -> list[EdgeOutcom
     ok &= np.all(w.in_bounds(x0), axis=1) & np.all(w.in_bounds(x1), axis=1)
     n = x0.shape[1]
     if n > 1 and ok.any():
-        d = np.sqrt(pair_sq(tau))
-        d[:, np.arange(n), np.arange(n)] = np.nan
+        sq = pair_sq(tau)
+        far = np.sqrt(sq.max(axis=(1, 2)))
+        sq[:, np.arange(n), np.arange(n)] = np.inf
+        near = np.sqrt(sq.min(axis=(1, 2)))
         r_a = c.r_a_frac * sf.r_s
-        ok &= (np.nanmin(d, axis=(1, 2)) >= sf.d_c - 1e-9) & (np.nanmax(d, axis=(1, 2)) <= r_a - length - 2 * tol)
+        ok &= (near >= sf.d_c - 1e-9) & (far <= r_a - length - 2 * tol)
         # leader-follower relative position tau_i - s u (u = delta/|delta|), s in [0, lag]: its distance
         # to 0. With alpha = k k_f dt <= 1 the common slot error after a leader sub-step of v_l dt
         # never exceeds v_l dt / alpha = v_l / (k k_f) (followers then move at v_l <= v_max, unsaturated).

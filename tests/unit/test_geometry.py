@@ -1,7 +1,7 @@
 import math
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from formation.geometry import Box, FclWorld, World
@@ -22,7 +22,25 @@ boxes = st.builds(
 )
 
 
+def _footprint_distance(q, box):
+    """Exact distance between the robot's footprint at q and the box's footprint (disjoint convex
+    polygons): the least vertex-to-edge distance either way."""
+    hx, hy = Robot().size[0] / 2, Robot().size[1] / 2
+    rob = np.asarray(q) + np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
+    obs = box.corners_xy()
+
+    def vertex_edge(pts, poly):
+        best = math.inf
+        for a, b in zip(poly, np.roll(poly, -1, axis=0), strict=True):
+            t = np.clip((pts - a) @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
+            best = min(best, float(np.min(np.linalg.norm(pts - (a + t[:, None] * (b - a)), axis=1))))
+        return best
+
+    return min(vertex_edge(rob, obs), vertex_edge(obs, rob))
+
+
 @given(box=boxes, pts=st.lists(st.tuples(st.floats(-8, 8), st.floats(-8, 8)), min_size=1, max_size=20))
+@example(box=Box("b", (0.0, 0.0, 0.32), (1.0, 1.0, 1.0), -math.pi / 2), pts=[(2.0, 0.0)])  # the FCL case above
 @settings(max_examples=200, deadline=None)
 def test_analytic_clearance_matches_fcl_and_never_reports_free_inside(box, pts):
     world = World(((-20, -20), (20, 20)), (box,), Robot())
@@ -40,7 +58,12 @@ def test_analytic_clearance_matches_fcl_and_never_reports_free_inside(box, pts):
         # 1.5e-6 m above the exact value), hence 1e-5
         assert dq <= f + 1e-5, "never more optimistic than FCL"
         if dz == 0.0:
-            assert abs(dq - f) < 1e-5
+            # python-fcl 0.7's box-box distance is wrong in a degenerate case (seen: an obstacle yawed
+            # by exactly -pi/2 whose centre is level with the robot's top face: 1.557 m for 1.2825 m),
+            # so where FCL disagrees the exact footprint distance decides
+            exact = _footprint_distance(q, box)
+            assert abs(dq - exact) < 1e-9
+            assert abs(dq - f) < 1e-5 or abs(f - exact) >= 1e-5
         else:
             # FCL's box-box distance overestimates some stacked configurations (python-fcl 0.7 returns
             # a corner-to-corner distance for boxes whose faces overlap in x-y); the exact value is at
@@ -67,6 +90,17 @@ def test_clearance_gradient_matches_finite_differences(box, x, y):
     slope = np.linalg.norm(g[0, 0])
     if abs((d_plus - d[0, 0]) / 1e-4 - slope) < 1e-3 and abs((d[0, 0] - d_minus) / 1e-4 - slope) < 1e-3:
         assert np.allclose(fd, g[0, 0], atol=1e-4)
+
+
+@given(scene=st.lists(boxes, min_size=3, max_size=12), seed=st.integers(0, 1000))
+@settings(max_examples=60, deadline=None)
+def test_exact_clearance_of_many_points_measures_only_the_obstacles_that_can_be_nearest(scene, seed):
+    # clearance() of many points prunes obstacles by their bounding boxes; it must equal the minimum
+    # over every obstacle measured
+    world = World(((-20, -20), (20, 20)), tuple(Box(f"b{i}", b.center, b.size, b.yaw) for i, b in enumerate(scene)), Robot())
+    p = np.random.default_rng(seed).uniform(-9, 9, (300, 2))
+    every = world.clearances(p, grad=False)[0].min(axis=1)
+    assert np.allclose(world.clearance(p), every, rtol=0, atol=1e-12)
 
 
 def test_robots_collide_with_fcl_exactly_when_closer_than_box_extents():
