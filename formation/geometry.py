@@ -338,6 +338,32 @@ class FclWorld:
         z = self.world.robot.size[2] / 2
         return fcl.CollisionObject(self._robot_geom, fcl.Transform(np.eye(3), np.array([p[0], p[1], z], dtype=float)))
 
+    def first_collision(self, teams: list[Array]) -> tuple[int, int] | None:
+        """(team index, robot index) of the first robot box intersecting an obstacle box, for teams
+        of robot positions (N, 2) each, or None. One broadphase query per team (a manager of N robot
+        boxes moved team to team against the obstacles' manager); the robot is then found one by one."""
+        if not self._obs or not teams:
+            return None
+        z = self.world.robot.size[2] / 2
+        pool: list[fcl.CollisionObject] = []
+        robots = fcl.DynamicAABBTreeCollisionManager()
+        for t, team in enumerate(teams):
+            if len(pool) != len(team):
+                pool = [fcl.CollisionObject(self._robot_geom, fcl.Transform()) for _ in team]
+                robots = fcl.DynamicAABBTreeCollisionManager()
+                robots.registerObjects(pool)
+                robots.setup()
+            for obj, p in zip(pool, team, strict=True):
+                obj.setTranslation(np.array([p[0], p[1], z], dtype=float))
+            robots.update()
+            data = fcl.CollisionData(request=fcl.CollisionRequest())
+            robots.collide(self._manager, data, fcl.defaultCollisionCallback)
+            if data.result.is_collision:
+                for a, p in enumerate(team):
+                    if self.collides(p):
+                        return t, a
+        return None
+
     def collides(self, p: Array) -> bool:
         """Does a robot box at p (2,) intersect any obstacle box?"""
         if not self._obs:

@@ -436,12 +436,13 @@ def fcl_violation(wps: list[Waypoint], model: Model) -> str | None:
     """The first waypoint where FCL finds a robot box in an obstacle box, or None."""
     if not model.world.n_obstacles:
         return None
-    fw = FclWorld(model.world)
-    for i, w in enumerate(wps):
-        for a, p in enumerate(w.positions()):
-            if fw.collides(p):
-                return f"waypoint {i}: agent {a} at ({p[0]:.3f}, {p[1]:.3f}) intersects an obstacle"
-    return None
+    teams = [w.positions() for w in wps]
+    hit = FclWorld(model.world).first_collision(teams)
+    if hit is None:
+        return None
+    i, a = hit
+    p = teams[i][a]
+    return f"waypoint {i}: agent {a} at ({p[0]:.3f}, {p[1]:.3f}) intersects an obstacle"
 
 
 def _thin(states: list[Array], model: Model, spacing: float) -> list[Array]:

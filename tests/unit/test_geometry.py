@@ -103,6 +103,16 @@ def test_exact_clearance_of_many_points_measures_only_the_obstacles_that_can_be_
     assert np.allclose(world.clearance(p), every, rtol=0, atol=1e-12)
 
 
+@given(scene=st.lists(boxes, min_size=1, max_size=8), seed=st.integers(0, 1000), n=st.integers(1, 12))
+@settings(max_examples=40, deadline=None)
+def test_the_broadphase_team_check_finds_the_first_robot_fcl_finds_one_by_one(scene, seed, n):
+    world = World(((-20, -20), (20, 20)), tuple(Box(f"b{i}", b.center, b.size, b.yaw) for i, b in enumerate(scene)), Robot())
+    fw = FclWorld(world)
+    teams = list(np.random.default_rng(seed).uniform(-9, 9, (6, n, 2)))
+    one_by_one = next(((t, a) for t, team in enumerate(teams) for a, p in enumerate(team) if fw.collides(p)), None)
+    assert fw.first_collision(teams) == one_by_one
+
+
 def test_robots_collide_with_fcl_exactly_when_closer_than_box_extents():
     fw = FclWorld(World(((0, 0), (10, 10)), ()))
     assert fw.robots_collide(np.array([1.0, 1.0]), np.array([1.4, 1.4]))

@@ -131,6 +131,9 @@ def test_a_goal_inside_an_obstacle_is_reported(algorithm, single_file):
 def test_the_final_pass_asks_fcl_and_rejects_what_it_rejects(single_file, monkeypatch):
     import formation.planning.common as common
 
-    monkeypatch.setattr(common.FclWorld, "collides", lambda self, p: bool(p[0] > 20.0))  # FCL "sees" a wall at x = 20
+    def wall(self, teams):  # FCL "sees" a wall at x = 20
+        return next(((t, a) for t, team in enumerate(teams) for a, p in enumerate(team) if p[0] > 20.0), None)
+
+    monkeypatch.setattr(common.FclWorld, "first_collision", wall)
     r = astar.plan(single_file.problem(), AStarOptions(resolution=1.0, resim_retries=0))
     assert r.status == "no_path" and "FCL rejects the plan" in r.message
