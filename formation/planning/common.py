@@ -379,11 +379,15 @@ def segment_safe(xa: Array, xb: Array, model: Model, step: float = 0.05) -> bool
         return False
     n = x.shape[1]
     if n > 1:
-        sq = pair_sq(x)
-        sq[:, np.arange(n), np.arange(n)] = np.inf
+        # only pairs closer than diag + 2 span at the start can come within diag (each robot moves <= span)
         diag = model.world.robot.diagonal
-        if float(sq.min()) < diag * diag:
-            return False
+        sq = pair_sq(xa)
+        sq[np.arange(n), np.arange(n)] = np.inf
+        i, j = np.nonzero(sq < (diag + 2 * span + 1e-9) ** 2)
+        if i.size:
+            d = x[:, i] - x[:, j]
+            if float(np.min(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])) < diag * diag:
+                return False
     return True
 
 

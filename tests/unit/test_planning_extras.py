@@ -11,7 +11,7 @@ from formation.control import Model
 from formation.geometry import Box, World
 from formation.planning import astar
 from formation.planning.astar import AStarOptions
-from formation.planning.common import leader_can_reach
+from formation.planning.common import leader_can_reach, segment_safe
 from tests.conftest import load
 
 
@@ -22,6 +22,25 @@ def test_weighted_astar_stays_within_its_bound():
     assert exact.ok and fast.ok
     assert fast.cost.total <= 1.5 * exact.cost.total + 1e-9
     assert fast.stats.nodes_expanded <= exact.stats.nodes_expanded
+
+
+def test_the_straight_segment_check_sees_every_pair_that_comes_too_close():
+    # segment_safe checks only the pairs that start within reach of the footprint diagonal; compare
+    # with every pair at every sample on crowded random teams moving through each other
+    model = Model(World(((0, 0), (40, 40)), ()))
+    diag = model.world.robot.diagonal
+    rejected = 0
+    for seed in range(150):
+        rng = np.random.default_rng(seed)
+        n = int(rng.integers(2, 9))
+        xa = rng.uniform(10, 14, (n, 2))
+        xb = xa + rng.uniform(-1.5, 1.5, (n, 2))
+        m = max(1, math.ceil(float(np.max(np.linalg.norm(xb - xa, axis=1))) / 0.05))
+        x = xa[None] + (xb - xa)[None] * (np.arange(m + 1) / m)[:, None, None]
+        d = np.linalg.norm(x[:, :, None] - x[:, None], axis=-1) + np.eye(n) * 1e9
+        assert segment_safe(xa, xb, model) == bool(d.min() >= diag), seed
+        rejected += int(d.min() < diag)
+    assert 20 < rejected < 150  # both outcomes occur
 
 
 def test_expanding_nodes_in_groups_finds_the_same_optimum():
