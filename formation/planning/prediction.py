@@ -239,7 +239,8 @@ def simulate_edges(
         x = r.x0
         if out[i] is not None:
             continue
-        if cache is not None and not record:
+        # a run starting within c_c of an obstacle is never stored, and a stored run never starts there
+        if cache is not None and not record and (not w.n_obstacles or float(np.min(np.asarray(r.c_start))) >= model.clear.c_c):
             keys[i] = PredictionCache.key(x, r.b, r.tau)
             hit = cache.lookup(keys[i], x[0].copy(), model)
             if hit is not None:
@@ -253,7 +254,7 @@ def simulate_edges(
                 out[i] = EdgeOutcome(False, why, reqs[i].x0.copy(), reqs[i].c_start, 0, cacheable=False)  # type: ignore[arg-type]
         todo = [i for i, why in zip(todo, doomed, strict=True) if why is None]
     if todo:
-        sims = _simulate([reqs[i] for i in todo], model, record or cache is not None, snap=allow_fast and not record)
+        sims = _simulate([reqs[i] for i in todo], model, [record or i in keys for i in todo], snap=allow_fast and not record)
         for i, o in zip(todo, sims, strict=True):
             if cache is not None and i in keys:
                 cache.store(keys[i], o, model)
@@ -303,10 +304,11 @@ def _doomed(reqs: list[EdgeRequest], model: Model) -> list[str | None]:
     return out
 
 
-def _simulate(reqs: list[EdgeRequest], model: Model, record: bool, snap: bool) -> list[EdgeOutcome]:
+def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: bool) -> list[EdgeOutcome]:
     """The controller run behind `simulate_edges`: every edge follows the same per-edge program
     (move phase: one leader sub-step and one control step per period; settle phase: stop when
-    settled, when 10 steps bring no 1 % progress, or after the step budget), in lock step."""
+    settled, when 10 steps bring no 1 % progress, or after the step budget), in lock step.
+    record: per edge, whether its states are kept."""
     c = model.control
     w = model.world
     m = len(reqs)
@@ -317,7 +319,8 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: bool, snap: bool) -
     length = np.linalg.norm(b - a, axis=1)
     n_sub = np.where(length > 0, np.maximum(1, np.ceil(length / (c.v_leader * c.dt))), 0).astype(int)
     cs = model.clear.c_s
-    states: list[list[Array]] = [[x[e].copy()] if record else [] for e in range(m)]
+    states: list[list[Array]] = [[x[e].copy()] if record[e] else [] for e in range(m)]
+    keep = np.array(record, dtype=bool)
     result: list[EdgeOutcome | None] = [None] * m
     steps = np.zeros(m, dtype=int)
     k = np.zeros(m, dtype=int)  # move sub-step counter
@@ -397,8 +400,8 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: bool, snap: bool) -
         x[idx] = np.where(live[:, None, None], new, before)
         steps[idx] += 1
         moved = np.max(np.abs(x[idx] - before), axis=(1, 2))
-        if record:
-            for e in idx[live].tolist():
+        if keep.any():
+            for e in idx[live & keep[idx]].tolist():
                 states[e].append(x[e].copy())
         pairs_ok = _pairs_ok(x[idx], model)
         for q in np.nonzero(live & moving & ~pairs_ok)[0].tolist():

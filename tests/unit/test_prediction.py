@@ -92,7 +92,7 @@ def test_edges_rejected_before_stepping_also_fail_when_stepped():
             doomed_edges.append((req, why))
     reasons = {why.split(" ")[0] for _, why in doomed_edges}
     assert reasons == {"leader", "followers"}, reasons
-    runs = [_simulate([r], model, record=False, snap=False)[0] for r, _ in doomed_edges]
+    runs = [_simulate([r], model, record=[False], snap=False)[0] for r, _ in doomed_edges]
     assert [o.ok for o in runs] == [False] * len(doomed_edges), [
         (why, o.reason) for (_, why), o in zip(doomed_edges, runs, strict=True) if o.ok
     ]
