@@ -79,6 +79,7 @@ class World:
     _normals: Array = field(init=False, repr=False)  # (K, 8, 2) outward unit normals (0 for padding)
     _offs: Array = field(init=False, repr=False)  # (K, 8) normal . vertex (+inf for padding)
     _dz: Array = field(init=False, repr=False)  # (K,) vertical gap robot/obstacle (0 if they overlap)
+    _dz2: Array = field(init=False, repr=False)  # (K,) its square
     _any_dz: bool = field(init=False, repr=False)
     _is_aabb: NDArray[np.bool_] = field(init=False, repr=False)  # (K,) yaw = 0 (mod pi/2): closed form
     _c: Array = field(init=False, repr=False)  # (K, 2) centres
@@ -150,6 +151,9 @@ class World:
             val.setflags(write=False)
             object.__setattr__(self, name, val)
         object.__setattr__(self, "_any_dz", bool(np.any(dz > 0)))
+        dz2 = dz * dz
+        dz2.setflags(write=False)
+        object.__setattr__(self, "_dz2", dz2)
 
     @property
     def n_obstacles(self) -> int:
@@ -203,14 +207,17 @@ class World:
             return cols[:0], cols[:0]
         if cap is not None:
             lo, hi = p.min(axis=0), p.max(axis=0)
-            gap = np.maximum(0.0, np.maximum(self._mlo[sel] - hi, lo - self._mhi[sel]))
+            mlo, mhi = (self._mlo, self._mhi) if sel is self._all else (self._mlo[sel], self._mhi[sel])
+            gap = np.maximum(np.maximum(mlo - hi, lo - mhi), 0.0)
             top = float(np.max(cap))
-            cols = cols[_sq(gap) + self._dz[sel] ** 2 < top * top]
+            near = _sq(gap) + (self._dz2 if sel is self._all else self._dz2[sel]) if self._any_dz else _sq(gap)
+            cols = cols[near < top * top]
             if m * cols.size > 512:
                 sub = sel[cols]
-                gap = np.maximum(0.0, np.maximum(self._mlo[sub][None] - p[:, None], p[:, None] - self._mhi[sub][None]))
+                gap = np.maximum(np.maximum(self._mlo[sub] - p[:, None], p[:, None] - self._mhi[sub]), 0.0)
                 c2 = np.asarray(cap, dtype=float)[:, None] ** 2 if np.ndim(cap) else float(cap) ** 2
-                mi, cj = np.nonzero(_sq(gap) + self._dz[sub][None] ** 2 < c2)
+                near = _sq(gap) + self._dz2[sub] if self._any_dz else _sq(gap)
+                mi, cj = np.nonzero(near < c2)
                 return mi, cols[cj]
         return np.repeat(np.arange(m), cols.size), np.tile(cols, m)
 
@@ -233,8 +240,8 @@ class World:
         return d, g
 
     def _sd(self, pts: Array, ob: NDArray[np.intp], aabb: bool, grad: bool) -> tuple[Array, Array]:
-        """Clearance and gradient of points pts (..., 2) against obstacles ob (broadcastable to
-        pts' leading shape), all of one kind (axis-aligned or polygon)."""
+        """Clearance and gradient of points pts (Q, 2) against obstacles ob (Q,), pair by pair, all
+        of one kind (axis-aligned or polygon)."""
         if aabb:
             rel = pts - self._c[ob]
             q = np.abs(rel) - self._h[ob]
@@ -269,7 +276,7 @@ class World:
             # least the distance to the obstacle's bounding box, so after measuring the nearest box's
             # obstacle exactly (u), only obstacles whose box is nearer than u need measuring
             gap = np.maximum(0.0, np.maximum(self._mlo[None] - p[:, None], p[:, None] - self._mhi[None]))
-            u = self.measure(p, np.argmin(_sq(gap) + self._dz[None] ** 2, axis=1), False)[0]
+            u = self.measure(p, np.argmin(_sq(gap) + self._dz2, axis=1), False)[0]
             d, _ = self.clearances(p, grad=False, cap=np.maximum(u, 0.0) + 1e-9)
             return d.min(axis=1)
         d, _ = self.clearances(p, grad=False, only=only, cap=cap)
@@ -288,27 +295,27 @@ def _sq(a: Array) -> Array:
 
 
 def _polygon_sd(pts: Array, ob: NDArray[np.intp], w: World, grad: bool) -> tuple[Array, Array]:
-    """Signed distance and gradient from points pts (..., 2) to the Minkowski polygons of obstacles
-    ob (broadcastable to pts' leading shape)."""
-    verts, edges = w._verts[ob], w._edges[ob]  # (..., V, 2)
-    rel = pts[..., None, :] - verts
+    """Signed distance and gradient from points pts (Q, 2) to the Minkowski polygons of obstacles
+    ob (Q,), pair by pair."""
+    verts, edges = w._verts[ob], w._edges[ob]  # (Q, V, 2)
+    rel = pts[:, None, :] - verts
     t = np.clip(_dot(rel, edges) * w._inv_len2[ob], 0.0, 1.0)
     diff = rel - t[..., None] * edges
     dist2 = _sq(diff)
-    d_out = np.sqrt(dist2.min(axis=-1))
+    q = np.arange(ob.size)
+    j = np.argmin(dist2, axis=1)  # nearest edge
+    d_out = np.sqrt(dist2[q, j])
     normals = w._normals[ob]
-    sd_edges = _dot(normals, pts[..., None, :]) - w._offs[ob]
-    sd_max = sd_edges.max(axis=-1)
+    sd_edges = _dot(normals, pts[:, None, :]) - w._offs[ob]
+    e = np.argmax(sd_edges, axis=1)  # edge of the least penetration
+    sd_max = sd_edges[q, e]
     inside = sd_max <= 0.0
     d = np.where(inside, sd_max, d_out)
     g = np.zeros(())
     if grad:
-        j = np.argmin(dist2, axis=-1)[..., None]  # nearest edge
-        e = np.argmax(sd_edges, axis=-1)[..., None]  # edge of the least penetration
         with np.errstate(invalid="ignore", divide="ignore"):
-            g_out = np.take_along_axis(diff, j[..., None], axis=-2)[..., 0, :] / np.where(d_out > 0, d_out, 1.0)[..., None]
-        n_e = np.take_along_axis(np.broadcast_to(normals, (*inside.shape, *normals.shape[-2:])), e[..., None], axis=-2)[..., 0, :]
-        g = np.where(inside[..., None], n_e, g_out)
+            g_out = diff[q, j] / np.where(d_out > 0, d_out, 1.0)[:, None]
+        g = np.where(inside[:, None], normals[q, e], g_out)
     return d, g
 
 
