@@ -80,8 +80,8 @@ class Observer:
 
     def wait_for(self, pred: Callable[[Seen], object], timeout: float, what: str) -> object:
         deadline = time.monotonic() + timeout
-        with self.cond:
-            while True:
+        while True:
+            with self.cond:
                 got = pred(self.seen)
                 if got:
                     return got
@@ -91,6 +91,19 @@ class Observer:
                     last = f"; the leader's last status: {st.state}, {st.detail!r}" if st else "; no leader status seen"
                     raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}{last}")
                 self.cond.wait(min(left, 0.5))
+                caught_up = bool(self.seen.references)
+            if not caught_up:
+                self._catch_up()
+
+    def _catch_up(self) -> None:
+        """A plan put before this observer's subscription was up is missed; ask the leader for its
+        latest, as a late-joining follower does (PROTOCOL: the leader answers get with the latest)."""
+        r = self.bus.get_one(self.bus.keys.reference, Reference, timeout_s=0.5)
+        if r is not None:
+            with self.cond:
+                if not any(x.plan_id == r.plan_id for x in self.seen.references):
+                    self.seen.references.insert(0, r)
+                    self.cond.notify_all()
 
     def close(self) -> None:
         self.bus.close()
