@@ -44,31 +44,50 @@ def pair_sq(x: Array) -> Array:
     return dx * dx + dy * dy
 
 
+_DENSE_PAIRS = 1024  # pair arrays up to this size take the dense form (numpy call overhead dominates there)
+
+
 def _pair_terms(s: Array, x: Array, model: Model) -> Array | None:
     """sum_j coef_ij (x_i - x_j) of the collision and connectivity barriers (..., N, 2), or None when
     no pair is inside either band. s: squared pair distances (..., N, N) with the diagonal between
-    both bands. Only the pairs inside a band are visited: the barriers are zero elsewhere, and at
-    large N most pairs are in neither band."""
+    both bands. Large arrays visit only the pairs inside a band (the barriers are zero elsewhere,
+    and at large N most pairs are in neither); small ones take one dense matrix product."""
     c, sf = model.control, model.safety
     n = x.shape[-2]
-    flat = s.reshape(-1, n, n)
     r_a = c.r_a_frac * sf.r_s
-    found = []
-    if c.k_c > 0 and float(flat.min()) < sf.d_c * sf.d_c:
-        near = np.nonzero(flat < sf.d_c * sf.d_c)
-        found.append((near, c.k_c * _band_coef(flat[near], model.pair_min, sf.d_c)))
-    if c.k_m > 0 and float(flat.max()) > r_a * r_a:
-        far = np.nonzero(flat > r_a * r_a)
-        found.append((far, c.k_m * _conn_coef(flat[far], r_a, sf.r_s)))
-    if not found:
+    near_band = c.k_c > 0 and float(s.min()) < sf.d_c * sf.d_c
+    far_band = c.k_m > 0 and float(s.max()) > r_a * r_a
+    if not (near_band or far_band):
         return None
-    b, i, j = (np.concatenate([f[0][q] for f in found]) for q in range(3))
-    coef = np.concatenate([f[1] for f in found])
+    if s.size <= _DENSE_PAIRS:
+        coef = np.zeros_like(s)
+        if near_band:
+            coef += c.k_c * _band_coef(s, model.pair_min, sf.d_c)
+        if far_band:
+            coef += c.k_m * _conn_coef(s, r_a, sf.r_s)
+        # x_i sum_j coef_ij - (coef x)_i, relative to agent 0 so the cancellation error does not grow
+        # with the distance from the origin
+        xr = x - x[..., :1, :]
+        out: Array = xr * coef.sum(axis=-1)[..., None] - coef @ xr
+        return out
+    flat = s.reshape(-1, n, n)
+    found = []
+    if near_band:
+        idx = np.nonzero(flat < sf.d_c * sf.d_c)
+        found.append((idx, c.k_c * _band_coef(flat[idx], model.pair_min, sf.d_c)))
+    if far_band:
+        idx = np.nonzero(flat > r_a * r_a)
+        found.append((idx, c.k_m * _conn_coef(flat[idx], r_a, sf.r_s)))
+    if len(found) == 1:
+        (b, i, j), coef_v = found[0]
+    else:
+        b, i, j = (np.concatenate([f[0][q] for f in found]) for q in range(3))
+        coef_v = np.concatenate([f[1] for f in found])
     xf = x.reshape(-1, n, 2)
     d = xf[b, i] - xf[b, j]
     row = b * n + i
     size = xf.shape[0] * n
-    out: Array = np.stack([np.bincount(row, coef * d[:, 0], size), np.bincount(row, coef * d[:, 1], size)], axis=-1)
+    out = np.stack([np.bincount(row, coef_v * d[:, 0], size), np.bincount(row, coef_v * d[:, 1], size)], axis=-1)
     return out.reshape(x.shape)
 
 
@@ -159,7 +178,7 @@ def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = Non
         cl = model.clear
         rows, dist, g = obs if obs is not None else _obstacles(x, model, cl.c_c)
         band = (dist > 0) & (dist < cl.c_c)
-        if band.any():
+        if dist.size and band.any():
             dd = dist[band]
             # grad of (d^2) is 2 d grad d; the band coefficient carries the factor 2 already.
             v = (c.k_o * _band_coef(dd * dd, cl.c_s, cl.c_c) * dd)[:, None] * g[band]
@@ -351,11 +370,12 @@ def step_with_clearance(x: Array, tau: Array, model: Model) -> tuple[Array, Arra
     sq[..., idx, idx] = np.inf  # no self-pairs (potential_gradient sets its own diagonal)
     u = follower_velocities(x, tau, model, obs, sq)
     clear = np.full(x.shape[:-1], np.inf)
-    if obs is not None:
+    if obs is not None and obs[0].size:
         np.minimum.at(clear.reshape(-1), obs[0], obs[1])
     dt = model.control.dt
-    reach = dt * float(np.sqrt(np.max(u[..., 0] * u[..., 0] + u[..., 1] * u[..., 1]))) * (1 + 1e-9) + 1e-12
-    guard = _StepGuard(x, sq, clear, reach, model)
+    # both laws keep every speed within v_max (saturation; the CBF speed octagon), so no trial step
+    # is longer than step_max (the margin covers the rounding of the saturation)
+    guard = _StepGuard(x, sq, clear, model.control.step_max * (1 + 1e-9) + 1e-12, model)
     if guard.idle:  # no trial step can reach a limit
         return x + dt * u, clear
     h = np.full(x.shape[:-1], dt)

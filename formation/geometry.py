@@ -212,6 +212,8 @@ class World:
             top = float(np.max(cap))
             near = _sq(gap) + (self._dz2 if sel is self._all else self._dz2[sel]) if self._any_dz else _sq(gap)
             cols = cols[near < top * top]
+            if not cols.size:
+                return cols, cols
             if m * cols.size > 512:
                 sub = sel[cols]
                 gap = np.maximum(np.maximum(self._mlo[sub] - p[:, None], p[:, None] - self._mhi[sub]), 0.0)
@@ -219,13 +221,16 @@ class World:
                 near = _sq(gap) + self._dz2[sub] if self._any_dz else _sq(gap)
                 mi, cj = np.nonzero(near < c2)
                 return mi, cols[cj]
-        return np.repeat(np.arange(m), cols.size), np.tile(cols, m)
+        grid = np.broadcast_to(cols, (m, cols.size))
+        return np.repeat(np.arange(m), cols.size), grid.reshape(-1)
 
     def measure(self, pts: Array, ob: NDArray[np.intp], grad: bool = True) -> tuple[Array, Array]:
         """Clearance (Q,) and gradient (Q, 2) (zeros when grad=False) of points pts (Q, 2) against
         obstacles ob (Q,), pair by pair."""
         d = np.empty(ob.size)
         g = np.zeros((ob.size, 2))
+        if not ob.size:
+            return d, g
         kind = self._is_aabb[ob]
         for want_aabb in (True, False):
             keep = kind == want_aabb

@@ -361,57 +361,64 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
         enter_settle(np.nonzero(settle)[0])
     active = np.ones(m, dtype=bool)
     while active.any():
+        stepping: list[int] = []
         mv = np.nonzero(active & ~settle)[0]
         if mv.size:
             k[mv] += 1
             lead = a[mv] + (b[mv] - a[mv]) * (k[mv] / n_sub[mv])[:, None]
             inb = w.in_bounds(lead)
-            for q in np.nonzero(~inb)[0].tolist():
-                fail(int(mv[q]), f"leader leaves the world bounds at ({lead[q, 0]:.2f}, {lead[q, 1]:.2f})", cacheable=False)
-                active[mv[q]] = False
-            mv = mv[inb]
-            x[mv, 0] = lead[inb]  # the leader's clearance is checked with the step's own clearances below
+            for q, e in enumerate(mv.tolist()):
+                if not inb[q]:
+                    fail(e, f"leader leaves the world bounds at ({lead[q, 0]:.2f}, {lead[q, 1]:.2f})", cacheable=False)
+                    active[e] = False
+                else:
+                    x[e, 0] = lead[q]
+                    stepping.append(int(e))
         st = np.nonzero(active & settle)[0]
         if st.size:
             err = slot_err(st)
-            done = (j[st] >= budget[st]) | (err < c.settle_tol)
-            better = ~done & (err < best[st] * 0.99)
-            worse = ~done & ~better
-            best[st[better]] = err[better]
-            since[st[better]] = 0
-            since[st[worse]] += 1
-            done |= worse & (since[st] >= 4)  # no progress for 4 steps: settled (possibly stalled)
-            for e in st[done].tolist():
-                finish(e)
-                active[e] = False
-            st = st[~done]
-            j[st] += 1
-        idx = np.concatenate([mv, st])
-        if not idx.size:
+            for q, e in enumerate(st.tolist()):
+                if j[e] >= budget[e] or err[q] < c.settle_tol:
+                    finish(int(e))
+                    active[e] = False
+                    continue
+                if err[q] < best[e] * 0.99:
+                    best[e], since[e] = err[q], 0
+                else:
+                    since[e] += 1
+                    if since[e] >= 4:
+                        finish(int(e))
+                        active[e] = False
+                        continue
+                j[e] += 1
+                stepping.append(int(e))
+        if not stepping:
             continue
+        idx = np.array(stepping)
         before = x[idx].copy()
         new, c_before = step_with_clearance(x[idx], tau[idx], model)
-        moving = ~settle[idx]
-        for q in np.nonzero(moving & (c_before[:, 0] < cs))[0].tolist():
-            lead_e = before[q, 0]
-            fail(int(idx[q]), f"leader within {cs:.3f} m of an obstacle at ({lead_e[0]:.2f}, {lead_e[1]:.2f})", cacheable=False)
-            active[idx[q]] = False
-        live = active[idx]
-        x[idx] = np.where(live[:, None, None], new, before)
+        for q, e in enumerate(idx.tolist()):
+            if not settle[e] and c_before[q, 0] < cs:
+                lead_e = before[q, 0]
+                fail(e, f"leader within {cs:.3f} m of an obstacle at ({lead_e[0]:.2f}, {lead_e[1]:.2f})", cacheable=False)
+                active[e] = False
+        x[idx] = np.where(active[idx][:, None, None], new, before)
         steps[idx] += 1
         moved = np.max(np.abs(x[idx] - before), axis=(1, 2))
-        if keep.any():
-            for e in idx[live & keep[idx]].tolist():
+        for e in idx.tolist():
+            if active[e] and keep[e]:
                 states[e].append(x[e].copy())
         pairs_ok = _pairs_ok(x[idx], model)
-        for q in np.nonzero(live & moving & ~pairs_ok)[0].tolist():
-            e = int(idx[q])
-            fail(e, f"robots closer than {model.pair_min:.3f} m or beyond r_s near ({x[e, 0, 0]:.2f}, {x[e, 0, 1]:.2f})")
-            active[e] = False
-        arrived = live & moving & pairs_ok & (k[idx] >= n_sub[idx])
-        if arrived.any():
-            enter_settle(idx[arrived])
-        for e in idx[live & ~moving & (moved < 1e-6)].tolist():
-            finish(e)
-            active[e] = False
+        for q, e in enumerate(idx.tolist()):
+            if not active[e]:
+                continue
+            if not settle[e]:
+                if not pairs_ok[q]:
+                    fail(e, f"robots closer than {model.pair_min:.3f} m or beyond r_s near ({x[e, 0, 0]:.2f}, {x[e, 0, 1]:.2f})")
+                    active[e] = False
+                elif k[e] >= n_sub[e]:
+                    enter_settle(np.array([e]))
+            elif moved[q] < 1e-6:
+                finish(e)
+                active[e] = False
     return [r for r in result if r is not None]

@@ -149,6 +149,23 @@ def test_the_step_guard_flags_exactly_the_agents_the_full_check_flags():
     assert flagged > 100  # the scenes do put agents at the limits
 
 
+def test_the_dense_and_the_sparse_pair_terms_agree(monkeypatch):
+    # small pair arrays take a dense matrix product, large ones visit the pairs inside a band only
+    import formation.control as control
+
+    model = Model(World(((0, 0), (30, 30)), ()), Safety(r_s=6.0))
+    rng = np.random.default_rng(5)
+    x = 15 + rng.uniform(-2.8, 2.8, (3, 12, 2))  # pairs in the collision band and beyond r_a = 5.4
+    tau = rng.uniform(-2, 2, (3, 12, 2))
+    sq = pair_sq(x)
+    assert (sq < 1.0).any() and (sq > 5.4**2).any()
+    monkeypatch.setattr(control, "_DENSE_PAIRS", 10**9)
+    dense = potential_gradient(x, tau, model)
+    monkeypatch.setattr(control, "_DENSE_PAIRS", 0)
+    sparse = potential_gradient(x, tau, model)
+    assert np.allclose(dense, sparse, rtol=1e-12, atol=1e-9)
+
+
 def test_clearance_threshold_keeps_a_straight_step_clear_of_convex_obstacles():
     model = Model(WORLD)
     cl = model.clear
