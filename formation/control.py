@@ -11,7 +11,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.geometry import World
+from formation.geometry import World, sq_norm
 from formation.params import Clearances, ControlParams, Safety
 
 Array = NDArray[np.float64]
@@ -34,14 +34,24 @@ class Model:
         return Clearances.of(self.safety, self.control)
 
 
-def pair_sq(x: Array) -> Array:
-    """Squared distances ||x_i - x_j||^2 (..., N, N) for positions x (..., N, 2).
+def pair_sq(x: Array, diagonal: float | None = None) -> Array:
+    """Squared distances ||x_i - x_j||^2 (..., N, N) for positions x (..., N, 2), with the diagonal
+    set to `diagonal` when given (inf leaves self-pairs out of a minimum).
 
     Per coordinate rather than a sum over a length-2 axis: numpy reduces short trailing axes slowly,
     and this is the controller's hottest array at large N (the result is bit-identical)."""
     dx = x[..., :, None, 0] - x[..., None, :, 0]
     dy = x[..., :, None, 1] - x[..., None, :, 1]
-    return dx * dx + dy * dy
+    s = dx * dx + dy * dy
+    if diagonal is not None:
+        idx = np.arange(x.shape[-2])
+        s[..., idx, idx] = diagonal
+    return s
+
+
+def _add_rows(rows: NDArray[np.intp], v: Array, size: int) -> Array:
+    """sum of the vectors v (Q, 2) per row index, for rows 0..size-1 -> (size, 2)."""
+    return np.stack([np.bincount(rows, v[:, 0], size), np.bincount(rows, v[:, 1], size)], axis=-1)
 
 
 _DENSE_PAIRS = 1024  # pair arrays up to this size take the dense form (numpy call overhead dominates there)
@@ -84,11 +94,7 @@ def _pair_terms(s: Array, x: Array, model: Model) -> Array | None:
         b, i, j = (np.concatenate([f[0][q] for f in found]) for q in range(3))
         coef_v = np.concatenate([f[1] for f in found])
     xf = x.reshape(-1, n, 2)
-    d = xf[b, i] - xf[b, j]
-    row = b * n + i
-    size = xf.shape[0] * n
-    out = np.stack([np.bincount(row, coef_v * d[:, 0], size), np.bincount(row, coef_v * d[:, 1], size)], axis=-1)
-    return out.reshape(x.shape)
+    return _add_rows(b * n + i, coef_v[:, None] * (xf[b, i] - xf[b, j]), xf.shape[0] * n).reshape(x.shape)
 
 
 def _band_coef(s: Array, lo: float, hi: float) -> Array:
@@ -147,7 +153,7 @@ Obs = tuple[NDArray[np.intp], Array, Array]  # sparse (robot row, clearance, gra
 
 def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = None, sq: Array | None = None) -> Array:
     """grad_i V for every agent i; x and tau (..., N, 2) (row 0 = leader; leading axes batch
-    independent teams). Returns (..., N, 2). `sq`: `pair_sq(x)` when the caller has it.
+    independent teams). Returns (..., N, 2). `sq`: `pair_sq(x)` (any diagonal) when the caller has it.
 
     V = k_f/2 sum_i ||Y_i0||^2 + k_n/(2(N-1)) sum_{i<j, i,j>=1} ||Y_ij||^2
         + k_c sum V^c(X_ij) + k_m sum V^m(X_ij) + k_o sum_i sum_obs V^o(clearance)
@@ -178,13 +184,11 @@ def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = Non
         cl = model.clear
         rows, dist, g = obs if obs is not None else _obstacles(x, model, cl.c_c)
         band = (dist > 0) & (dist < cl.c_c)
-        if dist.size and band.any():
+        if band.any():
             dd = dist[band]
             # grad of (d^2) is 2 d grad d; the band coefficient carries the factor 2 already.
             v = (c.k_o * _band_coef(dd * dd, cl.c_s, cl.c_c) * dd)[:, None] * g[band]
-            size = grad.size // 2
-            r = rows[band]
-            grad += np.stack([np.bincount(r, v[:, 0], size), np.bincount(r, v[:, 1], size)], axis=-1).reshape(grad.shape)
+            grad += _add_rows(rows[band], v, grad.size // 2).reshape(grad.shape)
     return grad
 
 
@@ -258,10 +262,7 @@ def follower_velocity(agent: int, x: Array, tau: Array, model: Model) -> Array:
 
 def _pair_dist(x: Array) -> Array:
     """Pair distances (..., N, N), inf on the diagonal."""
-    r = np.sqrt(pair_sq(x))
-    idx = np.arange(x.shape[-2])
-    r[..., idx, idx] = np.inf
-    return r
+    return np.sqrt(pair_sq(x, np.inf))
 
 
 def min_pair_distance(x: Array) -> float:
@@ -319,15 +320,13 @@ class _StepGuard:
         n = self.n = x.shape[-2]
         flat = sq.reshape(-1, n, n)
         lim = (model.pair_min + 2 * reach) ** 2
-        self.b = self.i = self.j = self.rows = np.zeros(0, dtype=np.intp)
-        if n > 1 and float(flat.min()) < lim:
-            self.b, self.i, self.j = np.nonzero(flat < lim)
-            self.d_old = np.sqrt(flat[self.b, self.i, self.j])
+        none = np.zeros(0, dtype=np.intp)
+        self.b, self.i, self.j = np.nonzero(flat < lim) if n > 1 and float(flat.min()) < lim else (none, none, none)
+        self.d_old = np.sqrt(flat[self.b, self.i, self.j])
         cf = clear.reshape(-1)
         c_lim = model.clear.c_s + reach
-        if float(cf.min()) < c_lim:
-            self.rows = np.nonzero(cf < c_lim)[0]
-            self.c_old = cf[self.rows]
+        self.rows = np.nonzero(cf < c_lim)[0] if float(cf.min()) < c_lim else none
+        self.c_old = cf[self.rows]
         w = model.world
         self.inside = _inside(x, w, reach)
         self.inb_old = w.in_bounds(x) if not self.inside else None
@@ -338,8 +337,7 @@ class _StepGuard:
         bad = np.zeros(int(np.prod(self.shape)), dtype=bool)
         if self.b.size:
             tf = trial.reshape(-1, n, 2)
-            d = tf[self.b, self.i] - tf[self.b, self.j]
-            dn = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+            dn = np.sqrt(sq_norm(tf[self.b, self.i] - tf[self.b, self.j]))
             hit = (dn < model.pair_min) & (dn < self.d_old - 1e-12)
             bad[(self.b * n + self.i)[hit]] = True
         if self.rows.size:
@@ -365,9 +363,7 @@ def step_with_clearance(x: Array, tau: Array, model: Model) -> tuple[Array, Arra
     # exact pruning: an obstacle farther than c_c + one step from a robot neither pushes it (barrier
     # zero) nor blocks its trial step (c_s < c_c); such pairs are left out (clearance inf)
     obs = _obstacles(x, model, model.clear.c_c + model.control.step_max) if w.n_obstacles else None
-    sq = pair_sq(x)
-    idx = np.arange(x.shape[-2])
-    sq[..., idx, idx] = np.inf  # no self-pairs (potential_gradient sets its own diagonal)
+    sq = pair_sq(x, np.inf)  # no self-pairs (potential_gradient sets its own diagonal)
     u = follower_velocities(x, tau, model, obs, sq)
     clear = np.full(x.shape[:-1], np.inf)
     if obs is not None and obs[0].size:

@@ -210,19 +210,22 @@ class World:
             mlo, mhi = (self._mlo, self._mhi) if sel is self._all else (self._mlo[sel], self._mhi[sel])
             gap = np.maximum(np.maximum(mlo - hi, lo - mhi), 0.0)
             top = float(np.max(cap))
-            near = _sq(gap) + (self._dz2 if sel is self._all else self._dz2[sel]) if self._any_dz else _sq(gap)
+            near = sq_norm(gap) + (self._dz2 if sel is self._all else self._dz2[sel]) if self._any_dz else sq_norm(gap)
             cols = cols[near < top * top]
             if not cols.size:
                 return cols, cols
             if m * cols.size > 512:
-                sub = sel[cols]
-                gap = np.maximum(np.maximum(self._mlo[sub] - p[:, None], p[:, None] - self._mhi[sub]), 0.0)
                 c2 = np.asarray(cap, dtype=float)[:, None] ** 2 if np.ndim(cap) else float(cap) ** 2
-                near = _sq(gap) + self._dz2[sub] if self._any_dz else _sq(gap)
-                mi, cj = np.nonzero(near < c2)
+                mi, cj = np.nonzero(self._box_gap2(p, sel[cols]) < c2)
                 return mi, cols[cj]
         grid = np.broadcast_to(cols, (m, cols.size))
         return np.repeat(np.arange(m), cols.size), grid.reshape(-1)
+
+    def _box_gap2(self, p: Array, ob: NDArray[np.intp]) -> Array:
+        """Squared distance (M, len(ob)) from points p (M, 2) to the obstacles' bounding boxes (of the
+        Minkowski polygons), with the vertical gap: a lower bound of each clearance squared."""
+        gap = np.maximum(np.maximum(self._mlo[ob] - p[:, None], p[:, None] - self._mhi[ob]), 0.0)
+        return sq_norm(gap) + self._dz2[ob] if self._any_dz else sq_norm(gap)
 
     def measure(self, pts: Array, ob: NDArray[np.intp], grad: bool = True) -> tuple[Array, Array]:
         """Clearance (Q,) and gradient (Q, 2) (zeros when grad=False) of points pts (Q, 2) against
@@ -251,7 +254,7 @@ class World:
             rel = pts - self._c[ob]
             q = np.abs(rel) - self._h[ob]
             qp = np.maximum(q, 0.0)
-            out = np.sqrt(_sq(qp))
+            out = np.sqrt(sq_norm(qp))
             d = out + np.minimum(np.maximum(q[..., 0], q[..., 1]), 0.0)
             g = np.zeros(())
             if grad:
@@ -280,8 +283,7 @@ class World:
             # exact, from the pairs that can hold the minimum: a point's clearance to an obstacle is at
             # least the distance to the obstacle's bounding box, so after measuring the nearest box's
             # obstacle exactly (u), only obstacles whose box is nearer than u need measuring
-            gap = np.maximum(0.0, np.maximum(self._mlo[None] - p[:, None], p[:, None] - self._mhi[None]))
-            u = self.measure(p, np.argmin(_sq(gap) + self._dz2, axis=1), False)[0]
+            u = self.measure(p, np.argmin(self._box_gap2(p, self._all), axis=1), False)[0]
             d, _ = self.clearances(p, grad=False, cap=np.maximum(u, 0.0) + 1e-9)
             return d.min(axis=1)
         d, _ = self.clearances(p, grad=False, only=only, cap=cap)
@@ -294,8 +296,8 @@ def _dot(a: Array, b: Array) -> Array:
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
 
 
-def _sq(a: Array) -> Array:
-    """Squared norms over the last axis of length 2."""
+def sq_norm(a: Array) -> Array:
+    """Squared norms over the last axis of length 2 (per coordinate, like `_dot`)."""
     return a[..., 0] * a[..., 0] + a[..., 1] * a[..., 1]
 
 
@@ -306,7 +308,7 @@ def _polygon_sd(pts: Array, ob: NDArray[np.intp], w: World, grad: bool) -> tuple
     rel = pts[:, None, :] - verts
     t = np.clip(_dot(rel, edges) * w._inv_len2[ob], 0.0, 1.0)
     diff = rel - t[..., None] * edges
-    dist2 = _sq(diff)
+    dist2 = sq_norm(diff)
     q = np.arange(ob.size)
     j = np.argmin(dist2, axis=1)  # nearest edge
     d_out = np.sqrt(dist2[q, j])

@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 
 from formation.control import Model, pair_sq
 from formation.costs import CostBreakdown, edge_cost
-from formation.geometry import FclWorld
+from formation.geometry import FclWorld, sq_norm
 from formation.params import Weights
 from formation.planning.prediction import simulate_edge
 from formation.shapes import Formation, scales_for
@@ -381,13 +381,9 @@ def segment_safe(xa: Array, xb: Array, model: Model, step: float = 0.05) -> bool
     if n > 1:
         # only pairs closer than diag + 2 span at the start can come within diag (each robot moves <= span)
         diag = model.world.robot.diagonal
-        sq = pair_sq(xa)
-        sq[np.arange(n), np.arange(n)] = np.inf
-        i, j = np.nonzero(sq < (diag + 2 * span + 1e-9) ** 2)
-        if i.size:
-            d = x[:, i] - x[:, j]
-            if float(np.min(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])) < diag * diag:
-                return False
+        i, j = np.nonzero(pair_sq(xa, np.inf) < (diag + 2 * span + 1e-9) ** 2)
+        if i.size and float(np.min(sq_norm(x[:, i] - x[:, j]))) < diag * diag:
+            return False
     return True
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -10,6 +9,8 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from formation.control import Model, pair_sq, step_with_clearance
+from formation.geometry import sq_norm
+from formation.params import ControlParams
 
 Array = NDArray[np.float64]
 
@@ -46,6 +47,11 @@ def assign_slots(x: Array, offsets: Array) -> Array:
     return out
 
 
+def _substeps(length: Array, c: ControlParams) -> NDArray[np.intp]:
+    """Leader sub-steps (one per control period at v_leader) of edges of these lengths; 0 for none."""
+    return np.where(length > 0, np.maximum(1, np.ceil(length / (c.v_leader * c.dt))), 0).astype(int)
+
+
 def _pairs_ok(x: Array, model: Model) -> NDArray[np.bool_]:
     """Every pair at least the pair safety distance apart and closer than r_s, per team: x (..., N, 2)
     -> (...,)."""
@@ -80,10 +86,10 @@ def _fast_translations(reqs: list[EdgeRequest], model: Model) -> list[EdgeOutcom
     tau = np.stack([r.tau for r in reqs])
     a = x0[:, 0]
     delta = b - a
-    length = np.sqrt(delta[:, 0] * delta[:, 0] + delta[:, 1] * delta[:, 1])
+    length = np.sqrt(sq_norm(delta))
     x1 = b[:, None] + tau
     err = x0 - (a[:, None] + tau)
-    ok = np.max(err[..., 0] * err[..., 0] + err[..., 1] * err[..., 1], axis=1) <= tol * tol
+    ok = np.max(sq_norm(err), axis=1) <= tol * tol
     ok &= np.all(w.in_bounds(x0), axis=1) & np.all(w.in_bounds(x1), axis=1)
     n = x0.shape[1]
     if n > 1 and ok.any():
@@ -104,7 +110,7 @@ def _fast_translations(reqs: list[EdgeRequest], model: Model) -> list[EdgeOutcom
         t = tau[:, 1:]
         s_ = np.clip(np.einsum("mnk,mk->mn", t, u), 0.0, lag[:, None])
         closest = t - s_[..., None] * u[:, None]
-        ok &= np.min(closest[..., 0] * closest[..., 0] + closest[..., 1] * closest[..., 1], axis=1) >= (sf.d_c - 1e-9) ** 2
+        ok &= np.min(sq_norm(closest), axis=1) >= (sf.d_c - 1e-9) ** 2
     idx = np.nonzero(ok)[0]
     if not idx.size:
         return out
@@ -115,7 +121,7 @@ def _fast_translations(reqs: list[EdgeRequest], model: Model) -> list[EdgeOutcom
         free = (c_start.min(axis=1) > need) & (c_end.min(axis=1) > need)
     else:
         free = np.ones(idx.size, dtype=bool)
-    steps = np.where(length > 0, np.maximum(1, np.ceil(length / (c.v_leader * c.dt))), 0).astype(int)
+    steps = _substeps(length, c)
     for q, m in enumerate(idx.tolist()):
         if free[q]:
             out[m] = EdgeOutcome(True, "", x1[m], c_end[q], int(steps[m]), fast=True)
@@ -287,12 +293,11 @@ def _doomed(reqs: list[EdgeRequest], model: Model) -> list[str | None]:
             p = slots[m, i]
             out[m] = f"followers stall: agent {i}'s slot at ({p[0]:.2f}, {p[1]:.2f}) is {-cl[m, i]:.2f} m deep in an obstacle"
     legs, owner = [], []
-    for m, r in enumerate(reqs):
-        a = r.x0[0]
-        length = float(np.linalg.norm(r.b - a))
-        if out[m] is None and length > 0:
-            k = max(1, math.ceil(length / (c.v_leader * c.dt)))
-            legs.append(a + (r.b - a) * (np.arange(1, k + 1) / k)[:, None])
+    n_sub = _substeps(np.array([np.linalg.norm(r.b - r.x0[0]) for r in reqs]), c)
+    for m, (r, k) in enumerate(zip(reqs, n_sub.tolist(), strict=True)):
+        if out[m] is None and k > 0:
+            a = r.x0[0]
+            legs.append(a + (r.b - a) * (np.arange(1, k + 1) / k)[:, None])  # as _simulate moves the leader
             owner.append(np.full(k, m))
     if legs:
         pts, who = np.concatenate(legs), np.concatenate(owner)
@@ -307,7 +312,7 @@ def _doomed(reqs: list[EdgeRequest], model: Model) -> list[str | None]:
 def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: bool) -> list[EdgeOutcome]:
     """The controller run behind `simulate_edges`: every edge follows the same per-edge program
     (move phase: one leader sub-step and one control step per period; settle phase: stop when
-    settled, when 10 steps bring no 1 % progress, or after the step budget), in lock step.
+    settled, when 4 steps bring no 1 % progress, or after the step budget), in lock step.
     record: per edge, whether its states are kept."""
     c = model.control
     w = model.world
@@ -317,10 +322,9 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
     a = x[:, 0].copy()
     b = np.stack([r.b for r in reqs])
     length = np.linalg.norm(b - a, axis=1)
-    n_sub = np.where(length > 0, np.maximum(1, np.ceil(length / (c.v_leader * c.dt))), 0).astype(int)
+    n_sub = _substeps(length, c)
     cs = model.clear.c_s
     states: list[list[Array]] = [[x[e].copy()] if record[e] else [] for e in range(m)]
-    keep = np.array(record, dtype=bool)
     result: list[EdgeOutcome | None] = [None] * m
     steps = np.zeros(m, dtype=int)
     k = np.zeros(m, dtype=int)  # move sub-step counter
@@ -371,7 +375,7 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
                 if not inb[q]:
                     fail(e, f"leader leaves the world bounds at ({lead[q, 0]:.2f}, {lead[q, 1]:.2f})", cacheable=False)
                     active[e] = False
-                else:
+                else:  # the leader's clearance is checked with the step's own clearances below
                     x[e, 0] = lead[q]
                     stepping.append(int(e))
         st = np.nonzero(active & settle)[0]
@@ -386,7 +390,7 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
                     best[e], since[e] = err[q], 0
                 else:
                     since[e] += 1
-                    if since[e] >= 4:
+                    if since[e] >= 4:  # no progress for 4 steps: settled (possibly stalled)
                         finish(int(e))
                         active[e] = False
                         continue
@@ -406,7 +410,7 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
         steps[idx] += 1
         moved = np.max(np.abs(x[idx] - before), axis=(1, 2))
         for e in idx.tolist():
-            if active[e] and keep[e]:
+            if active[e] and record[e]:
                 states[e].append(x[e].copy())
         pairs_ok = _pairs_ok(x[idx], model)
         for q, e in enumerate(idx.tolist()):

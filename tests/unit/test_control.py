@@ -140,9 +140,7 @@ def test_the_step_guard_flags_exactly_the_agents_the_full_check_flags():
         trial = x + h[..., None] * u
         clear = model.world.clearances(x.reshape(-1, 2), grad=False, cap=model.clear.c_c + model.control.step_max)[0].min(axis=1)
         reach = dt * float(np.linalg.norm(u, axis=-1).max()) * (1 + 1e-9) + 1e-12
-        sq = pair_sq(x)
-        sq[:, np.arange(n), np.arange(n)] = np.inf
-        guard = _StepGuard(x, sq, clear.reshape(m, n), reach, model)
+        guard = _StepGuard(x, pair_sq(x, np.inf), clear.reshape(m, n), reach, model)
         want = unsafe_agents(trial, x, model)
         assert np.array_equal(guard.unsafe(trial), want), seed
         flagged += int(want.sum())
