@@ -156,7 +156,7 @@ class Recorder:
         if ws.t - self._last_metric < METRIC_PERIOD_S:
             return
         self._last_metric = ws.t
-        if self._last_sample is not None:
+        if self._last_sample is not None and self._last_sample.shape == x.shape:  # not across a change of team size
             # only the newest segment of each trail: re-logging whole trails made the recording and the
             # recorder's memory grow with the trail length at every sample
             segs = [[[a[0], a[1], 0.02], [b[0], b[1], 0.02]] for a, b in zip(self._last_sample, x, strict=True)]
