@@ -33,6 +33,12 @@ class Model:
     def clear(self) -> Clearances:
         return Clearances.of(self.safety, self.control)
 
+    @cached_property
+    def obstacle_reach(self) -> float:
+        """Clearance beyond which an obstacle plays no part in a control step: c_c + one step (it
+        neither pushes a robot, the barrier being zero beyond c_c, nor blocks its trial step)."""
+        return self.clear.c_c + self.control.step_max
+
 
 def pair_sq(x: Array, diagonal: float | None = None) -> Array:
     """Squared distances ||x_i - x_j||^2 (..., N, N) for positions x (..., N, 2), with the diagonal
@@ -192,10 +198,16 @@ def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = Non
     return grad
 
 
-def _obstacles(x: Array, model: Model, cap: float) -> Obs:
+def _obstacles(x: Array, model: Model, cap: float, far: NDArray[np.bool_] | None = None) -> Obs:
     """The (robot, obstacle) pairs within cap for positions x (..., N, 2), sparse: robot row in
-    x.reshape(-1, 2), clearance and its gradient. Every clearance below cap is among the pairs."""
-    return model.world.near(x.reshape(-1, 2), cap, grad=True)
+    x.reshape(-1, 2), clearance and its gradient. Every clearance below cap is among the pairs,
+    except for the robots marked `far` (..., N), which the caller knows to be at least cap away."""
+    p = x.reshape(-1, 2)
+    if far is None:
+        return model.world.near(p, cap, grad=True)
+    rows = np.nonzero(~far.reshape(-1))[0]
+    mi, d, g = model.world.near(p[rows], cap, grad=True)
+    return rows[mi], d, g
 
 
 def _clearance(x: Array, model: Model, cap: float | None = None) -> Array:
@@ -350,19 +362,23 @@ class _StepGuard:
         return out
 
 
-def step_with_clearance(x: Array, tau: Array, model: Model) -> tuple[Array, Array]:
+def step_with_clearance(x: Array, tau: Array, model: Model, far: NDArray[np.bool_] | None = None) -> tuple[Array, Array]:
     """One discrete control step for agents 1..N-1 (the leader, row 0, is held where it is);
     x, tau (..., N, 2), leading axes are independent teams.
 
     Back-off (METHOD): a follower whose trial step would cross a barrier halves its step, up to
     `max_backoff` times, then holds still; repeated until no moving agent is unsafe, so no discrete
     step ever crosses the pair safety distance or c_s. A team that cannot be resolved holds still.
-    Also returns the clearances (..., N) of x, exact below c_c (min(clearance, c_c) or more above).
+    Also returns the clearances (..., N) of x, exact below `model.obstacle_reach` (and at least
+    that where larger, inf when no obstacle is measured).
+
+    far (..., N): robots the caller knows to be at least `model.obstacle_reach` from every obstacle
+    (from a lower bound on their clearance); they are not measured, which changes nothing.
     """
     w = model.world
     # exact pruning: an obstacle farther than c_c + one step from a robot neither pushes it (barrier
     # zero) nor blocks its trial step (c_s < c_c); such pairs are left out (clearance inf)
-    obs = _obstacles(x, model, model.clear.c_c + model.control.step_max) if w.n_obstacles else None
+    obs = _obstacles(x, model, model.obstacle_reach, far) if w.n_obstacles else None
     sq = pair_sq(x, np.inf)  # no self-pairs (potential_gradient sets its own diagonal)
     u = follower_velocities(x, tau, model, obs, sq)
     clear = np.full(x.shape[:-1], np.inf)

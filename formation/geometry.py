@@ -214,7 +214,7 @@ class World:
             cols = cols[near < top * top]
             if not cols.size:
                 return cols, cols
-            if m * cols.size > 512:
+            if m * cols.size > 64:
                 c2 = np.asarray(cap, dtype=float)[:, None] ** 2 if np.ndim(cap) else float(cap) ** 2
                 mi, cj = np.nonzero(self._box_gap2(p, sel[cols]) < c2)
                 return mi, cols[cj]

@@ -181,7 +181,8 @@ def _free_of_obstacles(states: Array, model: Model) -> bool:
 @dataclass(frozen=True)
 class EdgeRequest:
     """One edge to predict: start positions x0 (N, 2) (row 0 = leader), leader target b (2,),
-    target offsets tau (N, 2), and the start's clearances c_start (N,) when known."""
+    target offsets tau (N, 2), and the start's clearances c_start (N,) when known (exact, or lower
+    bounds of them: the prediction relies on them)."""
 
     x0: Array
     b: Array
@@ -333,6 +334,13 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
     budget = np.zeros(m, dtype=int)
     best = np.zeros(m)
     since = np.zeros(m, dtype=int)
+    # lower bounds of the robots' clearances at x: clearance is 1-Lipschitz and no robot moves more
+    # than `move` between two control steps (a trial step, or the leader's sub-step of at most
+    # v_leader dt <= step_max); a robot whose bound reaches obstacle_reach is not measured
+    reach = model.obstacle_reach
+    move = c.step_max * (1 + 1e-9) + 1e-12
+    # (the first step comes after the leader's first sub-step)
+    lb = np.stack([np.asarray(r.c_start, dtype=float) for r in reqs]) - move if w.n_obstacles else None
 
     def slot_err(e: NDArray[np.intp]) -> Array:
         return np.max(np.linalg.norm(x[e] - (x[e, :1] + tau[e]), axis=-1), axis=-1)
@@ -400,7 +408,13 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
             continue
         idx = np.array(stepping)
         before = x[idx].copy()
-        new, c_before = step_with_clearance(x[idx], tau[idx], model)
+        far = None
+        if lb is not None:
+            lb_idx = lb[idx]
+            far = lb_idx >= reach
+        new, c_before = step_with_clearance(before, tau[idx], model, far)
+        if lb is not None and far is not None:  # measured clearances are exact below reach
+            lb[idx] = np.where(far, lb_idx, np.minimum(c_before, reach)) - move
         for q, e in enumerate(idx.tolist()):
             if not settle[e] and c_before[q, 0] < cs:
                 lead_e = before[q, 0]

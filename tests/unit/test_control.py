@@ -14,6 +14,7 @@ from formation.control import (
     potential,
     potential_gradient,
     step_followers,
+    step_with_clearance,
     unsafe_agents,
 )
 from formation.geometry import Box, World
@@ -145,6 +146,29 @@ def test_the_step_guard_flags_exactly_the_agents_the_full_check_flags():
         assert np.array_equal(guard.unsafe(trial), want), seed
         flagged += int(want.sum())
     assert flagged > 100  # the scenes do put agents at the limits
+
+
+def test_robots_marked_far_are_not_measured_and_the_step_is_unchanged():
+    # A caller may mark robots it knows to be beyond the obstacle reach; the step must be exactly the
+    # one that measures every robot, and the clearances of the others exact below the reach.
+    model = Model(WORLD)
+    reach = model.obstacle_reach
+    skipped = 0
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        m, n = int(rng.integers(1, 4)), int(rng.integers(2, 14))
+        x = np.array([13.0, 15.0]) + rng.uniform(-2.5, 2.5, (m, n, 2))
+        tau = make("grid", n, 1.0).offsets
+        exact = model.world.clearance(x.reshape(-1, 2)).reshape(m, n)
+        far = exact >= reach
+        new_all, clear_all = step_with_clearance(x, tau, model)
+        new_far, clear_far = step_with_clearance(x, tau, model, far)
+        assert np.array_equal(new_all, new_far), seed
+        near = ~far
+        assert np.array_equal(clear_all[near], clear_far[near]), seed
+        assert np.allclose(clear_far[near & (exact < reach)], exact[near & (exact < reach)]), seed
+        skipped += int(far.sum())
+    assert skipped > 100
 
 
 def test_the_dense_and_the_sparse_pair_terms_agree(monkeypatch):

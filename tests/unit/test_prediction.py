@@ -96,3 +96,40 @@ def test_edges_rejected_before_stepping_also_fail_when_stepped():
     assert [o.ok for o in runs] == [False] * len(doomed_edges), [
         (why, o.reason) for (_, why), o in zip(doomed_edges, runs, strict=True) if o.ok
     ]
+
+
+def test_skipping_robots_known_to_be_far_from_obstacles_changes_no_prediction(monkeypatch):
+    # The run keeps lower bounds of the clearances (1-Lipschitz, at most one step of travel per
+    # period) and does not measure robots whose bound is beyond the obstacle reach; the edges must
+    # come out exactly as when every robot is measured at every step.
+    import formation.planning.prediction as prediction
+
+    world = World(((0, 0), (30, 30)), (Box("a", (15, 15, 1), (3, 3, 2), 0.4), Box("b", (10, 19, 1), (2, 4, 2))))
+    model = Model(world)
+    rng = np.random.default_rng(5)
+    tau = make("grid", 16, 1.2).offsets
+    reqs = []
+    while len(reqs) < 24:
+        a = rng.uniform(8, 22, 2)
+        x0 = a + tau + rng.normal(0, 0.1, tau.shape)
+        c0 = world.clearance(x0)
+        if world.in_bounds(x0).all() and c0.min() >= model.clear.c_s:
+            towards = np.array([15.0, 15.0]) - a  # every other edge heads for the rotated box
+            step = 1.5 * towards / np.linalg.norm(towards) if len(reqs) % 2 else rng.uniform(-1.5, 1.5, 2)
+            reqs.append(EdgeRequest(x0, a + step, tau, c0))
+    real = prediction.step_with_clearance
+    skipped = []
+
+    def counting(x, t, m, far=None):
+        skipped.append(0 if far is None else int(far.sum()))
+        return real(x, t, m, far)
+
+    monkeypatch.setattr(prediction, "step_with_clearance", counting)
+    with_bounds = _simulate(reqs, model, record=[True] * len(reqs), snap=False)
+    monkeypatch.setattr(prediction, "step_with_clearance", lambda x, t, m, far=None: real(x, t, m))
+    measured = _simulate(reqs, model, record=[True] * len(reqs), snap=False)
+    assert sum(skipped) > 1000  # most robots were skipped most of the time
+    assert any(o.ok for o in measured) and not all(o.ok for o in measured)
+    for a, b in zip(with_bounds, measured, strict=True):
+        assert (a.ok, a.reason, a.steps) == (b.ok, b.reason, b.steps)
+        assert np.array_equal(np.stack(a.states), np.stack(b.states))
