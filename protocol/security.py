@@ -20,6 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from protocol.config import router_link_tx
+
 P = "formation/@v1/*"  # any fleet
 A = "@formation/v1/*"  # liveliness and health of any fleet
 
@@ -123,6 +125,6 @@ def router_config(listen: list[str], ca: str, cert: str, key: str, max_followers
         "mode": "router",
         "listen": {"endpoints": list(listen)},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"link": {"tls": tls_block(ca, cert, key, router=True)}},
+        "transport": {"link": {"tx": router_link_tx(), "tls": tls_block(ca, cert, key, router=True)}},
         "access_control": access_control(max_followers),
     }

@@ -51,7 +51,7 @@ from launcher.cli import build_parser
 from launcher.roles import ROLE_HELP
 from launcher.run_cmd import free_port
 from protocol.bus import Bus
-from protocol.config import BusOptions
+from protocol.config import BLOCK_WAIT_KEY, BusOptions, block_wait_us, router_link_tx
 from protocol.messages import LeaderStatus, WorldEvent
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -293,6 +293,11 @@ def test_router_is_the_official_zenoh_image_with_multicast_scouting_off() -> Non
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     listen = json.loads(conf.get_json("listen/endpoints"))
     assert "tcp/[::]:7447" in listen, listen
+    # the same link timing as every formation router (protocol.config): a stall behind a dead link
+    # must end well within the lease, or the sessions waiting behind it expire as well
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == router_link_tx()["lease"]
+    assert json.loads(conf.get_json("transport/link/tx/keep_alive")) == router_link_tx()["keep_alive"]
+    assert json.loads(conf.get_json(BLOCK_WAIT_KEY)) == block_wait_us(router_link_tx()["lease"])
     assert any(str(p).endswith(":7447") for p in router.get("ports", [])), "the router's port 7447 is not published"
 
 

@@ -202,6 +202,24 @@ def test_zenoh_config_turns_multicast_scouting_off():
     assert conf is False
 
 
+def test_routers_and_peers_close_a_stalled_link_well_within_the_lease():
+    # a must-arrive message towards a dead link stalls what a router forwards behind it; the stall
+    # must end before the sessions waiting behind it miss their lease (a keep-alive per quarter lease)
+    import json
+
+    from protocol.config import BLOCK_WAIT_KEY, BusOptions, zenoh_config
+
+    for mode in ("router", "peer"):
+        opts = BusOptions(listen=("tcp/127.0.0.1:7447",), mode=mode)
+        conf = zenoh_config(opts)
+        wait_ms = json.loads(conf.get_json(BLOCK_WAIT_KEY)) / 1000
+        lease_ms = json.loads(conf.get_json("transport/link/tx/lease"))
+        assert lease_ms == opts.lease_ms
+        assert wait_ms + lease_ms / 4 < lease_ms, (mode, wait_ms)
+    client = zenoh_config(BusOptions(connect=("tcp/127.0.0.1:7447",)))
+    assert json.loads(client.get_json(BLOCK_WAIT_KEY)) == 5_000_000  # zenoh's default: a client routes nothing
+
+
 def test_unusable_requests_are_refused_with_a_reason():
     sc = load("narrow_passage")
     req = plan_request(sc, "r", (), sc.start, None)
