@@ -34,6 +34,12 @@ class Model:
         return Clearances.of(self.safety, self.control)
 
     @cached_property
+    def max_move(self) -> float:
+        """The farthest any robot moves in one control step: step_max, with a margin for the
+        rounding of the speed saturation (both laws keep every speed within v_max)."""
+        return self.control.step_max * (1 + 1e-9) + 1e-12
+
+    @cached_property
     def obstacle_reach(self) -> float:
         """Clearance beyond which an obstacle plays no part in a control step: c_c + one step (it
         neither pushes a robot, the barrier being zero beyond c_c, nor blocks its trial step)."""
@@ -386,8 +392,8 @@ def step_with_clearance(x: Array, tau: Array, model: Model, far: NDArray[np.bool
         np.minimum.at(clear.reshape(-1), obs[0], obs[1])
     dt = model.control.dt
     # both laws keep every speed within v_max (saturation; the CBF speed octagon), so no trial step
-    # is longer than step_max (the margin covers the rounding of the saturation)
-    guard = _StepGuard(x, sq, clear, model.control.step_max * (1 + 1e-9) + 1e-12, model)
+    # is longer than max_move
+    guard = _StepGuard(x, sq, clear, model.max_move, model)
     if guard.idle:  # no trial step can reach a limit
         return x + dt * u, clear
     h = np.full(x.shape[:-1], dt)

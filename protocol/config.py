@@ -42,6 +42,7 @@ class BusOptions:
     tls: tuple[str, str, str] | None = None  # (CA, certificate, key) files: mutual TLS on tls/ endpoints
 
 
+KEEP_ALIVE = 4  # keep-alive messages per lease
 BLOCK_WAIT_KEY = "transport/link/tx/queue/congestion_control/block/wait_before_close"
 
 
@@ -56,7 +57,7 @@ def router_link_tx(lease_ms: int = BusOptions.lease_ms) -> dict[str, Any]:
     """The `transport/link/tx` block of a router's config file (deploy/*.json5, `router_config`):
     the same lease, keep-alive and block wait as `zenoh_config` sets."""
     block = {"wait_before_close": block_wait_us(lease_ms)}
-    return {"lease": int(lease_ms), "keep_alive": 4, "queue": {"congestion_control": {"block": block}}}
+    return {"lease": int(lease_ms), "keep_alive": KEEP_ALIVE, "queue": {"congestion_control": {"block": block}}}
 
 
 def _split(v: str | None) -> tuple[str, ...]:
@@ -150,14 +151,14 @@ def zenoh_config(opts: BusOptions) -> Any:
         conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
     conf.insert_json5("scouting/gossip/enabled", "true" if opts.mode != "client" else "false")
     conf.insert_json5("transport/link/tx/lease", str(int(opts.lease_ms)))
-    conf.insert_json5("transport/link/tx/keep_alive", "4")
-    if opts.mode != "client":
+    conf.insert_json5("transport/link/tx/keep_alive", str(KEEP_ALIVE))
+    if opts.mode == "client":
+        conf.insert_json5("connect/timeout_ms", str(int(opts.connect_timeout_s * 1000)))
+    else:
         # A must-arrive (BLOCK) message towards a dead link stalls the routing of everything behind
         # it until the queue frees or this wait ends (then that one transport is closed). Zenoh's 5 s
         # default outlasts the lease, so every other session behind the stall expired too.
         conf.insert_json5(BLOCK_WAIT_KEY, str(block_wait_us(opts.lease_ms)))
-    if opts.mode == "client":
-        conf.insert_json5("connect/timeout_ms", str(int(opts.connect_timeout_s * 1000)))
     # Shared memory only for puts: queries under load misbehave with it (PITFALLS.md).
     conf.insert_json5("transport/shared_memory/enabled", "false")
     if opts.tls is not None:

@@ -335,10 +335,9 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
     best = np.zeros(m)
     since = np.zeros(m, dtype=int)
     # lower bounds of the robots' clearances at x: clearance is 1-Lipschitz and no robot moves more
-    # than `move` between two control steps (a trial step, or the leader's sub-step of at most
+    # than max_move between two control steps (a trial step, or the leader's sub-step of at most
     # v_leader dt <= step_max); a robot whose bound reaches obstacle_reach is not measured
-    reach = model.obstacle_reach
-    move = c.step_max * (1 + 1e-9) + 1e-12
+    reach, move = model.obstacle_reach, model.max_move
     # (the first step comes after the leader's first sub-step)
     lb = np.stack([np.asarray(r.c_start, dtype=float) for r in reqs]) - move if w.n_obstacles else None
 
