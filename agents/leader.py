@@ -20,10 +20,10 @@ import numpy as np
 
 from agents.common import View
 from formation.geometry import Box, World
-from formation.mission import Tracker, TrackStep, near_path, plan_conflict, safe_command
+from formation.mission import Pacing, Tracker, TrackStep, near_path, plan_conflict, resume_index, safe_command
 from formation.scenario import Scenario
 from formation.shapes import from_offsets
-from formation.team import closest_formation, robot_boxes, team_of
+from formation.team import closest_formation, robot_boxes, team_of, within_reach
 from protocol.bus import Bus
 from protocol.codec import decode_as, encode
 from protocol.convert import plan_request, reference_arrays, reference_from_reply, to_obstacle
@@ -42,6 +42,7 @@ from protocol.messages import (
 log = logging.getLogger("formation.leader")
 HARD_FAILURES = ("no_path", "infeasible_start", "infeasible_goal")  # the planner's answer, not a transient fault
 WORLD_JUMP_M = 1.0  # a restarted world that puts a robot this far from where it was: replan from there
+REACH_MARGIN_M = 0.5  # a follower must be this much inside r_s of the team to be taken into it
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,8 @@ class Leader:
         self._retry_now = threading.Event()  # a planner came back: stop backing off
         self._ready_since: float | None = None  # when world, planner and obstacle set were first all there
         self._req_team: tuple[int, ...] = ()
+        self._req_x: np.ndarray | None = None  # the request team's positions when the plan was asked for
+        self.pacing = Pacing()
         # plan ids are unique across leader restarts: followers tell a new plan from one they hold
         self._incarnation = f"{int(time.time() * 1000) % 10**8:08d}"
         self.plans = 0
@@ -100,26 +103,41 @@ class Leader:
         with self._lock:
             if role == "follower" and ident.isdigit():
                 (self.followers_alive.add if alive else self.followers_alive.discard)(int(ident))
-                self._check_team(f"follower {ident} {'joined' if alive else 'lost'}", joined=alive)
+                self._check_team(f"follower {ident} {'joined' if alive else 'lost'}")
             elif role == "world":
                 self.world_alive = alive
                 if alive:
-                    self._check_team("world back", joined=True)
+                    self._check_team("world back")
             elif role == "planner":
                 self.planner_alive = alive
                 if alive:
                     self._retry_now.set()
 
-    def _check_team(self, why: str, joined: bool) -> None:
+    def _check_team(self, why: str) -> None:
         """Replan when the live followers differ from the plan's team. Not while the world is away:
-        when everything vanishes at once it is this process's own link (or the router), not the team."""
+        when everything vanishes at once it is this process's own link (or the router), not the team.
+        The team holds meanwhile: a lost follower stops where it is, and one that joins stands still
+        until it is in a plan (a team that kept going would walk away from it, and the plan would
+        begin where the team no longer is)."""
         if self.tracker is None or not self.world_alive or self.state == "reached":
             return
-        want = team_of(self.sc.n, self.followers_alive)
+        want = self._wanted_team()
         if want != self.view.team:
-            # a lost follower stops where it is: hold until the plan for the others is there;
-            # a follower that joins stands still meanwhile: keep going and switch when the plan is ready
-            self.request_plan(f"{why}: team {list(self.view.team)} -> {list(want)}", background=joined)
+            self.request_plan(f"{why}: team {list(self.view.team)} -> {list(want)}", background=False)
+
+    def _wanted_team(self, say: bool = False) -> tuple[int, ...]:
+        """The leader and the live followers it can take: in id order, each within r_s (less a
+        margin) of everyone taken so far, or the start is infeasible for the planner (the
+        connectivity barrier). A follower left out stays a stray: its robot is an obstacle."""
+        team = team_of(self.sc.n, self.followers_alive)
+        x_all = self.view.x_all
+        if x_all is None:
+            return team
+        r_s = self.sc.model.safety.r_s
+        taken, left = within_reach(team, x_all, r_s - REACH_MARGIN_M)
+        for k, mate, d in left if say else ():
+            log.warning("follower %d is %.1f m from agent %d (r_s = %g m): planning without it", k, d, mate, r_s)
+        return taken
 
     def _on_get_reference(self, query: Any) -> None:
         with query:
@@ -279,7 +297,8 @@ class Leader:
             with self._lock:
                 if isinstance(out, PlanReply):
                     failures = hard = 0
-                    self._adopt(out, time.monotonic() - t0, revision, team)
+                    if not self._adopt(out, time.monotonic() - t0, revision, team):
+                        continue  # stale: asked again from where the team stands
                     # obstacles that changed while the planner worked: the plan never saw them
                     late = self.view.changed_since(snapshot)
                     why = self._conflict_with(late)
@@ -323,7 +342,7 @@ class Leader:
         x_all = self.view.x_all
         if x_all is None or self.view.revision < 0:
             return None
-        team = team_of(self.sc.n, self.followers_alive)
+        team = self._wanted_team(say=True)
         try:
             sc = self.sc.for_team(len(team))
         except ValueError as e:
@@ -338,7 +357,7 @@ class Leader:
             start_form = closest_formation(sc.library, x, m.safety, m.world.robot, sc.min_scale, sc.planner.astar.scales)
         strays = [i for i in range(self.sc.n) if i not in team]
         boxes = (*self.view.obstacles.values(), *robot_boxes(strays, x_all, self.sc.world.robot))
-        self._req_team = team
+        self._req_team, self._req_x = team, x.copy()
         return plan_request(
             sc,
             f"{self.bus.keys.fleet}-{self._incarnation}-{self._seq}",
@@ -365,26 +384,42 @@ class Leader:
                 return f"unreadable planner reply ({e})"
         return "no planner answered" if not self.planner_alive else f"the planner did not answer within {req.time_limit_s + 5.0:.0f} s"
 
-    def _adopt(self, reply: PlanReply, took_s: float, revision: int, team: tuple[int, ...]) -> None:
-        self.plans += 1
+    def _adopt(self, reply: PlanReply, took_s: float, revision: int, team: tuple[int, ...]) -> bool:
+        """Take the plan and publish it; False (and a new request, holding) when the team moved on
+        while it was computed so far that the plan no longer starts where the team is."""
         plan_id = reply.request_id
         ref = reference_from_reply(plan_id, revision, reply, team)
         lead, offs = reference_arrays(ref)
+        x_all, x_req = self.view.x_all, self._req_x
+        start = min(1, len(lead) - 1)
+        if x_all is not None and x_req is not None:
+            x_now = x_all[list(team)]
+            resumed = resume_index(lead, offs, x_now, x_req, self.pacing)
+            if resumed is None:
+                off = float(np.linalg.norm(lead[0] - x_now[0]))
+                why = f"plan {plan_id} is stale: it begins {off:.1f} m from where the leader now is"
+                log.warning("%s (the team moved on during the %.2f s it took)", why, took_s)
+                self.request_plan(f"{why}; asking again from here", background=False)
+                return False
+            start = resumed
+        self.plans += 1
         if team != self.view.team:
             log.info("team is now %s", list(team))
         self.view.set_team(team)
         self.ref = ref
-        self.tracker = Tracker(lead, offs, self.view.model, start_index=1 if len(lead) > 1 else 0)
+        self.tracker = Tracker(lead, offs, self.view.model, self.pacing, start_index=start)
         self._conflict = None
         self._last_plan_t = self.view.t
         self.bus.put(self.bus.keys.reference, ref, must_arrive=True)
         switches = sum(
             1 for a, b in zip(ref.waypoints, ref.waypoints[1:], strict=False) if a.formation != b.formation or a.scale != b.scale
         )
-        log.info("plan %s adopted (%.2f s): %d waypoints, %d formation switches", plan_id, took_s, len(ref.waypoints), switches)
+        at = f", joined at waypoint {start}" if start > 1 else ""
+        log.info("plan %s adopted (%.2f s): %d waypoints, %d formation switches%s", plan_id, took_s, len(ref.waypoints), switches, at)
         self._set("executing", f"plan {plan_id}")
         self._publish_status(None)  # now, not at the next world state: followers switch to the plan at once
-        self._check_team("team changed while planning", joined=True)  # a follower came or went meanwhile
+        self._check_team("team changed while planning")  # a follower came or went meanwhile
+        return True
 
 
 def run(bus: Bus, sc: Scenario, opts: LeaderOptions) -> int:

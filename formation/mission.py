@@ -34,7 +34,7 @@ class Pacing:
     arrive_tol: float = 0.05  # leader within this of a waypoint counts as there
     settled_error: float = 0.15  # followers within this of their slots count as settled
     stall_s: float = 1.5  # no 1 % progress for this long while waiting counts as settled (if within stall_tol)
-    stuck_s: float = 6.0  # waiting this long without 1 % progress (and not settled): the formation is stuck (replan)
+    stuck_s: float = 6.0  # waiting (at a waypoint or held on the way) this long without 1 % progress: stuck (replan)
 
 
 @dataclass(frozen=True)
@@ -92,10 +92,7 @@ class Tracker:
                 self._reset_wait()
                 continue
             # waiting at the waypoint for the followers (as the prediction's settle phase)
-            if err < self._best * 0.99:
-                self._best, self._since = err, 0.0
-            else:
-                self._since += dt
+            self._note_wait(err, dt)
             settled = err <= p.settled_error or (self._since >= p.stall_s and err <= self.model.control.stall_tol)
             if settled and self.index == last:
                 return TrackStep(np.zeros(2), self.index, err, "reached")
@@ -108,12 +105,60 @@ class Tracker:
             state = "stuck" if self._since >= p.stuck_s else "waiting"
             return TrackStep(np.zeros(2), self.index, err, state)
         pace = float(np.clip((p.stop_error - err) / (p.stop_error - p.slow_error), 0.0, 1.0))
+        if pace > 0.0:
+            self._reset_wait()
+        else:
+            # held on the way by followers beyond stop_error: the same stuck rule as at a waypoint
+            # (a follower pinned against an obstacle would otherwise hold the team for ever)
+            self._note_wait(err, dt)
+            if self._since >= p.stuck_s:
+                return TrackStep(np.zeros(2), self.index, err, "stuck")
         v = min(self.model.control.v_leader * pace, dist / dt)
         u = (b - x[0]) / dist * v
         return TrackStep(u, self.index, err, "executing")
 
+    def _note_wait(self, err: float, dt: float) -> None:
+        """A tick of waiting: progress is a 1 % drop of the best slot error since the wait began."""
+        if err < self._best * 0.99:
+            self._best, self._since = err, 0.0
+        else:
+            self._since += dt
+
     def _reset_wait(self) -> None:
         self._best, self._since = math.inf, 0.0
+
+
+def resume_index(leader: Array, offsets: Array, x_now: Array, x_planned: Array, pacing: Pacing, tol: float = 0.75) -> int | None:
+    """Where the tracker starts on a plan (waypoints leader (W, 2), offsets (W, N, 2)) made for the
+    team at x_planned (N, 2), when the team now stands at x_now (N, 2), or None: the plan is stale.
+
+    A plan computed while the team kept going (a background replan) starts where the team was when
+    it was asked for. If the leader has not moved (arrive_tol), the plan is from here: waypoint 1.
+    Otherwise the team joins the plan at the waypoint nearest the leader on the first stretch of
+    the plan within `tol` of it (the next one if the leader is past it and the formation does not
+    change there), provided the followers are within stop_error of that waypoint's slots, or no
+    farther from them than they were from the plan's first slots when it was asked for. Else the
+    prediction behind the plan no longer describes the team (say, a plan that waits 10 m back for
+    a joining follower while the team is already in the passage): None."""
+    last = len(leader) - 1
+    if float(np.linalg.norm(x_now[0] - x_planned[0])) <= pacing.arrive_tol:
+        return min(1, last)
+    near = np.linalg.norm(leader - x_now[0], axis=1) <= tol
+    if not near.any():
+        return None
+    first = int(np.argmax(near))
+    run = near[first:]
+    end = first + (int(np.argmin(run)) if not run.all() else len(run))
+    j = first + int(np.argmin(np.linalg.norm(leader[first:end] - x_now[0], axis=1)))
+    if x_now.shape[0] > 1:
+        err_now = float(np.max(np.linalg.norm(x_now[1:] - (x_now[0] + offsets[j, 1:]), axis=1)))
+        err_asked = float(np.max(np.linalg.norm(x_planned[1:] - (x_planned[0] + offsets[0, 1:]), axis=1)))
+        if err_now > max(pacing.stop_error, err_asked + pacing.arrive_tol):
+            return None
+    past = j < last and float(np.dot(x_now[0] - leader[j], leader[j + 1] - leader[j])) > 0
+    if past and np.allclose(offsets[j], offsets[j + 1], atol=1e-6):
+        j += 1  # already past it, and no switch there to settle for
+    return min(max(1, j), last)
 
 
 def safe_command(agent: int, u: Array, x: Array, model: Model, dt: float, max_backoff: int = 6) -> Array:

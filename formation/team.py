@@ -35,6 +35,20 @@ def team_of(n: int, alive_followers: Iterable[int]) -> tuple[int, ...]:
     return (0, *sorted({int(i) for i in alive_followers if 1 <= int(i) < n}))
 
 
+def within_reach(team: tuple[int, ...], x_all: Array, reach: float) -> tuple[tuple[int, ...], list[tuple[int, int, float]]]:
+    """The members of team (agent ids, the leader first) taken in order while each is closer than
+    `reach` to everyone taken before it, x_all (n, 2) indexed by id; and those left out, as
+    (agent, the team mate farthest from it, that distance)."""
+    taken, left = [team[0]], []
+    for k in team[1:]:
+        d = np.linalg.norm(x_all[taken] - x_all[k], axis=1)
+        if float(d.max()) < reach:
+            taken.append(k)
+        else:
+            left.append((k, taken[int(np.argmax(d))], float(d.max())))
+    return tuple(taken), left
+
+
 def closest_formation(
     library: tuple[Formation, ...], x: Array, safety: Safety, robot: Robot, min_scale: float, count: int = 5
 ) -> Formation:

@@ -194,7 +194,9 @@ def static_problem(x: Array, model: Model) -> str | None:
             return f"agents {i} and {j} are {d[i, j]:.3f} m apart, closer than the safety distance {model.pair_min:.3f} m"
         d2 = d - np.eye(n) * 1e9
         if float(d2.max()) >= model.safety.r_s:
-            return f"agents are more than r_s = {model.safety.r_s} m apart"
+            fi, fj = np.unravel_index(int(np.argmax(d2)), d2.shape)
+            far = float(d2.max())
+            return f"agents {int(fi)} and {int(fj)} are {far:.1f} m apart, beyond the connectivity radius r_s = {model.safety.r_s:g} m"
     return None
 
 

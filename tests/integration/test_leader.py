@@ -3,9 +3,11 @@ controls: an obstacle that lands on the path while a plan is being computed must
 
 from __future__ import annotations
 
+import dataclasses
 import queue
 import threading
 
+import numpy as np
 import pytest
 
 from agents.leader import Leader, LeaderOptions
@@ -94,6 +96,49 @@ def test_the_leader_replans_periodically_from_where_the_team_stands_and_keeps_ex
             seen: list[str] = []
             until(statuses, lambda s: seen.append(s.state) or seen.count("executing") >= 3)
             assert "holding" not in seen  # background replans: the team kept executing
+        finally:
+            lb.close()
+            for f in followers:
+                f.close()
+
+
+def test_a_plan_that_no_longer_starts_where_the_team_is_is_not_taken_and_the_leader_asks_again_from_there(router, fleet):
+    """A background replan answered with a plan for a team 3 m to the side (as a plan that comes back
+    after the team has moved on): the leader never publishes it, holds, and asks again from where it
+    stands; that plan is taken."""
+    requests: queue.Queue[PlanRequest] = queue.Queue()
+    with Running(router, fleet) as w, client(router, fleet, "planner") as pb, client(router, fleet) as c:
+        shift = np.array([0.0, 3.0])
+        asked = [0]
+
+        def on_query(query):
+            req = decode_as(query.payload.to_bytes(), PlanRequest)
+            requests.put(req)
+            asked[0] += 1
+            if asked[0] == 2:  # the first periodic replan: planned for the team elsewhere
+                fol = tuple((float(p[0] + shift[0]), float(p[1] + shift[1])) for p in np.asarray(req.followers))
+                req = dataclasses.replace(req, start=(req.start[0] + shift[0], req.start[1] + shift[1]), followers=fol)
+            query.reply(pb.keys.plan, encode(answer(req)))
+            query.drop()
+
+        pb.queryable(pb.keys.plan, on_query)
+        followers = [client(router, fleet, "follower", k) for k in range(1, w.sc.n)]
+        lb = client(router, fleet, "leader")
+        try:
+            refs = collect(c, c.keys.reference, Reference)
+            statuses = collect(c, c.keys.status, LeaderStatus)
+            leader = Leader(lb, w.sc, LeaderOptions(replan_period_s=1.0))
+            threading.Thread(target=leader.planning_loop, daemon=True).start()
+            first = requests.get(timeout=30)
+            stale = requests.get(timeout=30)
+            held = until(statuses, lambda s: s.state == "holding" and "stale" in s.detail, timeout=30)
+            assert stale.request_id in held.detail
+            third = requests.get(timeout=30)
+            # asked again from where the leader stands, not from the stale plan's start
+            assert np.linalg.norm(np.subtract(third.start, stale.start)) < 1.0
+            got = [until(refs, lambda r: True, timeout=30), until(refs, lambda r: r.plan_id != first.request_id, timeout=30)]
+            assert [r.plan_id for r in got] == [first.request_id, third.request_id]  # the stale plan never went out
+            until(statuses, lambda s: s.state == "executing" and s.plan_id == third.request_id, timeout=30)
         finally:
             lb.close()
             for f in followers:

@@ -9,6 +9,7 @@ import pytest
 from formation.control import min_pair_distance
 from formation.geometry import Box, FclWorld, World
 from formation.mission import (
+    Pacing,
     Tracker,
     collisions,
     follower_command,
@@ -16,6 +17,7 @@ from formation.mission import (
     near_path,
     obstacles_on_robots,
     plan_conflict,
+    resume_index,
     safe_command,
 )
 from formation.params import Robot
@@ -94,6 +96,55 @@ def test_pacing_slows_the_leader_as_followers_fall_behind(narrow_plan):
         speeds.append(float(np.linalg.norm(tr.step(x, 0.02).u)))
     assert speeds[0] == pytest.approx(sc.model.control.v_leader)
     assert speeds[0] > speeds[1] > 0 and speeds[2] == 0
+
+
+def test_a_follower_pinned_far_behind_stops_the_leader_on_the_way_and_is_reported_stuck(narrow_plan):
+    """The leader held on the way (slot error beyond stop_error) by a follower that makes no progress
+    is stuck after stuck_s, as when waiting at a waypoint; a follower still closing in is waited for."""
+    sc, res = narrow_plan
+    lead = np.array([w.leader for w in res.waypoints])
+    offs = np.array([w.offsets for w in res.waypoints])
+    dt = 0.02
+    ticks = int(Pacing().stuck_s / dt) + 2
+    for closing in (False, True):
+        tr = Tracker(lead, offs, sc.model, start_index=3)
+        x = lead[1] + offs[3]
+        x[3] -= np.array([5.0, 0.0])  # 5 m behind its slot: the leader may not move
+        states = []
+        for _ in range(ticks):
+            s = tr.step(x, dt)
+            assert np.allclose(s.u, 0) and tr.index == 3
+            states.append(s.state)
+            if closing:
+                x[3] += np.array([0.01, 0.0])  # 3 m closer over the run, still beyond stop_error
+        if closing:
+            assert set(states) == {"executing"}
+        else:
+            assert states[-1] == "stuck" and states.index("stuck") == pytest.approx(Pacing().stuck_s / dt, abs=2)
+
+
+def test_a_plan_made_while_the_team_moved_on_is_joined_where_the_team_is_or_refused_as_stale(narrow_plan):
+    _sc, res = narrow_plan
+    lead = np.array([w.leader for w in res.waypoints])
+    offs = np.array([w.offsets for w in res.waypoints])
+    p = Pacing()
+    asked = lead[0] + offs[0]
+    assert resume_index(lead, offs, asked, asked, p) == 1  # the team has not moved: the plan is from here
+    # the team went on 2.1 m along the route while the plan was computed: joined where the leader is
+    now = lead[0] + np.array([2.1, 0.0]) + offs[0]
+    k = resume_index(lead, offs, now, asked, p)
+    assert k is not None and lead[k - 1, 0] <= now[0, 0] <= lead[k, 0]
+    # beside the plan (3 m off it): stale
+    assert resume_index(lead, offs, now + np.array([0.0, 3.0]), asked, p) is None
+    # the plan was made to wait for follower 3, 8 m back, and the others went 10 m on meanwhile: the
+    # plan's waypoint where the leader now is has follower 3 18 m from its slot, not 8: stale
+    asked_join = asked.copy()
+    asked_join[3] -= np.array([8.0, 0.0])
+    now_join = lead[0] + np.array([10.0, 0.0]) + offs[0]
+    now_join[3] = asked_join[3]
+    assert resume_index(lead, offs, now_join, asked_join, p) is None
+    # ... while the team that waited for it where the plan begins is not
+    assert resume_index(lead, offs, asked_join + np.array([0.3, 0.0]), asked_join, p) is not None
 
 
 def test_safe_command_backs_off_before_a_neighbour():

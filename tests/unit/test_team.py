@@ -14,7 +14,7 @@ from agents.common import View, check_reference
 from formation.geometry import FclWorld
 from formation.scenario import loads
 from formation.shapes import make, validate
-from formation.team import STRAY_PREFIX, closest_formation, robot_boxes, team_of
+from formation.team import STRAY_PREFIX, closest_formation, robot_boxes, team_of, within_reach
 from protocol.messages import AgentState, ObstacleSet, Reference, RefWaypoint, WorldState
 from tests.conftest import load
 
@@ -70,6 +70,15 @@ def test_for_team_says_why_when_no_formation_fits() -> None:
 def test_team_of_is_the_leader_and_the_live_followers_in_order() -> None:
     assert team_of(6, {5, 2, 9, 0, -1, 3}) == (0, 2, 3, 5)
     assert team_of(3, set()) == (0,)
+
+
+def test_within_reach_leaves_out_followers_too_far_from_a_team_mate_and_says_from_whom() -> None:
+    x = np.array([[10.0, 0.0], [9.0, 0.0], [0.0, 0.0], [-9.0, 0.0], [21.0, 0.0]])
+    # within 19.5 m: 2 is 10 m from the leader, 3 is 19 m from it; 4 is 30 m from 3 and 21 m from 2
+    assert within_reach((0, 1, 2, 3, 4), x, 19.5) == ((0, 1, 2, 3), [(4, 3, 30.0)])
+    assert within_reach((0, 2, 4), x, 19.5) == ((0, 2), [(4, 2, 21.0)])
+    assert within_reach((0, 1, 4), x, 19.5) == ((0, 1, 4), [])  # without 2, 4 is 12 m from 1
+    assert within_reach((0,), x, 1.0) == ((0,), [])
 
 
 def test_robot_boxes_stand_where_the_robots_are_and_collide_like_robots() -> None:
