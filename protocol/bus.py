@@ -13,6 +13,7 @@ import logging
 import os
 import queue
 import signal
+import sys
 import threading
 import time
 from collections import Counter
@@ -321,7 +322,16 @@ class Bus:
 
 
 def setup_logging(role: str, ident: str | int = "", verbose: bool = False) -> None:
+    """The process's log lines (stderr). With RUST_LOG set (say RUST_LOG=zenoh=debug), zenoh's own
+    log goes to stdout too, uncoloured unless stdout is a terminal: transports opened, closed and
+    timed out, which the process's own log does not see."""
     tag = f"{role}[{ident}]" if ident != "" else role
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO, format=f"%(asctime)s {tag} %(levelname)s %(message)s", datefmt="%H:%M:%S"
     )
+    if os.environ.get("RUST_LOG"):
+        import zenoh
+
+        if not sys.stdout.isatty():
+            os.environ.setdefault("NO_COLOR", "1")  # zenoh's tracing output is coloured even into a file otherwise
+        zenoh.try_init_log_from_env()

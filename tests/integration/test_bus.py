@@ -117,3 +117,26 @@ def test_a_process_answers_for_its_health_with_its_counters(router, fleet):
         h = got[0]
         assert h.dropped == {bus.keys.reference: 1} and h.skipped == {bus.keys.state: 2} and h.uptime_s > 0
         assert h.pid == os.getpid()
+
+
+def test_rust_log_turns_on_zenohs_own_log_uncoloured_and_it_is_off_without_it():
+    """A role that cannot reach its router: with RUST_LOG=warn zenoh's own warning (why the connect
+    failed) is in the output, without colour codes in a pipe; without RUST_LOG only our error line."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from launcher.run_cmd import free_port
+
+    root = Path(__file__).resolve().parents[2]
+    cmd = [sys.executable, "-m", "launcher.cli", "planner", "--connect", f"tcp/127.0.0.1:{free_port()}", "--connect-timeout", "1"]
+    base = {k: v for k, v in os.environ.items() if k not in ("RUST_LOG", "NO_COLOR")}
+    runs = {}
+    for rust_log in ("warn", None):
+        env = dict(base, PYTHONPATH=str(root), **({"RUST_LOG": rust_log} if rust_log else {}))
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=30, cwd=root, env=env)
+        assert out.returncode == 1 and "cannot join the bus" in out.stderr, out.stderr
+        runs[rust_log] = out.stdout + out.stderr
+    assert "WARN" in runs["warn"] and "zenoh::net::runtime" in runs["warn"], runs["warn"]
+    assert "\x1b[" not in runs["warn"]
+    assert "zenoh::" not in runs[None], runs[None]
