@@ -222,7 +222,7 @@ class Leader:
                     if step.state == "reached":
                         self._set("reached", f"goal reached at ({x[0, 0]:.2f}, {x[0, 1]:.2f})")
                     elif step.state == "stuck" and not self._plan_wanted.is_set():
-                        self.request_plan(f"formation stuck at waypoint {step.waypoint} (slot error {step.error:.2f} m)", background=False)
+                        self.request_plan(f"formation stuck at waypoint {step.waypoint} (error {step.error:.2f} m)", background=False)
                     elif self.state != "executing":
                         self._set("executing", "")
             period = self.opts.replan_period_s
@@ -407,7 +407,7 @@ class Leader:
             log.info("team is now %s", list(team))
         self.view.set_team(team)
         self.ref = ref
-        self.tracker = Tracker(lead, offs, self.view.model, self.pacing, start_index=start)
+        self.tracker = Tracker(lead, offs, self.view.model, self.pacing, start_index=start, predicted=predicted_offsets(reply, lead))
         self._conflict = None
         self._last_plan_t = self.view.t
         self.bus.put(self.bus.keys.reference, ref, must_arrive=True)
@@ -420,6 +420,14 @@ class Leader:
         self._publish_status(None)  # now, not at the next world state: followers switch to the plan at once
         self._check_team("team changed while planning")  # a follower came or went meanwhile
         return True
+
+
+def predicted_offsets(reply: PlanReply, lead: np.ndarray) -> np.ndarray | None:
+    """Where the reply's prediction has every robot at each waypoint, relative to the leader (W, N, 2)."""
+    if not reply.waypoints or not reply.waypoints[0].followers:
+        return None
+    fol = np.array([w.followers for w in reply.waypoints], dtype=float) - lead[:, None, :]
+    return np.concatenate([np.zeros((len(lead), 1, 2)), fol], axis=1)
 
 
 def run(bus: Bus, sc: Scenario, opts: LeaderOptions) -> int:

@@ -43,18 +43,34 @@ class TrackStep:
 
     u: Array  # leader velocity (2,)
     waypoint: int  # index of the waypoint it is heading to (its offsets are the active slots)
-    error: float  # max follower slot error (m)
+    error: float  # max follower error (m), against its slot or its predicted place (Tracker.track_error)
     state: str  # "executing" | "waiting" | "reached" | "stuck"
 
 
 class Tracker:
     """Leader path tracking over a reference: waypoints leader positions (W, 2), offsets (W, N, 2)."""
 
-    def __init__(self, leader: Array, offsets: Array, model: Model, pacing: Pacing | None = None, start_index: int = 1) -> None:
+    def __init__(
+        self,
+        leader: Array,
+        offsets: Array,
+        model: Model,
+        pacing: Pacing | None = None,
+        start_index: int = 1,
+        predicted: Array | None = None,
+    ) -> None:
+        """predicted (W, N, 2): where the plan's prediction has each robot at each waypoint, relative
+        to the leader (row 0 zero). With it, a follower counts as on track when it is near its slot
+        or near where the planner predicted it (a slot inside a wall mid-edge is never reached: the
+        prediction has the follower blocked there and the leader going on, so the leader must not
+        stop and wait for it)."""
         self.leader = np.asarray(leader, dtype=float).reshape(-1, 2)
         self.offsets = np.asarray(offsets, dtype=float)
         if self.offsets.ndim != 3 or self.offsets.shape[0] != self.leader.shape[0] or self.offsets.shape[2] != 2:
             raise ValueError(f"offsets must be (W, N, 2) for W = {self.leader.shape[0]} waypoints, got {self.offsets.shape}")
+        self.predicted = None if predicted is None else np.asarray(predicted, dtype=float)
+        if self.predicted is not None and self.predicted.shape != self.offsets.shape:
+            raise ValueError(f"predicted must be shaped like offsets {self.offsets.shape}, got {self.predicted.shape}")
         self.model = model
         self.pacing = pacing or Pacing()
         self.index = min(start_index, len(self.leader) - 1)
@@ -69,6 +85,15 @@ class Tracker:
     def slot_error(self, x: Array) -> float:
         return float(np.max(np.linalg.norm(x[1:] - (x[0] + self.tau[1:]), axis=-1))) if x.shape[0] > 1 else 0.0
 
+    def track_error(self, x: Array) -> float:
+        """The largest follower error, each against its slot or its predicted place, whichever is nearer."""
+        if x.shape[0] < 2:
+            return 0.0
+        d = np.linalg.norm(x[1:] - (x[0] + self.tau[1:]), axis=-1)
+        if self.predicted is not None:
+            d = np.minimum(d, np.linalg.norm(x[1:] - (x[0] + self.predicted[self.index, 1:]), axis=-1))
+        return float(np.max(d))
+
     def _settle_at(self, i: int) -> bool:
         """Must the team settle at waypoint i? At the goal, and on both sides of a formation change:
         before it (the switch edge starts from a settled team, as predicted) and after it."""
@@ -82,7 +107,7 @@ class Tracker:
         p = self.pacing
         last = len(self.leader) - 1
         while True:
-            err = self.slot_error(x)  # against the active slots, which change as the index advances
+            err = self.track_error(x)  # against the active waypoint, which changes as the index advances
             b = self.leader[self.index]
             dist = float(np.linalg.norm(b - x[0]))
             if dist > p.arrive_tol:

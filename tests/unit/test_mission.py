@@ -33,11 +33,12 @@ def narrow_plan():
     return sc, res
 
 
-def closed_loop(sc, res, dt=0.02, max_ticks=20_000):
+def closed_loop(sc, res, dt=0.02, max_ticks=20_000, predicted=False):
     lead = np.array([w.leader for w in res.waypoints])
     offs = np.array([w.offsets for w in res.waypoints])
     model = sc.model
-    tr = Tracker(lead, offs, model)
+    pred = np.array([w.positions() for w in res.waypoints]) - lead[:, None] if predicted else None
+    tr = Tracker(lead, offs, model, predicted=pred)
     x = res.waypoints[0].positions().copy()
     fw = FclWorld(model.world)
     hits, min_pair, states = [], np.inf, []
@@ -56,9 +57,10 @@ def closed_loop(sc, res, dt=0.02, max_ticks=20_000):
     raise AssertionError(f"not reached after {max_ticks} ticks; waypoint {tr.index}/{len(lead) - 1}, state {step.state}")
 
 
-def test_the_runtime_loop_executes_the_paper_plan_safely(narrow_plan):
+@pytest.mark.parametrize("predicted", [False, True], ids=["slots", "slots-or-prediction"])
+def test_the_runtime_loop_executes_the_paper_plan_safely(narrow_plan, predicted):
     sc, res = narrow_plan
-    x, hits, min_pair, states, _tr = closed_loop(sc, res)
+    x, hits, min_pair, states, _tr = closed_loop(sc, res, predicted=predicted)
     assert np.linalg.norm(x[0] - np.asarray(sc.goal)) <= sc.goal_tolerance
     assert hits == []  # FCL ground truth: no robot box touches an obstacle or another robot
     assert min_pair >= sc.model.pair_min  # the pair safety distance holds under simultaneous moves
@@ -96,6 +98,28 @@ def test_pacing_slows_the_leader_as_followers_fall_behind(narrow_plan):
         speeds.append(float(np.linalg.norm(tr.step(x, 0.02).u)))
     assert speeds[0] == pytest.approx(sc.model.control.v_leader)
     assert speeds[0] > speeds[1] > 0 and speeds[2] == 0
+
+
+def test_a_follower_where_the_plan_predicted_it_does_not_hold_the_leader_at_a_waypoint(narrow_plan):
+    """Mid-edge, a slot may lie in a wall: the prediction has the follower blocked short of it and the
+    leader going on. With the predicted places the leader passes such a waypoint as the prediction
+    did; by slots alone it would stop there and wait for a follower that cannot come."""
+    sc, res = narrow_plan
+    lead = np.array([w.leader for w in res.waypoints])
+    offs = np.array([w.offsets for w in res.waypoints])
+    i = 30
+    assert np.allclose(offs[i - 1], offs[i]) and np.allclose(offs[i], offs[i + 1])  # no switch here: may be passed
+    pred = np.repeat(offs[i][None], len(offs), axis=0)
+    pred[i, 1] += np.array([-0.3, 0.5])  # follower 1 predicted 0.58 m short of its slot
+    x = lead[i] + pred[i]
+    by_slots = Tracker(lead, offs, sc.model, start_index=i)
+    s = by_slots.step(x, 0.02)
+    assert s.state == "waiting" and by_slots.index == i and s.error == pytest.approx(np.hypot(0.3, 0.5))
+    by_plan = Tracker(lead, offs, sc.model, start_index=i, predicted=pred)
+    s = by_plan.step(x, 0.02)
+    assert s.state == "executing" and by_plan.index == i + 1 and float(np.linalg.norm(s.u)) > 0
+    with pytest.raises(ValueError, match="predicted must be shaped like offsets"):
+        Tracker(lead, offs, sc.model, predicted=pred[:, :2])
 
 
 def test_a_follower_pinned_far_behind_stops_the_leader_on_the_way_and_is_reported_stuck(narrow_plan):
