@@ -207,7 +207,7 @@ class Leader:
                 if holding:
                     if self.state == "executing":
                         self._set("holding", self._conflict or self._plan_reason)
-                    step = TrackStep(np.zeros(2), self.tracker.index, self.tracker.slot_error(x), "waiting")
+                    step = TrackStep(np.zeros(2), self.tracker.index, self.tracker.track_error(x), "waiting")
                 else:
                     step = self.tracker.step(x, self.view.dt)
                     u = safe_command(0, step.u, x, self.view.model, self.view.horizon)

@@ -6,8 +6,9 @@ The tracker mirrors the planner's edge model (formation.planning.prediction): th
 straight line to the next waypoint while followers run the barrier law towards leader + that
 waypoint's offsets; where the formation changes it waits at the waypoint until the followers have
 settled, as the prediction does. Beyond the prediction, the leader paces itself by the followers'
-slot error (slows down as they fall behind, stops when they are far), so the team stays together
-under real latencies, and it passes through waypoints where the formation stays the same.
+error (each against its slot or its predicted place, whichever is nearer: slows down as they fall
+behind, stops when they are far), so the team stays together under real latencies, and it passes
+through waypoints where the formation stays the same.
 """
 
 from __future__ import annotations
@@ -82,9 +83,6 @@ class Tracker:
         """The active slots (N, 2)."""
         return self.offsets[self.index]
 
-    def slot_error(self, x: Array) -> float:
-        return float(np.max(np.linalg.norm(x[1:] - (x[0] + self.tau[1:]), axis=-1))) if x.shape[0] > 1 else 0.0
-
     def track_error(self, x: Array) -> float:
         """The largest follower error, each against its slot or its predicted place, whichever is nearer."""
         if x.shape[0] < 2:
@@ -143,7 +141,7 @@ class Tracker:
         return TrackStep(u, self.index, err, "executing")
 
     def _note_wait(self, err: float, dt: float) -> None:
-        """A tick of waiting: progress is a 1 % drop of the best slot error since the wait began."""
+        """A tick of waiting: progress is a 1 % drop of the best error since the wait began."""
         if err < self._best * 0.99:
             self._best, self._since = err, 0.0
         else:
