@@ -26,7 +26,7 @@ from formation.shapes import from_offsets
 from formation.team import closest_formation, robot_boxes, team_of, within_reach
 from protocol.bus import Bus
 from protocol.codec import decode_as, encode
-from protocol.convert import plan_request, reference_arrays, reference_from_reply, to_obstacle
+from protocol.convert import plan_request, predicted_offsets, reference_arrays, reference_from_reply, to_obstacle
 from protocol.messages import (
     DecodeError,
     LeaderStatus,
@@ -420,14 +420,6 @@ class Leader:
         self._publish_status(None)  # now, not at the next world state: followers switch to the plan at once
         self._check_team("team changed while planning")  # a follower came or went meanwhile
         return True
-
-
-def predicted_offsets(reply: PlanReply, lead: np.ndarray) -> np.ndarray | None:
-    """Where the reply's prediction has every robot at each waypoint, relative to the leader (W, N, 2)."""
-    if not reply.waypoints or not reply.waypoints[0].followers:
-        return None
-    fol = np.array([w.followers for w in reply.waypoints], dtype=float) - lead[:, None, :]
-    return np.concatenate([np.zeros((len(lead), 1, 2)), fol], axis=1)
 
 
 def run(bus: Bus, sc: Scenario, opts: LeaderOptions) -> int:

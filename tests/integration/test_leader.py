@@ -3,14 +3,17 @@ controls: an obstacle that lands on the path while a plan is being computed must
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import queue
 import threading
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
 from agents.leader import Leader, LeaderOptions
+from formation.scenario import Scenario
 from planner_service.service import answer
 from protocol.codec import decode_as, encode
 from protocol.messages import LeaderStatus, Obstacle, ObstacleSet, PlanRequest, Reference
@@ -18,6 +21,21 @@ from tests.integration.conftest import client
 from tests.integration.test_world import Running, collect, until
 
 pytestmark = pytest.mark.timeout(90)
+
+
+@contextlib.contextmanager
+def leading(router: str, fleet: str, sc: Scenario, opts: LeaderOptions) -> Iterator[Leader]:
+    """Stand-ins for the followers (their tokens) and a Leader with its planning thread, closed after."""
+    followers = [client(router, fleet, "follower", k) for k in range(1, sc.n)]
+    lb = client(router, fleet, "leader")
+    try:
+        leader = Leader(lb, sc, opts)
+        threading.Thread(target=leader.planning_loop, daemon=True).start()
+        yield leader
+    finally:
+        lb.close()
+        for f in followers:
+            f.close()
 
 
 def test_an_obstacle_added_while_planning_is_checked_when_the_plan_arrives(router, fleet):
@@ -39,33 +57,26 @@ def test_an_obstacle_added_while_planning_is_checked_when_the_plan_arrives(route
             threading.Thread(target=respond, daemon=True).start()
 
         pb.queryable(pb.keys.plan, on_query)
-        followers = [client(router, fleet, "follower", k) for k in range(1, w.sc.n)]
-        lb = client(router, fleet, "leader")
+        refs = collect(c, c.keys.reference, Reference)
+        statuses = collect(c, c.keys.status, LeaderStatus)
+        sets = collect(c, c.keys.obstacle_set, ObstacleSet)
         try:
-            refs = collect(c, c.keys.reference, Reference)
-            statuses = collect(c, c.keys.status, LeaderStatus)
-            sets = collect(c, c.keys.obstacle_set, ObstacleSet)
-            leader = Leader(lb, w.sc, LeaderOptions())
-            th = threading.Thread(target=leader.planning_loop, daemon=True)
-            th.start()
-            first = requests.get(timeout=30)
-            assert {o.id for o in first.obstacles} == {"box-a", "box-b"}
-            rock = Obstacle("rock", (8.0, 5.0, 1.0), (1.0, 1.0, 2.0))  # on the straight path y = 5
-            c.put(c.keys.obstacle("rock"), rock)
-            until(sets, lambda s: any(o.id == "rock" for o in s.obstacles))
-            release.set()
-            ref1 = until(refs, lambda r: True, timeout=30)
-            assert ref1.obstacle_revision == 0  # made against the set without the rock
-            second = requests.get(timeout=30)  # ... so the leader asks again at once
-            assert "rock" in {o.id for o in second.obstacles}
-            until(statuses, lambda s: s.state == "holding" and "while planning" in s.detail, timeout=30)
-            ref2 = until(refs, lambda r: r.plan_id != ref1.plan_id, timeout=60)
-            assert ref2.obstacle_revision >= 1
+            with leading(router, fleet, w.sc, LeaderOptions()):
+                first = requests.get(timeout=30)
+                assert {o.id for o in first.obstacles} == {"box-a", "box-b"}
+                rock = Obstacle("rock", (8.0, 5.0, 1.0), (1.0, 1.0, 2.0))  # on the straight path y = 5
+                c.put(c.keys.obstacle("rock"), rock)
+                until(sets, lambda s: any(o.id == "rock" for o in s.obstacles))
+                release.set()
+                ref1 = until(refs, lambda r: True, timeout=30)
+                assert ref1.obstacle_revision == 0  # made against the set without the rock
+                second = requests.get(timeout=30)  # ... so the leader asks again at once
+                assert "rock" in {o.id for o in second.obstacles}
+                until(statuses, lambda s: s.state == "holding" and "while planning" in s.detail, timeout=30)
+                ref2 = until(refs, lambda r: r.plan_id != ref1.plan_id, timeout=60)
+                assert ref2.obstacle_revision >= 1
         finally:
             release.set()
-            lb.close()
-            for f in followers:
-                f.close()
 
 
 def test_the_leader_replans_periodically_from_where_the_team_stands_and_keeps_executing(router, fleet):
@@ -82,12 +93,8 @@ def test_the_leader_replans_periodically_from_where_the_team_stands_and_keeps_ex
             query.drop()
 
         pb.queryable(pb.keys.plan, on_query)
-        followers = [client(router, fleet, "follower", k) for k in range(1, w.sc.n)]
-        lb = client(router, fleet, "leader")
-        try:
-            statuses = collect(c, c.keys.status, LeaderStatus)
-            leader = Leader(lb, w.sc, LeaderOptions(replan_period_s=1.0))
-            threading.Thread(target=leader.planning_loop, daemon=True).start()
+        statuses = collect(c, c.keys.status, LeaderStatus)
+        with leading(router, fleet, w.sc, LeaderOptions(replan_period_s=1.0)):
             with got:
                 assert got.wait_for(lambda: len(requests) >= 3, timeout=45), f"{len(requests)} requests"
             # later requests start where the team stands and the leader never held for them
@@ -96,10 +103,6 @@ def test_the_leader_replans_periodically_from_where_the_team_stands_and_keeps_ex
             seen: list[str] = []
             until(statuses, lambda s: seen.append(s.state) or seen.count("executing") >= 3)
             assert "holding" not in seen  # background replans: the team kept executing
-        finally:
-            lb.close()
-            for f in followers:
-                f.close()
 
 
 def test_a_plan_that_no_longer_starts_where_the_team_is_is_not_taken_and_the_leader_asks_again_from_there(router, fleet):
@@ -122,13 +125,9 @@ def test_a_plan_that_no_longer_starts_where_the_team_is_is_not_taken_and_the_lea
             query.drop()
 
         pb.queryable(pb.keys.plan, on_query)
-        followers = [client(router, fleet, "follower", k) for k in range(1, w.sc.n)]
-        lb = client(router, fleet, "leader")
-        try:
-            refs = collect(c, c.keys.reference, Reference)
-            statuses = collect(c, c.keys.status, LeaderStatus)
-            leader = Leader(lb, w.sc, LeaderOptions(replan_period_s=1.0))
-            threading.Thread(target=leader.planning_loop, daemon=True).start()
+        refs = collect(c, c.keys.reference, Reference)
+        statuses = collect(c, c.keys.status, LeaderStatus)
+        with leading(router, fleet, w.sc, LeaderOptions(replan_period_s=1.0)):
             first = requests.get(timeout=30)
             stale = requests.get(timeout=30)
             held = until(statuses, lambda s: s.state == "holding" and "stale" in s.detail, timeout=30)
@@ -139,7 +138,3 @@ def test_a_plan_that_no_longer_starts_where_the_team_is_is_not_taken_and_the_lea
             got = [until(refs, lambda r: True, timeout=30), until(refs, lambda r: r.plan_id != first.request_id, timeout=30)]
             assert [r.plan_id for r in got] == [first.request_id, third.request_id]  # the stale plan never went out
             until(statuses, lambda s: s.state == "executing" and s.plan_id == third.request_id, timeout=30)
-        finally:
-            lb.close()
-            for f in followers:
-                f.close()
