@@ -45,6 +45,14 @@ def formation_spec(f: Formation) -> FormationSpec:
     return FormationSpec(f.name, tuple((float(a), float(b)) for a, b in f.offsets))
 
 
+def _same_slots(a: np.ndarray, b: np.ndarray) -> bool:
+    """Are offsets a and b (N, 2) the same slots, the leader's first, the followers' in any order?"""
+    if a.shape != b.shape or not np.allclose(a[0], b[0]):
+        return False
+    fa, fb = np.round(a[1:], 6), np.round(b[1:], 6)
+    return bool(np.allclose(fa[np.lexsort(fa.T[::-1])], fb[np.lexsort(fb.T[::-1])]))
+
+
 def plan_request(
     sc: Scenario,
     request_id: str,
@@ -56,11 +64,13 @@ def plan_request(
     time_limit_s: float | None = None,
 ) -> PlanRequest:
     """The request the leader sends for scenario sc from where the team stands. A start formation
-    that is not in the library (a scaled copy mid-plan) travels as an extra formation."""
+    that is not in the library (a scaled copy mid-plan) travels as an extra formation; one that is,
+    with its slots in another order (a plan assigns slots to agents), goes by its library name: the
+    planner assigns the start's slots itself."""
     forms = [formation_spec(f) for f in sc.library]
     start_name = sc.start_formation
     if start_formation is not None:
-        if any(f.name == start_formation.name and np.allclose(f.offsets, start_formation.offsets) for f in sc.library):
+        if any(f.name == start_formation.name and _same_slots(f.offsets, start_formation.offsets) for f in sc.library):
             start_name = start_formation.name
         else:
             start_name = f"{start_formation.name}-current"

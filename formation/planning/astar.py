@@ -35,6 +35,8 @@ Array = NDArray[np.float64]
 _Key = tuple[int, int, int]  # (cell x, cell y, formation variant)
 _MOVES = [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)]
 _OCTILE_MAX = math.sqrt(4 - 2 * math.sqrt(2))  # max of octile / euclidean
+_START: _Key = (0, 0, -1)  # the key of a start whose followers stand away from their slots
+_FORMED_TOL = 0.05  # m: followers this close to their slots stand in formation
 
 
 @dataclass(frozen=True)
@@ -83,6 +85,11 @@ class _Node:
     g: float
     parent: int
     cost: CostBreakdown
+    key: _Key = (0, 0, 0)
+
+    def __post_init__(self) -> None:
+        if self.key != _START:
+            self.key = (self.cell[0], self.cell[1], self.v)
 
 
 def plan(
@@ -144,8 +151,16 @@ def _search(
             hv += weights.switch
         return hv
 
-    nodes = [_Node((0, 0), vindex[f0.key], start, x0, np.array(f0.offsets), model.world.clearance(x0), 0.0, -1, CostBreakdown())]
-    best_g: dict[_Key, float] = {(0, 0, nodes[0].v): 0.0}
+    # The start's followers take the slots nearest them. A team out of formation (a replan from where
+    # it stands) starts from a node of its own key: the lattice state (start cell, shape) is then
+    # still open to the formed team, e.g. after backing off a cell to re-form before a passage. A
+    # start of that kind moves to a neighbour cell (its settle phase forms the team up) and does not
+    # switch in place.
+    tau0 = assign_slots(x0, f0.offsets)
+    formed = float(np.max(np.linalg.norm(x0 - x0[0] - tau0, axis=1))) <= _FORMED_TOL
+    v0 = vindex[f0.key]
+    nodes = [_Node((0, 0), v0, start, x0, tau0, model.world.clearance(x0), 0.0, -1, CostBreakdown(), (0, 0, v0) if formed else _START)]
+    best_g: dict[_Key, float] = {nodes[0].key: 0.0}
     # key -> g when expanded; a key is expanded again only when a cheaper path to it turns up (possible
     # because a round expands nodes a little above the minimum f, see below)
     closed: dict[_Key, float] = {}
@@ -166,8 +181,7 @@ def _search(
 
     def stale(nid: int) -> bool:
         node = nodes[nid]
-        key = (node.cell[0], node.cell[1], node.v)
-        return best_g.get(key, math.inf) < node.g - 1e-12 or is_closed(key, node.g)
+        return best_g.get(node.key, math.inf) < node.g - 1e-12 or is_closed(node.key, node.g)
 
     def evaluate(batch: list[tuple[int, tuple[int, int], int, float]]) -> None:
         """Predict the lazy edges (parent id, child cell, child variant, lower-bound g) in one batched
@@ -177,7 +191,7 @@ def _search(
         for bpid, bcell, bv, g_lb in batch:
             bkey = (bcell[0], bcell[1], bv)
             parent = nodes[bpid]
-            if is_closed(bkey, g_lb) or ((parent.cell[0], parent.cell[1], parent.v), bkey) in blocked:
+            if is_closed(bkey, g_lb) or (parent.key, bkey) in blocked:
                 continue
             p = start + res * np.array(bcell, dtype=float)
             switched = bv != parent.v
@@ -204,7 +218,7 @@ def _search(
         nonlocal expanded, seq
         node = nodes[nid]
         cell = node.cell
-        closed[(cell[0], cell[1], node.v)] = node.g
+        closed[node.key] = node.g
         expanded += 1
         if node.parent >= 0:
             parent = nodes[node.parent]
@@ -222,6 +236,8 @@ def _search(
                 continue
             seq += 1
             heapq.heappush(heap, (g2 + h(p2, node.v), -g2, seq, nid, c2, node.v, -1))
+        if node.key == _START:
+            return  # switching in place would close the start cell's states for a team still out of formation
         near_clutter = float(node.c_o.min()) < options.switch_clearance
         for v2 in range(len(variants)):
             k2 = (cell[0], cell[1], v2)
@@ -304,7 +320,7 @@ def _search(
             return PlanResult("no_path", "astar", why, stats=stats, tree=tuple(tree)), None
         a, b = nodes[chain[k - 1]], nodes[chain[k]]
         return PlanResult("no_path", "astar", why, stats=stats, tree=tuple(tree)), (
-            (a.cell[0], a.cell[1], a.v),
-            (b.cell[0], b.cell[1], b.v),
+            a.key,
+            b.key,
         )
     return PlanResult("ok", "astar", "", tuple(wps), cost, stats, tuple(tree)), None

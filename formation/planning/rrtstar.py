@@ -122,7 +122,7 @@ def plan(
         leader_guide_path(model, start, goal, problem.goal_tolerance, weights, options.guide_resolution) if options.guide_bias > 0 else []
     )
 
-    nodes = [_Node(start, vindex[f0.key], x0, np.array(f0.offsets), model.world.clearance(x0), 0.0, -1)]
+    nodes = [_Node(start, vindex[f0.key], x0, assign_slots(x0, f0.offsets), model.world.clearance(x0), 0.0, -1)]
     pos = np.zeros((2 * options.max_iterations + 1, 2))
     pos[0] = start
     pool: list[Array] = []

@@ -66,6 +66,16 @@ def test_offsets_are_a_permutation_of_the_named_formation(algorithm, solved, sin
 
 
 @pytest.mark.parametrize("algorithm", PLANNERS)
+def test_followers_standing_in_each_others_slots_keep_the_slots_they_stand_in(algorithm, single_file):
+    f = next(g for g in single_file.library if g.name == single_file.start_formation)
+    order = [0, *reversed(range(1, f.n))]  # follower 1 stands in the last slot, and so on
+    x = np.asarray(single_file.start) + f.offsets[order]
+    r = run(algorithm, single_file.problem(followers=x[1:]))
+    assert r.status == "ok", r.message
+    assert np.allclose(r.waypoints[0].offsets, f.offsets[order]), "the plan sends followers across the formation"
+
+
+@pytest.mark.parametrize("algorithm", PLANNERS)
 def test_same_seed_gives_the_same_plan(algorithm, solved, single_file):
     again = run(algorithm, single_file.problem())
     a, b = solved[algorithm], again

@@ -82,3 +82,25 @@ def test_progress_is_reported_while_planning():
     assert r.ok and len(seen) >= 5
     assert [p.nodes for p in seen] == sorted(p.nodes for p in seen)
     assert all(p.algorithm == "astar" for p in seen)
+
+
+def test_a_team_jammed_at_a_passage_backs_off_re_forms_and_goes_through():
+    """The CI failure of 2026-12-16: follower 4 overtook follower 2 at the passage's mouth and the
+    two stood in each other's way. From there every edge ahead stalls; the way out is to back off
+    a cell, swap the two slots and re-form. A* used to close the start cell's states with the
+    jammed team (switching in place) and exhausted 1230 states without a path."""
+    sc = load("narrow_passage")
+    m = sc.model
+    w = m.world
+    world = World(w.bounds, (*w.obstacles, Box("while-no-planner", (12.0, 20.0, 1.0), (1.0, 1.0, 2.0), 0.0)), w.robot)
+    x = np.array([[20.35, 19.98], [19.24, 19.98], [19.02, 18.56], [18.25, 20.0], [19.76, 19.13], [18.14, 19.02]])
+    problem = dataclasses.replace(sc.problem((20.35, 19.98), x[1:]), model=Model(world, m.safety, m.control), start_formation="rectangle")
+    r = astar.plan(problem, AStarOptions(resolution=1.0, max_nodes=600))
+    assert r.status == "ok", r.message
+    lead = np.array([wp.leader for wp in r.waypoints])
+    assert lead[:, 0].min() < 20.35 - 0.5, "the plan does not back off"
+    # the slots nearest the robots: follower 4, now ahead of follower 2, takes the lower row's front
+    # slot and follower 2 the one behind it
+    first = np.asarray(r.waypoints[0].offsets)
+    assert np.allclose(first[4], (0.0, -1.0)) and np.allclose(first[2], (-1.0, -1.0)), first
+    assert all(np.allclose(wp.offsets, first) for wp in r.waypoints), "the plan switched shape"

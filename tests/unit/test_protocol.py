@@ -12,6 +12,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from formation.shapes import from_offsets
 from protocol.codec import MAX_PAYLOAD, decode, decode_as, encode
 from protocol.config import DEFAULT_ENDPOINT, add_bus_arguments, bus_options
 from protocol.convert import MAX_GRID_CELLS, RequestError, plan_request, problem_from_request, reply_from_result, to_obstacle
@@ -74,6 +75,19 @@ def test_a_plan_request_round_trips_and_becomes_the_same_problem():
     assert all(np.allclose(a.offsets, b.offsets) for a, b in zip(problem.library, sc.library, strict=True))
     assert problem.model.world.n_obstacles == sc.world.n_obstacles
     assert opts.resolution == sc.planner.astar.resolution  # type: ignore[union-attr]
+
+
+def test_a_start_formation_goes_by_its_library_name_unless_it_is_a_new_shape():
+    sc = load("narrow_passage")
+    rect = next(f for f in sc.library if f.name == "rectangle")
+    swapped = from_offsets("rectangle", rect.offsets[[0, 2, 1, 3, 5, 4]])  # slots as a plan assigned them
+    req = plan_request(sc, "r", (), sc.start, None, swapped)
+    assert req.start_formation == "rectangle" and len(req.formations) == len(sc.library)
+    wider = rect.scaled(1.2)  # a scaled copy the library does not hold travels with the request
+    req = plan_request(sc, "r", (), sc.start, None, wider)
+    assert req.start_formation == "rectangle-current" and len(req.formations) == len(sc.library) + 1
+    problem, _ = problem_from_request(req)
+    assert np.allclose(problem.formation("rectangle-current").offsets, wider.offsets)
 
 
 def test_unknown_fields_are_ignored():
