@@ -6,7 +6,7 @@ import heapq
 import itertools
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal, Protocol
 
 import numpy as np
@@ -16,7 +16,7 @@ from formation.control import Model, pair_sq
 from formation.costs import CostBreakdown, edge_cost
 from formation.geometry import FclWorld, sq_norm
 from formation.params import Weights
-from formation.planning.prediction import simulate_edge
+from formation.planning.prediction import EdgeRequest, simulate_edge, simulate_edges
 from formation.shapes import Formation, scales_for
 
 Array = NDArray[np.float64]
@@ -360,13 +360,16 @@ def leader_guide_path(model: Model, start: Array, goal: Array, tol: float, weigh
 
 @dataclass(frozen=True)
 class PathNode:
-    """A node of a found path: leader position, formation name/scale and agent-order offsets."""
+    """A node of a found path: leader position, formation name/scale and agent-order offsets; and
+    the search's prediction of the robots there (x, clearances c_o), when the search kept it."""
 
     p: Array
     name: str
     scale: float
     offsets: Array
     beta: float
+    x: Array | None = None
+    c_o: Array | None = None
 
 
 def segment_safe(xa: Array, xb: Array, model: Model, step: float = 0.05) -> bool:
@@ -390,11 +393,14 @@ def segment_safe(xa: Array, xb: Array, model: Model, step: float = 0.05) -> bool
 
 
 class TreeNode(Protocol):
-    """What both planners' nodes carry: leader position, formation variant index, offsets, parent."""
+    """What both planners' nodes carry: leader position, formation variant index, offsets, the
+    predicted robots and their clearances, parent."""
 
     p: Array
     v: int
     tau: Array
+    x: Array
+    c_o: Array
     parent: int
 
 
@@ -406,9 +412,10 @@ def trace_path(nodes: Sequence[TreeNode], last: int, variants: Sequence[Formatio
         chain.append(i)
         i = nodes[i].parent
     chain.reverse()
-    path = [
-        PathNode(nodes[i].p, variants[nodes[i].v].name, variants[nodes[i].v].scale, nodes[i].tau, variants[nodes[i].v].beta) for i in chain
-    ]
+    path = []
+    for i in chain:
+        nd, f = nodes[i], variants[nodes[i].v]
+        path.append(PathNode(nd.p, f.name, f.scale, nd.tau, f.beta, nd.x, nd.c_o))
     return chain, path
 
 
@@ -424,6 +431,7 @@ def verify_path(
     full = list(path)
     if float(np.linalg.norm(end.p - goal)) > 1e-9 and simulate_edge(last_x, goal, end.offsets, model, c_start=last_c_o).ok:
         full.append(PathNode(goal.copy(), end.name, end.scale, end.offsets, end.beta))
+        full[-2] = replace(end, x=last_x, c_o=last_c_o)
     ok, why, wps, cost, k = resimulate(x0, full, model, weights)
     if not ok and k >= n:  # only the exact-goal tail failed: stop at the last node
         ok, why, wps, cost, k = resimulate(x0, full[:n], model, weights)
@@ -465,20 +473,38 @@ def _thin(states: list[Array], model: Model, spacing: float) -> list[Array]:
     return out
 
 
+_JOIN_TOL = 1e-9  # m: a search state this close to the true one starts the true edge (see resimulate)
+
+
 def resimulate(
     x0: Array, path: list[PathNode], model: Model, weights: Weights, spacing: float = 0.3
 ) -> tuple[bool, str, list[Waypoint], CostBreakdown, int]:
     """Re-simulate the chosen path with the full controller (METHOD decision: costs are
     path-dependent, so the reply's followers and costs come from this pass; the plan is rejected
-    if it fails). Returns (ok, reason, waypoints, cost, index of the failing path node)."""
+    if it fails). Returns (ok, reason, waypoints, cost, index of the failing path node).
+
+    The edges run speculatively in one batch, each from the search's prediction of its start
+    (PathNode.x, c_o). The controller is deterministic and a batched run steps each edge as a run of
+    its own would, so where that start is within _JOIN_TOL (1e-9 m) of the state the edge before
+    really ends in, the batched run is taken; an edge whose start differs more (the search took a
+    closed-form shortcut there) is run again from the true state. The tolerance is the prediction
+    cache's own (its keys are rounded to 1e-9 m). Such a junction is a jump of at most 1e-9 m, yet the
+    barrier law's back-off can turn it into centimetres a few edges later: the reply is then a
+    controller trajectory from a start 1e-9 m away from the strictly sequential one, not that one.
+    Settling in free space completes analytically, as in the search."""
     x = np.array(x0, dtype=float)
     cost = CostBreakdown()
     c_prev = model.world.clearance(x)
     first = path[0]
     wps = [Waypoint((float(x[0, 0]), float(x[0, 1])), first.name, first.scale, first.offsets, x[1:].copy())]
+    ks = [k for k in range(1, len(path)) if path[k - 1].x is not None]
+    reqs = [EdgeRequest(np.asarray(path[k - 1].x), path[k].p, path[k].offsets, path[k - 1].c_o) for k in ks]
+    ahead = dict(zip(ks, simulate_edges(reqs, model, record=True, allow_fast=False, snap=True), strict=True))
     for k in range(1, len(path)):
         prev, node = path[k - 1], path[k]
-        out = simulate_edge(x, node.p, node.offsets, model, c_start=c_prev, record=True, allow_fast=False)
+        out = ahead.get(k)
+        if out is None or prev.x is None or not np.allclose(prev.x, x, rtol=0.0, atol=_JOIN_TOL):
+            out = simulate_edge(x, node.p, node.offsets, model, c_start=c_prev, record=True, allow_fast=False, snap=True)
         if not out.ok:
             return False, f"edge {k} to ({node.p[0]:.2f}, {node.p[1]:.2f}) failed on re-simulation: {out.reason}", wps, cost, k
         switched = (prev.name, round(prev.scale, 6)) != (node.name, round(node.scale, 6))

@@ -159,10 +159,13 @@ class PredictionCache:
         x1 = origin + (out.x - out.states[0][0])
         return EdgeOutcome(out.ok, out.reason, x1, model.world.clearance(x1), out.steps, fast=True)
 
-    def store(self, key: bytes, out: EdgeOutcome, model: Model) -> None:
+    def store(self, key: bytes, out: EdgeOutcome, model: Model, slots: Array) -> None:
+        """Keep a run's outcome; slots (N, 2) are the final slots, kept with the trajectory: a hit is
+        then free of obstacles at its slots too, so free-space settling completes there as it did
+        here (the same outcome as the controller at the new place)."""
         if len(self._d) >= self.max_entries or not out.states or not out.cacheable:
             return
-        states = np.stack(out.states)  # (S, N, 2)
+        states = np.stack([*out.states, slots])  # (S + 1, N, 2)
         if _free_of_obstacles(states, model):
             origin = out.states[0][0]
             self._d[key] = (EdgeOutcome(out.ok, out.reason, out.x, out.c_o, out.steps, states=[out.states[0]]), states - origin)
@@ -200,6 +203,7 @@ def simulate_edge(
     record: bool = False,
     allow_fast: bool = True,
     cache: PredictionCache | None = None,
+    snap: bool | None = None,
 ) -> EdgeOutcome:
     """Predict one edge; see `simulate_edges`."""
     return simulate_edges(
@@ -208,6 +212,7 @@ def simulate_edge(
         record=record,
         allow_fast=allow_fast,
         cache=cache,
+        snap=snap,
     )[0]
 
 
@@ -218,6 +223,7 @@ def simulate_edges(
     record: bool = False,
     allow_fast: bool = True,
     cache: PredictionCache | None = None,
+    snap: bool | None = None,
 ) -> list[EdgeOutcome]:
     """Move each edge's leader from x0[0] to b (straight, at v_leader) while the followers run the
     barrier law towards leader + tau, then let them settle. Edges are independent; those that need
@@ -227,11 +233,15 @@ def simulate_edges(
     An edge is rejected (ok=False, with a reason) when the leader's box would come within c_s of an
     obstacle or leave the bounds, when the leader comes closer than the pair safety distance to a
     follower, when a pair exceeds r_s, or when followers stall (slot error > stall_tol after settling).
+
+    allow_fast permits the closed-form translation and the cache; snap (default: allow_fast and not
+    record) completes free-space settling analytically (the last recorded state is then the slots).
     """
     w = model.world
+    snap = (allow_fast and not record) if snap is None else snap
     if model.control.mode != "barrier":
         # the shortcuts are proven for the gradient law only (a CBF pair constraint can act above d_c)
-        allow_fast, cache = False, None
+        allow_fast, cache, snap = False, None, False
     out: list[EdgeOutcome | None] = [None] * len(requests)
     todo: list[int] = []
     keys: dict[int, bytes] = {}
@@ -261,10 +271,10 @@ def simulate_edges(
                 out[i] = EdgeOutcome(False, why, reqs[i].x0.copy(), reqs[i].c_start, 0, cacheable=False)  # type: ignore[arg-type]
         todo = [i for i, why in zip(todo, doomed, strict=True) if why is None]
     if todo:
-        sims = _simulate([reqs[i] for i in todo], model, [record or i in keys for i in todo], snap=allow_fast and not record)
+        sims = _simulate([reqs[i] for i in todo], model, [record or i in keys for i in todo], snap=snap)
         for i, o in zip(todo, sims, strict=True):
             if cache is not None and i in keys:
-                cache.store(keys[i], o, model)
+                cache.store(keys[i], o, model, o.x[0] + reqs[i].tau)
                 o = EdgeOutcome(o.ok, o.reason, o.x, o.c_o, o.steps, cacheable=o.cacheable)
             out[i] = o
     return [o for o in out if o is not None]
@@ -366,6 +376,8 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
             # Free-space settling completed analytically: with no obstacle or bound in reach, the slots
             # are the potential's only nearby equilibrium (V = 0 there), so the controller converges to them.
             xe = xe[0] + tau[e]
+            if record[e]:
+                states[e].append(xe.copy())
         result[e] = EdgeOutcome(True, "", xe.copy(), w.clearance(xe), int(steps[e]), states=states[e])
 
     if np.any(settle):

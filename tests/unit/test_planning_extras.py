@@ -104,3 +104,32 @@ def test_a_team_jammed_at_a_passage_backs_off_re_forms_and_goes_through():
     first = np.asarray(r.waypoints[0].offsets)
     assert np.allclose(first[4], (0.0, -1.0)) and np.allclose(first[2], (-1.0, -1.0)), first
     assert all(np.allclose(wp.offsets, first) for wp in r.waypoints), "the plan switched shape"
+
+
+def test_the_final_pass_runs_ahead_from_the_search_states_and_redoes_an_edge_whose_start_is_off(monkeypatch):
+    """resimulate runs every edge at once from the search's states; the result is the strictly
+    sequential re-simulation's (here exactly, single_file has no cache-rounded junction), also when
+    a search state is wrong: the edge after it is run again from the true state."""
+    from formation.planning import common
+
+    sc = load("single_file")
+    seen = []
+    real = common.resimulate
+
+    def keep(x0, path, model, weights, spacing=0.3):
+        seen.append((x0, path, model, weights))
+        return real(x0, path, model, weights, spacing)
+
+    monkeypatch.setattr(common, "resimulate", keep)
+    assert astar.plan(sc.problem(), AStarOptions(resolution=1.0)).ok
+    x0, path, model, weights = seen[-1]
+    sequential = real(x0, [dataclasses.replace(p, x=None, c_o=None) for p in path], model, weights)
+    k = len(path) // 2
+    wrong = list(path)
+    wrong[k] = dataclasses.replace(path[k], x=np.asarray(path[k].x) + 0.01)
+    for variant in (path, wrong):
+        ok, _, wps, cost, _ = real(x0, variant, model, weights)
+        assert ok and sequential[0]
+        assert len(wps) == len(sequential[2])
+        assert max(float(np.abs(a.followers - b.followers).max()) for a, b in zip(wps, sequential[2], strict=True)) < 1e-9
+        assert math.isclose(cost.total, sequential[3].total, rel_tol=1e-12)
