@@ -169,6 +169,15 @@ class Recorder:
         if self.tau is not None and len(self.tau) == len(self.team):
             xt = x[list(self.team)]  # the formation error of the plan's team (lost robots are not in it)
             self.rec.log("metrics/formation/g_f", rr.Scalars(g_formation(xt, self.tau, rms_radius(self.tau))))
+            # where each follower is heading now (its active slot, relative to the leader) and how far off it is
+            slots = xt[0] + self.tau[1:]
+            self.rec.log(
+                "world/slots",
+                rr.Points3D([[p[0], p[1], 0.03] for p in slots], colors=[col], radii=0.06, labels=[f"slot of {i}" for i in self.team[1:]]),
+            )
+            segs = [[[a[0], a[1], 0.03], [b[0], b[1], 0.03]] for a, b in zip(xt[1:], slots, strict=True)]
+            self.rec.log("world/slot_errors", rr.LineStrips3D(segs, colors=[col], radii=0.015))
+            self.rec.log("metrics/formation/worst_slot_error_m", rr.Scalars(float(np.max(np.linalg.norm(xt[1:] - slots, axis=1)))))
         sp = np.linalg.norm(v, axis=1)
         self.rec.log("metrics/speed/leader", rr.Scalars(float(sp[0])))
         if n > 1:
@@ -207,6 +216,9 @@ class Recorder:
             self.tau = self.offsets[i]
             self._formation = st.formation
         key = (st.state, st.plan_id, st.waypoint)
+        if self._status is None or key[1:] != self._status[1:]:
+            self._at(st.t)
+            self.rec.log("metrics/leader/waypoint", rr.Scalars(float(st.waypoint)))
         if self._status is None or key[0] != self._status[0]:
             self._at(st.t)
             self.rec.log("log", rr.TextLog(f"leader {st.state}: {st.detail}" if st.detail else f"leader {st.state}", level="INFO"))

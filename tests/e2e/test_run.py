@@ -52,7 +52,11 @@ def test_narrow_passage_end_to_end(tmp_path):
         "/world/obstacles",
         "/world/trails",
         "/metrics/formation/g_f",
+        "/metrics/formation/worst_slot_error_m",
+        "/metrics/leader/waypoint",
         "/metrics/safety/min_pair_distance_m",
+        "/world/slots",
+        "/world/slot_errors",
         "/log",
     ):
         assert want in paths, sorted(paths)

@@ -1,0 +1,55 @@
+"""What the recorder writes, read back with rerun's own reader (no bus: the handlers are fed directly)."""
+
+from __future__ import annotations
+
+import numpy as np
+import rerun
+
+from protocol.keys import Keys
+from protocol.messages import AgentState, LeaderStatus, Reference, RefWaypoint, WorldState
+from tests.conftest import load
+from world_sim.recorder import Recorder
+
+
+class _NoBus:
+    keys = Keys("rec-test")
+
+    def subscribe(self, *_a: object) -> None:
+        pass
+
+    subscribe_latest = subscribe
+
+
+def _column(rrd, entity: str, component: str) -> list:
+    out = []
+    for ch in rerun.chunk.RrdReader(rrd).store().stream().to_chunks():
+        if str(ch.entity_path) == entity:
+            rb = ch.to_record_batch()
+            out += [v for v in rb.column(component).to_pylist() if v is not None]
+    return out
+
+
+def test_the_recording_shows_each_followers_active_slot_and_the_waypoint_the_leader_heads_to(tmp_path):
+    sc = load("single_file")
+    rrd = tmp_path / "r.rrd"
+    rec = Recorder(_NoBus(), sc, rrd, "rec-test")  # type: ignore[arg-type]
+    f = sc.library[0]
+    tau = tuple(tuple(map(float, o)) for o in f.offsets)
+    ref = Reference("p-1", 0, tuple(range(sc.n)), (RefWaypoint((0.0, 0.0), f.name, tau), RefWaypoint((1.0, 0.0), f.name, tau)))
+    rec._on_reference(ref)
+    rec._on_status(LeaderStatus(0.0, "executing", "p-1", 0, f.name))
+    rec._on_status(LeaderStatus(0.5, "executing", "p-1", 1, f.name))
+    lead = np.array([3.0, 4.0])
+    x = lead + np.asarray(f.offsets)
+    x[1] += (0.3, -0.4)  # follower 1 is 0.5 m from its slot
+    rec._on_state(WorldState(1.0, 50, tuple(AgentState(i, (float(p[0]), float(p[1])), (0.0, 0.0)) for i, p in enumerate(x))))
+    rec.close()
+
+    slots = np.array(_column(rrd, "/world/slots", "Points3D:positions")[-1])[:, :2]
+    assert np.allclose(slots, lead + np.asarray(f.offsets)[1:], atol=1e-6)
+    lines = _column(rrd, "/world/slot_errors", "LineStrips3D:strips")[-1]
+    assert len(lines) == sc.n - 1 and np.allclose(np.array(lines[0])[:, :2], [x[1], slots[0]], atol=1e-6)
+    worst = _column(rrd, "/metrics/formation/worst_slot_error_m", "Scalars:scalars")[-1]
+    assert abs(float(np.ravel(worst)[0]) - 0.5) < 1e-6
+    waypoints = [float(np.ravel(v)[0]) for v in _column(rrd, "/metrics/leader/waypoint", "Scalars:scalars")]
+    assert waypoints == [0.0, 1.0]
