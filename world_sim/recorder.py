@@ -51,7 +51,8 @@ def run_blueprint() -> rrb.Blueprint:
                 },
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="/metrics/formation", name="formational error g_f"),
+                rrb.TimeSeriesView(origin="/metrics/formation", name="formational error g_f, worst slot error (m)"),
+                rrb.TimeSeriesView(origin="/metrics/leader", name="the waypoint the leader heads to"),
                 rrb.TimeSeriesView(origin="/metrics/safety", name="min pair distance / obstacle clearance (m)"),
                 rrb.TimeSeriesView(origin="/metrics/speed", name="speeds (m/s)"),
                 rrb.TextLogView(origin="/log", name="events"),
