@@ -115,13 +115,15 @@ def test_collisions_and_the_goal_are_reported_from_ground_truth(router, fleet):
             c.put(c.keys.cmd(1), VelocityCommand(1, st.tick, (float(u1[0]), float(u1[1]))))
             st = until(states, lambda s, t=st.tick: s.tick > t)
             if w.sim.goal_reached and w.sim.collision_count:
+                # the world runs on its own clock: by now it may be ticks past the last state we have
+                counted_by = w.sim.tick
                 break
         seen: list[WorldEvent] = []
         until(events, lambda e: seen.append(e) or {"collision", "goal_reached"} <= {x.kind for x in seen})
         hit = next(e for e in seen if e.kind == "collision")
         assert hit.agents == (0, 1) and "touch" in hit.detail
         # and the world's running totals travel in every state from then on
-        now = until(states, lambda s: s.tick > st.tick)
+        now = until(states, lambda s: s.tick >= counted_by)
         assert now.collisions == w.sim.collision_count >= 1 and now.goal_reached
 
 
