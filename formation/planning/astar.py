@@ -314,7 +314,7 @@ def _search(
     chain, path = trace_path(nodes, goal_id, variants)
     last = nodes[goal_id]
     stats = replace(stats, first_solution_s=deadline.elapsed(), first_solution_cost=last.g)
-    ok, why, wps, cost, k = verify_path(x0, path, last.x, last.c_o, goal, model, weights)
+    ok, why, wps, cost, k = verify_path(x0, path, goal, model, weights)
     if not ok:
         if not 1 <= k < len(chain):  # nothing to block: give up
             return PlanResult("no_path", "astar", why, stats=stats, tree=tuple(tree)), None

@@ -6,7 +6,7 @@ import heapq
 import itertools
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
 import numpy as np
@@ -420,18 +420,18 @@ def trace_path(nodes: Sequence[TreeNode], last: int, variants: Sequence[Formatio
 
 
 def verify_path(
-    x0: Array, path: list[PathNode], last_x: Array, last_c_o: Array, goal: Array, model: Model, weights: Weights
+    x0: Array, path: list[PathNode], goal: Array, model: Model, weights: Weights
 ) -> tuple[bool, str, list[Waypoint], CostBreakdown, int]:
     """The final pass for a found path: append an exact-goal tail when the goal is not a node and the
-    tail is feasible, re-simulate, and drop the tail again if only the tail fails. last_x / last_c_o
-    are the last node's stored followers and clearances. Returns resimulate's tuple (the index of
-    the failing node is within the path without the tail when < len(path))."""
+    tail is feasible, re-simulate, and drop the tail again if only the tail fails. The path's nodes carry
+    the search's states (trace_path). Returns resimulate's tuple (the index of the failing node is
+    within the path without the tail when < len(path))."""
     n = len(path)
     end = path[-1]
     full = list(path)
-    if float(np.linalg.norm(end.p - goal)) > 1e-9 and simulate_edge(last_x, goal, end.offsets, model, c_start=last_c_o).ok:
+    assert end.x is not None and end.c_o is not None, "the path's last node carries the search's state"
+    if float(np.linalg.norm(end.p - goal)) > 1e-9 and simulate_edge(end.x, goal, end.offsets, model, c_start=end.c_o).ok:
         full.append(PathNode(goal.copy(), end.name, end.scale, end.offsets, end.beta))
-        full[-2] = replace(end, x=last_x, c_o=last_c_o)
     ok, why, wps, cost, k = resimulate(x0, full, model, weights)
     if not ok and k >= n:  # only the exact-goal tail failed: stop at the last node
         ok, why, wps, cost, k = resimulate(x0, full[:n], model, weights)

@@ -174,7 +174,7 @@ def plan(
     def extract(gi: int) -> tuple[bool, str, list[Waypoint], CostBreakdown]:
         """The path to goal node gi (plus an exact-goal tail when feasible), re-simulated."""
         chain, path = trace_path(nodes, gi, variants)
-        ok, why, wps, cost, k = verify_path(x0, path, nodes[gi].x, nodes[gi].c_o, goal, model, weights)
+        ok, why, wps, cost, k = verify_path(x0, path, goal, model, weights)
         if not ok:
             # the tree's stored followers were optimistic here: retire this node's subtree
             stack = [chain[k]]
