@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -44,9 +45,9 @@ class Formation:
     def key(self) -> tuple[str, float]:
         return (self.name, round(self.scale, 6))
 
-    @property
+    @cached_property
     def beta(self) -> float:
-        """Scale beta of eq. (1); see `rms_radius`."""
+        """Scale beta of eq. (1); see `rms_radius` (computed once: the offsets are read-only)."""
         return rms_radius(self.offsets)
 
     def scaled(self, s: float) -> Formation:

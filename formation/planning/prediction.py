@@ -174,11 +174,23 @@ class PredictionCache:
 def _free_of_obstacles(states: Array, model: Model) -> bool:
     """Does every robot in every state (S, N, 2) have clearance >= c_c (obstacle barrier inactive) and
     stand inside the bounds?"""
+    return bool(_free_of_obstacles_each(states.reshape(1, -1, 2), model)[0])
+
+
+def _free_of_obstacles_each(points: Array, model: Model) -> NDArray[np.bool_]:
+    """`_free_of_obstacles` for M sets of robot positions at once: points (M, K, 2) -> (M,)."""
     w = model.world
-    pts = states.reshape(-1, 2)
-    if not bool(np.all(w.in_bounds(pts))):
-        return False
-    return not w.n_obstacles or bool(float(w.clearance(pts, cap=model.clear.c_c).min()) >= model.clear.c_c)
+    ok = np.all(w.in_bounds(points), axis=-1)
+    if w.n_obstacles and ok.any():
+        cc = model.clear.c_c
+        cl = w.clearance(points[ok].reshape(-1, 2), cap=cc).reshape(-1, points.shape[1])
+        ok[ok] = cl.min(axis=1) >= cc
+    return ok
+
+
+def _clearance_rows(x: Array, model: Model) -> Array:
+    """Exact clearance (M, N) of every robot of M teams x (M, N, 2)."""
+    return model.world.clearance(x.reshape(-1, 2)).reshape(x.shape[:-1])
 
 
 @dataclass(frozen=True)
@@ -337,6 +349,7 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
     cs = model.clear.c_s
     states: list[list[Array]] = [[x[e].copy()] if record[e] else [] for e in range(m)]
     result: list[EdgeOutcome | None] = [None] * m
+    active = np.ones(m, dtype=bool)
     steps = np.zeros(m, dtype=int)
     k = np.zeros(m, dtype=int)  # move sub-step counter
     settle = n_sub == 0  # phase flag
@@ -365,24 +378,37 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
     def fail(e: int, reason: str, cacheable: bool = True) -> None:
         result[e] = EdgeOutcome(False, reason, x[e].copy(), reqs[e].c_start, int(steps[e]), states=states[e], cacheable=cacheable)  # type: ignore[arg-type]
 
-    def finish(e: int) -> None:
+    def finish(done: list[int]) -> None:
+        """End the runs `done` (all in one batch: their checks and clearances in one call each)."""
+        if not done:
+            return
+        e = np.array(done)
         xe = x[e]
-        err = float(np.max(np.linalg.norm(xe - (xe[0] + tau[e]), axis=1)))
-        if err > c.stall_tol:
-            return fail(e, f"followers stalled {err:.2f} m from their slots")
-        if not bool(_pairs_ok(xe, model)):
-            return fail(e, "robots closer than the safety distance after settling")
-        if snap and err < c.settle_tol and _free_of_obstacles(np.stack([xe, xe[0] + tau[e]]), model):
+        slots = xe[:, :1] + tau[e]
+        err = np.max(np.linalg.norm(xe - slots, axis=-1), axis=-1)
+        pairs = _pairs_ok(xe, model)
+        free = np.zeros(e.size, dtype=bool)
+        if snap:
             # Free-space settling completed analytically: with no obstacle or bound in reach, the slots
             # are the potential's only nearby equilibrium (V = 0 there), so the controller converges to them.
-            xe = xe[0] + tau[e]
-            if record[e]:
-                states[e].append(xe.copy())
-        result[e] = EdgeOutcome(True, "", xe.copy(), w.clearance(xe), int(steps[e]), states=states[e])
+            near = err < c.settle_tol
+            if near.any():
+                free[near] = _free_of_obstacles_each(np.concatenate([xe[near], slots[near]], axis=1), model)
+        end = np.where(free[:, None, None], slots, xe)
+        clear = _clearance_rows(end, model)
+        for q, ei in enumerate(done):
+            if err[q] > c.stall_tol:
+                fail(ei, f"followers stalled {err[q]:.2f} m from their slots")
+            elif not pairs[q]:
+                fail(ei, "robots closer than the safety distance after settling")
+            else:
+                if free[q] and record[ei]:
+                    states[ei].append(end[q].copy())
+                result[ei] = EdgeOutcome(True, "", end[q].copy(), clear[q], int(steps[ei]), states=states[ei])
+            active[ei] = False
 
     if np.any(settle):
         enter_settle(np.nonzero(settle)[0])
-    active = np.ones(m, dtype=bool)
     while active.any():
         stepping: list[int] = []
         mv = np.nonzero(active & ~settle)[0]
@@ -400,21 +426,21 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
         st = np.nonzero(active & settle)[0]
         if st.size:
             err = slot_err(st)
+            done = []
             for q, e in enumerate(st.tolist()):
                 if j[e] >= budget[e] or err[q] < c.settle_tol:
-                    finish(int(e))
-                    active[e] = False
+                    done.append(e)
                     continue
                 if err[q] < best[e] * 0.99:
                     best[e], since[e] = err[q], 0
                 else:
                     since[e] += 1
                     if since[e] >= 4:  # no progress for 4 steps: settled (possibly stalled)
-                        finish(int(e))
-                        active[e] = False
+                        done.append(e)
                         continue
                 j[e] += 1
                 stepping.append(int(e))
+            finish(done)
         if not stepping:
             continue
         idx = np.array(stepping)
@@ -438,6 +464,7 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
             if active[e] and record[e]:
                 states[e].append(x[e].copy())
         pairs_ok = _pairs_ok(x[idx], model)
+        still = []
         for q, e in enumerate(idx.tolist()):
             if not active[e]:
                 continue
@@ -448,6 +475,6 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
                 elif k[e] >= n_sub[e]:
                     enter_settle(np.array([e]))
             elif moved[q] < 1e-6:
-                finish(e)
-                active[e] = False
+                still.append(e)
+        finish(still)
     return [r for r in result if r is not None]
