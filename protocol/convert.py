@@ -211,7 +211,7 @@ def reference_from_reply(plan_id: str, revision: int, reply: PlanReply, agents: 
     n = len(reply.waypoints[0].offsets)
     if agents is not None and len(agents) != n:
         raise ValueError(f"a plan for {n} agents cannot drive the team {list(agents)}")
-    wps = tuple(RefWaypoint(w.leader, w.formation, w.offsets, w.scale) for w in reply.waypoints)
+    wps = tuple(RefWaypoint(w.leader, w.formation, w.offsets, w.scale, w.followers) for w in reply.waypoints)
     plan_time = reply.stats.get("service_s", reply.stats.get("time_s", 0.0))  # the planner's whole time for the request
     return Reference(plan_id, revision, agents if agents is not None else tuple(range(n)), wps, float(plan_time))
 

@@ -325,6 +325,7 @@ class RefWaypoint:
     formation: str
     offsets: tuple[Vec, ...]
     scale: float = 1.0  # added
+    followers: tuple[Vec, ...] = ()  # added: where the plan predicts agents 1..N-1 here (empty: not sent)
 
 
 @dataclass(frozen=True)
@@ -337,7 +338,12 @@ class Reference(Message):
     plan_time_s: float = 0.0  # added: how long the planner took
 
     def to_wire(self) -> dict[str, Any]:
-        wps = [{"leader": list(w.leader), "formation": w.formation, "offsets": _l(w.offsets), "scale": w.scale} for w in self.waypoints]
+        wps: list[dict[str, Any]] = []
+        for w in self.waypoints:
+            wp: dict[str, Any] = {"leader": list(w.leader), "formation": w.formation, "offsets": _l(w.offsets), "scale": w.scale}
+            if w.followers:
+                wp["followers"] = _l(w.followers)
+            wps.append(wp)
         return {
             **self._head(),
             "plan_id": self.plan_id,
@@ -377,13 +383,16 @@ def _fast_waypoint(w: Any, n: int) -> RefWaypoint | None:
         return None
     if (type(scale) is not float and type(scale) is not int) or not (0.0 < scale <= 1e3):
         return None
+    fol = w.get("followers")
+    if fol is not None and (type(fol) is not list or len(fol) != n - 1):
+        return None
     out = []
-    for o in offs:
+    for o in offs if fol is None else offs + fol:
         v = _fast_vec(o, 2)
         if v is None:
             return None
         out.append(v)
-    return RefWaypoint(leader, form, tuple(out), float(scale))
+    return RefWaypoint(leader, form, tuple(out[:n]), float(scale), tuple(out[n:]))
 
 
 def _waypoint(w: Any, p: str, n: int) -> RefWaypoint:
@@ -393,6 +402,7 @@ def _waypoint(w: Any, p: str, n: int) -> RefWaypoint:
         _str(_get(w, "formation", p), f"{p}formation", max_len=128),
         _vecs(_get(w, "offsets", p), f"{p}offsets", 2, MAX_AGENTS, exact=n),
         _num(w.get("scale", 1.0), f"{p}scale", 0.0, 1e3, lo_open=True),
+        () if w.get("followers") is None else _vecs(w["followers"], f"{p}followers", 2, MAX_AGENTS, exact=n - 1),
     )
 
 

@@ -30,6 +30,7 @@ from world_sim.recording import open_recording, shape_color
 log = logging.getLogger("formation.recorder")
 TRAIL_S = 40.0  # simulated seconds of trail the viewer shows behind each robot
 METRIC_PERIOD_S = 0.1  # simulated seconds between time-series samples
+PREDICTED_COLOR = (80, 200, 200)  # the planner's predicted followers
 LOST_COLOR = (110, 110, 110)  # robots outside the team (lost followers, stopped where they are)
 
 
@@ -72,6 +73,8 @@ class Recorder:
         self.world = sc.world
         self.tau: np.ndarray | None = None
         self.offsets: np.ndarray | None = None
+        self.predicted: np.ndarray | None = None  # the current plan's predicted followers, leader-relative (W, N-1, 2)
+        self.tau_predicted: np.ndarray | None = None  # ... at the waypoint the leader heads to
         self.team: tuple[int, ...] = tuple(range(sc.n))  # the current plan's agents
         self._formation = ""
         self.t = 0.0
@@ -179,6 +182,12 @@ class Recorder:
             segs = [[[a[0], a[1], 0.03], [b[0], b[1], 0.03]] for a, b in zip(xt[1:], slots, strict=True)]
             self.rec.log("world/slot_errors", rr.LineStrips3D(segs, colors=[col], radii=0.015))
             self.rec.log("metrics/formation/worst_slot_error_m", rr.Scalars(float(np.max(np.linalg.norm(xt[1:] - slots, axis=1)))))
+            if self.tau_predicted is not None and len(self.tau_predicted) == len(self.team) - 1:
+                # where the plan predicted each follower at this waypoint (relative to the leader, like the slot)
+                pred = xt[0] + self.tau_predicted
+                pts = [[p[0], p[1], 0.035] for p in pred]
+                labels = [f"{i} predicted" for i in self.team[1:]]
+                self.rec.log("world/predicted", rr.Points3D(pts, colors=[PREDICTED_COLOR], radii=0.05, labels=labels))
         sp = np.linalg.norm(v, axis=1)
         self.rec.log("metrics/speed/leader", rr.Scalars(float(sp[0])))
         if n > 1:
@@ -195,6 +204,21 @@ class Recorder:
         self.rec.log(f"{base}/slots", rr.Points3D([[p[0], p[1], 0.01] for p in slots], colors=colors, radii=0.04))
         self.rec.log("plans/current", rr.LineStrips3D([[[p[0], p[1], 0.06] for p in lead]], colors=[(255, 200, 0)], radii=0.07))
         self.offsets = offs
+        self.predicted = None
+        if offs.shape[1] > 1 and all(len(w.followers) == offs.shape[1] - 1 for w in ref.waypoints):
+            # where the planner's prediction has each follower: one path per follower, to hold against its trail
+            fol = np.array([w.followers for w in ref.waypoints], dtype=float)  # (W, N-1, 2)
+            self.predicted = fol - lead[:, None, :]
+            paths = rr.LineStrips3D(
+                [[[p[0], p[1], 0.04] for p in fol[:, i]] for i in range(fol.shape[1])],
+                colors=[PREDICTED_COLOR],
+                radii=0.02,
+                labels=[f"{a} predicted" for a in ref.agents[1:]],
+            )
+            self.rec.log(f"{base}/predicted_followers", paths)
+            self.rec.log("plans/current_predicted", paths)
+        else:
+            self.rec.log("plans/current_predicted", rr.Clear(recursive=False))
         if ref.agents != self.team:
             self.rec.log("log", rr.TextLog(f"team is now {list(ref.agents)} (was {list(self.team)})", level="WARN"))
             self.team = ref.agents
@@ -215,6 +239,7 @@ class Recorder:
         if self.offsets is not None:
             i = min(st.waypoint, len(self.offsets) - 1)
             self.tau = self.offsets[i]
+            self.tau_predicted = None if self.predicted is None else self.predicted[i]
             self._formation = st.formation
         key = (st.state, st.plan_id, st.waypoint)
         if self._status is None or key[1:] != self._status[1:]:

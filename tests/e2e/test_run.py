@@ -34,6 +34,7 @@ def test_narrow_passage_end_to_end(tmp_path):
         if obs.seen.references:
             sw = _switches(obs.seen.references[-1])
             assert sw and all(15.0 <= p[0] <= 20.0 for _, _, p in sw)
+            assert all(len(w.followers) == sc.n - 1 for w in obs.seen.references[-1].waypoints)  # the plan's prediction travels along
         kinds = [e.kind for e in obs.seen.events]
         assert "goal_reached" in kinds and not obs.seen.collisions()
         # ground truth from world state: every pair kept the safety distance
@@ -57,6 +58,8 @@ def test_narrow_passage_end_to_end(tmp_path):
         "/metrics/safety/min_pair_distance_m",
         "/world/slots",
         "/world/slot_errors",
+        "/world/predicted",
+        "/plans/current_predicted",
         "/log",
     ):
         assert want in paths, sorted(paths)

@@ -15,7 +15,15 @@ from hypothesis import strategies as st
 from formation.shapes import from_offsets
 from protocol.codec import MAX_PAYLOAD, decode, decode_as, encode
 from protocol.config import DEFAULT_ENDPOINT, add_bus_arguments, bus_options
-from protocol.convert import MAX_GRID_CELLS, RequestError, plan_request, problem_from_request, reply_from_result, to_obstacle
+from protocol.convert import (
+    MAX_GRID_CELLS,
+    RequestError,
+    plan_request,
+    problem_from_request,
+    reference_from_reply,
+    reply_from_result,
+    to_obstacle,
+)
 from protocol.keys import Keys
 from protocol.messages import (
     AgentState,
@@ -51,6 +59,15 @@ SAMPLES = [
     PlanError("r-1", "no_path", "the goal cannot be reached"),
     PlanReply(
         "r-1", "astar", (PlanWaypoint((0.0, 0.0), "line", 1.0, ((0.0, 0.0), (0.0, 1.0)), ((0.0, 1.0),)),), {"total": 1.0}, {"time_s": 0.1}
+    ),
+    Reference(  # with the plan's predicted followers (an added field)
+        "p-2",
+        2,
+        (0, 1),
+        (
+            RefWaypoint((0.0, 0.0), "line", ((0.0, 0.0), (0.0, 1.0)), 1.0, ((0.0, 1.0),)),
+            RefWaypoint((1.0, 0.0), "line", ((0.0, 0.0), (0.0, 1.0)), 1.0, ((0.9, 1.1),)),
+        ),
     ),
 ]
 
@@ -121,6 +138,8 @@ def _mutated(msg, path, value):
         (SAMPLES[4], ("u",), [1e300, 0.0], "out of range"),
         (SAMPLES[5], ("waypoints", 0, "offsets"), [[0.0, 0.0]], "expected 2 entries"),
         (SAMPLES[5], ("agents",), [1, 0], "leader"),
+        (SAMPLES[9], ("waypoints", 1, "followers"), [[0.9, 1.1], [0.0, 0.0]], "waypoints[1].followers: expected 1 entries"),
+        (SAMPLES[9], ("waypoints", 0, "followers", 0), [math.nan, 1.0], "finite"),
         (SAMPLES[6], ("state",), "dancing", "not one of"),
         (SAMPLES[1], ("bounds",), [[5.0, 0.0], [1.0, 5.0]], "below"),
         (SAMPLES[1], ("v",), 2, "version"),
@@ -173,6 +192,17 @@ def test_schema_shaped_lies_are_refused_or_decoded_to_valid_messages(msg, key, v
         return
     # whatever got through is a well-formed message: it encodes and decodes to itself
     assert decode(encode(out)) == out
+
+
+def test_a_reference_carries_the_predicted_followers_only_when_it_has_them():
+    plain, predicted = SAMPLES[5], SAMPLES[9]
+    assert all("followers" not in w for w in msgpack.unpackb(encode(plain))["waypoints"])  # as before the field was added
+    assert all(w.followers == () for w in decode_as(encode(plain), Reference).waypoints)
+    reply = SAMPLES[8]
+    ref = reference_from_reply("p-3", 0, reply)
+    assert [w.followers for w in ref.waypoints] == [w.followers for w in reply.waypoints]
+    assert decode_as(encode(ref), Reference) == ref
+    assert decode_as(encode(predicted), Reference).waypoints[1].followers == ((0.9, 1.1),)
 
 
 def test_keys_are_spelled_once_and_parse_back():

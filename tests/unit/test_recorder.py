@@ -53,3 +53,28 @@ def test_the_recording_shows_each_followers_active_slot_and_the_waypoint_the_lea
     assert abs(float(np.ravel(worst)[0]) - 0.5) < 1e-6
     waypoints = [float(np.ravel(v)[0]) for v in _column(rrd, "/metrics/leader/waypoint", "Scalars:scalars")]
     assert waypoints == [0.0, 1.0]
+
+
+def test_the_recording_shows_where_the_plan_predicted_each_follower(tmp_path):
+    sc = load("single_file")
+    rrd = tmp_path / "r.rrd"
+    rec = Recorder(_NoBus(), sc, rrd, "rec-test")  # type: ignore[arg-type]
+    f = sc.library[0]
+    tau = np.asarray(f.offsets)
+    slot = tuple(tuple(map(float, o)) for o in tau)
+    # the prediction has every follower 0.2 m short of its slot at the first waypoint, in it at the second
+    pred = [tau[1:] + np.array([0.0, -0.2]), tau[1:] + np.array([1.0, 0.0])]
+    wps = tuple(RefWaypoint((float(i), 0.0), f.name, slot, 1.0, tuple(tuple(map(float, p)) for p in pred[i])) for i in range(2))
+    rec._on_reference(Reference("p-1", 0, tuple(range(sc.n)), wps))
+    rec._on_status(LeaderStatus(0.0, "executing", "p-1", 0, f.name))
+    lead = np.array([3.0, 4.0])
+    x = lead + tau
+    rec._on_state(WorldState(1.0, 50, tuple(AgentState(i, (float(p[0]), float(p[1])), (0.0, 0.0)) for i, p in enumerate(x))))
+    rec.close()
+
+    paths = _column(rrd, "/plans/current_predicted", "LineStrips3D:strips")[-1]
+    assert len(paths) == sc.n - 1  # one path per follower, through its predicted places
+    assert np.allclose(np.array(paths[0])[:, :2], [pred[0][0], pred[1][0]], atol=1e-6)
+    assert _column(rrd, "/plans/001_p-1/predicted_followers", "LineStrips3D:strips")
+    here = np.array(_column(rrd, "/world/predicted", "Points3D:positions")[-1])[:, :2]
+    assert np.allclose(here, lead + pred[0], atol=1e-6)  # relative to the leader, at the active waypoint
