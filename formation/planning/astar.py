@@ -142,11 +142,16 @@ def _search(
     goal = np.asarray(problem.goal, dtype=float)
     o_s = model.safety.o_s
     cache = PredictionCache()
-    h2d = leader_cost_to_go(model, start, goal, res, problem.goal_tolerance, weights)
+    # a robot of a goal node stands within the goal tolerance, its formation's slot radius and stall_tol
+    reach = problem.goal_tolerance + model.control.stall_tol + max(float(np.linalg.norm(f.offsets, axis=1).max()) for f in variants)
+    h2d = leader_cost_to_go(model, start, goal, res, problem.goal_tolerance, weights, reach)
 
-    def h(p: Array, v: int) -> float:
+    def h(p: Array, v: int, c_o: Array) -> float:
+        """A lower bound of the cost to the goal from the leader at p in variant v, for robots whose
+        clearances are c_o (the state's own, or its parent's for an edge not yet predicted: the
+        bound then covers the edge and what follows it, see CostToGo)."""
         cell = (round((p[0] - start[0]) / res), round((p[1] - start[1]) / res))
-        hv = options.heuristic_weight * h2d.get(cell, math.inf)
+        hv = options.heuristic_weight * h2d(cell, c_o)
         if problem.goal_formation is not None and variants[v].name != problem.goal_formation:
             hv += weights.switch
         return hv
@@ -170,7 +175,8 @@ def _search(
 
     seq = 0
     # heap entries: (f, -g, seq, parent_id, child cell, child variant, evaluated node id or -1); ties go deeper
-    heap: list[tuple[float, float, int, int, tuple[int, int], int, int]] = [(h(start, nodes[0].v), 0.0, 0, -1, (0, 0), nodes[0].v, 0)]
+    f0_ = h(start, nodes[0].v, nodes[0].c_o)
+    heap: list[tuple[float, float, int, int, tuple[int, int], int, int]] = [(f0_, 0.0, 0, -1, (0, 0), nodes[0].v, 0)]
     expanded = edges = fast = 0
     tree: list[tuple[tuple[float, float], tuple[float, float], str]] = []
 
@@ -211,7 +217,7 @@ def _search(
             best_g[bkey] = g
             nodes.append(_Node(bcell, bv, p, out.x, tau, out.c_o, g, bpid, parent.cost.add(e)))
             seq += 1
-            heapq.heappush(heap, (g + h(p, bv), -g, seq, bpid, bcell, bv, len(nodes) - 1))
+            heapq.heappush(heap, (g + h(p, bv, out.c_o), -g, seq, bpid, bcell, bv, len(nodes) - 1))
 
     def expand(nid: int) -> None:
         """Close a node and queue its successors lazily: 8 moves in the same formation, and switches in place."""
@@ -235,7 +241,7 @@ def _search(
             if not bool(model.world.in_bounds(p2[None])[0]):
                 continue
             seq += 1
-            heapq.heappush(heap, (g2 + h(p2, node.v), -g2, seq, nid, c2, node.v, -1))
+            heapq.heappush(heap, (g2 + h(p2, node.v, node.c_o), -g2, seq, nid, c2, node.v, -1))
         if node.key == _START:
             return  # switching in place would close the start cell's states for a team still out of formation
         near_clutter = float(node.c_o.min()) < options.switch_clearance
@@ -249,7 +255,7 @@ def _search(
             if not formation_fits(node.p, variants[v2], model):
                 continue  # switching in place into slots that collide can only stall
             seq += 1
-            heapq.heappush(heap, (g2 + h(node.p, v2), -g2, seq, nid, cell, v2, -1))
+            heapq.heappush(heap, (g2 + h(node.p, v2, node.c_o), -g2, seq, nid, cell, v2, -1))
 
     status = None
     goal_id = -1

@@ -288,7 +288,91 @@ def leader_can_reach(model: Model, start: Array, goal: Array, tol: float) -> boo
     return False
 
 
-def leader_cost_to_go(model: Model, start: Array, goal: Array, res: float, tol: float, weights: Weights) -> dict[tuple[int, int], float]:
+_LAMBDAS = (0.3, 0.5, 0.7, 0.85, 1.0)  # multipliers of the clearance-budget bound (see CostToGo)
+
+
+@dataclass(frozen=True)
+class CostToGo:
+    """A lower bound of the cost from a state to the goal: h(cell, c_o) = max(base, max_k D_k - s_k M).
+
+    base: `leader_cost_to_go`'s grid Dijkstra (edge cost w_L L + lambda_2 a_q exp(-a_q L)).
+
+    The clearance budget (the rest): g_o of an edge is a e^{-a m} with m = mean(c - c^P), and along
+    any path the m telescope: their sum is mean(c at the end) - mean(c now) <= M = c_goal - mean(c
+    now), where c_goal bounds every robot's clipped clearance at a goal node (the leader within the
+    goal tolerance, every follower within stall_tol of its slot: a successful edge ends so).
+    For any lambda >= 0, a e^{-a m} >= phi(a) - lambda m with phi(a) = min_m (a e^{-a m} + lambda m)
+    = (lambda/a)(1 + ln(a^2/lambda)), unimodal in a, so over a in [a_q, 1] it is at least
+    psi_q = min(phi(a_q), phi(1)). Summing over the path: cost >= D_lambda(cell) - lambda_2 lambda M,
+    with D_lambda the grid Dijkstra of w_L L + lambda_2 psi_q. Unlike base, this needs no bound on
+    how far the robots move in an edge. A lambda is used only where every psi_q >= 0 (then the
+    switch edges, which the grid leaves out, only add). Where robots travel parallel to walls (m
+    near 0) this bound is about three times base's obstacle term.
+    """
+
+    table: dict[tuple[int, int], tuple[float, ...]]  # cell -> (base, D_1, ..., D_k)
+    slopes: tuple[float, ...]  # lambda_2 lambda_k
+    c_goal: float
+    o_s: float
+
+    def __contains__(self, cell: object) -> bool:
+        return cell in self.table
+
+    def base(self, cell: tuple[int, int]) -> float:
+        row = self.table.get(cell)
+        return math.inf if row is None else row[0]
+
+    def __call__(self, cell: tuple[int, int], c_o: Array) -> float:
+        """The bound at `cell` for a state whose robots have clearances c_o (N,); inf off the grid."""
+        row = self.table.get(cell)
+        if row is None:
+            return math.inf
+        return row[0] if not self.slopes else max(row[0], self.budget_bound(cell, c_o))
+
+    def budget_bound(self, cell: tuple[int, int], c_o: Array) -> float:
+        """The clearance-budget part alone (-inf without it; inf off the grid)."""
+        row = self.table.get(cell)
+        if row is None:
+            return math.inf
+        budget = self.c_goal - float(np.mean(np.clip(c_o, 0.0, self.o_s)))
+        return max((d - k * budget for d, k in zip(row[1:], self.slopes, strict=True)), default=-math.inf)
+
+
+def _backward_dijkstra(free: NDArray[np.bool_], sources: NDArray[np.bool_], res: float, w_length: float, into: tuple[Array, ...]) -> Array:
+    """Grid Dijkstra towards `sources` over 8-neighbour moves between free cells; an edge into cell
+    q costs w_length L + into[0][q] (straight moves) or into[1][q] (diagonal)."""
+    nx, ny = free.shape
+    dist = np.full((nx, ny), math.inf)
+    heap: list[tuple[float, int, int]] = []
+    for i, j in zip(*np.nonzero(sources), strict=True):
+        dist[i, j] = 0.0
+        heap.append((0.0, int(i), int(j)))
+    heapq.heapify(heap)
+    steps = [(dx, dy, res * math.hypot(dx, dy), int(dx != 0 and dy != 0)) for dx, dy in MOVES8]
+    terms = (into[0].tolist(), into[1].tolist())
+    free_l = free.tolist()
+    while heap:
+        d, i, j = heapq.heappop(heap)
+        if d > dist[i, j]:
+            continue
+        for dx, dy, length, diag in steps:  # the edge (a, b) -> (i, j) ends in (i, j)
+            a, b = i + dx, j + dy
+            if 0 <= a < nx and 0 <= b < ny and free_l[a][b]:
+                c = d + w_length * length + terms[diag][i][j]
+                if c < dist[a, b]:
+                    dist[a, b] = c
+                    heapq.heappush(heap, (c, a, b))
+    return dist
+
+
+def _phi(a: Array, lam: float) -> Array:
+    """min over m of a e^{-a m} + lam m, for a > 0."""
+    return (lam / a) * (1.0 + np.log(a * a / lam))
+
+
+def leader_cost_to_go(
+    model: Model, start: Array, goal: Array, res: float, tol: float, weights: Weights, goal_reach: float | None = None
+) -> CostToGo:
     """Heuristic: leader-only cost-to-go on the grid (backward Dijkstra from every cell within `tol`
     of the goal). A cell is open when the leader's box fits there (clearance >= c_s, inside the
     bounds); an edge is open when both its cells are, a relaxation of the formation problem (a
@@ -299,6 +383,10 @@ def leader_cost_to_go(model: Model, start: Array, goal: Array, res: float, tol: 
     Decision: m = mean(c - c^P) <= L holds when every robot moves at most L (all free-space edges);
     an edge whose followers travel further while re-settling can cost less, so A* is then
     bounded-suboptimal rather than exact. Cells that cannot reach the goal are absent.
+
+    goal_reach: how far from the goal's leader position a robot of a goal node can stand (the
+    formations' largest slot radius + stall_tol + tol); with it, the clearance-budget bound of
+    `CostToGo` joins in.
     """
     (x0, y0), (x1, y1) = model.world.bounds
     ix0, ix1 = math.floor((x0 - start[0]) / res), math.ceil((x1 - start[0]) / res)
@@ -315,27 +403,26 @@ def leader_cost_to_go(model: Model, start: Array, goal: Array, res: float, tol: 
         a_cell = np.zeros(gx.shape)
     nx, ny = gx.shape
     free_grid = free.reshape(nx, ny)
-    dist = np.full((nx, ny), math.inf)
-    heap: list[tuple[float, int, int]] = []
     near_goal = (np.linalg.norm(pts - goal, axis=1) <= tol).reshape(nx, ny) & free_grid
-    for i, j in zip(*np.nonzero(near_goal), strict=True):
-        dist[i, j] = 0.0
-        heap.append((0.0, int(i), int(j)))
-    heapq.heapify(heap)
-    steps = [(dx, dy, res * math.hypot(dx, dy)) for dx, dy in MOVES8]
-    while heap:
-        d, i, j = heapq.heappop(heap)
-        if d > dist[i, j]:
-            continue
-        aq = float(a_cell[i, j])  # the edge (a, b) -> (i, j) ends in (i, j)
-        for dx, dy, length in steps:
-            a, b = i + dx, j + dy
-            if 0 <= a < nx and 0 <= b < ny and free_grid[a, b]:
-                c = weights.length * length + weights.obstacle * aq * math.exp(-aq * length)
-                if d + c < dist[a, b]:
-                    dist[a, b] = d + c
-                    heapq.heappush(heap, (d + c, a, b))
-    return {(int(gx[i, j]), int(gy[i, j])): float(dist[i, j]) for i, j in zip(*np.nonzero(np.isfinite(dist)), strict=True)}
+    w_o = weights.obstacle
+    base_into = tuple(w_o * a_cell * np.exp(-a_cell * res * f) for f in (1.0, math.sqrt(2)))
+    dists = [_backward_dijkstra(free_grid, near_goal, res, weights.length, base_into)]
+    slopes: list[float] = []
+    c_goal = o_s
+    a_min = float(a_cell[free_grid].min()) if free_grid.any() else 0.0
+    if goal_reach is not None and model.world.n_obstacles and w_o > 0 and a_min > 1e-6:
+        c_goal = min(o_s, float(model.world.clearance(np.asarray(goal, dtype=float)[None])[0]) + goal_reach)
+        a_safe = np.where(free_grid, a_cell, 1.0)
+        for lam in _LAMBDAS:
+            psi = np.minimum(_phi(a_safe, lam), _phi(np.ones(1), lam))
+            if float(psi.min()) < 0.0:
+                continue
+            dists.append(_backward_dijkstra(free_grid, near_goal, res, weights.length, (w_o * psi, w_o * psi)))
+            slopes.append(w_o * lam)
+    stack = np.stack(dists, axis=-1)
+    reached = zip(*np.nonzero(np.isfinite(dists[0])), strict=True)
+    table = {(int(gx[i, j]), int(gy[i, j])): tuple(float(v) for v in stack[i, j]) for i, j in reached}
+    return CostToGo(table, tuple(slopes), c_goal, o_s)
 
 
 def leader_guide_path(model: Model, start: Array, goal: Array, tol: float, weights: Weights, res: float) -> list[Array]:
@@ -346,9 +433,9 @@ def leader_guide_path(model: Model, start: Array, goal: Array, tol: float, weigh
     if cell not in h:
         return []
     out = [start.copy()]
-    while h[cell] > 0:
-        nxt = min(((cell[0] + dx, cell[1] + dy) for dx, dy in MOVES8), key=lambda c: h.get(c, math.inf))
-        if h.get(nxt, math.inf) >= h[cell]:
+    while h.base(cell) > 0:
+        nxt = min(((cell[0] + dx, cell[1] + dy) for dx, dy in MOVES8), key=h.base)
+        if h.base(nxt) >= h.base(cell):
             break
         cell = nxt
         out.append(start + res * np.array(cell, dtype=float))

@@ -1,6 +1,7 @@
 """Weighted A*, the no-path proof, progress reporting."""
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -8,10 +9,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from formation.control import Model
+from formation.costs import edge_cost
 from formation.geometry import Box, World
 from formation.planning import astar
 from formation.planning.astar import AStarOptions
-from formation.planning.common import leader_can_reach, segment_safe
+from formation.planning.common import _LAMBDAS, _phi, leader_can_reach, leader_cost_to_go, leader_guide_path, segment_safe
+from formation.planning.prediction import simulate_edge
 from tests.conftest import load
 
 
@@ -133,3 +136,43 @@ def test_the_final_pass_runs_ahead_from_the_search_states_and_redoes_an_edge_who
         assert len(wps) == len(sequential[2])
         assert max(float(np.abs(a.followers - b.followers).max()) for a, b in zip(wps, sequential[2], strict=True)) < 1e-9
         assert math.isclose(cost.total, sequential[3].total, rel_tol=1e-12)
+
+
+@given(st.floats(0.05, 1.0), st.floats(0.0, 1.0), st.floats(-10.0, 10.0), st.sampled_from(_LAMBDAS))
+def test_the_clearance_budget_term_is_below_every_edges_obstacle_cost(a_q, frac, m, lam):
+    # a e^{-a m} >= min(phi(a_q), phi(1)) - lam m for every a in [a_q, 1] and every m
+    a = a_q + frac * (1.0 - a_q)
+    psi = min(float(_phi(np.array([a_q]), lam)[0]), float(_phi(np.ones(1), lam)[0]))
+    assert a * math.exp(-a * m) >= psi - lam * m - 1e-12
+
+
+def test_the_heuristic_never_exceeds_the_cost_of_a_path_the_controller_really_drives():
+    # the leader's guide path driven by the controller, in one shape that fits all the way: at every
+    # node the clearance-budget bound must stay below the cost of the rest of that path
+    for name, shape in (("single_file", "column"), ("narrow_passage", "rectangle")):
+        sc = load(name)
+        p = sc.problem()
+        model, w = p.model, p.weights
+        variants = p.variants(1)
+        f = next(v for v in variants if v.name == shape)
+        start, goal, res = np.asarray(p.start, float), np.asarray(p.goal, float), sc.planner.astar.resolution
+        reach = p.goal_tolerance + model.control.stall_tol + max(float(np.linalg.norm(v.offsets, axis=1).max()) for v in variants)
+        h = leader_cost_to_go(model, start, goal, res, p.goal_tolerance, w, reach)
+        assert h.slopes, "the clearance budget applies in these worlds"
+        guide = leader_guide_path(model, start, goal, p.goal_tolerance, w, res)
+        x = start + f.offsets
+        c = model.world.clearance(x)
+        states, costs = [c], []
+        for a, b in itertools.pairwise(guide):
+            out = simulate_edge(x, b, f.offsets, model, c_start=c)
+            assert out.ok, (name, out.reason)
+            costs.append(edge_cost(float(np.linalg.norm(b - a)), out.x, f.offsets, f.beta, out.c_o, c, model.safety.o_s, False, w).total)
+            x, c = out.x, out.c_o
+            states.append(c)
+        assert float(np.linalg.norm(guide[-1] - goal)) <= p.goal_tolerance
+        remaining = [*np.cumsum(costs[::-1])[::-1].tolist(), 0.0]
+        for pk, ck, rest in zip(guide, states, remaining, strict=True):
+            cell = (round((pk[0] - start[0]) / res), round((pk[1] - start[1]) / res))
+            assert h.budget_bound(cell, ck) <= rest + 1e-9, (name, cell)
+        # and it is the tighter bound here: at the start it exceeds the leader-only grid bound
+        assert h.budget_bound((0, 0), states[0]) > h.base((0, 0)) + 1.0
