@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import heapq
 import itertools
 import math
 from collections.abc import Callable, Sequence
@@ -11,6 +10,8 @@ from typing import Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from formation.control import Model, pair_sq
 from formation.costs import CostBreakdown, edge_cost
@@ -340,29 +341,25 @@ class CostToGo:
 
 def _backward_dijkstra(free: NDArray[np.bool_], sources: NDArray[np.bool_], res: float, w_length: float, into: tuple[Array, ...]) -> Array:
     """Grid Dijkstra towards `sources` over 8-neighbour moves between free cells; an edge into cell
-    q costs w_length L + into[0][q] (straight moves) or into[1][q] (diagonal)."""
+    q costs w_length L + into[0][q] (straight moves) or into[1][q] (diagonal). Every edge costs at
+    least w_length res > 0. Runs in scipy's compiled Dijkstra on the reversed graph."""
     nx, ny = free.shape
-    dist = np.full((nx, ny), math.inf)
-    heap: list[tuple[float, int, int]] = []
-    for i, j in zip(*np.nonzero(sources), strict=True):
-        dist[i, j] = 0.0
-        heap.append((0.0, int(i), int(j)))
-    heapq.heapify(heap)
-    steps = [(dx, dy, res * math.hypot(dx, dy), int(dx != 0 and dy != 0)) for dx, dy in MOVES8]
-    terms = (into[0].tolist(), into[1].tolist())
-    free_l = free.tolist()
-    while heap:
-        d, i, j = heapq.heappop(heap)
-        if d > dist[i, j]:
-            continue
-        for dx, dy, length, diag in steps:  # the edge (a, b) -> (i, j) ends in (i, j)
-            a, b = i + dx, j + dy
-            if 0 <= a < nx and 0 <= b < ny and free_l[a][b]:
-                c = d + w_length * length + terms[diag][i][j]
-                if c < dist[a, b]:
-                    dist[a, b] = c
-                    heapq.heappush(heap, (c, a, b))
-    return dist
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    rows, cols, weights = [], [], []
+    for dx, dy in MOVES8:
+        # edges s -> e with s = e + (dx, dy), both free; the reversed graph has e -> s
+        e_sl = (slice(max(0, -dx), nx - max(0, dx)), slice(max(0, -dy), ny - max(0, dy)))
+        s_sl = (slice(max(0, dx), nx - max(0, -dx)), slice(max(0, dy), ny - max(0, -dy)))
+        ok = free[e_sl] & free[s_sl]
+        diag = int(dx != 0 and dy != 0)
+        rows.append(idx[e_sl][ok])
+        cols.append(idx[s_sl][ok])
+        weights.append(w_length * res * math.hypot(dx, dy) + into[diag][e_sl][ok])
+    if not sources.any():
+        return np.full((nx, ny), math.inf)
+    graph = csr_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(nx * ny, nx * ny))
+    dist = dijkstra(graph, directed=True, indices=idx[sources], min_only=True)
+    return np.asarray(dist, dtype=float).reshape(nx, ny)
 
 
 def _phi(a: Array, lam: float) -> Array:
