@@ -221,6 +221,18 @@ class World:
         grid = np.broadcast_to(cols, (m, cols.size))
         return np.repeat(np.arange(m), cols.size), grid.reshape(-1)
 
+    def boxes_clear(self, lo: Array, hi: Array, margin: float) -> NDArray[np.bool_]:
+        """For axis-aligned regions [lo, hi] (M, 2) of robot centres: True where every robot in the
+        region is certainly more than `margin` from every obstacle (the region's distance to each
+        obstacle's bounding box, with the vertical gap, bounds the clearance from below); False
+        means not certain. Bounds are not considered."""
+        if not self.n_obstacles:
+            return np.ones(lo.shape[0], dtype=bool)
+        gap = np.maximum(np.maximum(self._mlo[None] - hi[:, None], lo[:, None] - self._mhi[None]), 0.0)  # (M, K, 2)
+        d2 = sq_norm(gap) + self._dz2 if self._any_dz else sq_norm(gap)
+        out: NDArray[np.bool_] = d2.min(axis=1) > margin * margin
+        return out
+
     def _box_gap2(self, p: Array, ob: NDArray[np.intp]) -> Array:
         """Squared distance (M, len(ob)) from points p (M, 2) to the obstacles' bounding boxes (of the
         Minkowski polygons), with the vertical gap: a lower bound of each clearance squared."""

@@ -180,11 +180,16 @@ def _free_of_obstacles(states: Array, model: Model) -> bool:
 def _free_of_obstacles_each(points: Array, model: Model) -> NDArray[np.bool_]:
     """`_free_of_obstacles` for M sets of robot positions at once: points (M, K, 2) -> (M,)."""
     w = model.world
-    ok = np.all(w.in_bounds(points), axis=-1)
+    lo, hi = points.min(axis=1), points.max(axis=1)
+    ok = w.in_bounds(lo) & w.in_bounds(hi)  # the bounds are a box: all points inside iff both corners are
     if w.n_obstacles and ok.any():
         cc = model.clear.c_c
-        cl = w.clearance(points[ok].reshape(-1, 2), cap=cc).reshape(-1, points.shape[1])
-        ok[ok] = cl.min(axis=1) >= cc
+        # most sets are far from every obstacle: their bounding box says so without measuring a point
+        unsure = np.nonzero(ok)[0]
+        unsure = unsure[~w.boxes_clear(lo[unsure], hi[unsure], cc)]
+        if unsure.size:
+            cl = w.clearance(points[unsure].reshape(-1, 2), cap=cc).reshape(-1, points.shape[1])
+            ok[unsure] = cl.min(axis=1) >= cc
     return ok
 
 

@@ -103,6 +103,23 @@ def test_exact_clearance_of_many_points_measures_only_the_obstacles_that_can_be_
     assert np.allclose(world.clearance(p), every, rtol=0, atol=1e-12)
 
 
+@given(scene=st.lists(boxes, min_size=1, max_size=8), seed=st.integers(0, 1000), margin=st.floats(0.0, 2.0))
+@settings(max_examples=60, deadline=None)
+def test_a_region_said_clear_has_every_robot_in_it_beyond_the_margin_by_fcl(scene, seed, margin):
+    # boxes_clear is a sufficient test (it may say "not sure"); whatever it calls clear must be
+    world = World(((-20, -20), (20, 20)), tuple(Box(f"b{i}", b.center, b.size, b.yaw) for i, b in enumerate(scene)), Robot())
+    fcl = FclWorld(world)
+    rng = np.random.default_rng(seed)
+    lo = rng.uniform(-10, 10, (40, 2))
+    hi = lo + rng.uniform(0.0, 4.0, (40, 2))
+    said = world.boxes_clear(lo, hi, margin)
+    for i in np.nonzero(said)[0]:
+        # the region's corners and random points inside it (clearance is not convex, so both)
+        pts = np.vstack([lo[i], hi[i], [lo[i][0], hi[i][1]], [hi[i][0], lo[i][1]], rng.uniform(lo[i], hi[i], (20, 2))])
+        assert float(world.clearance(pts).min()) > margin
+        assert min(fcl.distance(q) for q in pts) > margin - 1e-6
+
+
 @given(scene=st.lists(boxes, min_size=1, max_size=8), seed=st.integers(0, 1000), n=st.integers(1, 12))
 @settings(max_examples=40, deadline=None)
 def test_the_broadphase_team_check_finds_the_first_robot_fcl_finds_one_by_one(scene, seed, n):
