@@ -65,6 +65,31 @@ def edge_cost(
     return EdgeCost.of(length, g_formation(x, tau, beta), g_obstacle(c_o, c_o_parent, o_s), switched, w)
 
 
+def edge_costs(
+    length: Array, x: Array, tau: Array, beta: Array, c_o: Array, c_o_parent: Array, o_s: float, switched: NDArray[np.bool_], w: Weights
+) -> list[EdgeCost]:
+    """`edge_cost` for M edges of one team size at once: length, beta (M,), x, tau (M, N, 2), c_o,
+    c_o_parent (M, N), switched (M,) (equal to edge_cost edge by edge, to rounding)."""
+    m, n = x.shape[0], x.shape[1]
+    if m == 0:
+        return []
+    g_f = np.zeros(m)
+    if n >= 2:
+        y = x - tau
+        dx = y[:, :, None, 0] - y[:, None, :, 0]
+        dy = y[:, :, None, 1] - y[:, None, :, 1]
+        e_f = 0.5 * np.sqrt(dx * dx + dy * dy).sum(axis=(1, 2))
+        g_f = np.where(beta > 0, e_f / (n * n * np.where(beta > 0, beta, 1.0)), 0.0)
+    c = np.clip(c_o, 0.0, o_s)
+    cp = np.clip(c_o_parent, 0.0, o_s)
+    a = (o_s - c.min(axis=1)) / o_s
+    g_o = a * np.exp(-a * (c - cp).mean(axis=1))
+    return [
+        EdgeCost.of(float(ln), float(gf), float(go), bool(sw), w)
+        for ln, gf, go, sw in zip(length.tolist(), g_f.tolist(), g_o.tolist(), switched.tolist(), strict=True)
+    ]
+
+
 @dataclass(frozen=True)
 class CostBreakdown:
     """Sums over a path: total (weighted), and the unweighted length, g_f and g_o sums."""

@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.costs import CostBreakdown, edge_cost
+from formation.costs import CostBreakdown, edge_costs
 from formation.planning.common import (
     Deadline,
     PlanResult,
@@ -146,12 +146,12 @@ def _search(
     reach = problem.goal_tolerance + model.control.stall_tol + max(float(np.linalg.norm(f.offsets, axis=1).max()) for f in variants)
     h2d = leader_cost_to_go(model, start, goal, res, problem.goal_tolerance, weights, reach)
 
-    def h(p: Array, v: int, c_o: Array) -> float:
-        """A lower bound of the cost to the goal from the leader at p in variant v, for robots whose
-        clearances are c_o (the state's own, or its parent's for an edge not yet predicted: the
-        bound then covers the edge and what follows it, see CostToGo)."""
+    def h(p: Array, v: int, mean_c: float) -> float:
+        """A lower bound of the cost to the goal from the leader at p in variant v, for robots of
+        mean clipped clearance mean_c (the state's own, or its parent's for an edge not yet
+        predicted: the bound then covers the edge and what follows it, see CostToGo)."""
         cell = (round((p[0] - start[0]) / res), round((p[1] - start[1]) / res))
-        hv = options.heuristic_weight * h2d(cell, c_o)
+        hv = options.heuristic_weight * h2d(cell, mean_c)
         if problem.goal_formation is not None and variants[v].name != problem.goal_formation:
             hv += weights.switch
         return hv
@@ -175,7 +175,7 @@ def _search(
 
     seq = 0
     # heap entries: (f, -g, seq, parent_id, child cell, child variant, evaluated node id or -1); ties go deeper
-    f0_ = h(start, nodes[0].v, nodes[0].c_o)
+    f0_ = h(start, nodes[0].v, h2d.mean_clearance(nodes[0].c_o))
     heap: list[tuple[float, float, int, int, tuple[int, int], int, int]] = [(f0_, 0.0, 0, -1, (0, 0), nodes[0].v, 0)]
     expanded = edges = fast = 0
     tree: list[tuple[tuple[float, float], tuple[float, float], str]] = []
@@ -205,19 +205,32 @@ def _search(
             jobs.append((bpid, bcell, bv, bkey, p, switched, tau))
         outs = simulate_edges([EdgeRequest(nodes[j[0]].x, j[4], j[6], nodes[j[0]].c_o) for j in jobs], model, cache=cache)
         edges += len(jobs)
-        for (bpid, bcell, bv, bkey, p, switched, tau), out in zip(jobs, outs, strict=True):
-            fast += int(out.fast)
-            if not out.ok:
-                continue
+        fast += sum(int(o.fast) for o in outs)
+        done = [(j, o) for j, o in zip(jobs, outs, strict=True) if o.ok]
+        costs = (
+            edge_costs(
+                np.array([float(np.linalg.norm(j[4] - nodes[j[0]].p)) for j, _ in done]),
+                np.array([o.x for _, o in done]),
+                np.array([j[6] for j, _ in done]),
+                np.array([variants[j[2]].beta for j, _ in done]),
+                np.array([o.c_o for _, o in done]),
+                np.array([nodes[j[0]].c_o for j, _ in done]),
+                o_s,
+                np.array([j[5] for j, _ in done], dtype=bool),
+                weights,
+            )
+            if done
+            else []
+        )
+        for ((bpid, bcell, bv, bkey, p, _switched, tau), out), e in zip(done, costs, strict=True):
             parent = nodes[bpid]
-            e = edge_cost(float(np.linalg.norm(p - parent.p)), out.x, tau, variants[bv].beta, out.c_o, parent.c_o, o_s, switched, weights)
             g = parent.g + e.total
             if g >= best_g.get(bkey, math.inf) or is_closed(bkey, g):
                 continue
             best_g[bkey] = g
             nodes.append(_Node(bcell, bv, p, out.x, tau, out.c_o, g, bpid, parent.cost.add(e)))
             seq += 1
-            heapq.heappush(heap, (g + h(p, bv, out.c_o), -g, seq, bpid, bcell, bv, len(nodes) - 1))
+            heapq.heappush(heap, (g + h(p, bv, h2d.mean_clearance(out.c_o)), -g, seq, bpid, bcell, bv, len(nodes) - 1))
 
     def expand(nid: int) -> None:
         """Close a node and queue its successors lazily: 8 moves in the same formation, and switches in place."""
@@ -225,6 +238,7 @@ def _search(
         node = nodes[nid]
         cell = node.cell
         closed[node.key] = node.g
+        mean_c = h2d.mean_clearance(node.c_o)
         expanded += 1
         if node.parent >= 0:
             parent = nodes[node.parent]
@@ -241,7 +255,7 @@ def _search(
             if not bool(model.world.in_bounds(p2[None])[0]):
                 continue
             seq += 1
-            heapq.heappush(heap, (g2 + h(p2, node.v, node.c_o), -g2, seq, nid, c2, node.v, -1))
+            heapq.heappush(heap, (g2 + h(p2, node.v, mean_c), -g2, seq, nid, c2, node.v, -1))
         if node.key == _START:
             return  # switching in place would close the start cell's states for a team still out of formation
         near_clutter = float(node.c_o.min()) < options.switch_clearance
@@ -255,7 +269,7 @@ def _search(
             if not formation_fits(node.p, variants[v2], model):
                 continue  # switching in place into slots that collide can only stall
             seq += 1
-            heapq.heappush(heap, (g2 + h(node.p, v2, node.c_o), -g2, seq, nid, cell, v2, -1))
+            heapq.heappush(heap, (g2 + h(node.p, v2, mean_c), -g2, seq, nid, cell, v2, -1))
 
     status = None
     goal_id = -1

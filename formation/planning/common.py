@@ -323,19 +323,23 @@ class CostToGo:
         row = self.table.get(cell)
         return math.inf if row is None else row[0]
 
-    def __call__(self, cell: tuple[int, int], c_o: Array) -> float:
-        """The bound at `cell` for a state whose robots have clearances c_o (N,); inf off the grid."""
+    def mean_clearance(self, c_o: Array) -> float:
+        """The state's mean clipped clearance, what the bound needs of it (computed once per state)."""
+        return float(np.mean(np.clip(c_o, 0.0, self.o_s)))
+
+    def __call__(self, cell: tuple[int, int], mean_c: float) -> float:
+        """The bound at `cell` for a state of mean clipped clearance mean_c; inf off the grid."""
         row = self.table.get(cell)
         if row is None:
             return math.inf
-        return row[0] if not self.slopes else max(row[0], self.budget_bound(cell, c_o))
+        return row[0] if not self.slopes else max(row[0], self.budget_bound(cell, mean_c))
 
-    def budget_bound(self, cell: tuple[int, int], c_o: Array) -> float:
+    def budget_bound(self, cell: tuple[int, int], mean_c: float) -> float:
         """The clearance-budget part alone (-inf without it; inf off the grid)."""
         row = self.table.get(cell)
         if row is None:
             return math.inf
-        budget = self.c_goal - float(np.mean(np.clip(c_o, 0.0, self.o_s)))
+        budget = self.c_goal - mean_c
         return max((d - k * budget for d, k in zip(row[1:], self.slopes, strict=True)), default=-math.inf)
 
 

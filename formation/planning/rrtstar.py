@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.costs import CostBreakdown, EdgeCost, edge_cost
+from formation.costs import CostBreakdown, EdgeCost, edge_costs
 from formation.planning.common import (
     Deadline,
     PlanResult,
@@ -148,17 +148,27 @@ def plan(
         outs = simulate_edges(
             [EdgeRequest(nodes[i].x, q, t, nodes[i].c_o) for (i, q, _, _), t in zip(jobs, taus, strict=True)], model, cache=cache
         )
-        res: list[tuple[EdgeOutcome, Array, EdgeCost] | None] = []
-        for (i, q, v, _), tau, out in zip(jobs, taus, outs, strict=True):
-            edges += 1
-            fast += int(out.fast)
-            if not out.ok:
-                res.append(None)
-                continue
-            src = nodes[i]
-            switched = variants[v].key != variants[src.v].key
-            e = edge_cost(float(np.linalg.norm(q - src.p)), out.x, tau, variants[v].beta, out.c_o, src.c_o, o_s, switched, weights)
-            res.append((out, tau, e))
+        edges += len(jobs)
+        fast += sum(int(o.fast) for o in outs)
+        ok = [k for k, o in enumerate(outs) if o.ok]
+        costs = (
+            edge_costs(
+                np.array([float(np.linalg.norm(jobs[k][1] - nodes[jobs[k][0]].p)) for k in ok]),
+                np.array([outs[k].x for k in ok]),
+                np.array([taus[k] for k in ok]),
+                np.array([variants[jobs[k][2]].beta for k in ok]),
+                np.array([outs[k].c_o for k in ok]),
+                np.array([nodes[jobs[k][0]].c_o for k in ok]),
+                o_s,
+                np.array([variants[jobs[k][2]].key != variants[nodes[jobs[k][0]].v].key for k in ok], dtype=bool),
+                weights,
+            )
+            if ok
+            else []
+        )
+        res: list[tuple[EdgeOutcome, Array, EdgeCost] | None] = [None] * len(jobs)
+        for k, e in zip(ok, costs, strict=True):
+            res[k] = (outs[k], taus[k], e)
         return res
 
     def edge(i: int, q: Array, v: int, tau: Array | None = None) -> tuple[EdgeOutcome, Array, EdgeCost] | None:

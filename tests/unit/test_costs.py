@@ -2,10 +2,10 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from formation.costs import CostBreakdown, EdgeCost, formational_error, g_formation, g_obstacle
+from formation.costs import CostBreakdown, EdgeCost, edge_cost, edge_costs, formational_error, g_formation, g_obstacle
 from formation.params import Weights
 from formation.shapes import make
 
@@ -48,3 +48,20 @@ def test_edge_cost_adds_the_weighted_terms_and_the_switch():
     total = CostBreakdown().add(e).add(EdgeCost.of(1.0, 0.0, 0.0, False, w))
     assert total.total == pytest.approx(e.total + 1.0)
     assert total.switches == 1 and total.length == pytest.approx(3.0)
+
+
+@given(st.integers(0, 10_000), st.integers(1, 7), st.integers(1, 5))
+@settings(max_examples=50, deadline=None)
+def test_edge_costs_of_a_batch_equal_edge_cost_edge_by_edge(seed, n, m):
+    rng = np.random.default_rng(seed)
+    w = Weights()
+    x, tau = rng.normal(0, 2, (m, n, 2)), rng.normal(0, 2, (m, n, 2))
+    c, cp = rng.uniform(-0.5, 40, (m, n)), rng.uniform(-0.5, 40, (m, n))
+    length, beta = rng.uniform(0, 2, m), np.where(rng.random(m) < 0.2, 0.0, rng.uniform(0.1, 3, m))
+    switched = rng.random(m) < 0.5
+    batch = edge_costs(length, x, tau, beta, c, cp, 30.0, switched, w)
+    for k in range(m):
+        one = edge_cost(float(length[k]), x[k], tau[k], float(beta[k]), c[k], cp[k], 30.0, bool(switched[k]), w)
+        assert batch[k].switched == one.switched
+        for f in ("length", "formation", "obstacle", "total"):
+            assert math.isclose(getattr(batch[k], f), getattr(one, f), rel_tol=1e-12, abs_tol=1e-12), f

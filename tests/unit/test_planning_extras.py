@@ -173,6 +173,6 @@ def test_the_heuristic_never_exceeds_the_cost_of_a_path_the_controller_really_dr
         remaining = [*np.cumsum(costs[::-1])[::-1].tolist(), 0.0]
         for pk, ck, rest in zip(guide, states, remaining, strict=True):
             cell = (round((pk[0] - start[0]) / res), round((pk[1] - start[1]) / res))
-            assert h.budget_bound(cell, ck) <= rest + 1e-9, (name, cell)
+            assert h.budget_bound(cell, h.mean_clearance(ck)) <= rest + 1e-9, (name, cell)
         # and it is the tighter bound here: at the start it exceeds the leader-only grid bound
-        assert h.budget_bound((0, 0), states[0]) > h.base((0, 0)) + 1.0
+        assert h.budget_bound((0, 0), h.mean_clearance(states[0])) > h.base((0, 0)) + 1.0
