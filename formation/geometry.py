@@ -221,6 +221,22 @@ class World:
         grid = np.broadcast_to(cols, (m, cols.size))
         return np.repeat(np.arange(m), cols.size), grid.reshape(-1)
 
+    def deeper_than(self, p: Array, depth: float) -> NDArray[np.bool_]:
+        """Where a robot box at p (M, 2) penetrates some obstacle by more than depth >= 0 (clearance
+        < -depth), for many points: obstacle by obstacle, only the points inside its bounding box
+        shrunk by depth are measured."""
+        p = np.asarray(p, dtype=float).reshape(-1, 2)
+        out = np.zeros(p.shape[0], dtype=bool)
+        for k in range(self.n_obstacles):
+            if self._dz[k] > 0:
+                continue  # above or below the robots: clearance >= the vertical gap > 0
+            lo, hi = self._mlo[k] + depth, self._mhi[k] - depth
+            inside = np.nonzero((p[:, 0] > lo[0]) & (p[:, 0] < hi[0]) & (p[:, 1] > lo[1]) & (p[:, 1] < hi[1]) & ~out)[0]
+            if inside.size:
+                d, _ = self.measure(p[inside], np.full(inside.size, k), grad=False)
+                out[inside[d < -depth]] = True
+        return out
+
     def boxes_clear(self, lo: Array, hi: Array, margin: float) -> NDArray[np.bool_]:
         """For axis-aligned regions [lo, hi] (M, 2) of robot centres: True where every robot in the
         region is certainly more than `margin` from every obstacle (the region's distance to each

@@ -23,6 +23,7 @@ from formation.planning.common import (
     PlanStats,
     Problem,
     Progress,
+    TeamShapes,
     formation_fits,
     initial_state,
     leader_cost_to_go,
@@ -142,9 +143,9 @@ def _search(
     goal = np.asarray(problem.goal, dtype=float)
     o_s = model.safety.o_s
     cache = PredictionCache()
-    # a robot of a goal node stands within the goal tolerance, its formation's slot radius and stall_tol
-    reach = problem.goal_tolerance + model.control.stall_tol + max(float(np.linalg.norm(f.offsets, axis=1).max()) for f in variants)
-    h2d = leader_cost_to_go(model, start, goal, res, problem.goal_tolerance, weights, reach)
+    ends = tuple(f.offsets for f in variants if problem.goal_formation is None or f.name == problem.goal_formation)
+    team = TeamShapes(tuple(f.offsets for f in variants), ends, model.control.stall_tol)
+    h2d = leader_cost_to_go(model, start, goal, res, problem.goal_tolerance, weights, team)
 
     def h(p: Array, v: int, mean_c: float) -> float:
         """A lower bound of the cost to the goal from the leader at p in variant v, for robots of

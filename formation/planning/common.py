@@ -289,6 +289,16 @@ def leader_can_reach(model: Model, start: Array, goal: Array, tol: float) -> boo
     return False
 
 
+@dataclass(frozen=True)
+class TeamShapes:
+    """What the heuristic needs of a team: the offsets (N, 2) of every formation variant, of those a
+    goal node may have, and the controller's stall_tol (the largest slot error an edge ends with)."""
+
+    offsets: tuple[Array, ...]
+    goal_offsets: tuple[Array, ...]
+    stall_tol: float
+
+
 _LAMBDAS = (0.3, 0.5, 0.7, 0.85, 1.0)  # multipliers of the clearance-budget bound (see CostToGo)
 
 
@@ -372,7 +382,13 @@ def _phi(a: Array, lam: float) -> Array:
 
 
 def leader_cost_to_go(
-    model: Model, start: Array, goal: Array, res: float, tol: float, weights: Weights, goal_reach: float | None = None
+    model: Model,
+    start: Array,
+    goal: Array,
+    res: float,
+    tol: float,
+    weights: Weights,
+    team: TeamShapes | None = None,
 ) -> CostToGo:
     """Heuristic: leader-only cost-to-go on the grid (backward Dijkstra from every cell within `tol`
     of the goal). A cell is open when the leader's box fits there (clearance >= c_s, inside the
@@ -385,9 +401,13 @@ def leader_cost_to_go(
     an edge whose followers travel further while re-settling can cost less, so A* is then
     bounded-suboptimal rather than exact. Cells that cannot reach the goal are absent.
 
-    goal_reach: how far from the goal's leader position a robot of a goal node can stand (the
-    formations' largest slot radius + stall_tol + tol); with it, the clearance-budget bound of
-    `CostToGo` joins in.
+    With `team` (the planner's formations) two things join in. A cell is open only if some formation
+    could end an edge there: a successful edge ends with every follower within stall_tol of its
+    slot, and no robot of the search ever stands in an obstacle (the start is free and the back-off
+    never lowers a clearance below min(c_s, where it was)), so each slot's clearance is above
+    -stall_tol (1-Lipschitz). The start cell stays open (a replan's team may stand out of
+    formation). And the clearance-budget bound of `CostToGo`, with c_goal the largest over the goal
+    formations of the mean over robots of min(o_s, clearance at the goal's slot + tol + stall_tol).
     """
     (x0, y0), (x1, y1) = model.world.bounds
     ix0, ix1 = math.floor((x0 - start[0]) / res), math.ceil((x1 - start[0]) / res)
@@ -403,6 +423,18 @@ def leader_cost_to_go(
     else:
         a_cell = np.zeros(gx.shape)
     nx, ny = gx.shape
+    if team is not None and model.world.n_obstacles:
+        # cells where no formation's slots all lie less than stall_tol deep in an obstacle are closed
+        home = (gx.ravel() == 0) & (gy.ravel() == 0)
+        fits = np.zeros(free.shape, dtype=bool)
+        for offs in team.offsets:
+            todo = np.nonzero(free & ~fits)[0]
+            if not todo.size:
+                break
+            slots = pts[todo][:, None, :] + offs[None]  # (P, N, 2)
+            deep = model.world.deeper_than(slots.reshape(-1, 2), team.stall_tol).reshape(slots.shape[:2]).any(axis=1)
+            fits[todo[~deep]] = True
+        free &= fits | home
     free_grid = free.reshape(nx, ny)
     near_goal = (np.linalg.norm(pts - goal, axis=1) <= tol).reshape(nx, ny) & free_grid
     w_o = weights.obstacle
@@ -411,8 +443,10 @@ def leader_cost_to_go(
     slopes: list[float] = []
     c_goal = o_s
     a_min = float(a_cell[free_grid].min()) if free_grid.any() else 0.0
-    if goal_reach is not None and model.world.n_obstacles and w_o > 0 and a_min > 1e-6:
-        c_goal = min(o_s, float(model.world.clearance(np.asarray(goal, dtype=float)[None])[0]) + goal_reach)
+    if team is not None and team.goal_offsets and model.world.n_obstacles and w_o > 0 and a_min > 1e-6:
+        slots = np.asarray(goal, dtype=float) + np.array(team.goal_offsets)  # (F, N, 2)
+        cl_slots = model.world.clearance(slots.reshape(-1, 2)).reshape(slots.shape[:2])
+        c_goal = float(np.max(np.mean(np.minimum(o_s, cl_slots + tol + team.stall_tol), axis=1)))
         a_safe = np.where(free_grid, a_cell, 1.0)
         for lam in _LAMBDAS:
             psi = np.minimum(_phi(a_safe, lam), _phi(np.ones(1), lam))

@@ -140,7 +140,8 @@ class PredictionCache:
 
     def __init__(self, max_entries: int = 4000) -> None:
         self.max_entries = max_entries
-        self._d: dict[bytes, tuple[EdgeOutcome, Array]] = {}
+        # key -> (outcome, relative states (S + 1, N, 2), their bounding box lo, hi (2,) each)
+        self._d: dict[bytes, tuple[EdgeOutcome, Array, Array, Array]] = {}
         self.hits = 0
 
     @staticmethod
@@ -148,16 +149,28 @@ class PredictionCache:
         rel = np.round(np.concatenate([(x0 - x0[0]).ravel(), b - x0[0], tau.ravel()]), 9)
         return rel.tobytes()
 
-    def lookup(self, key: bytes, origin: Array, model: Model) -> EdgeOutcome | None:
-        hit = self._d.get(key)
-        if hit is None:
-            return None
-        out, rel_states = hit
-        if not _free_of_obstacles(origin + rel_states, model):
-            return None
-        self.hits += 1
-        x1 = origin + (out.x - out.states[0][0])
-        return EdgeOutcome(out.ok, out.reason, x1, model.world.clearance(x1), out.steps, fast=True)
+    def lookup_many(self, queries: list[tuple[bytes, Array]], model: Model) -> list[EdgeOutcome | None]:
+        """The stored outcomes for (key, leader start) pairs, translated there, where no translated
+        state would feel an obstacle or the bounds; None elsewhere. Checked and measured together."""
+        out: list[EdgeOutcome | None] = [None] * len(queries)
+        found = [(q, self._d[k], origin) for q, (k, origin) in enumerate(queries) if k in self._d]
+        if not found:
+            return out
+        w = model.world
+        lo = np.array([origin + e[2] for _, e, origin in found])
+        hi = np.array([origin + e[3] for _, e, origin in found])
+        inside = w.in_bounds(lo) & w.in_bounds(hi)  # the bounds are a box: every state inside iff both corners are
+        sure = inside & w.boxes_clear(lo, hi, model.clear.c_c)
+        keep = [i for i, (_, e, origin) in enumerate(found) if sure[i] or (inside[i] and _free_of_obstacles(origin + e[1], model))]
+        if not keep:
+            return out
+        x1 = np.array([found[i][2] + (found[i][1][0].x - found[i][1][0].states[0][0]) for i in keep])  # (H, N, 2)
+        clear = _clearance_rows(x1, model)
+        for r, i in enumerate(keep):
+            q, (o, _, _, _), _ = found[i]
+            out[q] = EdgeOutcome(o.ok, o.reason, x1[r], clear[r], o.steps, fast=True)
+        self.hits += len(keep)
+        return out
 
     def store(self, key: bytes, out: EdgeOutcome, model: Model, slots: Array) -> None:
         """Keep a run's outcome; slots (N, 2) are the final slots, kept with the trajectory: a hit is
@@ -168,7 +181,10 @@ class PredictionCache:
         states = np.stack([*out.states, slots])  # (S + 1, N, 2)
         if _free_of_obstacles(states, model):
             origin = out.states[0][0]
-            self._d[key] = (EdgeOutcome(out.ok, out.reason, out.x, out.c_o, out.steps, states=[out.states[0]]), states - origin)
+            rel = states - origin
+            flat = rel.reshape(-1, 2)
+            kept = EdgeOutcome(out.ok, out.reason, out.x, out.c_o, out.steps, states=[out.states[0]])
+            self._d[key] = (kept, rel, flat.min(axis=0), flat.max(axis=0))
 
 
 def _free_of_obstacles(states: Array, model: Model) -> bool:
@@ -260,7 +276,6 @@ def simulate_edges(
         # the shortcuts are proven for the gradient law only (a CBF pair constraint can act above d_c)
         allow_fast, cache, snap = False, None, False
     out: list[EdgeOutcome | None] = [None] * len(requests)
-    todo: list[int] = []
     keys: dict[int, bytes] = {}
     reqs = []
     for r in requests:
@@ -270,17 +285,15 @@ def simulate_edges(
     if allow_fast and not record:
         out = _fast_translations(reqs, model)
     for i, r in enumerate(reqs):
-        x = r.x0
-        if out[i] is not None:
-            continue
         # a run starting within c_c of an obstacle is never stored, and a stored run never starts there
-        if cache is not None and not record and (not w.n_obstacles or float(np.min(np.asarray(r.c_start))) >= model.clear.c_c):
-            keys[i] = PredictionCache.key(x, r.b, r.tau)
-            hit = cache.lookup(keys[i], x[0].copy(), model)
-            if hit is not None:
-                out[i] = hit
-                continue
-        todo.append(i)
+        near = w.n_obstacles and float(np.min(np.asarray(r.c_start))) < model.clear.c_c
+        if out[i] is None and cache is not None and not record and not near:
+            keys[i] = PredictionCache.key(r.x0, r.b, r.tau)
+    if keys:
+        assert cache is not None
+        for i, hit in zip(keys, cache.lookup_many([(k, reqs[i].x0[0].copy()) for i, k in keys.items()], model), strict=True):
+            out[i] = hit
+    todo = [i for i in range(len(reqs)) if out[i] is None]
     if todo:
         doomed = _doomed([reqs[i] for i in todo], model)
         for i, why in zip(todo, doomed, strict=True):

@@ -103,6 +103,14 @@ def test_exact_clearance_of_many_points_measures_only_the_obstacles_that_can_be_
     assert np.allclose(world.clearance(p), every, rtol=0, atol=1e-12)
 
 
+@given(scene=st.lists(boxes, min_size=1, max_size=8), seed=st.integers(0, 1000), depth=st.floats(0.0, 1.5))
+@settings(max_examples=60, deadline=None)
+def test_deeper_than_matches_the_exact_clearance(scene, seed, depth):
+    world = World(((-20, -20), (20, 20)), tuple(Box(f"b{i}", b.center, b.size, b.yaw) for i, b in enumerate(scene)), Robot())
+    p = np.random.default_rng(seed).uniform(-7, 7, (400, 2))
+    assert np.array_equal(world.deeper_than(p, depth), world.clearance(p) < -depth)
+
+
 @given(scene=st.lists(boxes, min_size=1, max_size=8), seed=st.integers(0, 1000), margin=st.floats(0.0, 2.0))
 @settings(max_examples=60, deadline=None)
 def test_a_region_said_clear_has_every_robot_in_it_beyond_the_margin_by_fcl(scene, seed, margin):

@@ -13,7 +13,15 @@ from formation.costs import edge_cost
 from formation.geometry import Box, World
 from formation.planning import astar
 from formation.planning.astar import AStarOptions
-from formation.planning.common import _LAMBDAS, _phi, leader_can_reach, leader_cost_to_go, leader_guide_path, segment_safe
+from formation.planning.common import (
+    _LAMBDAS,
+    TeamShapes,
+    _phi,
+    leader_can_reach,
+    leader_cost_to_go,
+    leader_guide_path,
+    segment_safe,
+)
 from formation.planning.prediction import simulate_edge
 from tests.conftest import load
 
@@ -156,8 +164,8 @@ def test_the_heuristic_never_exceeds_the_cost_of_a_path_the_controller_really_dr
         variants = p.variants(1)
         f = next(v for v in variants if v.name == shape)
         start, goal, res = np.asarray(p.start, float), np.asarray(p.goal, float), sc.planner.astar.resolution
-        reach = p.goal_tolerance + model.control.stall_tol + max(float(np.linalg.norm(v.offsets, axis=1).max()) for v in variants)
-        h = leader_cost_to_go(model, start, goal, res, p.goal_tolerance, w, reach)
+        offsets = tuple(v.offsets for v in variants)
+        h = leader_cost_to_go(model, start, goal, res, p.goal_tolerance, w, TeamShapes(offsets, offsets, model.control.stall_tol))
         assert h.slopes, "the clearance budget applies in these worlds"
         guide = leader_guide_path(model, start, goal, p.goal_tolerance, w, res)
         x = start + f.offsets
