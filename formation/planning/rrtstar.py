@@ -181,8 +181,21 @@ def plan(
         pos[k] = q
         return k
 
+    extracted: dict[tuple[int, int], tuple[bool, str, list[Waypoint], CostBreakdown]] = {}
+    rewired = 0  # parent changes so far: a path to a node is the same while this is
+
     def extract(gi: int) -> tuple[bool, str, list[Waypoint], CostBreakdown]:
-        """The path to goal node gi (plus an exact-goal tail when feasible), re-simulated."""
+        """The path to goal node gi (plus an exact-goal tail when feasible), re-simulated (once per
+        node while no parent in the tree changes: the first solution is not re-run at the end)."""
+        memo = extracted.get((gi, rewired))
+        if memo is not None:
+            return memo
+        extracted[(gi, rewired)] = out = _extract(gi)
+        return out
+
+    def _extract(gi: int) -> tuple[bool, str, list[Waypoint], CostBreakdown]:
+        nonlocal resims
+        resims += 1
         chain, path = trace_path(nodes, gi, variants)
         ok, why, wps, cost, k = verify_path(x0, path, goal, model, weights)
         if not ok:
@@ -293,6 +306,7 @@ def plan(
             if res is None or best_cost + res[2].total >= nj.g:
                 continue
             delta = best_cost + res[2].total - nj.g
+            rewired += 1
             nodes[nj.parent].children.discard(j)
             nj.parent, nj.x, nj.c_o = new, res[0].x, res[0].c_o
             nodes[new].children.add(j)
@@ -303,7 +317,6 @@ def plan(
                 stack.extend(nodes[k].children)
         if float(np.linalg.norm(q - goal)) <= problem.goal_tolerance and v_s in goal_vs:
             if first_s is None:  # the first solution counts once it passes the final re-simulation
-                resims += 1
                 verified = extract(new)
                 if verified[0]:
                     first_s, first_cost = deadline.elapsed(), best_cost
@@ -325,7 +338,6 @@ def plan(
     for gi in sorted(goal_nodes, key=lambda i: nodes[i].g):
         if gi in retired:
             continue
-        resims += 1
         ok, why, wps, cost = extract(gi)
         stats = PlanStats(deadline.elapsed(), len(nodes), edges, fast, it, first_s, first_cost, resims)
         if ok:
