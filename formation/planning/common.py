@@ -376,6 +376,24 @@ def _backward_dijkstra(free: NDArray[np.bool_], sources: NDArray[np.bool_], res:
     return np.asarray(dist, dtype=float).reshape(nx, ny)
 
 
+def _least_follower_clearance(cl: Array, offsets: Array, res: float, stall_tol: float) -> Array:
+    """An upper bound (nx, ny) of the least follower clearance at the end of an edge into each cell
+    in a formation with these offsets (N, 2), from the cells' own clearances cl (nx, ny): a follower
+    ends within stall_tol of its slot, and a slot's clearance is at most the clearance at the grid
+    point nearest it plus the distance to that point (1-Lipschitz); inf where no slot lands on the grid."""
+    nx, ny = cl.shape
+    out = np.full((nx, ny), np.inf)
+    for off in offsets[1:]:
+        kx, ky = round(float(off[0]) / res), round(float(off[1]) / res)
+        r = math.hypot(float(off[0]) - res * kx, float(off[1]) - res * ky)
+        if abs(kx) >= nx or abs(ky) >= ny:
+            continue
+        dst = (slice(max(0, -kx), nx - max(0, kx)), slice(max(0, -ky), ny - max(0, ky)))
+        src = (slice(max(0, kx), nx - max(0, -kx)), slice(max(0, ky), ny - max(0, -ky)))
+        out[dst] = np.minimum(out[dst], cl[src] + r)
+    return out + stall_tol
+
+
 def _phi(a: Array, lam: float) -> Array:
     """min over m of a e^{-a m} + lam m, for a > 0."""
     return (lam / a) * (1.0 + np.log(a * a / lam))
@@ -424,17 +442,21 @@ def leader_cost_to_go(
         a_cell = np.zeros(gx.shape)
     nx, ny = gx.shape
     if team is not None and model.world.n_obstacles:
-        # cells where no formation's slots all lie less than stall_tol deep in an obstacle are closed
+        # cells where no formation's slots all lie less than stall_tol deep in an obstacle are closed;
+        # and where every formation that fits has a slot near an obstacle, a is larger than the leader's
         home = (gx.ravel() == 0) & (gy.ravel() == 0)
         fits = np.zeros(free.shape, dtype=bool)
+        a_team = np.full(free.shape, np.inf)
+        cand = np.nonzero(free)[0]
         for offs in team.offsets:
-            todo = np.nonzero(free & ~fits)[0]
-            if not todo.size:
-                break
-            slots = pts[todo][:, None, :] + offs[None]  # (P, N, 2)
+            slots = pts[cand][:, None, :] + offs[None]  # (P, N, 2)
             deep = model.world.deeper_than(slots.reshape(-1, 2), team.stall_tol).reshape(slots.shape[:2]).any(axis=1)
-            fits[todo[~deep]] = True
+            ok = cand[~deep]
+            fits[ok] = True
+            least = np.minimum(cl, _least_follower_clearance(cl.reshape(nx, ny), offs, res, team.stall_tol).ravel())
+            a_team[ok] = np.minimum(a_team[ok], (o_s - np.minimum(least[ok], o_s)) / o_s)
         free &= fits | home
+        a_cell = np.maximum(a_cell, np.where(np.isfinite(a_team), a_team, 0.0).reshape(nx, ny))
     free_grid = free.reshape(nx, ny)
     near_goal = (np.linalg.norm(pts - goal, axis=1) <= tol).reshape(nx, ny) & free_grid
     w_o = weights.obstacle

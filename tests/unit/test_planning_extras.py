@@ -16,6 +16,7 @@ from formation.planning.astar import AStarOptions
 from formation.planning.common import (
     _LAMBDAS,
     TeamShapes,
+    _least_follower_clearance,
     _phi,
     leader_can_reach,
     leader_cost_to_go,
@@ -184,3 +185,22 @@ def test_the_heuristic_never_exceeds_the_cost_of_a_path_the_controller_really_dr
             assert h.budget_bound(cell, h.mean_clearance(ck)) <= rest + 1e-9, (name, cell)
         # and it is the tighter bound here: at the start it exceeds the leader-only grid bound
         assert h.budget_bound((0, 0), h.mean_clearance(states[0])) > h.base((0, 0)) + 1.0
+
+
+@given(st.integers(0, 10_000), st.sampled_from([0.5, 1.0]))
+@settings(max_examples=25, deadline=None)
+def test_the_least_follower_clearance_bound_is_above_the_slots_true_clearance(seed, res):
+    # the heuristic's a comes from an upper bound of the least follower clearance: it must never be
+    # below the true least clearance over the slots (plus the stall tolerance it adds)
+    rng = np.random.default_rng(seed)
+    boxes = [Box(f"b{i}", (*rng.uniform(2, 18, 2), 1.0), (*rng.uniform(0.5, 3, 2), 2.0), float(rng.uniform(0, 3))) for i in range(5)]
+    world = World(((0.0, 0.0), (20.0, 12.0)), tuple(boxes))
+    offsets = np.vstack([[0.0, 0.0], rng.uniform(-3, 3, (int(rng.integers(1, 8)), 2))])
+    start = np.array([1.0, 1.0])
+    gx, gy = np.meshgrid(np.arange(0, int(19 / res)), np.arange(0, int(11 / res)), indexing="ij")
+    pts = start + res * np.stack([gx.ravel(), gy.ravel()], axis=1)
+    cl = world.clearance(pts).reshape(gx.shape)
+    ub = _least_follower_clearance(cl, offsets, res, 0.75)
+    true = world.clearance((pts[:, None, :] + offsets[None, 1:]).reshape(-1, 2)).reshape(len(pts), -1).min(axis=1)
+    assert np.all(ub.ravel() - 0.75 >= true - 1e-9)
+    assert np.isfinite(ub).mean() > 0.5  # most cells have their slots on the grid: the bound says something
