@@ -10,6 +10,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.ndimage import label
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -262,7 +263,9 @@ def leader_can_reach(model: Model, start: Array, goal: Array, tol: float) -> boo
     hx, hy = w.robot.size[0] / 2, w.robot.size[1] / 2
     ok = (pts[:, 0] - hx >= x0 - slack) & (pts[:, 0] + hx <= x1 + slack) & (pts[:, 1] - hy >= y0 - slack) & (pts[:, 1] + hy <= y1 + slack)
     grid = ok.reshape(gx.shape)
-    if w.n_obstacles:
+    if w.n_obstacles and model.clear.c_s <= slack:  # open unless deeper than slack - c_s in an obstacle
+        grid &= ~w.deeper_than(pts, slack - model.clear.c_s).reshape(gx.shape)
+    elif w.n_obstacles:
         need = model.clear.c_s - slack
         tile = 48
         for i in range(0, gx.shape[0], tile):
@@ -272,21 +275,10 @@ def leader_can_reach(model: Model, start: Array, goal: Array, tol: float) -> boo
                 grid[i : i + tile, j : j + tile] &= free.reshape(gx[i : i + tile, j : j + tile].shape)
     near_goal = (np.hypot(gx - goal[0], gy - goal[1]) <= tol + slack) & grid
     i0 = (round((start[0] - x0) / h), round((start[1] - y0) / h))
-    seen = np.zeros_like(grid)
-    stack = [i0] if grid[i0] else []
-    seen[i0] = True
-    nx, ny = grid.shape
-    while stack:
-        i, j = stack.pop()
-        if near_goal[i, j]:
-            return True
-        for di in (-1, 0, 1):
-            for dj in (-1, 0, 1):
-                a, b = i + di, j + dj
-                if 0 <= a < nx and 0 <= b < ny and grid[a, b] and not seen[a, b]:
-                    seen[a, b] = True
-                    stack.append((a, b))
-    return False
+    if not grid[i0]:
+        return False
+    labels, _ = label(grid, structure=np.ones((3, 3), dtype=int))  # 8-connected components (compiled)
+    return bool(np.any(near_goal & (labels == labels[i0])))
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from formation.control import Model
 from formation.costs import edge_cost
 from formation.geometry import Box, World
+from formation.params import ControlParams
 from formation.planning import astar
 from formation.planning.astar import AStarOptions
 from formation.planning.common import (
@@ -71,11 +72,12 @@ def test_expanding_nodes_in_groups_finds_the_same_optimum():
 @given(
     boxes=st.lists(st.tuples(st.floats(2, 18), st.floats(1, 9), st.floats(0.3, 3), st.floats(0.3, 3), st.floats(0, math.pi)), max_size=8),
     y=st.floats(1.0, 9.0),
+    dt=st.sampled_from([0.1, 0.4]),  # 0.4: c_s above the grid's slack, the other branch of the test
 )
 @settings(max_examples=60, deadline=None)
-def test_the_no_path_proof_never_rejects_a_reachable_goal(boxes, y):
+def test_the_no_path_proof_never_rejects_a_reachable_goal(boxes, y, dt):
     obstacles = tuple(Box(f"b{i}", (x, yy, 1.0), (sx, sy, 2.0), yaw) for i, (x, yy, sx, sy, yaw) in enumerate(boxes))
-    model = Model(World(((0, 0), (20, 10)), obstacles))
+    model = Model(World(((0, 0), (20, 10)), obstacles), control=ControlParams(dt=dt))
     start, goal = np.array([1.0, y]), np.array([19.0, y])
     line = np.linspace(start, goal, 400)
     if model.world.clearance(line, cap=1.0).min() > model.clear.c_s and model.world.in_bounds(line).all():
@@ -83,8 +85,9 @@ def test_the_no_path_proof_never_rejects_a_reachable_goal(boxes, y):
 
 
 def test_the_no_path_proof_sees_a_closed_wall():
-    model = Model(World(((0, 0), (20, 10)), (Box("wall", (10, 5, 1), (1, 10, 2)),)))
-    assert not leader_can_reach(model, np.array([2.0, 5.0]), np.array([18.0, 5.0]), 0.5)
+    for dt in (0.1, 0.4):
+        model = Model(World(((0, 0), (20, 10)), (Box("wall", (10, 5, 1), (1, 10, 2)),)), control=ControlParams(dt=dt))
+        assert not leader_can_reach(model, np.array([2.0, 5.0]), np.array([18.0, 5.0]), 0.5)
 
 
 def test_progress_is_reported_while_planning():
