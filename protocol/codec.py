@@ -8,7 +8,7 @@ import msgpack
 
 from protocol.messages import TYPES, VERSION, DecodeError, Message
 
-MAX_PAYLOAD = 16 * 1024 * 1024  # bytes; a reference of 100k waypoints for 50 agents fits
+MAX_PAYLOAD = 16 * 1024 * 1024  # bytes; a Reference for 50 agents fits ~16 000 waypoints (~8 000 with predicted followers)
 M = TypeVar("M", bound=Message)
 
 
