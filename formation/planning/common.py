@@ -298,7 +298,7 @@ _LAMBDAS = (0.3, 0.5, 0.7, 0.85, 1.0)  # multipliers of the clearance-budget bou
 class CostToGo:
     """A lower bound of the cost from a state to the goal: h(cell, c_o) = max(base, max_k D_k - s_k M).
 
-    base: `leader_cost_to_go`'s grid Dijkstra (edge cost w_L L + lambda_2 a_q exp(-a_q L)).
+    base: `leader_cost_to_go`'s grid Dijkstra (edge cost w_L L + lambda_2 min(a_q exp(-a_q L), exp(-L))).
 
     The clearance budget (the rest): g_o of an edge is a e^{-a m} with m = mean(c - c^P), and along
     any path the m telescope: their sum is mean(c at the end) - mean(c now) <= M = c_goal - mean(c
@@ -405,8 +405,9 @@ def leader_cost_to_go(
     bounds); an edge is open when both its cells are, a relaxation of the formation problem (a
     feasible formation path moves its leader along such cells).
 
-    Edge cost into cell q: w_L L + lambda_2 a_q exp(-a_q L), with a_q = (o_s - min(c_leader(q), o_s))/o_s.
-    Since min c_o <= the leader's clearance, a >= a_q; and a exp(-a m) grows with a while a m < 1.
+    Edge cost into cell q: w_L L + lambda_2 min(a_q exp(-a_q L), exp(-L)), with a_q = (o_s -
+    min(c_leader(q), o_s))/o_s. Since min c_o <= the leader's clearance, a is in [a_q, 1], where
+    a exp(-a L) is least at an end (it grows while a L < 1, then falls).
     Decision: m = mean(c - c^P) <= L holds when every robot moves at most L (all free-space edges);
     an edge whose followers travel further while re-settling can cost less, so A* is then
     bounded-suboptimal rather than exact. Cells that cannot reach the goal are absent.
@@ -452,7 +453,9 @@ def leader_cost_to_go(
     free_grid = free.reshape(nx, ny)
     near_goal = (np.linalg.norm(pts - goal, axis=1) <= tol).reshape(nx, ny) & free_grid
     w_o = weights.obstacle
-    base_into = tuple(w_o * a_cell * np.exp(-a_cell * res * f) for f in (1.0, math.sqrt(2)))
+    # a e^{-a L} is unimodal in a (it falls once a L > 1, as for diagonal moves with a near 1): over
+    # a in [a_q, 1] its least value is at an end
+    base_into = tuple(w_o * np.minimum(a_cell * np.exp(-a_cell * res * f), math.exp(-res * f)) for f in (1.0, math.sqrt(2)))
     dists = [_backward_dijkstra(free_grid, near_goal, res, weights.length, base_into)]
     slopes: list[float] = []
     c_goal = o_s

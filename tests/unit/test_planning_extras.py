@@ -207,3 +207,10 @@ def test_the_least_follower_clearance_bound_is_above_the_slots_true_clearance(se
     true = world.clearance((pts[:, None, :] + offsets[None, 1:]).reshape(-1, 2)).reshape(len(pts), -1).min(axis=1)
     assert np.all(ub.ravel() - 0.75 >= true - 1e-9)
     assert np.isfinite(ub).mean() > 0.5  # most cells have their slots on the grid: the bound says something
+
+
+@given(st.floats(0.0, 1.0), st.floats(0.0, 1.0), st.floats(0.1, 3.0))
+def test_the_base_bound_takes_the_least_obstacle_term_over_every_possible_a(a_q, frac, length):
+    # a e^{-a L} is unimodal in a: over [a_q, 1] it is least at an end (for a L > 1 it falls with a)
+    a = a_q + frac * (1.0 - a_q)
+    assert a * math.exp(-a * length) >= min(a_q * math.exp(-a_q * length), math.exp(-length)) - 1e-12
