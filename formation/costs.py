@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,28 +67,36 @@ def edge_cost(
 
 
 def edge_costs(
-    length: Array, x: Array, tau: Array, beta: Array, c_o: Array, c_o_parent: Array, o_s: float, switched: NDArray[np.bool_], w: Weights
+    length: Sequence[float],
+    x: Sequence[Array],
+    tau: Sequence[Array],
+    beta: Sequence[float],
+    c_o: Sequence[Array],
+    c_o_parent: Sequence[Array],
+    o_s: float,
+    switched: Sequence[bool],
+    w: Weights,
 ) -> list[EdgeCost]:
-    """`edge_cost` for M edges of one team size at once: length, beta (M,), x, tau (M, N, 2), c_o,
-    c_o_parent (M, N), switched (M,) (equal to edge_cost edge by edge, to rounding)."""
-    m, n = x.shape[0], x.shape[1]
+    """`edge_cost` for M edges of one team size at once, one entry per edge: x, tau (N, 2), c_o,
+    c_o_parent (N,) (equal to edge_cost edge by edge, to rounding)."""
+    m = len(length)
     if m == 0:
         return []
+    y = np.asarray(x, dtype=float) - np.asarray(tau, dtype=float)  # (M, N, 2)
+    b = np.asarray(beta, dtype=float)
+    n = y.shape[1]
     g_f = np.zeros(m)
     if n >= 2:
-        y = x - tau
         dx = y[:, :, None, 0] - y[:, None, :, 0]
         dy = y[:, :, None, 1] - y[:, None, :, 1]
         e_f = 0.5 * np.sqrt(dx * dx + dy * dy).sum(axis=(1, 2))
-        g_f = np.where(beta > 0, e_f / (n * n * np.where(beta > 0, beta, 1.0)), 0.0)
-    c = np.clip(c_o, 0.0, o_s)
-    cp = np.clip(c_o_parent, 0.0, o_s)
+        g_f = np.where(b > 0, e_f / (n * n * np.where(b > 0, b, 1.0)), 0.0)
+    c = np.clip(np.asarray(c_o, dtype=float), 0.0, o_s)
+    cp = np.clip(np.asarray(c_o_parent, dtype=float), 0.0, o_s)
     a = (o_s - c.min(axis=1)) / o_s
     g_o = a * np.exp(-a * (c - cp).mean(axis=1))
-    return [
-        EdgeCost.of(float(ln), float(gf), float(go), bool(sw), w)
-        for ln, gf, go, sw in zip(length.tolist(), g_f.tolist(), g_o.tolist(), switched.tolist(), strict=True)
-    ]
+    terms = zip(length, g_f.tolist(), g_o.tolist(), switched, strict=True)
+    return [EdgeCost.of(float(ln), gf, go, bool(sw), w) for ln, gf, go, sw in terms]
 
 
 @dataclass(frozen=True)

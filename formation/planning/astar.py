@@ -176,8 +176,8 @@ def _search(
 
     seq = 0
     # heap entries: (f, -g, seq, parent_id, child cell, child variant, evaluated node id or -1); ties go deeper
-    f0_ = h(start, nodes[0].v, h2d.mean_clearance(nodes[0].c_o))
-    heap: list[tuple[float, float, int, int, tuple[int, int], int, int]] = [(f0_, 0.0, 0, -1, (0, 0), nodes[0].v, 0)]
+    f_start = h(start, nodes[0].v, h2d.mean_clearance(nodes[0].c_o))
+    heap: list[tuple[float, float, int, int, tuple[int, int], int, int]] = [(f_start, 0.0, 0, -1, (0, 0), nodes[0].v, 0)]
     expanded = edges = fast = 0
     tree: list[tuple[tuple[float, float], tuple[float, float], str]] = []
 
@@ -208,20 +208,16 @@ def _search(
         edges += len(jobs)
         fast += sum(int(o.fast) for o in outs)
         done = [(j, o) for j, o in zip(jobs, outs, strict=True) if o.ok]
-        costs = (
-            edge_costs(
-                np.array([float(np.linalg.norm(j[4] - nodes[j[0]].p)) for j, _ in done]),
-                np.array([o.x for _, o in done]),
-                np.array([j[6] for j, _ in done]),
-                np.array([variants[j[2]].beta for j, _ in done]),
-                np.array([o.c_o for _, o in done]),
-                np.array([nodes[j[0]].c_o for j, _ in done]),
-                o_s,
-                np.array([j[5] for j, _ in done], dtype=bool),
-                weights,
-            )
-            if done
-            else []
+        costs = edge_costs(
+            [float(np.linalg.norm(j[4] - nodes[j[0]].p)) for j, _ in done],
+            [o.x for _, o in done],
+            [j[6] for j, _ in done],
+            [variants[j[2]].beta for j, _ in done],
+            [o.c_o for _, o in done],
+            [nodes[j[0]].c_o for j, _ in done],
+            o_s,
+            [j[5] for j, _ in done],
+            weights,
         )
         for ((bpid, bcell, bv, bkey, p, _switched, tau), out), e in zip(done, costs, strict=True):
             parent = nodes[bpid]

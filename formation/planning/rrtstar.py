@@ -151,20 +151,16 @@ def plan(
         edges += len(jobs)
         fast += sum(int(o.fast) for o in outs)
         ok = [k for k, o in enumerate(outs) if o.ok]
-        costs = (
-            edge_costs(
-                np.array([float(np.linalg.norm(jobs[k][1] - nodes[jobs[k][0]].p)) for k in ok]),
-                np.array([outs[k].x for k in ok]),
-                np.array([taus[k] for k in ok]),
-                np.array([variants[jobs[k][2]].beta for k in ok]),
-                np.array([outs[k].c_o for k in ok]),
-                np.array([nodes[jobs[k][0]].c_o for k in ok]),
-                o_s,
-                np.array([variants[jobs[k][2]].key != variants[nodes[jobs[k][0]].v].key for k in ok], dtype=bool),
-                weights,
-            )
-            if ok
-            else []
+        costs = edge_costs(
+            [float(np.linalg.norm(jobs[k][1] - nodes[jobs[k][0]].p)) for k in ok],
+            [outs[k].x for k in ok],
+            [taus[k] for k in ok],
+            [variants[jobs[k][2]].beta for k in ok],
+            [outs[k].c_o for k in ok],
+            [nodes[jobs[k][0]].c_o for k in ok],
+            o_s,
+            [variants[jobs[k][2]].key != variants[nodes[jobs[k][0]].v].key for k in ok],
+            weights,
         )
         res: list[tuple[EdgeOutcome, Array, EdgeCost] | None] = [None] * len(jobs)
         for k, e in zip(ok, costs, strict=True):

@@ -60,6 +60,7 @@ def test_edge_costs_of_a_batch_equal_edge_cost_edge_by_edge(seed, n, m):
     length, beta = rng.uniform(0, 2, m), np.where(rng.random(m) < 0.2, 0.0, rng.uniform(0.1, 3, m))
     switched = rng.random(m) < 0.5
     batch = edge_costs(length, x, tau, beta, c, cp, 30.0, switched, w)
+    assert edge_costs([], [], [], [], [], [], 30.0, [], w) == []
     for k in range(m):
         one = edge_cost(float(length[k]), x[k], tau[k], float(beta[k]), c[k], cp[k], 30.0, bool(switched[k]), w)
         assert batch[k].switched == one.switched
