@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -153,22 +154,20 @@ class PredictionCache:
         """The stored outcomes for (key, leader start) pairs, translated there, where no translated
         state would feel an obstacle or the bounds; None elsewhere. Checked and measured together."""
         out: list[EdgeOutcome | None] = [None] * len(queries)
-        found = [(q, self._d[k], origin) for q, (k, origin) in enumerate(queries) if k in self._d]
+        found = [q for q, (k, _) in enumerate(queries) if k in self._d]
         if not found:
             return out
-        w = model.world
-        lo = np.array([origin + e[2] for _, e, origin in found])
-        hi = np.array([origin + e[3] for _, e, origin in found])
-        inside = w.in_bounds(lo) & w.in_bounds(hi)  # the bounds are a box: every state inside iff both corners are
-        sure = inside & w.boxes_clear(lo, hi, model.clear.c_c)
-        keep = [i for i, (_, e, origin) in enumerate(found) if sure[i] or (inside[i] and _free_of_obstacles(origin + e[1], model))]
+        origin = np.array([queries[q][1] for q in found])  # (F, 2)
+        entry = [self._d[queries[q][0]] for q in found]  # (outcome, relative states, their lo, hi)
+        lo, hi = origin + np.array([e[2] for e in entry]), origin + np.array([e[3] for e in entry])
+        keep = np.nonzero(_free_within(lo, hi, lambda i: origin[i] + entry[i][1], model))[0].tolist()
         if not keep:
             return out
-        x1 = np.array([found[i][2] + (found[i][1][0].x - found[i][1][0].states[0][0]) for i in keep])  # (H, N, 2)
+        x1 = np.array([origin[i] + (entry[i][0].x - entry[i][0].states[0][0]) for i in keep])  # (H, N, 2)
         clear = _clearance_rows(x1, model)
         for r, i in enumerate(keep):
-            q, (o, _, _, _), _ = found[i]
-            out[q] = EdgeOutcome(o.ok, o.reason, x1[r], clear[r], o.steps, fast=True)
+            o = entry[i][0]
+            out[found[i]] = EdgeOutcome(o.ok, o.reason, x1[r], clear[r], o.steps, fast=True)
         self.hits += len(keep)
         return out
 
@@ -195,17 +194,25 @@ def _free_of_obstacles(states: Array, model: Model) -> bool:
 
 def _free_of_obstacles_each(points: Array, model: Model) -> NDArray[np.bool_]:
     """`_free_of_obstacles` for M sets of robot positions at once: points (M, K, 2) -> (M,)."""
+    return _free_within(points.min(axis=1), points.max(axis=1), lambda i: points[i], model)
+
+
+def _free_within(lo: Array, hi: Array, points_of: Callable[[int], Array], model: Model) -> NDArray[np.bool_]:
+    """`_free_of_obstacles` for M sets of robot positions, set i given by points_of(i) (..., 2) with
+    its bounding box lo[i], hi[i] (M, 2). The bounds are a box, so a set is inside them iff both
+    corners are; most sets are far from every obstacle, which their bounding box says without
+    measuring a point; the points of the others are measured together."""
     w = model.world
-    lo, hi = points.min(axis=1), points.max(axis=1)
-    ok = w.in_bounds(lo) & w.in_bounds(hi)  # the bounds are a box: all points inside iff both corners are
+    ok = w.in_bounds(lo) & w.in_bounds(hi)
     if w.n_obstacles and ok.any():
         cc = model.clear.c_c
-        # most sets are far from every obstacle: their bounding box says so without measuring a point
         unsure = np.nonzero(ok)[0]
         unsure = unsure[~w.boxes_clear(lo[unsure], hi[unsure], cc)]
         if unsure.size:
-            cl = w.clearance(points[unsure].reshape(-1, 2), cap=cc).reshape(-1, points.shape[1])
-            ok[unsure] = cl.min(axis=1) >= cc
+            sets = [points_of(int(i)).reshape(-1, 2) for i in unsure]
+            cl = w.clearance(np.concatenate(sets), cap=cc)
+            starts = np.cumsum([0] + [len(p) for p in sets[:-1]])
+            ok[unsure] = np.minimum.reduceat(cl, starts) >= cc
     return ok
 
 
@@ -285,9 +292,10 @@ def simulate_edges(
     if allow_fast and not record:
         out = _fast_translations(reqs, model)
     for i, r in enumerate(reqs):
+        if out[i] is not None or cache is None or record:
+            continue
         # a run starting within c_c of an obstacle is never stored, and a stored run never starts there
-        near = w.n_obstacles and float(np.min(np.asarray(r.c_start))) < model.clear.c_c
-        if out[i] is None and cache is not None and not record and not near:
+        if not w.n_obstacles or float(np.min(np.asarray(r.c_start))) >= model.clear.c_c:
             keys[i] = PredictionCache.key(r.x0, r.b, r.tau)
     if keys:
         assert cache is not None
