@@ -407,7 +407,7 @@ class Leader:
             log.info("team is now %s", list(team))
         self.view.set_team(team)
         self.ref = ref
-        self.tracker = Tracker(lead, offs, self.view.model, self.pacing, start_index=start, predicted=predicted_offsets(reply, lead))
+        self.tracker = Tracker(lead, offs, self.view.model, self.pacing, start_index=start, predicted=predicted_offsets(ref))
         self._conflict = None
         self._last_plan_t = self.view.t
         self.bus.put(self.bus.keys.reference, ref, must_arrive=True)

@@ -216,12 +216,14 @@ def reference_from_reply(plan_id: str, revision: int, reply: PlanReply, agents: 
     return Reference(plan_id, revision, agents if agents is not None else tuple(range(n)), wps, float(plan_time))
 
 
-def predicted_offsets(reply: PlanReply, lead: np.ndarray) -> np.ndarray | None:
-    """Where the reply's prediction has every robot at each waypoint, relative to the leader's
-    waypoint lead (W, 2): (W, N, 2), row 0 zero; None for a team of one."""
-    if not reply.waypoints or not reply.waypoints[0].followers:
+def predicted_offsets(ref: Reference) -> np.ndarray | None:
+    """Where the plan's prediction has every robot at each waypoint, relative to the waypoint's
+    leader: (W, N, 2), row 0 zero; None for a team of one or a Reference without the prediction."""
+    n = len(ref.agents)
+    if n < 2 or any(len(w.followers) != n - 1 for w in ref.waypoints):
         return None
-    fol = np.array([w.followers for w in reply.waypoints], dtype=float) - lead[:, None, :]
+    lead = np.array([w.leader for w in ref.waypoints], dtype=float)
+    fol = np.array([w.followers for w in ref.waypoints], dtype=float) - lead[:, None, :]
     return np.concatenate([np.zeros((len(lead), 1, 2)), fol], axis=1)
 
 

@@ -23,7 +23,7 @@ from formation.geometry import World
 from formation.scenario import Scenario
 from formation.shapes import rms_radius
 from protocol.bus import Bus
-from protocol.convert import reference_arrays, to_box
+from protocol.convert import predicted_offsets, reference_arrays, to_box
 from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState
 from world_sim.recording import open_recording, shape_color
 
@@ -73,7 +73,7 @@ class Recorder:
         self.world = sc.world
         self.tau: np.ndarray | None = None
         self.offsets: np.ndarray | None = None
-        self.predicted: np.ndarray | None = None  # the current plan's predicted followers, leader-relative (W, N-1, 2)
+        self.predicted: np.ndarray | None = None  # the current plan's predicted robots, leader-relative (W, N, 2)
         self.tau_predicted: np.ndarray | None = None  # ... at the waypoint the leader heads to
         self.team: tuple[int, ...] = tuple(range(sc.n))  # the current plan's agents
         self._formation = ""
@@ -204,11 +204,10 @@ class Recorder:
         self.rec.log(f"{base}/slots", rr.Points3D([[p[0], p[1], 0.01] for p in slots], colors=colors, radii=0.04))
         self.rec.log("plans/current", rr.LineStrips3D([[[p[0], p[1], 0.06] for p in lead]], colors=[(255, 200, 0)], radii=0.07))
         self.offsets = offs
-        self.predicted = None
-        if offs.shape[1] > 1 and all(len(w.followers) == offs.shape[1] - 1 for w in ref.waypoints):
+        self.predicted = predicted_offsets(ref)
+        if self.predicted is not None:
             # where the planner's prediction has each follower: one path per follower, to hold against its trail
-            fol = np.array([w.followers for w in ref.waypoints], dtype=float)  # (W, N-1, 2)
-            self.predicted = fol - lead[:, None, :]
+            fol = lead[:, None, :] + self.predicted[:, 1:]  # (W, N-1, 2)
             paths = rr.LineStrips3D(
                 [[[p[0], p[1], 0.04] for p in fol[:, i]] for i in range(fol.shape[1])],
                 colors=[PREDICTED_COLOR],
@@ -239,7 +238,7 @@ class Recorder:
         if self.offsets is not None:
             i = min(st.waypoint, len(self.offsets) - 1)
             self.tau = self.offsets[i]
-            self.tau_predicted = None if self.predicted is None else self.predicted[i]
+            self.tau_predicted = None if self.predicted is None else self.predicted[i, 1:]
             self._formation = st.formation
         key = (st.state, st.plan_id, st.waypoint)
         if self._status is None or key[1:] != self._status[1:]:

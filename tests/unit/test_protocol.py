@@ -19,6 +19,7 @@ from protocol.convert import (
     MAX_GRID_CELLS,
     RequestError,
     plan_request,
+    predicted_offsets,
     problem_from_request,
     reference_from_reply,
     reply_from_result,
@@ -203,6 +204,9 @@ def test_a_reference_carries_the_predicted_followers_only_when_it_has_them():
     assert [w.followers for w in ref.waypoints] == [w.followers for w in reply.waypoints]
     assert decode_as(encode(ref), Reference) == ref
     assert decode_as(encode(predicted), Reference).waypoints[1].followers == ((0.9, 1.1),)
+    # relative to each waypoint's leader, leader row zero; nothing without the prediction
+    assert np.allclose(predicted_offsets(predicted), [[[0.0, 0.0], [0.0, 1.0]], [[0.0, 0.0], [-0.1, 1.1]]])
+    assert predicted_offsets(plain) is None
 
 
 def test_keys_are_spelled_once_and_parse_back():
