@@ -210,6 +210,34 @@ def formation_fits(p: Array, f: Formation, model: Model) -> bool:
     return not model.world.n_obstacles or float(model.world.clearance(x, cap=model.clear.c_s).min()) >= model.clear.c_s
 
 
+def retract(p: Array, normal: Array, order: Sequence[Formation], model: Model, width: float, step: float) -> tuple[Array, int] | None:
+    """Move a sample where a formation fits: over the shifts p + s normal, |s| <= width, the first
+    formation of `order` that fits (every robot in bounds, clearance >= c_s) at some shift, placed
+    at the shift where its least clearance min(c, c_c) is largest, the smallest |s| among equals
+    (beyond c_c the controller's obstacle term is off, so more room changes nothing). Returns
+    (position, index in order) or None when no formation fits anywhere on the segment.
+
+    A retraction in the sense of Zhang & Manocha (2008): samples that land in an obstacle band of
+    a narrow passage are pulled across to its middle instead of being thrown away, which is what
+    lets a tree enter a passage only a little wider than its formation."""
+    k = max(0, math.floor(width / step + 1e-9))
+    s = step * np.arange(-k, k + 1, dtype=float)
+    s = s[np.argsort(np.abs(s), kind="stable")]  # the smallest shift first among ties
+    pts = np.asarray(p, dtype=float)[None] + s[:, None] * np.asarray(normal, dtype=float)[None]  # (S, 2)
+    c_s, c_c = model.clear.c_s, model.clear.c_c
+    for fi, f in enumerate(order):
+        slots = pts[:, None, :] + f.offsets[None]  # (S, N, 2)
+        ok = np.nonzero(model.world.in_bounds(slots).all(axis=-1))[0]
+        if not ok.size:
+            continue
+        if not model.world.n_obstacles:
+            return pts[ok[0]], fi
+        least = model.world.clearance(slots[ok].reshape(-1, 2), cap=c_c).reshape(ok.size, -1).min(axis=1)
+        if float(least.max()) >= c_s:
+            return pts[ok[int(np.argmax(least))]], fi
+    return None
+
+
 def initial_state(problem: Problem) -> tuple[Array, Formation, PlanResult | None]:
     """(x0 (N, 2), start formation, None) or a result explaining why start/goal are infeasible."""
     f0 = problem.formation(problem.start_formation)
@@ -313,16 +341,24 @@ class CostToGo:
     near 0) this bound is about three times base's obstacle term.
     """
 
-    table: dict[tuple[int, int], tuple[float, ...]]  # cell -> (base, D_1, ..., D_k)
+    table: list[list[list[float]]]  # [i][j] -> [base, D_1, ..., D_k] of cell origin + (i, j); inf: unreachable
+    origin: tuple[int, int]
     slopes: tuple[float, ...]  # lambda_2 lambda_k
     c_goal: float
     o_s: float
 
-    def __contains__(self, cell: object) -> bool:
-        return cell in self.table
+    def _row(self, cell: tuple[int, int]) -> list[float] | None:
+        i, j = cell[0] - self.origin[0], cell[1] - self.origin[1]
+        if i < 0 or j < 0 or i >= len(self.table) or j >= len(self.table[0]):
+            return None
+        row = self.table[i][j]
+        return row if row[0] < math.inf else None
+
+    def __contains__(self, cell: tuple[int, int]) -> bool:
+        return self._row(cell) is not None
 
     def base(self, cell: tuple[int, int]) -> float:
-        row = self.table.get(cell)
+        row = self._row(cell)
         return math.inf if row is None else row[0]
 
     def mean_clearance(self, c_o: Array) -> float:
@@ -331,14 +367,14 @@ class CostToGo:
 
     def __call__(self, cell: tuple[int, int], mean_c: float) -> float:
         """The bound at `cell` for a state of mean clipped clearance mean_c; inf off the grid."""
-        row = self.table.get(cell)
+        row = self._row(cell)
         if row is None:
             return math.inf
         return row[0] if not self.slopes else max(row[0], self.budget_bound(cell, mean_c))
 
     def budget_bound(self, cell: tuple[int, int], mean_c: float) -> float:
         """The clearance-budget part alone (-inf without it; inf off the grid)."""
-        row = self.table.get(cell)
+        row = self._row(cell)
         if row is None:
             return math.inf
         budget = self.c_goal - mean_c
@@ -471,10 +507,7 @@ def leader_cost_to_go(
                 continue
             dists.append(_backward_dijkstra(free_grid, near_goal, res, weights.length, (w_o * psi, w_o * psi)))
             slopes.append(w_o * lam)
-    stack = np.stack(dists, axis=-1)
-    reached = zip(*np.nonzero(np.isfinite(dists[0])), strict=True)
-    table = {(int(gx[i, j]), int(gy[i, j])): tuple(float(v) for v in stack[i, j]) for i, j in reached}
-    return CostToGo(table, tuple(slopes), c_goal, o_s)
+    return CostToGo(np.stack(dists, axis=-1).tolist(), (ix0, iy0), tuple(slopes), c_goal, o_s)
 
 
 def leader_guide_path(model: Model, start: Array, goal: Array, tol: float, weights: Weights, res: float) -> list[Array]:

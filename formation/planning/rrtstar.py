@@ -3,7 +3,8 @@ Karaman & Frazzoli; Perez et al. 2011).
 
 - Clutter bias: a sample whose leader is free but whose followers collide is stored and re-tried with
   other shapes and smaller scales (pair distances stay above the safety distance); stored samples are
-  re-explored with probability `clutter_bias`.
+  re-explored with probability `clutter_bias`. The re-try moves the sample across the steering
+  direction to where a formation fits (`retract`), so samples beside a narrow passage enter it.
 - Two-direction check: choose-parent simulates Q -> P, rewiring simulates P -> Q. An edge travels in
   the formation of its end node, so with different shapes the two directions differ in feasibility
   and cost, and both are checked.
@@ -21,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formation.costs import CostBreakdown, EdgeCost, edge_costs
+from formation.geometry import sq_norm
 from formation.planning.common import (
     Deadline,
     PlanResult,
@@ -31,12 +33,15 @@ from formation.planning.common import (
     formation_fits,
     initial_state,
     leader_guide_path,
+    retract,
     trace_path,
     verify_path,
 )
 from formation.planning.prediction import EdgeOutcome, EdgeRequest, PredictionCache, assign_slots, simulate_edges
 
 Array = NDArray[np.float64]
+_RETRACT_STEP = 0.05  # m, between the shifts a retraction tries
+_GUIDE_REACH = 0.5  # m: a node this near a guide point has reached it
 
 
 @dataclass(frozen=True)
@@ -46,7 +51,9 @@ class RRTStarOptions:
     formation (a random other shape is tried only where some robot is within switch_clearance of an
     obstacle, as in A*; the clutter bias re-tries shapes anywhere); max_iterations: sample budget;
     stop_at_first: return the first solution; retire_after: failed extensions after which a node
-    is no longer extended (it stays in the tree)."""
+    is no longer extended (it stays in the tree); retract: half-width (m) of the segment across the
+    steering direction on which a sample whose formation does not fit is moved to where one fits
+    (0: re-try the shapes at the sample only)."""
 
     eta: float = 2.0
     goal_bias: float = 0.1
@@ -62,6 +69,7 @@ class RRTStarOptions:
     stop_at_first: bool = False
     informed: bool = True
     progress_every: int = 10
+    retract: float = 0.6
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -75,6 +83,8 @@ class RRTStarOptions:
             raise ValueError(f"guide_bias must be in [0, 1], got {self.guide_bias}")
         if self.goal_bias + self.clutter_bias + self.guide_bias > 1:
             raise ValueError("goal_bias + clutter_bias + guide_bias must not exceed 1")
+        if not (math.isfinite(self.retract) and self.retract >= 0):
+            raise ValueError(f"retract must be finite and >= 0, got {self.retract}")
         if self.scales < 1 or self.max_iterations < 1 or self.max_parent_candidates < 1:
             raise ValueError("scales, max_iterations and max_parent_candidates must be >= 1")
 
@@ -122,11 +132,18 @@ def plan(
         leader_guide_path(model, start, goal, problem.goal_tolerance, weights, options.guide_resolution) if options.guide_bias > 0 else []
     )
 
+    # guide samples go one steer length past the furthest guide point a node has come near (the
+    # tree's frontier along the guide), not anywhere along it: behind the frontier the tree is
+    # already there, further ahead no node can reach in one extension
+    guide_arr = np.array(guide) if guide else np.zeros((0, 2))
+    frontier = [0]
+    ahead = max(1, round(options.eta / options.guide_resolution))
     nodes = [_Node(start, vindex[f0.key], x0, assign_slots(x0, f0.offsets), model.world.clearance(x0), 0.0, -1)]
     pos = np.zeros((2 * options.max_iterations + 1, 2))
     pos[0] = start
     pool: list[Array] = []
     fails: dict[int, int] = {}
+    switched: dict[tuple[int, int], int | None] = {}  # (node, variant) -> the node switched in place there
     resims = 0
     retired: set[int] = set()
     goal_nodes: list[int] = []
@@ -175,6 +192,10 @@ def plan(
         nodes.append(_Node(q, v, out.x, tau, out.c_o, g, parent))
         nodes[parent].children.add(k)
         pos[k] = q
+        if guide:
+            reached = np.nonzero(sq_norm(guide_arr - q) <= _GUIDE_REACH**2)[0]
+            if reached.size:
+                frontier[0] = max(frontier[0], int(reached[-1]))
         return k
 
     extracted: dict[tuple[int, int], tuple[bool, str, list[Waypoint], CostBreakdown]] = {}
@@ -204,6 +225,12 @@ def plan(
                 stack.extend(nodes[n_].children)
         return ok, why, wps, cost
 
+    def failed(i: int) -> None:
+        """Count a failed extension from node i; retire it from extension after retire_after."""
+        fails[i] = fails.get(i, 0) + 1
+        if fails[i] >= options.retire_after and i != 0:
+            pos[i] = np.inf  # a dead end (e.g. wedged in a passage mouth): stop extending it
+
     def best_goal() -> float:
         return min((nodes[i].g for i in goal_nodes), default=math.inf)
 
@@ -215,7 +242,7 @@ def plan(
             p = pool[int(rng.integers(len(pool)))] + rng.normal(0.0, 0.25, 2)
             return p, int(retry_order[int(rng.integers(len(retry_order)))])
         if u < options.goal_bias + options.clutter_bias + options.guide_bias and guide:
-            return guide[int(rng.integers(len(guide)))] + rng.normal(0.0, 0.3, 2), None
+            return guide[min(frontier[0] + ahead, len(guide) - 1)] + rng.normal(0.0, 0.3, 2), None
         c_best = best_goal()
         if options.informed and math.isfinite(c_best):
             c_min = float(np.linalg.norm(goal - start))
@@ -248,16 +275,19 @@ def plan(
             near_clutter = float(nodes[inear].c_o.min()) < options.switch_clearance
             keep = rng.random() < options.keep_shape or not near_clutter
             v_s = nodes[inear].v if keep else int(unit_vs[int(rng.integers(len(unit_vs)))])
-        if not bool(model.world.in_bounds(q[None])[0]) or (
-            model.world.n_obstacles and float(model.world.clearance(q[None])[0]) < model.clear.c_s
-        ):
-            continue  # the leader itself is not free
-        if not formation_fits(q, variants[v_s], model):  # clutter bias
-            if len(pool) < 500:
-                pool.append(q.copy())
-            v_s = next((v for v in retry_order if formation_fits(q, variants[v], model)), None)
-            if v_s is None:
+        if not formation_fits(q, variants[v_s], model):
+            leader_free = bool(model.world.in_bounds(q[None])[0]) and (
+                not model.world.n_obstacles or float(model.world.clearance(q[None])[0]) >= model.clear.c_s
+            )
+            if leader_free and len(pool) < 500:
+                pool.append(q.copy())  # clutter bias: the leader is free, its followers are not
+            order = [v_s, *(v for v in retry_order if v != v_s)]
+            heading = q - nodes[inear].p
+            normal = np.array([-heading[1], heading[0]]) / max(float(np.linalg.norm(heading)), 1e-12)
+            moved = retract(q, normal, [variants[v] for v in order], model, options.retract, _RETRACT_STEP)
+            if moved is None:
                 continue
+            q, v_s = moved[0], order[moved[1]]
         r = min(gamma * math.sqrt(math.log(n + 1) / (n + 1)), options.eta)
         dq = np.linalg.norm(pos[:n] - q, axis=1)
         near = [int(i) for i in np.nonzero(dq <= max(r, 1e-9))[0]]
@@ -276,17 +306,22 @@ def plan(
                 best, best_cost = (i, res), nodes[i].g + res[2].total
         if best is None and v_s != nodes[inear].v and len(nodes) + 2 <= len(pos):
             # switching while driving into clutter fails where switching first succeeds: switch in
-            # place at the nearest node, then move in the new shape
-            res_sw = edge(inear, nodes[inear].p, v_s)
-            if res_sw is not None:
-                mid = add_node(inear, nodes[inear].p, v_s, res_sw[0], res_sw[1], nodes[inear].g + res_sw[2].total)
+            # place at the nearest node, then move in the new shape. The switched node stays in the
+            # tree when the move fails, and later tries re-use it (one node per place and shape)
+            if (inear, v_s) not in switched:
+                res_sw = edge(inear, nodes[inear].p, v_s)
+                switched[(inear, v_s)] = (
+                    None if res_sw is None else add_node(inear, nodes[inear].p, v_s, res_sw[0], res_sw[1], nodes[inear].g + res_sw[2].total)
+                )
+            mid = switched[(inear, v_s)]
+            if mid is not None and math.isfinite(pos[mid, 0]):
                 res_mv = edge(mid, q, v_s)
                 if res_mv is not None:
                     best, best_cost = (mid, res_mv), nodes[mid].g + res_mv[2].total
+                else:
+                    failed(mid)
         if best is None:
-            fails[inear] = fails.get(inear, 0) + 1
-            if fails[inear] >= options.retire_after and inear != 0:
-                pos[inear] = np.inf  # a dead end (e.g. wedged in a passage mouth): stop extending it
+            failed(inear)
             continue
         ip, (out, tau, _) = best
         new = add_node(ip, q, v_s, out, tau, best_cost)

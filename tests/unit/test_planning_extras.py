@@ -1,4 +1,4 @@
-"""Weighted A*, the no-path proof, progress reporting."""
+"""Weighted A*, the no-path proof, progress reporting, the heuristic's bounds, RRT*'s retraction."""
 
 import dataclasses
 import itertools
@@ -12,16 +12,18 @@ from formation.control import Model
 from formation.costs import edge_cost
 from formation.geometry import Box, World
 from formation.params import ControlParams
-from formation.planning import astar
+from formation.planning import astar, rrtstar
 from formation.planning.astar import AStarOptions
 from formation.planning.common import (
     _LAMBDAS,
     TeamShapes,
     _least_follower_clearance,
     _phi,
+    formation_fits,
     leader_can_reach,
     leader_cost_to_go,
     leader_guide_path,
+    retract,
     segment_safe,
 )
 from formation.planning.prediction import simulate_edge
@@ -214,3 +216,53 @@ def test_the_base_bound_takes_the_least_obstacle_term_over_every_possible_a(a_q,
     # a e^{-a L} is unimodal in a: over [a_q, 1] it is least at an end (for a L > 1 it falls with a)
     a = a_q + frac * (1.0 - a_q)
     assert a * math.exp(-a * length) >= min(a_q * math.exp(-a_q * length), math.exp(-length)) - 1e-12
+
+
+def test_a_retraction_pulls_a_sample_into_the_middle_of_a_passage_it_missed():
+    # the paper's passage (y in [18.5, 20.5]): the squeezed rectangle fits with its leader's y in
+    # [19.78, 20.22]; a sample at y = 20.45 is moved across (the normal is the y axis) to the shift
+    # where the rectangle's least clearance is largest, y = 20.0
+    sc = load("narrow_passage")
+    m, lib = sc.model, {f.name: f for f in sc.library}
+    rect, circle = lib["rectangle"], lib["circle"]
+    q = np.array([22.5, 20.45])
+    assert not formation_fits(q, rect, m)
+    moved = retract(q, np.array([0.0, 1.0]), [circle, rect], m, width=0.6, step=0.05)
+    assert moved is not None
+    p, k = moved
+    assert k == 1  # the circle fits nowhere on the segment: the next formation in order
+    assert formation_fits(p, rect, m) and p[0] == q[0]
+    assert abs(p[1] - 20.0) < 0.026
+    # too far out for the window: nothing fits, and a formation that fits where it stands stays put
+    assert retract(np.array([22.5, 21.5]), np.array([0.0, 1.0]), [rect], m, width=0.6, step=0.05) is None
+    free = np.array([5.0, 20.0])
+    moved = retract(free, np.array([0.0, 1.0]), [circle], m, width=0.6, step=0.05)
+    assert moved is not None and np.array_equal(moved[0], free) and moved[1] == 0
+
+
+@given(x=st.floats(1.0, 35.0), y=st.floats(10.0, 29.0), ang=st.floats(0.0, 2 * math.pi))
+@settings(max_examples=60, deadline=None)
+def test_a_retracted_sample_is_where_its_formation_fits(x, y, ang):
+    sc = load("narrow_passage")
+    m = sc.model
+    moved = retract(np.array([x, y]), np.array([math.cos(ang), math.sin(ang)]), sc.library, m, width=0.6, step=0.05)
+    if moved is not None:
+        p, k = moved
+        assert formation_fits(p, sc.library[k], m)
+        assert np.linalg.norm(p - (x, y)) <= 0.6 + 1e-9
+        assert all(not formation_fits(p2, f, m) for f in sc.library[:k] for p2 in _shifts((x, y), ang))
+
+
+def _shifts(p: tuple[float, float], ang: float) -> list[np.ndarray]:
+    return [np.asarray(p) + s * np.array([math.cos(ang), math.sin(ang)]) for s in np.arange(-0.6, 0.6 + 1e-9, 0.05)]
+
+
+def test_rrtstar_enters_the_narrow_passage_for_every_seed():
+    """Before retraction and the frontier guide, seed 4 drew 600 samples without entering the
+    passage: samples landed in the walls' band beside it and the nearest nodes at its mouth
+    collected copies of the same switched-in-place node."""
+    sc = load("narrow_passage")
+    for seed in range(5):
+        r = rrtstar.plan(sc.problem(), dataclasses.replace(sc.planner.rrtstar, seed=seed, stop_at_first=True))
+        assert r.status == "ok", (seed, r.message)
+        assert r.stats.iterations < 300, (seed, r.stats.iterations)
