@@ -91,12 +91,14 @@ def bench_narrow_passage(repeats: int) -> None:
     same = "the same plan" if abs(r_w.cost.total - r_f.cost.total) < 1e-6 else f"cost {r_w.cost.total:.2f} vs {r_f.cost.total:.2f}"
     print(f"A*  weighted (epsilon 1.2): median {t_w:.3f} s ({r_w.stats.nodes_expanded} nodes; {same})   (target: A* <= 1 s)")
     firsts, fails = [], 0
-    lead_firsts = []
+    lead_firsts: list[float] = []
+    samples: list[int] = []
     for seed in range(repeats):
         opts = dataclasses.replace(sc.planner.rrtstar, seed=seed, stop_at_first=True)
         r = rrtstar.plan(sc.problem(), opts, deadline(60))
         if r.ok and r.stats.first_solution_s is not None:
             firsts.append(r.stats.first_solution_s)
+            samples.append(r.stats.iterations)
         else:
             fails += 1
         rl = rrtstar.plan(leader_only(sc.problem()), opts, deadline(60))
@@ -104,6 +106,8 @@ def bench_narrow_passage(repeats: int) -> None:
             lead_firsts.append(rl.stats.first_solution_s)
     med = f"median {statistics.median(firsts):.3f} s (min {min(firsts):.3f}, max {max(firsts):.3f})" if firsts else "no solution"
     print(f"RRT* formation-aware first solution: {med} over seeds 0..{repeats - 1}")
+    if samples:
+        print(f"     median {statistics.median(samples):g} samples to it (min {min(samples)}, max {max(samples)})")
     print(f"     {fails} seed(s) without a solution in {sc.planner.rrtstar.max_iterations} samples")
     if lead_firsts:
         print(f"RRT* leader-only first solution:     median {statistics.median(lead_firsts):.3f} s   (target: RRT* first solution <= 2 s)")
