@@ -220,6 +220,8 @@ def retract(p: Array, normal: Array, order: Sequence[Formation], model: Model, w
     A retraction in the sense of Zhang & Manocha (2008): samples that land in an obstacle band of
     a narrow passage are pulled across to its middle instead of being thrown away, which is what
     lets a tree enter a passage only a little wider than its formation."""
+    if not step > 0:
+        raise ValueError(f"retract: step must be > 0, got {step}")
     k = max(0, math.floor(width / step + 1e-9))
     s = step * np.arange(-k, k + 1, dtype=float)
     s = s[np.argsort(np.abs(s), kind="stable")]  # the smallest shift first among ties
@@ -348,7 +350,7 @@ class CostToGo:
     o_s: float
 
     def _row(self, cell: tuple[int, int]) -> list[float] | None:
-        i, j = cell[0] - self.origin[0], cell[1] - self.origin[1]
+        i, j = int(cell[0]) - self.origin[0], int(cell[1]) - self.origin[1]  # numpy 1.x's round gives floats
         if i < 0 or j < 0 or i >= len(self.table) or j >= len(self.table[0]):
             return None
         row = self.table[i][j]

@@ -53,7 +53,8 @@ class RRTStarOptions:
     stop_at_first: return the first solution; retire_after: failed extensions after which a node
     is no longer extended (it stays in the tree); retract: half-width (m) of the segment across the
     steering direction on which a sample whose formation does not fit is moved to where one fits
-    (0: re-try the shapes at the sample only)."""
+    (0: re-try the shapes at the sample only; this turns off the retraction alone, not the
+    frontier guide or the re-use of nodes switched in place)."""
 
     eta: float = 2.0
     goal_bias: float = 0.1
@@ -143,7 +144,8 @@ def plan(
     pos[0] = start
     pool: list[Array] = []
     fails: dict[int, int] = {}
-    switched: dict[tuple[int, int], int | None] = {}  # (node, variant) -> the node switched in place there
+    switched: dict[tuple[int, int], int] = {}  # (node, variant) -> the node switched in place there
+    place: dict[int, int] = {}  # a node switched in place -> the node whose place it shares
     resims = 0
     retired: set[int] = set()
     goal_nodes: list[int] = []
@@ -193,9 +195,12 @@ def plan(
         nodes[parent].children.add(k)
         pos[k] = q
         if guide:
-            reached = np.nonzero(sq_norm(guide_arr - q) <= _GUIDE_REACH**2)[0]
+            # only up to two steps ahead: where the guide comes back along the other side of a thin
+            # wall, a node can be near a point far ahead that the tree has not reached
+            lo, hi = frontier[0], min(len(guide), frontier[0] + 2 * ahead + 1)
+            reached = np.nonzero(sq_norm(guide_arr[lo:hi] - q) <= _GUIDE_REACH**2)[0]
             if reached.size:
-                frontier[0] = max(frontier[0], int(reached[-1]))
+                frontier[0] = lo + int(reached[-1])
         return k
 
     extracted: dict[tuple[int, int], tuple[bool, str, list[Waypoint], CostBreakdown]] = {}
@@ -307,13 +312,15 @@ def plan(
         if best is None and v_s != nodes[inear].v and len(nodes) + 2 <= len(pos):
             # switching while driving into clutter fails where switching first succeeds: switch in
             # place at the nearest node, then move in the new shape. The switched node stays in the
-            # tree when the move fails, and later tries re-use it (one node per place and shape)
-            if (inear, v_s) not in switched:
+            # tree when the move fails, and later tries re-use it: one node per place and shape
+            # (a failed switch is tried again: the node's state may change by rewiring)
+            origin = place.get(inear, inear)
+            mid = switched.get((origin, v_s))
+            if mid is None and v_s != nodes[origin].v:
                 res_sw = edge(inear, nodes[inear].p, v_s)
-                switched[(inear, v_s)] = (
-                    None if res_sw is None else add_node(inear, nodes[inear].p, v_s, res_sw[0], res_sw[1], nodes[inear].g + res_sw[2].total)
-                )
-            mid = switched[(inear, v_s)]
+                if res_sw is not None:
+                    mid = add_node(inear, nodes[inear].p, v_s, res_sw[0], res_sw[1], nodes[inear].g + res_sw[2].total)
+                    switched[(origin, v_s)], place[mid] = mid, origin
             if mid is not None and math.isfinite(pos[mid, 0]):
                 res_mv = edge(mid, q, v_s)
                 if res_mv is not None:

@@ -233,7 +233,7 @@ def test_a_retraction_pulls_a_sample_into_the_middle_of_a_passage_it_missed():
     assert k == 1  # the circle fits nowhere on the segment: the next formation in order
     assert formation_fits(p, rect, m) and p[0] == q[0]
     assert abs(p[1] - 20.0) < 0.026
-    # too far out for the window: nothing fits, and a formation that fits where it stands stays put
+    # too far out for the window: nothing fits; in free space a formation that fits stays put
     assert retract(np.array([22.5, 21.5]), np.array([0.0, 1.0]), [rect], m, width=0.6, step=0.05) is None
     free = np.array([5.0, 20.0])
     moved = retract(free, np.array([0.0, 1.0]), [circle], m, width=0.6, step=0.05)
@@ -252,17 +252,24 @@ def test_a_retracted_sample_is_where_its_formation_fits(x, y, ang):
         assert np.linalg.norm(p - (x, y)) <= 0.6 + 1e-9
         assert all(not formation_fits(p2, f, m) for f in sc.library[:k] for p2 in _shifts((x, y), ang))
 
+        # ... at the shift with the most room (clearance counted up to c_c) among those where it fits
+        def room(q: np.ndarray) -> float:
+            return float(m.world.clearance(q[None] + sc.library[k].offsets, cap=m.clear.c_c).min())
+
+        assert all(room(p) >= room(p2) - 1e-9 for p2 in _shifts((x, y), ang) if formation_fits(p2, sc.library[k], m))
+
 
 def _shifts(p: tuple[float, float], ang: float) -> list[np.ndarray]:
     return [np.asarray(p) + s * np.array([math.cos(ang), math.sin(ang)]) for s in np.arange(-0.6, 0.6 + 1e-9, 0.05)]
 
 
 def test_rrtstar_enters_the_narrow_passage_for_every_seed():
-    """Before retraction and the frontier guide, seed 4 drew 600 samples without entering the
-    passage: samples landed in the walls' band beside it and the nearest nodes at its mouth
-    collected copies of the same switched-in-place node."""
+    """Seed 4 used to draw 600 samples without entering the passage: every failed switch in place
+    at the mouth added another copy of the same node, and each copy took five failed extensions
+    before it was retired. Seeds 0 and 2 took 172 and 245 samples with the guide samples spread
+    along the whole guide (now 30-84)."""
     sc = load("narrow_passage")
     for seed in range(5):
         r = rrtstar.plan(sc.problem(), dataclasses.replace(sc.planner.rrtstar, seed=seed, stop_at_first=True))
         assert r.status == "ok", (seed, r.message)
-        assert r.stats.iterations < 300, (seed, r.stats.iterations)
+        assert r.stats.iterations < 150, (seed, r.stats.iterations)
