@@ -129,15 +129,13 @@ def plan(
     gamma = 1.1 * math.sqrt(3 * max(area, 1.0) / math.pi)
     o_s = model.safety.o_s
     cache = PredictionCache()
-    guide = (
-        leader_guide_path(model, start, goal, problem.goal_tolerance, weights, options.guide_resolution) if options.guide_bias > 0 else []
-    )
-
     # guide samples go one steer length past the furthest guide point a node has come near (the
     # tree's frontier along the guide), not anywhere along it: behind the frontier the tree is
     # already there, further ahead no node can reach in one extension
-    guide_arr = np.array(guide) if guide else np.zeros((0, 2))
-    frontier = [0]
+    guide = np.zeros((0, 2))
+    if options.guide_bias > 0:
+        guide = np.array(leader_guide_path(model, start, goal, problem.goal_tolerance, weights, options.guide_resolution)).reshape(-1, 2)
+    frontier = 0
     ahead = max(1, round(options.eta / options.guide_resolution))
     nodes = [_Node(start, vindex[f0.key], x0, assign_slots(x0, f0.offsets), model.world.clearance(x0), 0.0, -1)]
     pos = np.zeros((2 * options.max_iterations + 1, 2))
@@ -190,17 +188,17 @@ def plan(
         return edges_from([(i, q, v, tau)])[0]
 
     def add_node(parent: int, q: Array, v: int, out: EdgeOutcome, tau: Array, g: float) -> int:
+        nonlocal frontier
         k = len(nodes)
         nodes.append(_Node(q, v, out.x, tau, out.c_o, g, parent))
         nodes[parent].children.add(k)
         pos[k] = q
-        if guide:
+        if len(guide):
             # only up to two steps ahead: where the guide comes back along the other side of a thin
             # wall, a node can be near a point far ahead that the tree has not reached
-            lo, hi = frontier[0], min(len(guide), frontier[0] + 2 * ahead + 1)
-            reached = np.nonzero(sq_norm(guide_arr[lo:hi] - q) <= _GUIDE_REACH**2)[0]
+            reached = np.nonzero(sq_norm(guide[frontier : frontier + 2 * ahead + 1] - q) <= _GUIDE_REACH**2)[0]
             if reached.size:
-                frontier[0] = lo + int(reached[-1])
+                frontier += int(reached[-1])
         return k
 
     extracted: dict[tuple[int, int], tuple[bool, str, list[Waypoint], CostBreakdown]] = {}
@@ -246,8 +244,8 @@ def plan(
         if u < options.goal_bias + options.clutter_bias and pool:
             p = pool[int(rng.integers(len(pool)))] + rng.normal(0.0, 0.25, 2)
             return p, int(retry_order[int(rng.integers(len(retry_order)))])
-        if u < options.goal_bias + options.clutter_bias + options.guide_bias and guide:
-            return guide[min(frontier[0] + ahead, len(guide) - 1)] + rng.normal(0.0, 0.3, 2), None
+        if u < options.goal_bias + options.clutter_bias + options.guide_bias and len(guide):
+            return guide[min(frontier + ahead, len(guide) - 1)] + rng.normal(0.0, 0.3, 2), None
         c_best = best_goal()
         if options.informed and math.isfinite(c_best):
             c_min = float(np.linalg.norm(goal - start))
