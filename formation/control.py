@@ -6,7 +6,7 @@ One code path: the follower processes and the planner's prediction both call the
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -160,6 +160,20 @@ def potential(x: Array, tau: Array, model: Model) -> float:
     return v
 
 
+@lru_cache(maxsize=64)
+def _laplacian(n: int, k_f: float, k_n: float) -> Array:
+    """The Laplacian (n, n) of the formation graph of `potential_gradient`: leader edges weighted k_f,
+    follower-follower edges k_n/(n-1) (none for n = 2, where the one follower has no peer)."""
+    w = np.zeros((n, n))
+    w[0, 1:] = w[1:, 0] = k_f
+    if n > 2:
+        w[1:, 1:] = k_n / (n - 1)
+        np.fill_diagonal(w, 0.0)
+    lap = np.diag(w.sum(axis=1)) - w
+    lap.setflags(write=False)
+    return lap
+
+
 Obs = tuple[NDArray[np.intp], Array, Array]  # sparse (robot row, clearance, gradient), see _obstacles
 
 
@@ -176,15 +190,11 @@ def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = Non
     c = model.control
     sf = model.safety
     n = x.shape[-2]
-    y = x - tau
-    grad = np.zeros_like(x)
     if n > 1:
-        e = y[..., 1:, :] - y[..., :1, :]
-        grad[..., 1:, :] += c.k_f * e
-        grad[..., 0, :] -= c.k_f * e.sum(axis=-2)
-        if n > 2 and c.k_n > 0:
-            yf = y[..., 1:, :]
-            grad[..., 1:, :] += c.k_n / (n - 1) * ((n - 1) * yf - yf.sum(axis=-2, keepdims=True))
+        # the formation terms are linear in Y: grad = L (Y - Y_0), L the weighted graph Laplacian
+        # (its rows sum to zero; relative to the leader so rounding does not grow with |Y|)
+        y = x - tau
+        grad = _laplacian(n, c.k_f, c.k_n) @ (y - y[..., :1, :])
         s = pair_sq(x) if sq is None else sq.copy()  # ||X_ij||^2
         r_a = c.r_a_frac * sf.r_s
         idx = np.arange(n)
@@ -192,6 +202,8 @@ def potential_gradient(x: Array, tau: Array, model: Model, obs: Obs | None = Non
         terms = _pair_terms(s, x, model)
         if terms is not None:
             grad += terms
+    else:
+        grad = np.zeros_like(x)
     if model.world.n_obstacles and c.k_o > 0:
         cl = model.clear
         rows, dist, g = obs if obs is not None else _obstacles(x, model, cl.c_c)
@@ -310,14 +322,6 @@ def unsafe_agents(x_new: Array, x_old: Array, model: Model, old: tuple[Array, Ar
     return bad
 
 
-def _inside(x: Array, w: World, margin: float) -> bool:
-    """Is every robot footprint at least `margin` inside the bounds?"""
-    (x0, y0), (x1, y1) = w.bounds
-    hx, hy = w.robot.size[0] / 2 + margin, w.robot.size[1] / 2 + margin
-    px, py = x[..., 0], x[..., 1]
-    return bool(px.min() - hx >= x0 and px.max() + hx <= x1 and py.min() - hy >= y0 and py.max() + hy <= y1)
-
-
 def step_followers(x: Array, tau: Array, model: Model) -> Array:
     """One discrete control step for agents 1..N-1; see `step_with_clearance`."""
     return step_with_clearance(x, tau, model)[0]
@@ -346,7 +350,7 @@ class _StepGuard:
         self.rows = np.nonzero(cf < c_lim)[0] if float(cf.min()) < c_lim else none
         self.c_old = cf[self.rows]
         w = model.world
-        self.inside = _inside(x, w, reach)
+        self.inside = w.all_inside(x, reach)
         self.inb_old = w.in_bounds(x) if not self.inside else None
         self.idle = not self.b.size and not self.rows.size and self.inside
 

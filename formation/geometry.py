@@ -164,6 +164,10 @@ class World:
         p = np.asarray(p)
         return np.all((p >= self._in_lo) & (p <= self._in_hi), axis=-1)
 
+    def all_inside(self, p: Array, margin: float) -> bool:
+        """Is every robot footprint at points p (..., 2) at least `margin` inside the bounds?"""
+        return bool(((p >= self._in_lo + margin) & (p <= self._in_hi - margin)).all())
+
     def clearances(
         self, p: Array, grad: bool = True, only: NDArray[np.intp] | None = None, cap: float | Array | None = None
     ) -> tuple[Array, Array]:
@@ -209,7 +213,7 @@ class World:
             lo, hi = p.min(axis=0), p.max(axis=0)
             mlo, mhi = (self._mlo, self._mhi) if sel is self._all else (self._mlo[sel], self._mhi[sel])
             gap = np.maximum(np.maximum(mlo - hi, lo - mhi), 0.0)
-            top = float(np.max(cap))
+            top = float(cap) if isinstance(cap, float) else float(np.max(cap))
             near = sq_norm(gap) + (self._dz2 if sel is self._all else self._dz2[sel]) if self._any_dz else sq_norm(gap)
             cols = cols[near < top * top]
             if not cols.size:
@@ -287,9 +291,8 @@ class World:
             g = np.zeros(())
             if grad:
                 sgn = np.where(rel >= 0, 1.0, -1.0)
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    g_out = sgn * qp / np.where(out > 0, out, 1.0)[..., None]
-                g_in = sgn * np.where((q[..., 0] >= q[..., 1])[..., None], np.array([1.0, 0.0]), np.array([0.0, 1.0]))
+                g_out = sgn * qp / np.where(out > 0, out, 1.0)[..., None]  # no 0/0: out = 0 divides by 1
+                g_in = sgn * np.where((q[..., 0] >= q[..., 1])[..., None], _E_X, _E_Y)
                 g = np.where((out > 0)[..., None], g_out, g_in)
         else:
             d, g = _polygon_sd(pts, ob, self, grad)
@@ -317,6 +320,9 @@ class World:
         d, _ = self.clearances(p, grad=False, only=only, cap=cap)
         out = d.min(axis=1) if d.shape[1] else np.full(d.shape[0], np.inf)
         return out if cap is None else np.minimum(out, cap)
+
+
+_E_X, _E_Y = np.array([1.0, 0.0]), np.array([0.0, 1.0])
 
 
 def _dot(a: Array, b: Array) -> Array:
@@ -348,8 +354,7 @@ def _polygon_sd(pts: Array, ob: NDArray[np.intp], w: World, grad: bool) -> tuple
     d = np.where(inside, sd_max, d_out)
     g = np.zeros(())
     if grad:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            g_out = diff[q, j] / np.where(d_out > 0, d_out, 1.0)[:, None]
+        g_out = diff[q, j] / np.where(d_out > 0, d_out, 1.0)[:, None]  # no 0/0: d_out = 0 divides by 1
         g = np.where(inside[:, None], normals[q, e], g_out)
     return d, g
 
