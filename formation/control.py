@@ -337,7 +337,7 @@ class _StepGuard:
     def __init__(self, x: Array, sq: Array, clear: Array, reach: float, model: Model) -> None:
         """sq: squared pair distances of x with an inf diagonal; clear: clearances of x, exact below
         c_s + reach."""
-        self.model = model
+        self.model, self.reach = model, reach
         self.shape = x.shape[:-1]
         n = self.n = x.shape[-2]
         flat = sq.reshape(-1, n, n)
@@ -371,8 +371,35 @@ class _StepGuard:
             out |= ~model.world.in_bounds(trial) & self.inb_old
         return out
 
+    def pairs_ok(self, x: Array, new: Array) -> NDArray[np.bool_]:
+        """Per team (the leading axes): is every pair of `new` (a step of at most `reach` per robot
+        from x) at least pair_min apart and closer than r_s? Only the pairs the guard visits can end
+        below pair_min; a pair can reach r_s only in a team whose robots are within r_s/2 - reach of
+        its leader no more (the same test as `prediction._pairs_ok`, tested equal)."""
+        model, n = self.model, self.n
+        ok = np.ones(int(np.prod(self.shape[:-1])), dtype=bool)
+        if n < 2:
+            return ok.reshape(self.shape[:-1])
+        if self.b.size:
+            nf = new.reshape(-1, n, 2)
+            dn = np.sqrt(sq_norm(nf[self.b, self.i] - nf[self.b, self.j]))
+            ok[self.b[dn < model.pair_min - 1e-12]] = False
+        r_s = model.safety.r_s
+        xf = x.reshape(-1, n, 2)
+        rad = np.sqrt(sq_norm(xf - xf[:, :1]).max(axis=1))
+        wide = np.nonzero(2 * (rad + self.reach) >= r_s)[0]
+        if wide.size:
+            ok[wide] &= pair_sq(new.reshape(-1, n, 2)[wide]).max(axis=(1, 2)) < r_s * r_s
+        return ok.reshape(self.shape[:-1])
+
 
 def step_with_clearance(x: Array, tau: Array, model: Model, far: NDArray[np.bool_] | None = None) -> tuple[Array, Array]:
+    """One discrete control step for agents 1..N-1 and the clearances of x; see `step_checked`."""
+    new, clear, _ = step_checked(x, tau, model, far)
+    return new, clear
+
+
+def step_checked(x: Array, tau: Array, model: Model, far: NDArray[np.bool_] | None = None) -> tuple[Array, Array, NDArray[np.bool_]]:
     """One discrete control step for agents 1..N-1 (the leader, row 0, is held where it is);
     x, tau (..., N, 2), leading axes are independent teams.
 
@@ -384,6 +411,10 @@ def step_with_clearance(x: Array, tau: Array, model: Model, far: NDArray[np.bool
 
     far (..., N): robots the caller knows to be at least `model.obstacle_reach` from every obstacle
     (from a lower bound on their clearance); they are not measured, which changes nothing.
+
+    Also returns, per team (the leading axes), whether every pair of the new positions is at least
+    the pair safety distance apart and closer than r_s (the prediction's check after each step,
+    from the pairs the step already looked at).
     """
     w = model.world
     # exact pruning: an obstacle farther than c_c + one step from a robot neither pushes it (barrier
@@ -399,7 +430,8 @@ def step_with_clearance(x: Array, tau: Array, model: Model, far: NDArray[np.bool
     # is longer than max_move
     guard = _StepGuard(x, sq, clear, model.max_move, model)
     if guard.idle:  # no trial step can reach a limit
-        return x + dt * u, clear
+        new = x + dt * u
+        return new, clear, guard.pairs_ok(x, new)
     h = np.full(x.shape[:-1], dt)
     h[..., 0] = 0.0
     halvings = np.zeros(x.shape[:-1], dtype=int)
@@ -407,9 +439,10 @@ def step_with_clearance(x: Array, tau: Array, model: Model, far: NDArray[np.bool
         trial = x + h[..., None] * u
         bad = guard.unsafe(trial) & (h > 0)
         if not bad.any():
-            return trial, clear
+            return trial, clear, guard.pairs_ok(x, trial)
         halvings[bad] += 1
         h[bad] = np.where(halvings[bad] > model.control.max_backoff, 0.0, h[bad] / 2)
     trial = x + h[..., None] * u
     unresolved = np.any(guard.unsafe(trial) & (h > 0), axis=-1)
-    return np.where(unresolved[..., None, None], x, trial), clear
+    new = np.where(unresolved[..., None, None], x, trial)
+    return new, clear, guard.pairs_ok(x, new)

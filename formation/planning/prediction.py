@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
-from formation.control import Model, pair_sq, step_with_clearance
+from formation.control import Model, pair_sq, step_checked
 from formation.geometry import sq_norm
 from formation.params import ControlParams
 
@@ -475,7 +475,7 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
         if lb is not None:
             lb_idx = lb[idx]
             far = lb_idx >= reach
-        new, c_before = step_with_clearance(before, tau[idx], model, far)
+        new, c_before, pairs_ok = step_checked(before, tau[idx], model, far)
         if lb is not None and far is not None:  # measured clearances are exact below reach
             lb[idx] = np.where(far, lb_idx, np.minimum(c_before, reach)) - move
         for q, e in enumerate(idx.tolist()):
@@ -489,7 +489,6 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
         for e in idx.tolist():
             if active[e] and record[e]:
                 states[e].append(x[e].copy())
-        pairs_ok = _pairs_ok(x[idx], model)
         still = []
         for q, e in enumerate(idx.tolist()):
             if not active[e]:

@@ -13,12 +13,14 @@ from formation.control import (
     pair_sq,
     potential,
     potential_gradient,
+    step_checked,
     step_followers,
     step_with_clearance,
     unsafe_agents,
 )
 from formation.geometry import Box, World
 from formation.params import ControlParams, Safety
+from formation.planning.prediction import _pairs_ok
 from formation.shapes import make
 
 WORLD = World(((0, 0), (30, 30)), (Box("a", (15, 15, 1), (3, 3, 2), 0.4), Box("b", (10, 19, 1), (2, 4, 2))))
@@ -146,6 +148,27 @@ def test_the_step_guard_flags_exactly_the_agents_the_full_check_flags():
         assert np.array_equal(guard.unsafe(trial), want), seed
         flagged += int(want.sum())
     assert flagged > 100  # the scenes do put agents at the limits
+
+
+def test_the_steps_pair_check_equals_the_full_check_of_its_result():
+    # step_checked reports, per team, whether the new positions keep every pair >= pair_min and < r_s,
+    # looking only at the pairs one step can bring below pair_min and at teams wide enough to reach
+    # r_s; it must agree with the check of all pairs. Small r_s makes some teams wide, the leader
+    # placed near followers makes pairs close.
+    model = Model(WORLD, Safety(r_s=4.0))
+    seen = {True: 0, False: 0}
+    for seed in range(150):
+        rng = np.random.default_rng(seed)
+        m, n = int(rng.integers(1, 4)), int(rng.integers(2, 10))
+        x = np.array([5.0, 25.0]) + rng.uniform(-1.2, 1.2, (m, n, 2)) * rng.uniform(0.3, 1.8)
+        tau = rng.uniform(-2.0, 2.0, (m, n, 2))
+        tau[:, 0] = 0.0
+        new, _, ok = step_checked(x, tau, model)
+        want = _pairs_ok(new, model)
+        assert np.array_equal(ok, want), seed
+        for v in want.tolist():
+            seen[v] += 1
+    assert min(seen.values()) > 40, seen  # both outcomes occur often
 
 
 def test_robots_marked_far_are_not_measured_and_the_step_is_unchanged():

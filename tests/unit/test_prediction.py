@@ -117,16 +117,16 @@ def test_skipping_robots_known_to_be_far_from_obstacles_changes_no_prediction(mo
             towards = np.array([15.0, 15.0]) - a  # every other edge heads for the rotated box
             step = 1.5 * towards / np.linalg.norm(towards) if len(reqs) % 2 else rng.uniform(-1.5, 1.5, 2)
             reqs.append(EdgeRequest(x0, a + step, tau, c0))
-    real = prediction.step_with_clearance
+    real = prediction.step_checked
     skipped = []
 
     def counting(x, t, m, far=None):
         skipped.append(0 if far is None else int(far.sum()))
         return real(x, t, m, far)
 
-    monkeypatch.setattr(prediction, "step_with_clearance", counting)
+    monkeypatch.setattr(prediction, "step_checked", counting)
     with_bounds = _simulate(reqs, model, record=[True] * len(reqs), snap=False)
-    monkeypatch.setattr(prediction, "step_with_clearance", lambda x, t, m, far=None: real(x, t, m))
+    monkeypatch.setattr(prediction, "step_checked", lambda x, t, m, far=None: real(x, t, m))
     measured = _simulate(reqs, model, record=[True] * len(reqs), snap=False)
     assert sum(skipped) > 1000  # most robots were skipped most of the time
     assert any(o.ok for o in measured) and not all(o.ok for o in measured)
