@@ -30,7 +30,7 @@ from formation.planning.common import (
     trace_path,
     verify_path,
 )
-from formation.planning.prediction import EdgeRequest, PredictionCache, assign_slots, simulate_edges
+from formation.planning.prediction import EdgeOutcome, EdgePool, EdgeRequest, PredictionCache, assign_slots
 
 Array = NDArray[np.float64]
 _Key = tuple[int, int, int]  # (cell x, cell y, formation variant)
@@ -190,12 +190,19 @@ def _search(
         node = nodes[nid]
         return best_g.get(node.key, math.inf) < node.g - 1e-12 or is_closed(node.key, node.g)
 
-    def evaluate(batch: list[tuple[int, tuple[int, int], int, float]]) -> None:
-        """Predict the lazy edges (parent id, child cell, child variant, lower-bound g) in one batched
-        controller run and queue the children that improve on what is known."""
-        nonlocal edges, fast, seq
-        jobs = []
-        for bpid, bcell, bv, g_lb in batch:
+    pool = EdgePool(model, cache=cache)
+    # edges being predicted: edge number -> (parent id, child cell, child variant, child key, leader
+    # target, switched, offsets), and the lower bound of each one's f (the A* order counts them)
+    jobs: dict[int, tuple[int, tuple[int, int], int, _Key, Array, bool, Array]] = {}
+    running: dict[int, float] = {}
+    submitted = 0
+
+    def submit(batch: list[tuple[int, tuple[int, int], int, float, float]]) -> None:
+        """Start predicting the lazy edges (parent id, child cell, child variant, lower-bound g and f);
+        the batched run takes them in at its next step, and those answered at once are queued now."""
+        nonlocal edges, submitted
+        new = []
+        for bpid, bcell, bv, g_lb, f_lb in batch:
             bkey = (bcell[0], bcell[1], bv)
             parent = nodes[bpid]
             if is_closed(bkey, g_lb) or (parent.key, bkey) in blocked:
@@ -203,11 +210,26 @@ def _search(
             p = start + res * np.array(bcell, dtype=float)
             switched = bv != parent.v
             tau = assign_slots(parent.x, variants[bv].offsets) if switched else parent.tau
-            jobs.append((bpid, bcell, bv, bkey, p, switched, tau))
-        outs = simulate_edges([EdgeRequest(nodes[j[0]].x, j[4], j[6], nodes[j[0]].c_o) for j in jobs], model, cache=cache)
-        edges += len(jobs)
-        fast += sum(int(o.fast) for o in outs)
-        done = [(j, o) for j, o in zip(jobs, outs, strict=True) if o.ok]
+            new.append(((bpid, bcell, bv, bkey, p, switched, tau), f_lb))
+        answered = pool.submit([EdgeRequest(nodes[j[0]].x, j[4], j[6], nodes[j[0]].c_o) for j, _ in new])
+        for number, (job, f_lb) in enumerate(new, start=submitted):
+            jobs[number], running[number] = job, f_lb
+        submitted += len(new)
+        edges += len(new)
+        take(answered)
+
+    def take(results: list[tuple[int, EdgeOutcome]]) -> None:
+        """Queue the children of these predicted edges that improve on what is known."""
+        nonlocal fast, seq
+        done = []
+        for number, out in results:
+            job = jobs.pop(number)
+            del running[number]
+            fast += int(out.fast)
+            if out.ok:
+                done.append((job, out))
+        if not done:
+            return
         costs = edge_costs(
             [float(np.linalg.norm(j[4] - nodes[j[0]].p)) for j, _ in done],
             [o.x for _, o in done],
@@ -270,35 +292,48 @@ def _search(
 
     status = None
     goal_id = -1
-    while heap:
+    while heap or running:
         status = deadline.check()
         if status is not None:
             break
         if expanded >= options.max_nodes:
             status = "no_path"
             break
-        f_top, neg_g, _, pid, cell, v, nid = heapq.heappop(heap)
+        # The queue's order counts the edges being predicted at their lower bound f. Nothing within the
+        # window of the least f: step the running edges (one control period; those that end queue
+        # their children). Otherwise go on while they run: the edges that end early, most of them,
+        # let the search go on instead of waiting for the slowest edge in a batch.
+        f_run = min(running.values()) if running else math.inf
+        if not heap or heap[0][0] > f_run + options.batch_window:
+            take(pool.tick())
+            continue
+        top = heapq.heappop(heap)
+        f_top, neg_g, _, pid, cell, v, nid = top
         window = f_top + options.batch_window
-        if nid < 0:  # lazy edges: evaluate this one and the lazy edges right behind it together
+        if nid < 0:  # lazy edges: start this one and the lazy edges right behind it together
             # Evaluating an edge early only costs work, never correctness: expansions still happen in
             # f order. Look past evaluated nodes within a small f window to fill the batch.
             if is_closed((cell[0], cell[1], v), -neg_g):
                 continue
-            batch = [(pid, cell, v, -neg_g)]
+            batch = [(pid, cell, v, -neg_g, f_top)]
             stash = []
             while heap and len(batch) < options.batch and heap[0][0] <= window:
                 entry = heapq.heappop(heap)
                 if entry[6] < 0:
-                    batch.append((entry[3], entry[4], entry[5], -entry[1]))
+                    batch.append((entry[3], entry[4], entry[5], -entry[1], entry[0]))
                 else:
                     stash.append(entry)
             for entry in stash:
                 heapq.heappush(heap, entry)
-            evaluate(batch)
+            submit(batch)
             continue
         if stale(nid):
             continue
         if is_goal(nodes[nid]):  # the goal is accepted only as the minimum of the queue
+            if f_top > f_run:  # an edge being predicted may still lead somewhere cheaper
+                heapq.heappush(heap, top)
+                take(pool.tick())
+                continue
             goal_id = nid
             break
         # Expand the evaluated nodes within the window together (up to expand_batch), so their lazy

@@ -277,45 +277,87 @@ def simulate_edges(
     allow_fast permits the closed-form translation and the cache; snap (default: allow_fast and not
     record) completes free-space settling analytically (the last recorded state is then the slots).
     """
-    w = model.world
-    snap = (allow_fast and not record) if snap is None else snap
-    if model.control.mode != "barrier":
-        # the shortcuts are proven for the gradient law only (a CBF pair constraint can act above d_c)
-        allow_fast, cache, snap = False, None, False
-    out: list[EdgeOutcome | None] = [None] * len(requests)
-    keys: dict[int, bytes] = {}
-    reqs = []
-    for r in requests:
-        x = np.array(r.x0, dtype=float)
-        c_start = w.clearance(x) if r.c_start is None else r.c_start
-        reqs.append(EdgeRequest(x, np.asarray(r.b, dtype=float), np.asarray(r.tau, dtype=float), c_start))
-    if allow_fast and not record:
-        out = _fast_translations(reqs, model)
-    for i, r in enumerate(reqs):
-        if out[i] is not None or cache is None or record:
-            continue
-        # a run starting within c_c of an obstacle is never stored, and a stored run never starts there
-        if not w.n_obstacles or float(np.min(np.asarray(r.c_start))) >= model.clear.c_c:
-            keys[i] = PredictionCache.key(r.x0, r.b, r.tau)
-    if keys:
-        assert cache is not None
-        for i, hit in zip(keys, cache.lookup_many([(k, reqs[i].x0[0].copy()) for i, k in keys.items()], model), strict=True):
-            out[i] = hit
-    todo = [i for i in range(len(reqs)) if out[i] is None]
-    if todo:
-        doomed = _doomed([reqs[i] for i in todo], model)
-        for i, why in zip(todo, doomed, strict=True):
-            if why is not None:
-                out[i] = EdgeOutcome(False, why, reqs[i].x0.copy(), reqs[i].c_start, 0, cacheable=False)  # type: ignore[arg-type]
-        todo = [i for i, why in zip(todo, doomed, strict=True) if why is None]
-    if todo:
-        sims = _simulate([reqs[i] for i in todo], model, [record or i in keys for i in todo], snap=snap)
-        for i, o in zip(todo, sims, strict=True):
-            if cache is not None and i in keys:
-                cache.store(keys[i], o, model, o.x[0] + reqs[i].tau)
+    pool = EdgePool(model, record=record, allow_fast=allow_fast, cache=cache, snap=snap)
+    done = dict(pool.submit(requests))
+    while pool.running:
+        done.update(pool.tick())
+    return [done[i] for i in range(len(requests))]
+
+
+class EdgePool:
+    """Edge predictions (`simulate_edges`, with its options) that run while the caller goes on, and
+    that new edges join while others run: `submit` answers at once what needs no controller (the
+    closed form, the cache, an edge certain to fail) and starts the rest; `tick` advances every
+    running edge by one control period and returns those that ended. An edge's outcome is the same
+    whenever it starts (see `_Run`). Edges are numbered in submission order, from 0."""
+
+    def __init__(
+        self, model: Model, *, record: bool = False, allow_fast: bool = True, cache: PredictionCache | None = None, snap: bool | None = None
+    ) -> None:
+        snap = (allow_fast and not record) if snap is None else snap
+        if model.control.mode != "barrier":
+            # the shortcuts are proven for the gradient law only (a CBF pair constraint can act above d_c)
+            allow_fast, cache, snap = False, None, False
+        self.model, self.record, self.allow_fast, self.cache = model, record, allow_fast, cache
+        self._run = _Run(model, snap)
+        self._ids: list[int] = []  # run index -> edge number
+        self._keys: dict[int, bytes] = {}  # run index -> cache key
+        self._count = 0
+
+    @property
+    def running(self) -> int:
+        return self._run.running
+
+    def submit(self, requests: list[EdgeRequest]) -> list[tuple[int, EdgeOutcome]]:
+        """Number these edges and start them; returns (number, outcome) of those answered now."""
+        model, w, cache, record = self.model, self.model.world, self.cache, self.record
+        first = self._count
+        self._count += len(requests)
+        out: list[EdgeOutcome | None] = [None] * len(requests)
+        keys: dict[int, bytes] = {}
+        reqs = []
+        for r in requests:
+            x = np.array(r.x0, dtype=float)
+            c_start = w.clearance(x) if r.c_start is None else r.c_start
+            reqs.append(EdgeRequest(x, np.asarray(r.b, dtype=float), np.asarray(r.tau, dtype=float), c_start))
+        if self.allow_fast and not record:
+            out = _fast_translations(reqs, model)
+        for i, r in enumerate(reqs):
+            if out[i] is not None or cache is None or record:
+                continue
+            # a run starting within c_c of an obstacle is never stored, and a stored run never starts there
+            if not w.n_obstacles or float(np.min(np.asarray(r.c_start))) >= model.clear.c_c:
+                keys[i] = PredictionCache.key(r.x0, r.b, r.tau)
+        if keys:
+            assert cache is not None
+            for i, hit in zip(keys, cache.lookup_many([(k, reqs[i].x0[0].copy()) for i, k in keys.items()], model), strict=True):
+                out[i] = hit
+        todo = [i for i in range(len(reqs)) if out[i] is None]
+        if todo:
+            doomed = _doomed([reqs[i] for i in todo], model)
+            for i, why in zip(todo, doomed, strict=True):
+                if why is not None:
+                    out[i] = EdgeOutcome(False, why, reqs[i].x0.copy(), reqs[i].c_start, 0, cacheable=False)  # type: ignore[arg-type]
+            todo = [i for i, why in zip(todo, doomed, strict=True) if why is None]
+        if todo:
+            started = self._run.add([reqs[i] for i in todo], [record or i in keys for i in todo])
+            self._ids += [first + i for i in todo]
+            self._keys.update({r: keys[i] for r, i in zip(started, todo, strict=True) if i in keys})
+        return [(first + i, o) for i, o in enumerate(out) if o is not None]
+
+    def tick(self) -> list[tuple[int, EdgeOutcome]]:
+        """One control period for every running edge; returns (number, outcome) of those that ended."""
+        ended = []
+        for r in self._run.tick():
+            o = self._run.result[r]
+            assert o is not None
+            key = self._keys.pop(r, None)
+            if key is not None and self.cache is not None:
+                self.cache.store(key, o, self.model, o.x[0] + self._run.reqs[r].tau)
                 o = EdgeOutcome(o.ok, o.reason, o.x, o.c_o, o.steps, cacheable=o.cacheable)
-            out[i] = o
-    return [o for o in out if o is not None]
+            self._run.result[r] = None  # handed over: the pool keeps no outcome
+            ended.append((self._ids[r], o))
+        return ended
 
 
 def _doomed(reqs: list[EdgeRequest], model: Model) -> list[str | None]:
@@ -358,63 +400,101 @@ def _doomed(reqs: list[EdgeRequest], model: Model) -> list[str | None]:
     return out
 
 
-def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: bool) -> list[EdgeOutcome]:
-    """The controller run behind `simulate_edges`: every edge follows the same per-edge program
-    (move phase: one leader sub-step and one control step per period; settle phase: stop when
-    settled, when 4 steps bring no 1 % progress, or after the step budget), in lock step.
-    record: per edge, whether its states are kept."""
-    c = model.control
-    w = model.world
-    m = len(reqs)
-    x = np.stack([r.x0 for r in reqs]).astype(float)  # (M, N, 2)
-    tau = np.stack([r.tau for r in reqs])
-    a = x[:, 0].copy()
-    b = np.stack([r.b for r in reqs])
-    length = np.linalg.norm(b - a, axis=1)
-    n_sub = _substeps(length, c)
-    cs = model.clear.c_s
-    states: list[list[Array]] = [[x[e].copy()] if record[e] else [] for e in range(m)]
-    result: list[EdgeOutcome | None] = [None] * m
-    active = np.ones(m, dtype=bool)
-    steps = np.zeros(m, dtype=int)
-    k = np.zeros(m, dtype=int)  # move sub-step counter
-    settle = n_sub == 0  # phase flag
-    j = np.zeros(m, dtype=int)  # settle iterations done
-    budget = np.zeros(m, dtype=int)
-    best = np.zeros(m)
-    since = np.zeros(m, dtype=int)
-    # lower bounds of the robots' clearances at x: clearance is 1-Lipschitz and no robot moves more
-    # than max_move between two control steps (a trial step, or the leader's sub-step of at most
-    # v_leader dt <= step_max); a robot whose bound reaches obstacle_reach is not measured
-    reach, move = model.obstacle_reach, model.max_move
-    # (the first step comes after the leader's first sub-step)
-    lb = np.stack([np.asarray(r.c_start, dtype=float) for r in reqs]) - move if w.n_obstacles else None
+class _Run:
+    """The controller run behind `simulate_edges` and `EdgePool`: every edge follows the same per-edge
+    program (move phase: one leader sub-step and one control step per period; settle phase: stop
+    when settled, when 4 steps bring no 1 % progress, or after the step budget), all in lock step.
+    Edges may join while others run: a batched step steps each edge as a run of its own would, so
+    when an edge starts changes nothing in its outcome. All edges have one team size."""
 
-    def slot_err(e: NDArray[np.intp]) -> Array:
-        return np.max(np.linalg.norm(x[e] - (x[e, :1] + tau[e]), axis=-1), axis=-1)
+    def __init__(self, model: Model, snap: bool) -> None:
+        self.model, self.snap = model, snap
+        self.reqs: list[EdgeRequest] = []
+        self.record: list[bool] = []
+        self.states: list[list[Array]] = []
+        self.result: list[EdgeOutcome | None] = []
+        n = 0
+        self.x = np.zeros((0, n, 2))  # (M, N, 2), reshaped by the first add
+        self.tau = np.zeros((0, n, 2))
+        self.a = self.b = np.zeros((0, 2))
+        self.n_sub = self.steps = self.k = self.j = self.budget = self.since = np.zeros(0, dtype=int)
+        self.active = self.settle = np.zeros(0, dtype=bool)
+        self.best = np.zeros(0)
+        # lower bounds of the robots' clearances at x: clearance is 1-Lipschitz and no robot moves more
+        # than max_move between two control steps (a trial step, or the leader's sub-step of at most
+        # v_leader dt <= step_max); a robot whose bound reaches obstacle_reach is not measured
+        self.lb: Array | None = np.zeros((0, n)) if model.world.n_obstacles else None
 
-    def enter_settle(e: NDArray[np.intp]) -> None:
-        err0 = slot_err(e)
-        budget[e] = c.settle_steps + 2 * np.ceil(err0 / c.step_max).astype(int)
-        best[e] = err0
-        since[e] = 0
-        j[e] = 0
-        settle[e] = True
+    @property
+    def running(self) -> int:
+        return int(np.count_nonzero(self.active))
 
-    def fail(e: int, reason: str, cacheable: bool = True) -> None:
-        result[e] = EdgeOutcome(False, reason, x[e].copy(), reqs[e].c_start, int(steps[e]), states=states[e], cacheable=cacheable)  # type: ignore[arg-type]
+    def add(self, reqs: list[EdgeRequest], record: list[bool]) -> list[int]:
+        """Start these edges (their c_start known); returns their indices into `result`."""
+        if not reqs:
+            return []
+        first = len(self.reqs)
+        x = np.stack([r.x0 for r in reqs]).astype(float)
+        a, b = x[:, 0].copy(), np.stack([r.b for r in reqs])
+        m = len(reqs)
+        n_sub = _substeps(np.linalg.norm(b - a, axis=1), self.model.control)
+        if not first:
+            self.x = self.tau = np.zeros((0, *x.shape[1:]))
+            if self.lb is not None:
+                self.lb = np.zeros((0, x.shape[1]))
+        self.x = np.concatenate([self.x, x])
+        self.tau = np.concatenate([self.tau, np.stack([r.tau for r in reqs])])
+        self.a, self.b = np.concatenate([self.a, a]), np.concatenate([self.b, b])
+        self.n_sub = np.concatenate([self.n_sub, n_sub])
+        zeros = np.zeros(m, dtype=int)
+        self.steps, self.k, self.j = np.concatenate([self.steps, zeros]), np.concatenate([self.k, zeros]), np.concatenate([self.j, zeros])
+        self.budget, self.since = np.concatenate([self.budget, zeros]), np.concatenate([self.since, zeros])
+        self.best = np.concatenate([self.best, np.zeros(m)])
+        self.active = np.concatenate([self.active, np.ones(m, dtype=bool)])
+        self.settle = np.concatenate([self.settle, n_sub == 0])
+        if self.lb is not None:  # (the first step comes after the leader's first sub-step)
+            c0 = np.stack([np.asarray(r.c_start, dtype=float) for r in reqs])
+            self.lb = np.concatenate([self.lb, c0 - self.model.max_move])
+        self.reqs += reqs
+        self.record += record
+        self.states += [[x[q].copy()] if record[q] else [] for q in range(m)]
+        self.result += [None] * m
+        new = np.arange(first, first + m)
+        if np.any(n_sub == 0):
+            self._enter_settle(new[n_sub == 0])
+        return new.tolist()
 
-    def finish(done: list[int]) -> None:
+    def _slot_err(self, e: NDArray[np.intp]) -> Array:
+        x = self.x[e]
+        return np.sqrt(np.max(sq_norm(x - (x[:, :1] + self.tau[e])), axis=-1))
+
+    def _enter_settle(self, e: NDArray[np.intp]) -> None:
+        c = self.model.control
+        err0 = self._slot_err(e)
+        self.budget[e] = c.settle_steps + 2 * np.ceil(err0 / c.step_max).astype(int)
+        self.best[e] = err0
+        self.since[e] = 0
+        self.j[e] = 0
+        self.settle[e] = True
+
+    def _fail(self, e: int, reason: str, cacheable: bool = True) -> None:
+        c0 = self.reqs[e].c_start
+        assert c0 is not None
+        self.result[e] = EdgeOutcome(False, reason, self.x[e].copy(), c0, int(self.steps[e]), states=self.states[e], cacheable=cacheable)
+        self.active[e] = False
+
+    def _finish(self, done: list[int]) -> None:
         """End the runs `done` (all in one batch: their checks and clearances in one call each)."""
         if not done:
             return
+        model, c = self.model, self.model.control
         e = np.array(done)
-        xe = x[e]
-        slots = xe[:, :1] + tau[e]
-        err = np.max(np.linalg.norm(xe - slots, axis=-1), axis=-1)
+        xe = self.x[e]
+        slots = xe[:, :1] + self.tau[e]
+        err = np.sqrt(np.max(sq_norm(xe - slots), axis=-1))
         pairs = _pairs_ok(xe, model)
         free = np.zeros(e.size, dtype=bool)
-        if snap:
+        if self.snap:
             # Free-space settling completed analytically: with no obstacle or bound in reach, the slots
             # are the potential's only nearby equilibrium (V = 0 there), so the controller converges to them.
             near = err < c.settle_tol
@@ -424,82 +504,96 @@ def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: b
         clear = _clearance_rows(end, model)
         for q, ei in enumerate(done):
             if err[q] > c.stall_tol:
-                fail(ei, f"followers stalled {err[q]:.2f} m from their slots")
+                self._fail(ei, f"followers stalled {err[q]:.2f} m from their slots")
             elif not pairs[q]:
-                fail(ei, "robots closer than the safety distance after settling")
+                self._fail(ei, "robots closer than the safety distance after settling")
             else:
-                if free[q] and record[ei]:
-                    states[ei].append(end[q].copy())
-                result[ei] = EdgeOutcome(True, "", end[q].copy(), clear[q], int(steps[ei]), states=states[ei])
-            active[ei] = False
+                if free[q] and self.record[ei]:
+                    self.states[ei].append(end[q].copy())
+                self.result[ei] = EdgeOutcome(True, "", end[q].copy(), clear[q], int(self.steps[ei]), states=self.states[ei])
+                self.active[ei] = False
 
-    if np.any(settle):
-        enter_settle(np.nonzero(settle)[0])
-    while active.any():
+    def tick(self) -> list[int]:
+        """One control period for every running edge; returns the edges that ended in it."""
+        c, w = self.model.control, self.model.world
+        x, active, settle = self.x, self.active, self.settle
+        before_active = np.nonzero(active)[0]
         stepping: list[int] = []
         mv = np.nonzero(active & ~settle)[0]
         if mv.size:
-            k[mv] += 1
-            lead = a[mv] + (b[mv] - a[mv]) * (k[mv] / n_sub[mv])[:, None]
+            self.k[mv] += 1
+            a, b = self.a[mv], self.b[mv]
+            lead = a + (b - a) * (self.k[mv] / self.n_sub[mv])[:, None]
             inb = w.in_bounds(lead)
             for q, e in enumerate(mv.tolist()):
                 if not inb[q]:
-                    fail(e, f"leader leaves the world bounds at ({lead[q, 0]:.2f}, {lead[q, 1]:.2f})", cacheable=False)
-                    active[e] = False
+                    self._fail(e, f"leader leaves the world bounds at ({lead[q, 0]:.2f}, {lead[q, 1]:.2f})", cacheable=False)
                 else:  # the leader's clearance is checked with the step's own clearances below
                     x[e, 0] = lead[q]
                     stepping.append(int(e))
         st = np.nonzero(active & settle)[0]
         if st.size:
-            err = slot_err(st)
+            err = self._slot_err(st)
             done = []
             for q, e in enumerate(st.tolist()):
-                if j[e] >= budget[e] or err[q] < c.settle_tol:
+                if self.j[e] >= self.budget[e] or err[q] < c.settle_tol:
                     done.append(e)
                     continue
-                if err[q] < best[e] * 0.99:
-                    best[e], since[e] = err[q], 0
+                if err[q] < self.best[e] * 0.99:
+                    self.best[e], self.since[e] = err[q], 0
                 else:
-                    since[e] += 1
-                    if since[e] >= 4:  # no progress for 4 steps: settled (possibly stalled)
+                    self.since[e] += 1
+                    if self.since[e] >= 4:  # no progress for 4 steps: settled (possibly stalled)
                         done.append(e)
                         continue
-                j[e] += 1
+                self.j[e] += 1
                 stepping.append(int(e))
-            finish(done)
-        if not stepping:
-            continue
-        idx = np.array(stepping)
+            self._finish(done)
+        if stepping:
+            self._step(np.array(stepping))
+        return [e for e in before_active.tolist() if not active[e]]
+
+    def _step(self, idx: NDArray[np.intp]) -> None:
+        model, x, active, settle = self.model, self.x, self.active, self.settle
+        cs = model.clear.c_s
         before = x[idx].copy()
         far = None
+        lb = self.lb
         if lb is not None:
             lb_idx = lb[idx]
-            far = lb_idx >= reach
-        new, c_before, pairs_ok = step_checked(before, tau[idx], model, far)
+            far = lb_idx >= model.obstacle_reach
+        new, c_before, pairs_ok = step_checked(before, self.tau[idx], model, far)
         if lb is not None and far is not None:  # measured clearances are exact below reach
-            lb[idx] = np.where(far, lb_idx, np.minimum(c_before, reach)) - move
+            lb[idx] = np.where(far, lb_idx, np.minimum(c_before, model.obstacle_reach)) - model.max_move
         for q, e in enumerate(idx.tolist()):
             if not settle[e] and c_before[q, 0] < cs:
                 lead_e = before[q, 0]
-                fail(e, f"leader within {cs:.3f} m of an obstacle at ({lead_e[0]:.2f}, {lead_e[1]:.2f})", cacheable=False)
-                active[e] = False
+                self._fail(e, f"leader within {cs:.3f} m of an obstacle at ({lead_e[0]:.2f}, {lead_e[1]:.2f})", cacheable=False)
         x[idx] = np.where(active[idx][:, None, None], new, before)
-        steps[idx] += 1
+        self.steps[idx] += 1
         moved = np.max(np.abs(x[idx] - before), axis=(1, 2))
         for e in idx.tolist():
-            if active[e] and record[e]:
-                states[e].append(x[e].copy())
+            if active[e] and self.record[e]:
+                self.states[e].append(x[e].copy())
         still = []
         for q, e in enumerate(idx.tolist()):
             if not active[e]:
                 continue
             if not settle[e]:
                 if not pairs_ok[q]:
-                    fail(e, f"robots closer than {model.pair_min:.3f} m or beyond r_s near ({x[e, 0, 0]:.2f}, {x[e, 0, 1]:.2f})")
-                    active[e] = False
-                elif k[e] >= n_sub[e]:
-                    enter_settle(np.array([e]))
+                    self._fail(e, f"robots closer than {model.pair_min:.3f} m or beyond r_s near ({x[e, 0, 0]:.2f}, {x[e, 0, 1]:.2f})")
+                elif self.k[e] >= self.n_sub[e]:
+                    self._enter_settle(np.array([e]))
             elif moved[q] < 1e-6:
                 still.append(e)
-        finish(still)
-    return [r for r in result if r is not None]
+        self._finish(still)
+
+
+def _simulate(reqs: list[EdgeRequest], model: Model, record: list[bool], snap: bool) -> list[EdgeOutcome]:
+    """Run these edges (their c_start known) to their ends; see `_Run`. record: per edge, whether its
+    states are kept."""
+    run = _Run(model, snap)
+    run.add(reqs, record)
+    while run.running:
+        run.tick()
+    return [r for r in run.result if r is not None]
