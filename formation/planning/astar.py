@@ -44,10 +44,13 @@ _FORMED_TOL = 0.05  # m: followers this close to their slots stand in formation
 class AStarOptions:
     """resolution: grid step (m); scales: scale levels per shape from 1 down to min_scale;
     max_nodes: expansion budget; resim_retries: searches re-run after a failed final pass;
-    batch: lazy edges popped together (within batch_window of the best f) and predicted in one
-    batched controller run; expand_batch: nodes expanded together (within batch_window of the
-    best f), so that their successors share one batched run (a batched controller step costs
-    little more than a single one; nodes closed early are re-opened by a cheaper path);
+    batch: lazy edges popped together (within batch_window of the best f) and started together in
+    the pool of running predictions, one batched controller step per control period for all of
+    them (a batched step costs little more than a single one); the search goes on within
+    batch_window of the least f (counting running edges at their lower bound) while they run, so an
+    edge that ends early is followed up without waiting for the slowest; expand_batch: nodes
+    expanded together (within batch_window of the best f), so that their successors start together
+    (nodes closed early are re-opened by a cheaper path);
     heuristic_weight: epsilon of weighted A* (1 = A*; epsilon > 1 expands fewer states and
     returns a plan costing at most epsilon times the optimum);
     switch_clearance: shape switches are offered where some robot is closer than this (m) to an

@@ -5,7 +5,16 @@ import pytest
 
 from formation.control import Model
 from formation.geometry import Box, World
-from formation.planning.prediction import EdgeRequest, PredictionCache, _doomed, _simulate, assign_slots, simulate_edge
+from formation.planning.prediction import (
+    EdgeOutcome,
+    EdgePool,
+    EdgeRequest,
+    PredictionCache,
+    _doomed,
+    _simulate,
+    assign_slots,
+    simulate_edge,
+)
 from formation.shapes import make
 
 FREE = Model(World(((0, 0), (60, 60)), ()))
@@ -133,3 +142,41 @@ def test_skipping_robots_known_to_be_far_from_obstacles_changes_no_prediction(mo
     for a, b in zip(with_bounds, measured, strict=True):
         assert (a.ok, a.reason, a.steps) == (b.ok, b.reason, b.steps)
         assert np.array_equal(np.stack(a.states), np.stack(b.states))
+
+
+def test_an_edge_comes_out_the_same_whenever_it_joins_the_pool():
+    # The A* search starts edges while others are half-way through their run; each edge's outcome
+    # (status, reason, steps, end state, clearances) must be what predicting it alone gives. Edges
+    # near a rotated box and a bound, with switches of shape, so that runs take different lengths
+    # and some fail; the shortcuts are off so every edge is stepped.
+    world = World(((0, 0), (30, 30)), (Box("a", (15, 15, 1), (3, 3, 2), 0.4), Box("b", (10, 19, 1), (2, 4, 2))))
+    model = Model(world)
+    rng = np.random.default_rng(8)
+    shapes = [make(s, 6, 1.2).offsets for s in ("circle", "line", "column", "wedge")]
+    reqs = []
+    while len(reqs) < 30:
+        a = rng.uniform([7.0, 10.0], [20.0, 29.0])
+        tau0 = shapes[len(reqs) % 4]
+        x0 = a + tau0 + rng.normal(0, 0.05, tau0.shape)
+        c0 = world.clearance(x0)
+        if world.in_bounds(x0).all() and c0.min() >= model.clear.c_s:
+            tau = assign_slots(x0, shapes[(len(reqs) + 1) % 4]) if len(reqs) % 3 == 0 else tau0
+            reqs.append(EdgeRequest(x0, a + rng.uniform(-2.5, 2.5, 2), tau, c0))
+    alone = [simulate_edge(r.x0, r.b, r.tau, model, c_start=r.c_start, allow_fast=False) for r in reqs]
+    pool = EdgePool(model, allow_fast=False)
+    got: dict[int, EdgeOutcome] = {}
+    waves = [reqs[:10], reqs[10:12], reqs[12:25], reqs[25:]]
+    for wave, ticks in zip(waves, (7, 1, 13, 0), strict=True):
+        got.update(pool.submit(wave))
+        for _ in range(ticks):
+            got.update(pool.tick())
+    while pool.running:
+        got.update(pool.tick())
+    assert sorted(got) == list(range(len(reqs)))
+    for i, want in enumerate(alone):
+        o = got[i]
+        assert (o.ok, o.reason, o.steps) == (want.ok, want.reason, want.steps), i
+        assert np.array_equal(o.x, want.x) and np.array_equal(o.c_o, want.c_o), i
+    assert 3 <= sum(not o.ok for o in alone) <= 27  # both outcomes occur
+    assert any(not o.ok and o.steps > 0 for o in alone)  # a run that fails after it started
+    assert len({o.steps for o in alone}) > 5  # runs of many lengths overlap
