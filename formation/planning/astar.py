@@ -46,9 +46,10 @@ class AStarOptions:
     max_nodes: expansion budget; resim_retries: searches re-run after a failed final pass;
     batch: lazy edges popped together (within batch_window of the best f) and started together in
     the pool of running predictions, one batched controller step per control period for all of
-    them (a batched step costs little more than a single one); the search goes on within
-    batch_window of the least f (counting running edges at their lower bound) while they run, so an
-    edge that ends early is followed up without waiting for the slowest; expand_batch: nodes
+    them (a batched step costs little more than a single one); run_window: while edges run, the
+    search goes on with the entries whose f is within run_window of the least lower bound of the
+    running edges' f, so an edge that ends early is followed up without waiting for the slowest
+    (0: strictly in f order; more: more work ahead of the order, fewer control periods); expand_batch: nodes
     expanded together (within batch_window of the best f), so that their successors start together
     (nodes closed early are re-opened by a cheaper path);
     heuristic_weight: epsilon of weighted A* (1 = A*; epsilon > 1 expands fewer states and
@@ -68,10 +69,15 @@ class AStarOptions:
     heuristic_weight: float = 1.0
     batch_window: float = 0.5
     expand_batch: int = 32
+    run_window: float = 0.25
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.resolution) and self.resolution > 0):
             raise ValueError(f"resolution must be finite and > 0, got {self.resolution}")
+        for name in ("batch_window", "run_window"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
         if not (math.isfinite(self.heuristic_weight) and self.heuristic_weight >= 1.0):
             raise ValueError(f"heuristic_weight must be >= 1, got {self.heuristic_weight}")
         if self.scales < 1 or self.max_nodes < 1 or self.batch < 1 or self.expand_batch < 1:
@@ -307,7 +313,7 @@ def _search(
         # their children). Otherwise go on while they run: the edges that end early, most of them,
         # let the search go on instead of waiting for the slowest edge in a batch.
         f_run = min(running.values()) if running else math.inf
-        if not heap or heap[0][0] > f_run + options.batch_window:
+        if not heap or heap[0][0] > f_run + options.run_window:
             take(pool.tick())
             continue
         top = heapq.heappop(heap)

@@ -339,11 +339,30 @@ class EdgePool:
                 if why is not None:
                     out[i] = EdgeOutcome(False, why, reqs[i].x0.copy(), reqs[i].c_start, 0, cacheable=False)  # type: ignore[arg-type]
             todo = [i for i, why in zip(todo, doomed, strict=True) if why is None]
+        if todo and reqs[todo[0]].tau.shape[0] == 1 and self.allow_fast and not record:
+            todo = self._leader_alone(reqs, todo, out)
         if todo:
             started = self._run.add([reqs[i] for i in todo], [record or i in keys for i in todo])
             self._ids += [first + i for i in todo]
             self._keys.update({r: keys[i] for r, i in zip(started, todo, strict=True) if i in keys})
         return [(first + i, o) for i, o in enumerate(out) if o is not None]
+
+    def _leader_alone(self, reqs: list[EdgeRequest], todo: list[int], out: list[EdgeOutcome | None]) -> list[int]:
+        """A leader without followers, closed form: the run steps nobody, and it fails only where a
+        leader sub-step comes within c_s of an obstacle (which `_doomed` has ruled out, from the same
+        positions) or leaves the bounds (impossible between two points inside them: the bounds are a
+        box). So an edge from and to points inside the bounds ends at b after one step per sub-step
+        (tested equal to the run). Returns the edges left to run."""
+        w = self.model.world
+        a = np.stack([reqs[i].x0[0] for i in todo])
+        b = np.stack([reqs[i].b for i in todo])
+        inside = np.nonzero(w.in_bounds(a) & w.in_bounds(b))[0]
+        if inside.size:
+            clear = w.clearance(b[inside])
+            steps = _substeps(np.linalg.norm(b[inside] - a[inside], axis=1), self.model.control)
+            for q, m in enumerate(inside.tolist()):
+                out[todo[m]] = EdgeOutcome(True, "", b[m][None].copy(), clear[q : q + 1], int(steps[q]), fast=True)
+        return [i for m, i in enumerate(todo) if out[i] is None]
 
     def tick(self) -> list[tuple[int, EdgeOutcome]]:
         """One control period for every running edge; returns (number, outcome) of those that ended."""

@@ -14,6 +14,7 @@ from formation.planning.prediction import (
     _simulate,
     assign_slots,
     simulate_edge,
+    simulate_edges,
 )
 from formation.shapes import make
 
@@ -180,3 +181,26 @@ def test_an_edge_comes_out_the_same_whenever_it_joins_the_pool():
     assert 3 <= sum(not o.ok for o in alone) <= 27  # both outcomes occur
     assert any(not o.ok and o.steps > 0 for o in alone)  # a run that fails after it started
     assert len({o.steps for o in alone}) > 5  # runs of many lengths overlap
+
+
+def test_a_leader_alone_is_predicted_in_closed_form_as_the_run_would():
+    # Without followers the run steps nobody: an edge ends at its target after one step per leader
+    # sub-step, or fails where a sub-step comes within c_s of an obstacle or leaves the bounds. The
+    # closed form must give the run's outcome, edges near a rotated box and the bounds included.
+    world = World(((0, 0), (30, 30)), (Box("a", (15, 15, 1), (3, 3, 2), 0.4), Box("b", (10, 19, 1), (2, 4, 2))))
+    model = Model(world)
+    rng = np.random.default_rng(3)
+    tau = np.zeros((1, 2))
+    reqs = []
+    while len(reqs) < 200:
+        a = rng.uniform([-0.5, -0.5], [30.5, 30.5]) if len(reqs) % 4 == 0 else rng.uniform([6.0, 9.0], [20.0, 24.0])
+        if world.clearance(a[None])[0] >= model.clear.c_s:
+            reqs.append(EdgeRequest(a[None], a + rng.uniform(-2.0, 2.0, 2) * (len(reqs) % 7 != 0), tau))
+    closed = simulate_edges(reqs, model)
+    stepped = simulate_edges(reqs, model, allow_fast=False)
+    for q, (c, s) in enumerate(zip(closed, stepped, strict=True)):
+        assert (c.ok, c.reason, c.steps) == (s.ok, s.reason, s.steps), q
+        assert np.array_equal(c.x, s.x) and np.array_equal(c.c_o, s.c_o), q
+    assert sum(c.fast for c in closed) > 100  # the closed form answered most
+    assert 10 <= sum(not s.ok for s in stepped) <= 190  # and edges fail both ways
+    assert any(s.reason.startswith("leader leaves") for s in stepped)
