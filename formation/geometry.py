@@ -164,6 +164,11 @@ class World:
         p = np.asarray(p)
         return np.all((p >= self._in_lo) & (p <= self._in_hi), axis=-1)
 
+    def centre_box(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """The box of robot centres whose footprint is inside the bounds: ((x0, y0), (x1, y1))."""
+        lo, hi = self._in_lo.tolist(), self._in_hi.tolist()
+        return (lo[0], lo[1]), (hi[0], hi[1])
+
     def all_inside(self, p: Array, margin: float) -> bool:
         """Is every robot footprint at points p (..., 2) at least `margin` inside the bounds?"""
         return bool(((p >= self._in_lo + margin) & (p <= self._in_hi - margin)).all())

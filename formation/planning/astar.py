@@ -156,11 +156,10 @@ def _search(
     team = TeamShapes(tuple(f.offsets for f in variants), ends, model.control.stall_tol)
     h2d = leader_cost_to_go(model, start, goal, res, problem.goal_tolerance, weights, team)
 
-    def h(p: Array, v: int, mean_c: float) -> float:
-        """A lower bound of the cost to the goal from the leader at p in variant v, for robots of
-        mean clipped clearance mean_c (the state's own, or its parent's for an edge not yet
+    def h(cell: tuple[int, int], v: int, mean_c: float) -> float:
+        """A lower bound of the cost to the goal from the leader at the cell in variant v, for robots
+        of mean clipped clearance mean_c (the state's own, or its parent's for an edge not yet
         predicted: the bound then covers the edge and what follows it, see CostToGo)."""
-        cell = (round((p[0] - start[0]) / res), round((p[1] - start[1]) / res))
         hv = options.heuristic_weight * h2d(cell, mean_c)
         if problem.goal_formation is not None and variants[v].name != problem.goal_formation:
             hv += weights.switch
@@ -185,7 +184,7 @@ def _search(
 
     seq = 0
     # heap entries: (f, -g, seq, parent_id, child cell, child variant, evaluated node id or -1); ties go deeper
-    f_start = h(start, nodes[0].v, h2d.mean_clearance(nodes[0].c_o))
+    f_start = h((0, 0), nodes[0].v, h2d.mean_clearance(nodes[0].c_o))
     heap: list[tuple[float, float, int, int, tuple[int, int], int, int]] = [(f_start, 0.0, 0, -1, (0, 0), nodes[0].v, 0)]
     expanded = edges = fast = 0
     tree: list[tuple[tuple[float, float], tuple[float, float], str]] = []
@@ -258,7 +257,9 @@ def _search(
             best_g[bkey] = g
             nodes.append(_Node(bcell, bv, p, out.x, tau, out.c_o, g, bpid, parent.cost.add(e)))
             seq += 1
-            heapq.heappush(heap, (g + h(p, bv, h2d.mean_clearance(out.c_o)), -g, seq, bpid, bcell, bv, len(nodes) - 1))
+            heapq.heappush(heap, (g + h(bcell, bv, h2d.mean_clearance(out.c_o)), -g, seq, bpid, bcell, bv, len(nodes) - 1))
+
+    (lo_x, lo_y), (hi_x, hi_y) = model.world.centre_box()
 
     def expand(nid: int) -> None:
         """Close a node and queue its successors lazily: 8 moves in the same formation, and switches in place."""
@@ -279,11 +280,10 @@ def _search(
             g2 = node.g + weights.length * res * math.hypot(dx, dy)
             if is_closed(k2, g2) or g2 >= best_g.get(k2, math.inf):
                 continue
-            p2 = start + res * np.array(c2, dtype=float)
-            if not bool(model.world.in_bounds(p2[None])[0]):
-                continue
+            if not (lo_x <= start[0] + res * c2[0] <= hi_x and lo_y <= start[1] + res * c2[1] <= hi_y):
+                continue  # the leader's box would leave the bounds (World.in_bounds, per coordinate)
             seq += 1
-            heapq.heappush(heap, (g2 + h(p2, node.v, mean_c), -g2, seq, nid, c2, node.v, -1))
+            heapq.heappush(heap, (g2 + h(c2, node.v, mean_c), -g2, seq, nid, c2, node.v, -1))
         if node.key == _START:
             return  # switching in place would close the start cell's states for a team still out of formation
         near_clutter = float(node.c_o.min()) < options.switch_clearance
@@ -297,7 +297,7 @@ def _search(
             if not formation_fits(node.p, variants[v2], model):
                 continue  # switching in place into slots that collide can only stall
             seq += 1
-            heapq.heappush(heap, (g2 + h(node.p, v2, mean_c), -g2, seq, nid, cell, v2, -1))
+            heapq.heappush(heap, (g2 + h(cell, v2, mean_c), -g2, seq, nid, cell, v2, -1))
 
     status = None
     goal_id = -1
