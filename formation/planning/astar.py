@@ -199,16 +199,14 @@ def _search(
         return best_g.get(node.key, math.inf) < node.g - 1e-12 or is_closed(node.key, node.g)
 
     pool = EdgePool(model, cache=cache)
-    # edges being predicted: edge number -> (parent id, child cell, child variant, child key, leader
-    # target, switched, offsets), and the lower bound of each one's f (the A* order counts them)
-    jobs: dict[int, tuple[int, tuple[int, int], int, _Key, Array, bool, Array]] = {}
-    running: dict[int, float] = {}
-    submitted = 0
+    # edges being predicted: edge number -> ((parent id, child cell, child variant, child key, leader
+    # target, switched, offsets), the lower bound of its f, which the A* order counts)
+    running: dict[int, tuple[tuple[int, tuple[int, int], int, _Key, Array, bool, Array], float]] = {}
 
     def submit(batch: list[tuple[int, tuple[int, int], int, float, float]]) -> None:
         """Start predicting the lazy edges (parent id, child cell, child variant, lower-bound g and f);
         the batched run takes them in at its next step, and those answered at once are queued now."""
-        nonlocal edges, submitted
+        nonlocal edges
         new = []
         for bpid, bcell, bv, g_lb, f_lb in batch:
             bkey = (bcell[0], bcell[1], bv)
@@ -219,10 +217,9 @@ def _search(
             switched = bv != parent.v
             tau = assign_slots(parent.x, variants[bv].offsets) if switched else parent.tau
             new.append(((bpid, bcell, bv, bkey, p, switched, tau), f_lb))
+        first = pool.submitted
         answered = pool.submit([EdgeRequest(nodes[j[0]].x, j[4], j[6], nodes[j[0]].c_o) for j, _ in new])
-        for number, (job, f_lb) in enumerate(new, start=submitted):
-            jobs[number], running[number] = job, f_lb
-        submitted += len(new)
+        running.update(enumerate(new, start=first))
         edges += len(new)
         take(answered)
 
@@ -231,8 +228,7 @@ def _search(
         nonlocal fast, seq
         done = []
         for number, out in results:
-            job = jobs.pop(number)
-            del running[number]
+            job, _ = running.pop(number)
             fast += int(out.fast)
             if out.ok:
                 done.append((job, out))
@@ -312,7 +308,7 @@ def _search(
         # window of the least f: step the running edges (one control period; those that end queue
         # their children). Otherwise go on while they run: the edges that end early, most of them,
         # let the search go on instead of waiting for the slowest edge in a batch.
-        f_run = min(running.values()) if running else math.inf
+        f_run = min(f for _, f in running.values()) if running else math.inf
         if not heap or heap[0][0] > f_run + options.run_window:
             take(pool.tick())
             continue

@@ -308,6 +308,11 @@ class EdgePool:
     def running(self) -> int:
         return self._run.running
 
+    @property
+    def submitted(self) -> int:
+        """Edges submitted so far: the next edge's number."""
+        return self._count
+
     def submit(self, requests: list[EdgeRequest]) -> list[tuple[int, EdgeOutcome]]:
         """Number these edges and start them; returns (number, outcome) of those answered now."""
         model, w, cache, record = self.model, self.model.world, self.cache, self.record
@@ -432,9 +437,7 @@ class _Run:
         self.record: list[bool] = []
         self.states: list[list[Array]] = []
         self.result: list[EdgeOutcome | None] = []
-        n = 0
-        self.x = np.zeros((0, n, 2))  # (M, N, 2), reshaped by the first add
-        self.tau = np.zeros((0, n, 2))
+        self.x = self.tau = np.zeros((0, 0, 2))  # (M, N, 2); x, tau and lb take N at the first add
         self.a = self.b = np.zeros((0, 2))
         self.n_sub = self.steps = self.k = self.j = self.budget = self.since = np.zeros(0, dtype=int)
         self.active = self.settle = np.zeros(0, dtype=bool)
@@ -442,7 +445,7 @@ class _Run:
         # lower bounds of the robots' clearances at x: clearance is 1-Lipschitz and no robot moves more
         # than max_move between two control steps (a trial step, or the leader's sub-step of at most
         # v_leader dt <= step_max); a robot whose bound reaches obstacle_reach is not measured
-        self.lb: Array | None = np.zeros((0, n)) if model.world.n_obstacles else None
+        self.lb: Array | None = np.zeros((0, 0)) if model.world.n_obstacles else None
 
     @property
     def running(self) -> int:
