@@ -85,7 +85,6 @@ class Recorder:
         self.states = 0
         self.plans = 0
         self._recorded: set[tuple[str, int]] = set()  # (plan id, obstacle revision) of the plans logged
-        self._obstacle_sets = 0
         self.events = 0
         self.rec.set_time("sim_time", duration=0.0)
         self._log_bounds()
@@ -131,7 +130,6 @@ class Recorder:
         )
 
     def _on_obstacles(self, s: ObstacleSet) -> None:
-        self._obstacle_sets += 1
         self._at(self.t)
         self.world = World(self.sc.world.bounds, tuple(to_box(o) for o in s.obstacles), self.sc.world.robot)
         self._log_obstacles()
@@ -200,17 +198,15 @@ class Recorder:
         """Ask for what was published before the recorder joined: the world's obstacle set and the
         leader's current plan (both answer gets with their latest). A recorder that comes up after the
         first plan (it starts beside the agents, and the leader does not wait for it) would
-        otherwise record that plan's run without the plan. Call after the subscriptions: a plan that
-        arrives both ways is recorded once, and an answer older than what a subscription brought
-        meanwhile is dropped."""
+        otherwise record that plan's run without the plan. Call after the subscriptions: what arrives
+        both ways is recorded once."""
         k = self.bus.keys
         s = self.bus.get_one(k.obstacle_set, ObstacleSet, timeout_s=2.0)
+        if s is not None:
+            self._guarded(self._on_obstacles, s)
         ref = self.bus.get_one(k.reference, Reference, timeout_s=1.0)
-        with self._lock:  # what a subscription delivered meanwhile is as new or newer: it stands
-            if s is not None and not self._obstacle_sets:
-                self._on_obstacles(s)
-            if ref is not None and not self.plans:
-                self._on_reference(ref)
+        if ref is not None:
+            self._guarded(self._on_reference, ref)
 
     def _on_reference(self, ref: Reference) -> None:
         if (ref.plan_id, ref.obstacle_revision) in self._recorded:

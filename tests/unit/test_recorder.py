@@ -105,21 +105,3 @@ def test_a_recorder_that_joins_after_the_first_plan_still_records_it_once(tmp_pa
     rec.close()
     assert _column(rrd, "/plans/001_p-1/leader_path", "LineStrips3D:strips")
     assert not _column(rrd, "/plans/002_p-1/leader_path", "LineStrips3D:strips")
-
-
-def test_catching_up_does_not_replace_a_newer_plan_that_came_by_subscription(tmp_path):
-    # The answer to the recorder's get can be older than a plan delivered by subscription while it
-    # was on its way; the subscription's plan stands.
-    sc = load("single_file")
-    rrd = tmp_path / "r.rrd"
-    f = sc.library[0]
-    tau = tuple(tuple(map(float, o)) for o in f.offsets)
-    wps = (RefWaypoint((0.0, 0.0), f.name, tau), RefWaypoint((1.0, 0.0), f.name, tau))
-    old, new = Reference("p-1", 0, tuple(range(sc.n)), wps), Reference("p-2", 1, tuple(range(sc.n)), wps)
-    rec = Recorder(_NoBus({Keys("rec-test").reference: old}), sc, rrd, "rec-test")  # type: ignore[arg-type]
-    rec._on_reference(new)
-    rec.catch_up()
-    assert rec.plans == 1
-    rec.close()
-    assert _column(rrd, "/plans/001_p-2/leader_path", "LineStrips3D:strips")
-    assert not _column(rrd, "/plans/002_p-1/leader_path", "LineStrips3D:strips")
