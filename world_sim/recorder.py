@@ -84,7 +84,6 @@ class Recorder:
         self._status: tuple[str, str, int] | None = None
         self.states = 0
         self.plans = 0
-        self._recorded: set[tuple[str, int]] = set()  # (plan id, obstacle revision) of the plans logged
         self.events = 0
         self.rec.set_time("sim_time", duration=0.0)
         self._log_bounds()
@@ -194,24 +193,7 @@ class Recorder:
         if n > 1:
             self.rec.log("metrics/speed/followers_max", rr.Scalars(float(sp[1:].max())))
 
-    def catch_up(self) -> None:
-        """Ask for what was published before the recorder joined: the world's obstacle set and the
-        leader's current plan (both answer gets with their latest). A recorder that comes up after the
-        first plan (it starts beside the agents, and the leader does not wait for it) would
-        otherwise record that plan's run without the plan. Call after the subscriptions: what arrives
-        both ways is recorded once."""
-        k = self.bus.keys
-        s = self.bus.get_one(k.obstacle_set, ObstacleSet, timeout_s=2.0)
-        if s is not None:
-            self._guarded(self._on_obstacles, s)
-        ref = self.bus.get_one(k.reference, Reference, timeout_s=1.0)
-        if ref is not None:
-            self._guarded(self._on_reference, ref)
-
     def _on_reference(self, ref: Reference) -> None:
-        if (ref.plan_id, ref.obstacle_revision) in self._recorded:
-            return  # the same plan by subscription and by catch_up
-        self._recorded.add((ref.plan_id, ref.obstacle_revision))
         self.plans += 1
         self._at(self.t)
         lead, offs = reference_arrays(ref)
@@ -283,7 +265,6 @@ class Recorder:
 def run(bus: Bus, sc: Scenario, path: Path, recording_id: str, viewer: bool = False) -> int:
     r = Recorder(bus, sc, path, recording_id, viewer)
     bus.mark_ready()
-    r.catch_up()
     log.info("recording %r to %s (recording id %s)", sc.name, path, recording_id)
     try:
         bus.stop.wait()

@@ -19,12 +19,6 @@ class _NoBus:
 
     subscribe_latest = subscribe
 
-    def __init__(self, latest: dict[str, object] | None = None) -> None:
-        self.latest = latest or {}
-
-    def get_one(self, key: str, _cls: object, timeout_s: float = 2.0) -> object:
-        return self.latest.get(key)
-
 
 def _column(rrd, entity: str, component: str) -> list:
     out = []
@@ -84,24 +78,3 @@ def test_the_recording_shows_where_the_plan_predicted_each_follower(tmp_path):
     assert _column(rrd, "/plans/001_p-1/predicted_followers", "LineStrips3D:strips")
     here = np.array(_column(rrd, "/world/predicted", "Points3D:positions")[-1])[:, :2]
     assert np.allclose(here, lead + pred[0], atol=1e-6)  # relative to the leader, at the active waypoint
-
-
-def test_a_recorder_that_joins_after_the_first_plan_still_records_it_once(tmp_path):
-    # The recorder starts beside the agents and the leader does not wait for it: under load the
-    # first plan can be out before it subscribes (a CI run recorded a whole mission without its
-    # plan). It asks the leader for the current plan; one that also arrives by subscription is
-    # recorded once.
-    sc = load("single_file")
-    rrd = tmp_path / "r.rrd"
-    f = sc.library[0]
-    tau = tuple(tuple(map(float, o)) for o in f.offsets)
-    ref = Reference("p-1", 0, tuple(range(sc.n)), (RefWaypoint((0.0, 0.0), f.name, tau), RefWaypoint((1.0, 0.0), f.name, tau)))
-    bus = _NoBus({Keys("rec-test").reference: ref})
-    rec = Recorder(bus, sc, rrd, "rec-test")  # type: ignore[arg-type]
-    rec.catch_up()
-    assert rec.plans == 1  # asked for and recorded
-    rec._on_reference(ref)  # the same plan by subscription
-    assert rec.plans == 1
-    rec.close()
-    assert _column(rrd, "/plans/001_p-1/leader_path", "LineStrips3D:strips")
-    assert not _column(rrd, "/plans/002_p-1/leader_path", "LineStrips3D:strips")
