@@ -85,6 +85,9 @@ class Recorder:
         self.states = 0
         self.plans = 0
         self.events = 0
+        self._plan_ids: set[str] = set()  # the plans recorded
+        self._obstacles_at: tuple[int, int] | None = None  # (epoch, revision) of the obstacle set recorded
+        self._asking = threading.Lock()  # held while a get for a missed plan is out
         self.rec.set_time("sim_time", duration=0.0)
         self._log_bounds()
         self._log_obstacles()
@@ -95,6 +98,30 @@ class Recorder:
         bus.subscribe(k.reference, Reference, lambda _k, m: self._guarded(self._on_reference, m))
         bus.subscribe(k.status, LeaderStatus, lambda _k, m: self._guarded(self._on_status, m))
         bus.subscribe(k.events, WorldEvent, lambda _k, m: self._guarded(self._on_event, m))
+        # the recorder starts beside the agents and nobody waits for it: what was published before it
+        # subscribed (the obstacle set, a plan) it asks for, in the background, so that start-up and
+        # the live streams are not held up by the gets
+        self.asked = [self._ask(k.obstacle_set, ObstacleSet, self._on_obstacles)]  # the gets started (tests join them)
+
+    def _ask(self, key: str, cls: type[ObstacleSet] | type[Reference], handler: object) -> threading.Thread | None:
+        """Get key's latest in a thread and hand it to handler on the dispatcher thread, in order with
+        what the subscriptions deliver (the handlers drop what is older than what they have)."""
+        if not self._asking.acquire(blocking=False):
+            return None  # one get at a time; a later status asks again
+
+        def work() -> None:
+            try:
+                got = self.bus.get_one(key, cls, timeout_s=2.0)
+                if got is not None:
+                    self.bus.dispatch(key, self._guarded, (handler, got))
+            except Exception as e:  # the session closing under it at shutdown
+                log.debug("asking for %s failed: %s", key, e)
+            finally:
+                self._asking.release()
+
+        th = threading.Thread(target=work, name=f"ask {key}", daemon=True)
+        th.start()
+        return th
 
     def _guarded(self, fn: object, msg: object) -> None:
         with self._lock:
@@ -129,6 +156,9 @@ class Recorder:
         )
 
     def _on_obstacles(self, s: ObstacleSet) -> None:
+        if self._obstacles_at is not None and (s.epoch, s.revision) <= self._obstacles_at:
+            return  # asked for and also delivered, or an answer overtaken by a newer set
+        self._obstacles_at = (s.epoch, s.revision)
         self._at(self.t)
         self.world = World(self.sc.world.bounds, tuple(to_box(o) for o in s.obstacles), self.sc.world.robot)
         self._log_obstacles()
@@ -194,6 +224,9 @@ class Recorder:
             self.rec.log("metrics/speed/followers_max", rr.Scalars(float(sp[1:].max())))
 
     def _on_reference(self, ref: Reference) -> None:
+        if ref.plan_id in self._plan_ids:
+            return  # asked for and also delivered
+        self._plan_ids.add(ref.plan_id)
         self.plans += 1
         self._at(self.t)
         lead, offs = reference_arrays(ref)
@@ -234,6 +267,12 @@ class Recorder:
             rr.TextLog(f"new plan {ref.plan_id}: {len(ref.waypoints)} waypoints (obstacle revision {ref.obstacle_revision})", level="INFO"),
         )
 
+    def _on_asked_reference(self, ref: Reference) -> None:
+        """A plan asked for: recorded only while it is the one the leader says it follows (an answer
+        overtaken by a newer plan is not recorded over it)."""
+        if self._status is not None and ref.plan_id == self._status[1]:
+            self._on_reference(ref)
+
     def _on_status(self, st: LeaderStatus) -> None:
         if self.offsets is not None:
             i = min(st.waypoint, len(self.offsets) - 1)
@@ -248,6 +287,10 @@ class Recorder:
             self._at(st.t)
             self.rec.log("log", rr.TextLog(f"leader {st.state}: {st.detail}" if st.detail else f"leader {st.state}", level="INFO"))
         self._status = key
+        if st.plan_id and st.plan_id not in self._plan_ids:
+            # the leader follows a plan this recorder never saw: it was published before the
+            # recorder subscribed (the leader does not wait for a recorder)
+            self.asked.append(self._ask(self.bus.keys.reference, Reference, self._on_asked_reference))
 
     def _on_event(self, ev: WorldEvent) -> None:
         self.events += 1

@@ -9,7 +9,8 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -118,6 +119,7 @@ class RunProcess:
         self.fleet = "e2e" + uuid.uuid4().hex[:6]
         self.rrd = tmp / f"{self.fleet}.rrd"
         self.out_path = tmp / f"{self.fleet}.out"
+        self.tmp = tmp
         self._out = open(self.out_path, "wb")  # noqa: SIM115 - closed in stop()
         path = scenario if scenario.endswith(".toml") else str(ROOT / "scenarios" / f"{scenario}.toml")
         cmd = [sys.executable, "-m", "launcher.cli", "run", path]
@@ -140,6 +142,23 @@ class RunProcess:
     def output(self) -> str:
         self._out.flush()
         return self.out_path.read_text(errors="replace")
+
+    def logs(self, *roles: str, tail: int = 2500) -> str:
+        """The ends of these processes' logs (written under the run's output folder), for a failure
+        message: what the leader and the planner did says more than the observer's last sight."""
+        parts = []
+        for role in roles:
+            for path in sorted(self.tmp.glob(f"*/logs/{role}.log")):
+                parts.append(f"--- {path.name} (last {tail} characters)\n{path.read_text(errors='replace')[-tail:]}")
+        return "\n".join(parts) or f"(no logs of {roles} under {self.tmp})"
+
+    @contextmanager
+    def explained(self, *roles: str) -> Iterator[None]:
+        """A failed assertion inside carries these processes' log ends."""
+        try:
+            yield
+        except AssertionError as e:
+            raise AssertionError(f"{e}\n{self.logs(*roles)}") from None
 
     def wait(self, timeout: float) -> int:
         try:

@@ -188,20 +188,21 @@ def test_formation_run_with_restart_survives_a_killed_follower(tmp_path: Path) -
     run = RunProcess("narrow_passage", tmp_path, "--speed", "2", "--restart", "-q", timeout=200)
     obs = Observer(run.endpoint, run.fleet)
     try:
-        obs.wait_for(_executing_at(3), 90, "the leader under way")
-        first = obs.seen.references[-1].plan_id
-        os.kill(_pid_of(run.fleet, "follower", "--id", "2"), signal.SIGKILL)
-        # the leader holds for the loss at once; whether a plan for the other five comes out before
-        # the restarted follower is back depends on the planner's speed (on a loaded host the restart
-        # wins, and the next plan is for all six): either way the run ends with follower 2 in the plan
-        held = "the leader holding for follower 2"
-        obs.wait_for(lambda s: any(st.state == "holding" and "follower 2 lost" in st.detail for st in s.statuses), 30, held)
-        back = "follower 2 back in a new plan"
-        obs.wait_for(lambda s: s.references[-1].plan_id != first and s.references[-1].agents == tuple(range(6)), 150, back)
-        assert run.wait(200) == 0, run.output()[-3000:]
-        out = run.output()
-        assert "follower-2 exited with code -9; starting it again (1 of 3)" in out and "restarted: follower-2 (exit -9)" in out
-        assert "collisions (world ground truth): 0" in out
+        with run.explained("leader", "planner"):
+            obs.wait_for(_executing_at(3), 90, "the leader under way")
+            first = obs.seen.references[-1].plan_id
+            os.kill(_pid_of(run.fleet, "follower", "--id", "2"), signal.SIGKILL)
+            # the leader holds for the loss at once; whether a plan for the other five comes out before
+            # the restarted follower is back depends on the planner's speed (on a loaded host the restart
+            # wins, and the next plan is for all six): either way the run ends with follower 2 in the plan
+            held = "the leader holding for follower 2"
+            obs.wait_for(lambda s: any(st.state == "holding" and "follower 2 lost" in st.detail for st in s.statuses), 30, held)
+            back = "follower 2 back in a new plan"
+            obs.wait_for(lambda s: s.references[-1].plan_id != first and s.references[-1].agents == tuple(range(6)), 150, back)
+            assert run.wait(200) == 0, run.output()[-3000:]
+            out = run.output()
+            assert "follower-2 exited with code -9; starting it again (1 of 3)" in out and "restarted: follower-2 (exit -9)" in out
+            assert "collisions (world ground truth): 0" in out
     finally:
         run.stop()
         obs.close()

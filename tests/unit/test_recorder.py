@@ -12,12 +12,33 @@ from world_sim.recorder import Recorder
 
 
 class _NoBus:
+    """Subscriptions go nowhere; a get answers with what `latest` holds for its key, and what the
+    recorder dispatches runs at once (the bus's dispatcher thread, in order)."""
+
     keys = Keys("rec-test")
+
+    def __init__(self, latest: dict[str, object] | None = None) -> None:
+        self.latest = latest or {}
+        self.gets: list[str] = []
 
     def subscribe(self, *_a: object) -> None:
         pass
 
     subscribe_latest = subscribe
+
+    def get_one(self, key: str, _cls: object, timeout_s: float = 2.0) -> object:
+        self.gets.append(key)
+        return self.latest.get(key)
+
+    def dispatch(self, _key: str, fn, args) -> None:
+        fn(*args)
+
+
+def _settle(rec: Recorder) -> None:
+    for th in rec.asked:
+        if th is not None:
+            th.join(timeout=10)
+            assert not th.is_alive(), "a recorder's get did not end"
 
 
 def _column(rrd, entity: str, component: str) -> list:
@@ -78,3 +99,49 @@ def test_the_recording_shows_where_the_plan_predicted_each_follower(tmp_path):
     assert _column(rrd, "/plans/001_p-1/predicted_followers", "LineStrips3D:strips")
     here = np.array(_column(rrd, "/world/predicted", "Points3D:positions")[-1])[:, :2]
     assert np.allclose(here, lead + pred[0], atol=1e-6)  # relative to the leader, at the active waypoint
+
+
+def _plan(sc, plan_id: str, x_end: float = 1.0) -> Reference:
+    f = sc.library[0]
+    tau = tuple(tuple(map(float, o)) for o in f.offsets)
+    return Reference(plan_id, 0, tuple(range(sc.n)), (RefWaypoint((0.0, 0.0), f.name, tau), RefWaypoint((x_end, 0.0), f.name, tau)))
+
+
+def test_a_recorder_that_comes_up_after_the_first_plan_asks_for_it_and_records_it_once(tmp_path):
+    # The recorder starts beside the agents and the leader does not wait for it: under load the
+    # first plan can be out before it subscribes (a CI run recorded a whole mission without its plan).
+    # The leader's status names the plan it follows; the recorder asks the leader for it.
+    sc = load("single_file")
+    rrd = tmp_path / "r.rrd"
+    ref = _plan(sc, "p-1")
+    bus = _NoBus({Keys("rec-test").reference: ref})
+    rec = Recorder(bus, sc, rrd, "rec-test")  # type: ignore[arg-type]
+    _settle(rec)
+    assert bus.gets == [bus.keys.obstacle_set]  # at start-up only the obstacle set is asked for
+    rec._on_status(LeaderStatus(0.0, "executing", "p-1", 0, sc.library[0].name))
+    _settle(rec)
+    assert rec.plans == 1 and bus.gets[-1] == bus.keys.reference
+    rec._on_reference(ref)  # the same plan by subscription
+    rec._on_status(LeaderStatus(0.5, "executing", "p-1", 1, sc.library[0].name))
+    _settle(rec)
+    assert rec.plans == 1 and bus.gets.count(bus.keys.reference) == 1  # known now: not asked again
+    rec.close()
+    assert _column(rrd, "/plans/001_p-1/leader_path", "LineStrips3D:strips")
+    assert not _column(rrd, "/plans/002_p-1/leader_path", "LineStrips3D:strips")
+
+
+def test_an_answer_overtaken_by_a_newer_plan_is_not_recorded_over_it(tmp_path):
+    sc = load("single_file")
+    rrd = tmp_path / "r.rrd"
+    old, new = _plan(sc, "p-1"), _plan(sc, "p-2", 2.0)
+    bus = _NoBus({Keys("rec-test").reference: old})  # the leader's answer left before p-2
+    rec = Recorder(bus, sc, rrd, "rec-test")  # type: ignore[arg-type]
+    rec._on_reference(new)
+    rec._on_status(LeaderStatus(0.0, "executing", "p-2", 0, sc.library[0].name))
+    rec._on_status(LeaderStatus(0.1, "executing", "p-3", 0, sc.library[0].name))  # a plan not seen yet
+    _settle(rec)
+    assert rec.plans == 1  # p-1 came back while the leader follows p-3: not recorded
+    rec.close()
+    assert not _column(rrd, "/plans/002_p-1/leader_path", "LineStrips3D:strips")
+    current = _column(rrd, "/plans/current", "LineStrips3D:strips")[-1]
+    assert np.allclose(np.array(current[0])[-1][:2], [2.0, 0.0])
