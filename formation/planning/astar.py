@@ -36,7 +36,8 @@ Array = NDArray[np.float64]
 _Key = tuple[int, int, int]  # (cell x, cell y, formation variant)
 _MOVES = [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)]
 _OCTILE_MAX = math.sqrt(4 - 2 * math.sqrt(2))  # max of octile / euclidean
-_START: _Key = (0, 0, -1)  # the key of a start whose followers stand away from their slots
+_START: _Key = (0, 0, -1)  # the key of a start off the lattice or whose followers stand away from their slots
+_SNAP_MOVES = ((0, 0), *_MOVES)  # from a start off the lattice: into its nearest cell as well
 _FORMED_TOL = 0.05  # m: followers this close to their slots stand in formation
 
 
@@ -150,11 +151,17 @@ def _search(
     res = options.resolution
     start = np.asarray(problem.start, dtype=float)
     goal = np.asarray(problem.goal, dtype=float)
+    # The lattice is anchored at the goal, not at the start: a replan from wherever the team stands
+    # then searches the same lattice as the plan before it, and a start off the lattice (a leader
+    # 0.4 m beside the passage's centre line) does not shift every cell off a passage that only the
+    # lattice through the goal threads. The start joins the lattice through its nearest cell.
+    cell0 = (round(float(start[0] - goal[0]) / res), round(float(start[1] - goal[1]) / res))
+    on_lattice = float(np.linalg.norm(goal + res * np.array(cell0, dtype=float) - start)) <= 1e-9
     o_s = model.safety.o_s
     cache = PredictionCache()
     ends = tuple(f.offsets for f in variants if problem.goal_formation is None or f.name == problem.goal_formation)
     team = TeamShapes(tuple(f.offsets for f in variants), ends, model.control.stall_tol)
-    h2d = leader_cost_to_go(model, start, goal, res, problem.goal_tolerance, weights, team)
+    h2d = leader_cost_to_go(model, goal, goal, res, problem.goal_tolerance, weights, team, home=cell0)
 
     def h(cell: tuple[int, int], v: int, mean_c: float) -> float:
         """A lower bound of the cost to the goal from the leader at the cell in variant v, for robots
@@ -173,7 +180,8 @@ def _search(
     tau0 = assign_slots(x0, f0.offsets)
     formed = float(np.max(np.linalg.norm(x0 - x0[0] - tau0, axis=1))) <= _FORMED_TOL
     v0 = vindex[f0.key]
-    nodes = [_Node((0, 0), v0, start, x0, tau0, model.world.clearance(x0), 0.0, -1, CostBreakdown(), (0, 0, v0) if formed else _START)]
+    key0 = (cell0[0], cell0[1], v0) if formed and on_lattice else _START
+    nodes = [_Node(cell0, v0, start, x0, tau0, model.world.clearance(x0), 0.0, -1, CostBreakdown(), key0)]
     best_g: dict[_Key, float] = {nodes[0].key: 0.0}
     # key -> g when expanded; a key is expanded again only when a cheaper path to it turns up (possible
     # because a round expands nodes a little above the minimum f, see below)
@@ -184,8 +192,8 @@ def _search(
 
     seq = 0
     # heap entries: (f, -g, seq, parent_id, child cell, child variant, evaluated node id or -1); ties go deeper
-    f_start = h((0, 0), nodes[0].v, h2d.mean_clearance(nodes[0].c_o))
-    heap: list[tuple[float, float, int, int, tuple[int, int], int, int]] = [(f_start, 0.0, 0, -1, (0, 0), nodes[0].v, 0)]
+    f_start = h(cell0, nodes[0].v, h2d.mean_clearance(nodes[0].c_o))
+    heap: list[tuple[float, float, int, int, tuple[int, int], int, int]] = [(f_start, 0.0, 0, -1, cell0, nodes[0].v, 0)]
     expanded = edges = fast = 0
     tree: list[tuple[tuple[float, float], tuple[float, float], str]] = []
 
@@ -213,7 +221,7 @@ def _search(
             parent = nodes[bpid]
             if is_closed(bkey, g_lb) or (parent.key, bkey) in blocked:
                 continue
-            p = start + res * np.array(bcell, dtype=float)
+            p = goal + res * np.array(bcell, dtype=float)
             switched = bv != parent.v
             tau = assign_slots(parent.x, variants[bv].offsets) if switched else parent.tau
             new.append(((bpid, bcell, bv, bkey, p, switched, tau), f_lb))
@@ -270,13 +278,16 @@ def _search(
             tree.append(((float(parent.p[0]), float(parent.p[1])), (float(node.p[0]), float(node.p[1])), variants[node.v].name))
         if progress is not None and expanded % options.progress_every == 0:
             progress(Progress("astar", expanded, edges, None, deadline.elapsed()))
-        for dx, dy in _MOVES:
+        off_lattice = nid == 0 and not on_lattice
+        for dx, dy in _SNAP_MOVES if off_lattice else _MOVES:
             c2 = (cell[0] + dx, cell[1] + dy)
             k2 = (c2[0], c2[1], node.v)
-            g2 = node.g + weights.length * res * math.hypot(dx, dy)
+            px, py = goal[0] + res * c2[0], goal[1] + res * c2[1]
+            # the length term of the edge, a lower bound of its cost (from an off-lattice start, its true length)
+            g2 = node.g + weights.length * (math.hypot(px - start[0], py - start[1]) if off_lattice else res * math.hypot(dx, dy))
             if is_closed(k2, g2) or g2 >= best_g.get(k2, math.inf):
                 continue
-            if not (lo_x <= start[0] + res * c2[0] <= hi_x and lo_y <= start[1] + res * c2[1] <= hi_y):
+            if not (lo_x <= px <= hi_x and lo_y <= py <= hi_y):
                 continue  # the leader's box would leave the bounds (World.in_bounds, per coordinate)
             seq += 1
             heapq.heappush(heap, (g2 + h(c2, node.v, mean_c), -g2, seq, nid, c2, node.v, -1))

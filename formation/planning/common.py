@@ -437,6 +437,7 @@ def leader_cost_to_go(
     tol: float,
     weights: Weights,
     team: TeamShapes | None = None,
+    home: tuple[int, int] = (0, 0),
 ) -> CostToGo:
     """Heuristic: leader-only cost-to-go on the grid (backward Dijkstra from every cell within `tol`
     of the goal). A cell is open when the leader's box fits there (clearance >= c_s, inside the
@@ -454,8 +455,9 @@ def leader_cost_to_go(
     could end an edge there: a successful edge ends with every follower within stall_tol of its
     slot, and no robot of the search ever stands in an obstacle (the start is free and the back-off
     never lowers a clearance below min(c_s, where it was)), so each slot's clearance is above
-    -stall_tol (1-Lipschitz). The start cell stays open (a replan's team may stand out of
-    formation). And the clearance-budget bound of `CostToGo`, with c_goal the largest over the goal
+    -stall_tol (1-Lipschitz). The start's cell `home` stays open (a replan's team may stand out of
+    formation). The grid's points are `start` + res (i, j): `start` anchors the lattice (A* passes
+    the goal, see astar.py). And the clearance-budget bound of `CostToGo`, with c_goal the largest over the goal
     formations of the mean over robots of min(o_s, clearance at the goal's slot + tol + stall_tol).
     """
     (x0, y0), (x1, y1) = model.world.bounds
@@ -475,7 +477,7 @@ def leader_cost_to_go(
     if team is not None and model.world.n_obstacles:
         # cells where no formation's slots all lie less than stall_tol deep in an obstacle are closed;
         # and where every formation that fits has a slot near an obstacle, a is larger than the leader's
-        home = (gx.ravel() == 0) & (gy.ravel() == 0)
+        at_home = (gx.ravel() == home[0]) & (gy.ravel() == home[1])
         fits = np.zeros(free.shape, dtype=bool)
         a_team = np.full(free.shape, np.inf)
         cand = np.nonzero(free)[0]
@@ -486,7 +488,7 @@ def leader_cost_to_go(
             fits[ok] = True
             least = np.minimum(cl, _least_follower_clearance(cl.reshape(nx, ny), offs, res, team.stall_tol).ravel())
             a_team[ok] = np.minimum(a_team[ok], (o_s - np.minimum(least[ok], o_s)) / o_s)
-        free &= fits | home
+        free &= fits | at_home
         a_cell = np.maximum(a_cell, np.where(np.isfinite(a_team), a_team, 0.0).reshape(nx, ny))
     free_grid = free.reshape(nx, ny)
     near_goal = (np.linalg.norm(pts - goal, axis=1) <= tol).reshape(nx, ny) & free_grid

@@ -124,12 +124,28 @@ def test_a_team_jammed_at_a_passage_backs_off_re_forms_and_goes_through():
     r = astar.plan(problem, AStarOptions(resolution=1.0, max_nodes=600))
     assert r.status == "ok", r.message
     lead = np.array([wp.leader for wp in r.waypoints])
-    assert lead[:, 0].min() < 20.35 - 0.5, "the plan does not back off"
+    assert lead[:, 0].min() < 20.35 - 0.3, "the plan does not back off"  # to the lattice point (20, 20) at least
     # the slots nearest the robots: follower 4, now ahead of follower 2, takes the lower row's front
     # slot and follower 2 the one behind it
     first = np.asarray(r.waypoints[0].offsets)
     assert np.allclose(first[4], (0.0, -1.0)) and np.allclose(first[2], (-1.0, -1.0)), first
     assert all(np.allclose(wp.offsets, first) for wp in r.waypoints), "the plan switched shape"
+
+
+def test_a_replan_from_off_the_lattice_still_threads_the_passage():
+    """The CI failure of 2026-12-16 (evening): follower 2 was killed and restarted, and the team of
+    six replanned from where it stood, the leader 0.37 m above the passage's centre line. A* laid its
+    lattice through the start, so no cell led through the passage: every request ran out of time
+    (no_path after 1197 states, given the time). The lattice goes through the goal; the start joins it."""
+    sc = load("narrow_passage")
+    x = np.array([[5.14, 20.37], [4.3, 21.0], [4.12, 19.13], [3.1, 21.12], [3.41, 19.24], [3.64, 20.23]])
+    r = astar.plan(sc.problem((5.14, 20.37), x[1:]), AStarOptions(resolution=1.0, max_nodes=600))
+    assert r.status == "ok", r.message
+    lead = np.array([wp.leader for wp in r.waypoints])
+    assert np.allclose(lead[0], (5.14, 20.37))
+    inside = lead[(lead[:, 0] > 15.0) & (lead[:, 0] < 20.0)]
+    assert len(inside) and np.allclose(inside[:, 1], 20.0), "the leader does not take the passage on the goal's lattice line"
+    assert np.linalg.norm(lead[-1] - np.asarray(sc.goal)) <= sc.goal_tolerance
 
 
 def test_the_final_pass_runs_ahead_from_the_search_states_and_redoes_an_edge_whose_start_is_off(monkeypatch):
