@@ -54,6 +54,10 @@ class LeaderOptions:
     status_period_s: float = 0.4
     join_wait_s: float = 10.0  # wall seconds the first plan waits for missing followers, then plans without them
     give_up_after: int = 3  # consecutive no_path / infeasible answers before the leader reports `failed` (and holds)
+    # a request the planner ran out of time on is asked again with twice the time, up to this many
+    # times the scenario's limit: the planner is deterministic, and the same request with the same
+    # time (the team holds meanwhile) would run out again
+    max_time_factor: float = 4.0
 
 
 class Leader:
@@ -68,6 +72,7 @@ class Leader:
         self.world_alive = False
         self.planner_alive = False
         self._lock = threading.RLock()
+        self._time_factor = 1.0  # the scenario's time limit times this, for the next request
         self._plan_wanted = threading.Event()
         self._plan_reason = "initial plan"
         self._background = False  # keep executing while the requested plan is computed
@@ -297,6 +302,7 @@ class Leader:
             with self._lock:
                 if isinstance(out, PlanReply):
                     failures = hard = 0
+                    self._time_factor = 1.0
                     if not self._adopt(out, time.monotonic() - t0, revision, team):
                         continue  # stale: asked again from where the team stands
                     # obstacles that changed while the planner worked: the plan never saw them
@@ -314,6 +320,9 @@ class Leader:
                     self._set("holding", f"no plan ({msg})")
                 log.warning("plan request %s failed: %s", req.request_id, msg)
                 hard = hard + 1 if isinstance(out, PlanError) and out.code in HARD_FAILURES else 0
+                if isinstance(out, PlanError) and out.code == "timeout" and self._time_factor < self.opts.max_time_factor:
+                    self._time_factor = min(2.0 * self._time_factor, self.opts.max_time_factor)
+                    log.warning("the planner ran out of its %.0f s: asking again with %.0f s", req.time_limit_s, self._time_limit())
                 if hard and (self.tracker is None or hard >= self.opts.give_up_after):
                     # the planner says there is no way from here: say so and hold (an obstacle
                     # change or a team change makes the leader try again)
@@ -366,7 +375,11 @@ class Leader:
             x[1:],
             start_form,
             self.opts.algorithm,
+            self._time_limit(),
         )
+
+    def _time_limit(self) -> float:
+        return self.sc.planner.time_limit_s * self._time_factor
 
     def _ask(self, req: PlanRequest) -> PlanReply | PlanError | str:
         try:

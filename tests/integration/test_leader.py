@@ -16,7 +16,7 @@ from agents.leader import Leader, LeaderOptions
 from formation.scenario import Scenario
 from planner_service.service import answer
 from protocol.codec import decode_as, encode
-from protocol.messages import LeaderStatus, Obstacle, ObstacleSet, PlanRequest, Reference
+from protocol.messages import LeaderStatus, Obstacle, ObstacleSet, PlanError, PlanRequest, Reference
 from tests.integration.conftest import client
 from tests.integration.test_world import Running, collect, until
 
@@ -138,3 +138,32 @@ def test_a_plan_that_no_longer_starts_where_the_team_is_is_not_taken_and_the_lea
             got = [until(refs, lambda r: True, timeout=30), until(refs, lambda r: r.plan_id != first.request_id, timeout=30)]
             assert [r.plan_id for r in got] == [first.request_id, third.request_id]  # the stale plan never went out
             until(statuses, lambda s: s.state == "executing" and s.plan_id == third.request_id, timeout=30)
+
+
+def test_a_request_the_planner_ran_out_of_time_on_is_asked_again_with_more_time(router, fleet):
+    """The planner is deterministic and the team holds while it plans: the same request with the same
+    time runs out again (a CI run's leader held for 150 s, asking six times). Each timeout doubles
+    the time, up to max_time_factor times the scenario's limit; a plan sets it back."""
+    requests: queue.Queue[PlanRequest] = queue.Queue()
+    with Running(router, fleet) as w, client(router, fleet, "planner") as pb, client(router, fleet) as c:
+        asked = [0]
+
+        def on_query(query):
+            req = decode_as(query.payload.to_bytes(), PlanRequest)
+            requests.put(req)
+            asked[0] += 1
+            out = answer(req) if asked[0] in (4, 5) else PlanError(req.request_id, "timeout", "no path found within the time limit")
+            if isinstance(out, PlanError):
+                query.reply_err(encode(out))
+            else:
+                query.reply(pb.keys.plan, encode(out))
+            query.drop()
+
+        pb.queryable(pb.keys.plan, on_query)
+        refs = collect(c, c.keys.reference, Reference)
+        base = w.sc.planner.time_limit_s
+        with leading(router, fleet, w.sc, LeaderOptions(retry_s=(0.1,), max_time_factor=4.0, replan_period_s=0.5)):
+            limits = [requests.get(timeout=30).time_limit_s for _ in range(4)]
+            assert limits == [base, 2 * base, 4 * base, 4 * base]  # doubled, then capped
+            until(refs, lambda r: True, timeout=30)
+            assert requests.get(timeout=30).time_limit_s == base  # the next request after a plan
