@@ -13,7 +13,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="formation", description="Safe formation navigation of robot teams through clutter.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     pl = sub.add_parser("plan", help="plan a scenario offline; print a summary, write a PNG and a Rerun recording")
-    pl.add_argument("scenario", help="scenario TOML file (see scenarios/)")
+    pl.add_argument("scenario", nargs="?", help="scenario TOML file (see scenarios/)")
+    pl.add_argument(
+        "--request",
+        metavar="FILE",
+        help="instead of a scenario: a plan request the planner kept (formation planner --keep-failed; "
+        "formation run keeps them in OUT/<run>/failed-requests)",
+    )
     pl.add_argument("--algorithm", choices=["astar", "rrtstar"], help="planner (default: the scenario's)")
     pl.add_argument("--seed", type=int, help="RRT* seed (default: the scenario's)")
     pl.add_argument("--time-limit", type=float, metavar="S", help="planning time limit in seconds (default: the scenario's)")

@@ -1,4 +1,6 @@
-"""`formation plan SCENARIO`: plan offline, print a readable summary, write the figure and the recording."""
+"""`formation plan SCENARIO`: plan offline, print a readable summary, write the figure and the recording.
+`formation plan --request FILE` does the same for a plan request the planner service kept (a request
+it answered without a plan, `formation planner --keep-failed DIR`), to see offline why it failed."""
 
 from __future__ import annotations
 
@@ -6,10 +8,13 @@ import dataclasses
 import itertools
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
-from formation.planning import Deadline, PlanResult, Progress, astar, rrtstar
+from formation.planning import Deadline, PlanResult, Problem, Progress, astar, rrtstar
+from formation.planning.astar import AStarOptions
+from formation.planning.rrtstar import RRTStarOptions
 from formation.planning.summary import margins, path_length, stretches
 from formation.scenario import Scenario, ScenarioError, loads
 
@@ -58,26 +63,73 @@ class ProgressLine:
             self.stream.flush()
 
 
-def run_planner(sc: Scenario, algorithm: str, seed: int | None, time_limit_s: float | None, progress: ProgressLine | None) -> PlanResult:
-    deadline = Deadline(time_limit_s or sc.planner.time_limit_s, time.monotonic)
-    if algorithm == "astar":
-        return astar.plan(sc.problem(), sc.planner.astar, deadline, progress)
-    opts = sc.planner.rrtstar
-    opts = dataclasses.replace(opts, seed=sc.planner.seed if seed is None else seed)
-    return rrtstar.plan(sc.problem(), opts, deadline, progress)
+@dataclass(frozen=True)
+class Job:
+    """One offline planning job: from a scenario, or from a kept plan request."""
+
+    name: str
+    description: str
+    problem: Problem
+    options: AStarOptions | RRTStarOptions
+    time_limit_s: float
+
+    @property
+    def algorithm(self) -> str:
+        return "astar" if isinstance(self.options, AStarOptions) else "rrtstar"
+
+    @staticmethod
+    def of_scenario(sc: Scenario, algorithm: str, seed: int | None = None, time_limit_s: float | None = None) -> Job:
+        opts: AStarOptions | RRTStarOptions = sc.planner.astar
+        if algorithm == "rrtstar":
+            opts = dataclasses.replace(sc.planner.rrtstar, seed=sc.planner.seed if seed is None else seed)
+        return Job(sc.name, sc.description, sc.problem(), opts, time_limit_s or sc.planner.time_limit_s)
+
+    @staticmethod
+    def of_request(path: str, seed: int | None = None, time_limit_s: float | None = None) -> Job:
+        """The job of a PlanRequest file (msgpack, as the planner received it); ScenarioError (naming
+        the file and the reason) when it cannot be read or is not a usable request."""
+        from protocol.codec import decode_as
+        from protocol.convert import RequestError, problem_from_request
+        from protocol.messages import DecodeError, PlanRequest
+
+        try:
+            req = decode_as(Path(path).read_bytes(), PlanRequest)
+            problem, opts = problem_from_request(req)
+        except FileNotFoundError:
+            raise ScenarioError(path, "", "no such file") from None
+        except OSError as e:
+            raise ScenarioError(path, "", f"cannot read it: {e}") from None
+        except DecodeError as e:
+            raise ScenarioError(path, "", f"not a plan request: {e}") from None
+        except RequestError as e:
+            raise ScenarioError(path, "", f"not a usable plan request: {e}") from None
+        if seed is not None and isinstance(opts, RRTStarOptions):
+            opts = dataclasses.replace(opts, seed=seed)
+        n = len(problem.library[0].offsets) if problem.library else 0
+        desc = f"a kept plan request: N = {n}, from ({problem.start[0]:.2f}, {problem.start[1]:.2f}) as {problem.start_formation}"
+        return Job(req.request_id or Path(path).stem, desc, problem, opts, time_limit_s or req.time_limit_s)
 
 
-def summary_text(sc: Scenario, r: PlanResult) -> str:
+def run_planner(job: Job, progress: ProgressLine | None) -> PlanResult:
+    deadline = Deadline(job.time_limit_s, time.monotonic)
+    if isinstance(job.options, AStarOptions):
+        return astar.plan(job.problem, job.options, deadline, progress)
+    return rrtstar.plan(job.problem, job.options, deadline, progress)
+
+
+def summary_text(job: Job, r: PlanResult) -> str:
     """The human-readable report (also stored in the recording)."""
-    lines = [f"{sc.name}: {sc.description}" if sc.description else sc.name]
+    lines = [f"{job.name}: {job.description}" if job.description else job.name]
     st = r.stats
-    lines.append(f"planner     {r.algorithm}" + (f" (resolution {sc.planner.astar.resolution} m)" if r.algorithm == "astar" else ""))
+    res = f" (resolution {job.options.resolution} m)" if isinstance(job.options, AStarOptions) else ""
+    lines.append(f"planner     {r.algorithm}{res}")
     if not r.ok:
         lines.append(f"status      {r.status}: {r.message}")
         lines.append(f"plan time   {st.time_s:.2f} s, {st.nodes_expanded:,} nodes, {st.edges_evaluated:,} edges evaluated")
         return "\n".join(lines)
     end = r.waypoints[-1].leader
-    lines.append(f"status      ok: the leader reaches ({end[0]:.2f}, {end[1]:.2f}); goal ({sc.goal[0]:.2f}, {sc.goal[1]:.2f})")
+    goal = job.problem.goal
+    lines.append(f"status      ok: the leader reaches ({end[0]:.2f}, {end[1]:.2f}); goal ({goal[0]:.2f}, {goal[1]:.2f})")
     first = f", first solution after {st.first_solution_s:.2f} s" if st.first_solution_s is not None and r.algorithm == "rrtstar" else ""
     lines.append(
         f"plan time   {st.time_s:.2f} s{first}; {st.nodes_expanded:,} nodes, {st.edges_evaluated:,} edges evaluated"
@@ -85,7 +137,7 @@ def summary_text(sc: Scenario, r: PlanResult) -> str:
     )
     segs = stretches(r.waypoints)
     lines.append(f"path        {path_length(r.waypoints):.2f} m, {len(r.waypoints)} waypoints, {len(segs) - 1} switch(es)")
-    w = sc.weights
+    w = job.problem.weights
     c = r.cost
     lines.append(
         f"cost        total {c.total:.2f} = length {c.length:.2f} + {w.formation}*g_f {c.formation:.3f}"
@@ -99,28 +151,40 @@ def summary_text(sc: Scenario, r: PlanResult) -> str:
         )
     for a, b in itertools.pairwise(segs):
         lines.append(f"switch      {a.formation} x{a.scale:.2f} -> {b.formation} x{b.scale:.2f} at ({b.start[0]:.2f}, {b.start[1]:.2f})")
-    m = margins(r.waypoints, sc.model)
+    model = job.problem.model
+    m = margins(r.waypoints, model)
     lines.append(
         f"margins     min clearance {m.min_clearance:.3f} m (agent {m.min_clearance_agent}), min pair distance"
-        f" {m.min_pair_distance:.3f} m (safety {sc.model.pair_min:.3f} m)"
+        f" {m.min_pair_distance:.3f} m (safety {model.pair_min:.3f} m)"
     )
     return "\n".join(lines)
 
 
 def main(args: object, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> int:
     a = args  # argparse.Namespace
+    scenario, request = a.scenario, getattr(a, "request", None)  # type: ignore[attr-defined]
+    if (scenario is None) == (request is None):
+        err.write("error: give a scenario file or --request FILE (one of the two)\n")
+        return EXIT_BAD_INPUT
+    if request is not None and a.algorithm:  # type: ignore[attr-defined]
+        err.write("error: --algorithm does not go with --request: the request names its planner\n")
+        return EXIT_BAD_INPUT
     try:
-        sc = load_scenario(a.scenario)  # type: ignore[attr-defined]
+        if request is not None:
+            job = Job.of_request(request, a.seed, a.time_limit)  # type: ignore[attr-defined]
+        else:
+            sc = load_scenario(scenario)
+            job = Job.of_scenario(sc, a.algorithm or sc.planner.algorithm, a.seed, a.time_limit)  # type: ignore[attr-defined]
     except ScenarioError as e:
         err.write(f"error: {e}\n")
         return EXIT_BAD_INPUT
-    algorithm = a.algorithm or sc.planner.algorithm  # type: ignore[attr-defined]
+    algorithm = job.algorithm
     progress = ProgressLine(err)
-    result = run_planner(sc, algorithm, a.seed, a.time_limit, progress)  # type: ignore[attr-defined]
+    result = run_planner(job, progress)
     progress.done()
-    text = summary_text(sc, result)
+    text = summary_text(job, result)
     out.write(text + "\n")
-    stem = f"{sc.name}-{algorithm}"
+    stem = f"{job.name}-{algorithm}"
     outdir = Path(a.out)  # type: ignore[attr-defined]
     png = Path(a.png) if a.png else outdir / f"{stem}.png"  # type: ignore[attr-defined]
     rrd = Path(a.rrd) if a.rrd else outdir / f"{stem}.rrd"  # type: ignore[attr-defined]
@@ -130,12 +194,13 @@ def main(args: object, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> in
         from world_sim.recording import log_plan, log_world, open_recording, plan_blueprint
 
         status = "ok" if result.ok else result.status
-        title = f"{sc.name} - {algorithm} - {status}" + (f" - cost {result.cost.total:.2f}" if result.ok else "")
-        plan_figure(result, sc.model, png, title, sc.start, sc.goal)
+        title = f"{job.name} - {algorithm} - {status}" + (f" - cost {result.cost.total:.2f}" if result.ok else "")
+        model = job.problem.model
+        plan_figure(result, model, png, title, job.problem.start, job.problem.goal)
         written.append(str(png))
         rec = open_recording(rrd, blueprint=plan_blueprint())
-        log_world(rec, sc.world)
-        log_plan(rec, result, sc.model, summary="```\n" + text + "\n```")
+        log_world(rec, model.world)
+        log_plan(rec, result, model, summary="```\n" + text + "\n```")
         rec.flush()
         written.append(str(rrd))
         out.write(f"wrote       {', '.join(written)}\n")

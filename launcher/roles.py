@@ -102,6 +102,13 @@ def add_role_parsers(sub: argparse._SubParsersAction) -> None:
                 default=_env("FORMATION_PLANNER_WORKERS", "2"),
                 help="planning threads (default 2) [FORMATION_PLANNER_WORKERS]",
             )
+            p.add_argument(
+                "--keep-failed",
+                default=_env("FORMATION_KEEP_FAILED"),
+                metavar="DIR",
+                help="write each request answered without a plan here, to replay with `formation plan --request FILE` "
+                "(at most 50) [FORMATION_KEEP_FAILED]",
+            )
         if role == "leader":
             p.add_argument(
                 "--algorithm", choices=["astar", "rrtstar"], default=_env("FORMATION_ALGORITHM"), help="planner (default: the scenario's)"
@@ -195,7 +202,8 @@ def _role_main(args: argparse.Namespace, role: str, ident: int, bus: Bus, sc: Sc
     if role == "planner":
         from planner_service import service
 
-        return lambda: service.run(bus, max(1, args.workers))
+        keep = Path(args.keep_failed) if args.keep_failed else None
+        return lambda: service.run(bus, max(1, args.workers), keep)
     assert sc is not None
     if role == "world":
         from world_sim import world

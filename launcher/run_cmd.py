@@ -141,6 +141,7 @@ class Run:
         self.rrd = Path(args.rrd) if args.rrd else out / f"{self.run_id}.rrd"
         self.log_dir = out / self.run_id / "logs"
         self.state_file = out / self.run_id / "world-state.msgpack"  # only for restarts during the run
+        self.failed_dir = out / self.run_id / "failed-requests"  # the planner keeps what it could not plan
         self.children: list[Child] = []
         self.restarted: list[str] = []
         self.watch = Watch()
@@ -174,7 +175,7 @@ class Run:
         # a world started again (--restart) resumes from its snapshot; each run has its own
         world = [*sc, "--speed", str(a.speed), "--state", str(self.state_file)] + (["--lockstep"] if a.lockstep else [])
         self.spawn("world", "world", *world)
-        self.spawn("planner", "planner")
+        self.spawn("planner", "planner", "--keep-failed", str(self.failed_dir))
         self.spawn("recorder", "recorder", *sc, "--rrd", str(self.rrd), "--run-id", self.run_id, *(["--viewer"] if a.viewer else []))
         for k in range(1, self.sc.n):
             self.spawn(f"follower-{k}", "follower", *sc, "--id", str(k))
@@ -275,6 +276,13 @@ class Run:
         stream.flush()
 
 
+def _failed_lines(folder: Path) -> list[str]:
+    kept = sorted(folder.glob("*.msgpack")) if folder.is_dir() else []
+    if not kept:
+        return []
+    return [f"  {len(kept)} plan request(s) failed, kept in {folder}; replay one: formation plan --request {kept[0]}"]
+
+
 def _summary(run: Run, outcome: str, wall_s: float) -> str:
     w = run.watch
     switches = []
@@ -290,6 +298,7 @@ def _summary(run: Run, outcome: str, wall_s: float) -> str:
         f"  min pair distance {w.min_pair:.3f} m (safety {run.sc.model.pair_min:.3f} m); min obstacle clearance {w.min_clear:.3f} m",
         "  formation switches in the last plan: " + ("; ".join(switches) if switches else "none"),
         *([f"  restarted: {', '.join(run.restarted)}"] if run.restarted else []),
+        *_failed_lines(run.failed_dir),
         f"  recording: {run.rrd}   logs: {run.log_dir}",
         f"  endpoint: {run.endpoint} (fleet {run.fleet!r})",
     ]

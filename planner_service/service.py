@@ -14,6 +14,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 from typing import Any
 
 from formation.planning import Deadline, astar, rrtstar
@@ -24,11 +25,16 @@ from protocol.convert import RequestError, problem_from_request, reply_from_resu
 from protocol.messages import DecodeError, PlanError, PlanReply, PlanRequest
 
 log = logging.getLogger("formation.planner")
+KEEP_AT_MOST = 50  # failed requests kept per process (a leader retrying for hours must not fill the disk)
 
 
 class PlannerService:
-    def __init__(self, bus: Bus, workers: int = 2, max_in_flight: int = 16) -> None:
+    def __init__(self, bus: Bus, workers: int = 2, max_in_flight: int = 16, keep_failed: Path | None = None) -> None:
+        """keep_failed: a folder where each request the planner could not answer with a plan is
+        written (msgpack, as received), for `formation plan --request FILE` to replay offline."""
         self.bus = bus
+        self.keep_failed = keep_failed
+        self.kept = 0
         self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="plan")
         self.max_in_flight = max_in_flight
         self._lock = threading.Lock()
@@ -75,7 +81,7 @@ class PlannerService:
                 log.info("%s: %s, %d waypoints in %.2f s", req.request_id, req.algorithm, len(out.waypoints), time.monotonic() - t0)
             else:
                 query.reply_err(encode(out))
-                log.info("%s: %s: %s (%s)", req.request_id, req.algorithm, out.code, out.message)
+                log.info("%s: %s: %s (%s)%s", req.request_id, req.algorithm, out.code, out.message, self._keep(req))
         except Exception as e:  # a bug must still answer the caller, with a code it understands
             log.exception("%s: planning failed", req.request_id)
             with contextlib.suppress(Exception):
@@ -85,6 +91,24 @@ class PlannerService:
             with self._lock:
                 self.in_flight -= 1
                 self.served += 1
+
+    def _keep(self, req: PlanRequest) -> str:
+        """Write the failed request to keep_failed; the log's pointer to it ("" when not kept)."""
+        if self.keep_failed is None:
+            return ""
+        with self._lock:
+            if self.kept >= KEEP_AT_MOST:
+                return ""
+            self.kept += 1
+        name = "".join(c if c.isalnum() or c in "-_." else "_" for c in req.request_id) or "request"
+        path = self.keep_failed / f"{name}.msgpack"
+        try:
+            self.keep_failed.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(encode(req))
+        except OSError as e:
+            log.warning("cannot keep the failed request %s in %s: %s", req.request_id, self.keep_failed, e)
+            return ""
+        return f"; replay it: formation plan --request {path}"
 
     def plan(self, req: PlanRequest) -> PlanReply | PlanError:
         return answer(req, self.bus.stop.is_set)
@@ -105,8 +129,8 @@ def answer(req: PlanRequest, cancel: Callable[[], bool] | None = None) -> PlanRe
     return reply_from_result(req.request_id, result)
 
 
-def run(bus: Bus, workers: int = 2) -> int:
-    svc = PlannerService(bus, workers)
+def run(bus: Bus, workers: int = 2, keep_failed: Path | None = None) -> int:
+    svc = PlannerService(bus, workers, keep_failed=keep_failed)
     bus.mark_ready()
     log.info("planner serving %s with %d workers", bus.keys.plan, workers)
     try:

@@ -165,6 +165,9 @@ def test_a_mission_without_a_path_fails_with_the_planners_reason(tmp_path):
         assert run.wait(110) == 1
         out = run.output()
         assert "the leader gave up: no_path" in out and "separate the start from the goal" in out
+        # the planner kept the failed requests, and the summary says how to replay one offline
+        kept = sorted(tmp_path.glob("*/failed-requests/*.msgpack"))
+        assert kept and f"formation plan --request {kept[0]}" in out, out[-1500:]
     finally:
         run.stop()
 

@@ -119,3 +119,20 @@ def test_requests_are_served_concurrently_and_a_quick_one_is_not_stuck_behind_a_
     assert set(answered) == {"slow", "quick-0", "quick-1", "quick-2"}
     assert service.served == 4
     assert min(answered[q.request_id] for q in quick) < answered["slow"]
+
+
+def test_a_request_answered_without_a_plan_is_kept_for_replay(router, fleet, tmp_path):
+    bus = client(router, fleet, "planner")
+    svc = PlannerService(bus, workers=1, keep_failed=tmp_path / "failed")
+    try:
+        with client(router, fleet) as c:
+            assert isinstance(ask(c, encode(request_for("open_field", "ok/1"))), PlanReply)
+            req = request_for("no_path", "np/1")  # a '/' in an id must not make a sub-folder
+            out = ask(c, encode(req))
+        assert isinstance(out, PlanError) and out.code == "no_path"
+        kept = sorted((tmp_path / "failed").iterdir())
+        assert [p.name for p in kept] == ["np_1.msgpack"]  # only the failure
+        assert decode_as(kept[0].read_bytes(), PlanRequest) == req
+    finally:
+        svc.close()
+        bus.close()

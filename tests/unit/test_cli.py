@@ -49,3 +49,45 @@ def test_a_bad_scenario_is_a_clear_error_and_exit_2(tmp_path, content, message):
     code, out, err = plan(str(path), "--no-files")
     assert code == 2 and out == ""
     assert err.startswith(f"error: {path}") and message in err
+
+
+def _kept_request(tmp_path, name: str, rid: str):
+    """A request file as the planner keeps it (`--keep-failed`): the encoded PlanRequest."""
+    from protocol.codec import encode
+    from protocol.convert import plan_request, to_obstacle
+    from tests.conftest import load
+
+    sc = load(name)
+    req = plan_request(sc, rid, tuple(to_obstacle(b) for b in sc.world.obstacles), sc.start, None)
+    path = tmp_path / f"{rid}.msgpack"
+    path.write_bytes(encode(req))
+    return path
+
+
+def test_a_kept_plan_request_is_replayed_offline_with_its_summary_and_files(tmp_path):
+    path = _kept_request(tmp_path, "single_file", "fleet-7-3")
+    code, out, _ = plan("--request", str(path), "--out", str(tmp_path))
+    assert code == 0
+    assert out.startswith("fleet-7-3: a kept plan request: N = 5, from (4.00, 8.00) as circle")
+    assert "switch      circle x1.00 -> column x1.00" in out
+    assert (tmp_path / "fleet-7-3-astar.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "/plan/summary" in {str(p) for p in rerun.chunk.RrdReader(tmp_path / "fleet-7-3-astar.rrd").store().schema().entity_paths()}
+    code, out, _ = plan("--request", str(_kept_request(tmp_path, "no_path", "np-1")), "--no-files")
+    assert code == 1 and "no_path" in out
+
+
+@pytest.mark.parametrize(
+    ("content", "args", "message"),
+    [
+        (b"\xc1garbage", (), "not a plan request"),
+        (None, (), "no such file"),
+        (b"", ("--algorithm", "rrtstar"), "--algorithm does not go with --request"),
+        (b"", (str(SCENARIOS / "single_file.toml"),), "one of the two"),
+    ],
+)
+def test_a_bad_request_file_or_a_mixed_command_line_is_a_clear_error_and_exit_2(tmp_path, content, args, message):
+    path = tmp_path / "kept.msgpack"
+    if content is not None:
+        path.write_bytes(content)
+    code, out, err = plan("--request", str(path), "--no-files", *args)
+    assert code == 2 and out == "" and err.startswith("error: ") and message in err, err
