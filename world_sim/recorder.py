@@ -101,13 +101,14 @@ class Recorder:
         # the recorder starts beside the agents and nobody waits for it: what was published before it
         # subscribed (the obstacle set, a plan) it asks for, in the background, so that start-up and
         # the live streams are not held up by the gets
-        self.asked = [self._ask(k.obstacle_set, ObstacleSet, self._on_obstacles)]  # the gets started (tests join them)
+        self.asked: list[threading.Thread] = []  # the gets running or just ended (tests join them)
+        self._ask(k.obstacle_set, ObstacleSet, self._on_obstacles)
 
-    def _ask(self, key: str, cls: type[ObstacleSet] | type[Reference], handler: object) -> threading.Thread | None:
+    def _ask(self, key: str, cls: type[ObstacleSet] | type[Reference], handler: object) -> None:
         """Get key's latest in a thread and hand it to handler on the dispatcher thread, in order with
         what the subscriptions deliver (the handlers drop what is older than what they have)."""
         if not self._asking.acquire(blocking=False):
-            return None  # one get at a time; a later status asks again
+            return  # one get at a time; a later status asks again
 
         def work() -> None:
             try:
@@ -120,8 +121,8 @@ class Recorder:
                 self._asking.release()
 
         th = threading.Thread(target=work, name=f"ask {key}", daemon=True)
+        self.asked = [t for t in self.asked if t.is_alive()] + [th]
         th.start()
-        return th
 
     def _guarded(self, fn: object, msg: object) -> None:
         with self._lock:
@@ -290,7 +291,7 @@ class Recorder:
         if st.plan_id and st.plan_id not in self._plan_ids:
             # the leader follows a plan this recorder never saw: it was published before the
             # recorder subscribed (the leader does not wait for a recorder)
-            self.asked.append(self._ask(self.bus.keys.reference, Reference, self._on_asked_reference))
+            self._ask(self.bus.keys.reference, Reference, self._on_asked_reference)
 
     def _on_event(self, ev: WorldEvent) -> None:
         self.events += 1

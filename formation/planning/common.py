@@ -431,7 +431,7 @@ def _phi(a: Array, lam: float) -> Array:
 
 def leader_cost_to_go(
     model: Model,
-    start: Array,
+    anchor: Array,
     goal: Array,
     res: float,
     tol: float,
@@ -456,15 +456,17 @@ def leader_cost_to_go(
     slot, and no robot of the search ever stands in an obstacle (the start is free and the back-off
     never lowers a clearance below min(c_s, where it was)), so each slot's clearance is above
     -stall_tol (1-Lipschitz). The start's cell `home` stays open (a replan's team may stand out of
-    formation). The grid's points are `start` + res (i, j): `start` anchors the lattice (A* passes
-    the goal, see astar.py). And the clearance-budget bound of `CostToGo`, with c_goal the largest over the goal
+    formation). And the clearance-budget bound of `CostToGo`, with c_goal the largest over the goal
     formations of the mean over robots of min(o_s, clearance at the goal's slot + tol + stall_tol).
+
+    The grid's points are anchor + res (i, j): A* anchors its lattice at the goal (astar.py),
+    RRT*'s guide path at the start.
     """
     (x0, y0), (x1, y1) = model.world.bounds
-    ix0, ix1 = math.floor((x0 - start[0]) / res), math.ceil((x1 - start[0]) / res)
-    iy0, iy1 = math.floor((y0 - start[1]) / res), math.ceil((y1 - start[1]) / res)
+    ix0, ix1 = math.floor((x0 - anchor[0]) / res), math.ceil((x1 - anchor[0]) / res)
+    iy0, iy1 = math.floor((y0 - anchor[1]) / res), math.ceil((y1 - anchor[1]) / res)
     gx, gy = np.meshgrid(np.arange(ix0, ix1 + 1), np.arange(iy0, iy1 + 1), indexing="ij")
-    pts = start + res * np.stack([gx.ravel(), gy.ravel()], axis=1).astype(float)
+    pts = anchor + res * np.stack([gx.ravel(), gy.ravel()], axis=1).astype(float)
     free = model.world.in_bounds(pts)
     o_s = model.safety.o_s
     if model.world.n_obstacles:

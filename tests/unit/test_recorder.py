@@ -36,9 +36,8 @@ class _NoBus:
 
 def _settle(rec: Recorder) -> None:
     for th in rec.asked:
-        if th is not None:
-            th.join(timeout=10)
-            assert not th.is_alive(), "a recorder's get did not end"
+        th.join(timeout=10)
+        assert not th.is_alive(), "a recorder's get did not end"
 
 
 def _column(rrd, entity: str, component: str) -> list:
