@@ -126,7 +126,7 @@ class Leader:
         begin where the team no longer is)."""
         if self.tracker is None or not self.world_alive or self.state == "reached":
             return
-        want = self._wanted_team()
+        want = self._wanted_team(say="joined" in why)  # a follower back but out of reach is said so
         if want != self.view.team:
             self.request_plan(f"{why}: team {list(self.view.team)} -> {list(want)}", background=False)
 
@@ -141,7 +141,7 @@ class Leader:
         r_s = self.sc.model.safety.r_s
         taken, left = within_reach(team, x_all, r_s - REACH_MARGIN_M)
         for k, mate, d in left if say else ():
-            log.warning("follower %d is %.1f m from agent %d (r_s = %g m): planning without it", k, d, mate, r_s)
+            log.warning("follower %d is %.1f m from agent %d (r_s = %g m): left out of the team, where it stands", k, d, mate, r_s)
         return taken
 
     def _on_get_reference(self, query: Any) -> None:

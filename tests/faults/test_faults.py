@@ -23,6 +23,10 @@ def _executing_at(wp: int):
     return lambda s: s.statuses and s.statuses[-1].state == "executing" and s.statuses[-1].waypoint >= wp
 
 
+# At speed 2 the team of five finished the mission 18 s after its plan, and a follower process
+# restarted under load came up 14 s after the kill: 21 m behind the leader, out of reach (r_s = 20 m),
+# so the leader rightly went on without it. At speed 1 it comes up with the team still in reach.
+@pytest.mark.fleet_speed(1.0)
 def test_follower_killed_leader_replans_for_the_rest_and_takes_it_back(fleet: Fleet) -> None:
     obs = fleet.start_all()
     n = fleet.sc.n
