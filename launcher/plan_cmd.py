@@ -21,14 +21,21 @@ from formation.scenario import Scenario, ScenarioError, loads
 EXIT_OK, EXIT_NO_PATH, EXIT_BAD_INPUT = 0, 1, 2
 
 
-def load_scenario(path: str) -> Scenario:
-    """Read and parse a scenario file; ScenarioError (naming the file) when it cannot be used."""
-    p = Path(path)
+def read_input(path: str) -> bytes:
+    """The bytes of an input file; ScenarioError (naming the file) when it cannot be read."""
     try:
-        text = p.read_text(encoding="utf-8")
+        return Path(path).read_bytes()
     except FileNotFoundError:
         raise ScenarioError(path, "", "no such file") from None
-    except (OSError, UnicodeDecodeError) as e:
+    except OSError as e:
+        raise ScenarioError(path, "", f"cannot read it: {e}") from None
+
+
+def load_scenario(path: str) -> Scenario:
+    """Read and parse a scenario file; ScenarioError (naming the file) when it cannot be used."""
+    try:
+        text = read_input(path).decode("utf-8")
+    except UnicodeDecodeError as e:
         raise ScenarioError(path, "", f"cannot read it: {e}") from None
     return loads(text, path)
 
@@ -92,13 +99,10 @@ class Job:
         from protocol.convert import RequestError, problem_from_request
         from protocol.messages import DecodeError, PlanRequest
 
+        data = read_input(path)
         try:
-            req = decode_as(Path(path).read_bytes(), PlanRequest)
+            req = decode_as(data, PlanRequest)
             problem, opts = problem_from_request(req)
-        except FileNotFoundError:
-            raise ScenarioError(path, "", "no such file") from None
-        except OSError as e:
-            raise ScenarioError(path, "", f"cannot read it: {e}") from None
         except DecodeError as e:
             raise ScenarioError(path, "", f"not a plan request: {e}") from None
         except RequestError as e:
@@ -162,7 +166,7 @@ def summary_text(job: Job, r: PlanResult) -> str:
 
 def main(args: object, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> int:
     a = args  # argparse.Namespace
-    scenario, request = a.scenario, getattr(a, "request", None)  # type: ignore[attr-defined]
+    scenario, request = a.scenario, a.request  # type: ignore[attr-defined]
     if (scenario is None) == (request is None):
         err.write("error: give a scenario file or --request FILE (one of the two)\n")
         return EXIT_BAD_INPUT
