@@ -73,8 +73,10 @@ def _fast_translations(reqs: list[EdgeRequest], model: Model) -> list[EdgeOutcom
     Proposition (why this is the controller's answer): if every follower starts in its slot (error
     <= settle_tol) and no barrier can become active on the way, the slot errors are identical, the
     follower-follower terms vanish, and all followers move rigidly along the leader's displacement,
-    settling in their slots. Barriers stay inactive when every robot's clearance at both ends exceeds
-    c_c + L/2 (+ tolerance; clearance is 1-Lipschitz), every leader-follower distance over the lag
+    settling in their slots. Each robot then stays on the segment from its start slot to its end
+    slot. Barriers stay inactive when every robot's clearance at both ends exceeds c_c + L/2
+    (+ tolerance; clearance is 1-Lipschitz) or, failing that, along its whole segment (`_swept_free`),
+    every leader-follower distance over the lag
     stays >= d_c, follower pairs are >= d_c, and all pairs stay below r_a.
     """
     out: list[EdgeOutcome | None] = [None] * len(reqs)
@@ -120,6 +122,9 @@ def _fast_translations(reqs: list[EdgeRequest], model: Model) -> list[EdgeOutcom
         need = model.clear.c_c + 0.5 * length[idx] + tol
         c_start = np.stack([np.asarray(reqs[m].c_start, dtype=float) for m in idx.tolist()])
         free = (c_start.min(axis=1) > need) & (c_end.min(axis=1) > need)
+        maybe = np.nonzero(~free & (c_start.min(axis=1) > model.clear.c_c + tol) & (c_end.min(axis=1) > model.clear.c_c + tol))[0]
+        if maybe.size:
+            free[maybe] = _swept_free(a[idx[maybe]], delta[idx[maybe]], tau[idx[maybe]], length[idx[maybe]], model.clear.c_c + tol, model)
     else:
         free = np.ones(idx.size, dtype=bool)
     steps = _substeps(length, c)
@@ -127,6 +132,22 @@ def _fast_translations(reqs: list[EdgeRequest], model: Model) -> list[EdgeOutcom
         if free[q]:
             out[m] = EdgeOutcome(True, "", x1[m], c_end[q], int(steps[m]), fast=True)
     return out
+
+
+_SWEEP_STEP = 0.2  # m between the points at which a rigid translation's swept segments are measured
+
+
+def _swept_free(a: Array, delta: Array, tau: Array, length: Array, need: float, model: Model) -> NDArray[np.bool_]:
+    """Does every robot of each rigid translation (leader a -> a + delta, slots tau (M, N, 2)) keep a
+    clearance above `need` along its whole segment a + tau_i + t delta, t in [0, 1]? Measured at
+    points h apart, each with h / 2 to spare (clearance is 1-Lipschitz), so a yes is certain."""
+    k = np.maximum(1, np.ceil(length / _SWEEP_STEP)).astype(int)  # intervals per edge
+    kmax = int(k.max())
+    t = np.minimum(np.arange(kmax + 1)[None, :] / k[:, None], 1.0)  # (M, K + 1), repeats the end
+    pts = a[:, None, None] + tau[:, None] + t[:, :, None, None] * delta[:, None, None]  # (M, K + 1, N, 2)
+    margin = need + 0.5 * length / k  # (M,)
+    cl = model.world.clearance(pts.reshape(-1, 2), cap=float(margin.max()) + 1e-9).reshape(pts.shape[0], -1)
+    return cl.min(axis=1) > margin
 
 
 class PredictionCache:

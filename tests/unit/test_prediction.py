@@ -12,6 +12,7 @@ from formation.planning.prediction import (
     PredictionCache,
     _doomed,
     _simulate,
+    _swept_free,
     assign_slots,
     simulate_edge,
     simulate_edges,
@@ -29,6 +30,40 @@ def test_closed_form_translation_agrees_with_the_full_controller_in_free_space()
     full = simulate_edge(x0, b, tau, FREE, allow_fast=False, record=True)
     assert fast.fast and fast.ok and full.ok
     assert np.abs(fast.x - full.x).max() <= FREE.control.settle_tol
+
+
+def test_the_closed_form_past_an_obstacle_agrees_with_the_controller_and_its_sweep_is_sound():
+    # Near an obstacle the closed form needs every robot's whole segment (measured at points 0.2 m
+    # apart) clear of the barrier band, not only both ends with half the edge to spare; each edge it
+    # takes that way must come out of the full controller at the same place, never feeling the
+    # obstacle, and the sweep must never call free a segment that a dense measurement finds inside.
+    world = World(((0, 0), (40, 40)), (Box("a", (20, 20, 1), (3, 3, 2), 0.4), Box("b", (14, 26, 1), (2, 4, 2))))
+    model = Model(world)
+    tau = make("grid", 9, 1.5).offsets
+    need = model.clear.c_c + model.control.settle_tol
+    rng = np.random.default_rng(8)
+    taken = 0
+    for _ in range(400):
+        a = rng.uniform(10, 28, 2)
+        b = a + rng.choice([-1.0, 0.0, 1.0], 2)
+        x0 = a + tau
+        c0 = world.clearance(x0)
+        if c0.min() <= need or not np.any(b != a):
+            continue
+        length = float(np.linalg.norm(b - a))
+        swept = bool(_swept_free(a[None], (b - a)[None], tau[None], np.array([length]), need, model)[0])
+        dense = a + tau[None] + np.linspace(0, 1, 201)[:, None, None] * (b - a)
+        assert not swept or world.clearance(dense.reshape(-1, 2)).min() > need
+        ends_only = min(c0.min(), world.clearance(b + tau).min()) > need + 0.5 * length
+        if not swept or ends_only:
+            continue
+        taken += 1
+        fast = simulate_edge(x0, b, tau, model, c_start=c0)
+        full = simulate_edge(x0, b, tau, model, c_start=c0, allow_fast=False, record=True)
+        assert fast.fast and fast.ok and full.ok
+        assert np.abs(fast.x - full.x).max() <= model.control.settle_tol
+        assert min(float(world.clearance(s).min()) for s in full.states) >= model.clear.c_c
+    assert taken >= 10, taken
 
 
 def test_a_cached_prediction_is_exactly_what_the_controller_computes_elsewhere():
