@@ -1,6 +1,7 @@
 # The whole formation system as containers: one Zenoh router and every role as its own service.
 #
-#   mkdir -p runs                        # the recorder writes runs/<run-id>.rrd here
+#   mkdir -p runs                        # the recorder writes runs/<run-id>.rrd here, the planner
+#                                        # any plan request it could not answer to runs/failed-requests/
 #   docker compose up --build            # Ctrl-C (or `docker compose down`) stops everything
 #   FORMATION_SPEED=4 docker compose up  # any ${VAR:-default} below can be set the same way or in .env
 #
@@ -85,9 +86,16 @@ services:
   planner:
     <<: *formation
     command: ["planner"]
+    # writes failed plan requests into ./runs (as the recorder does; the same owner)
+    user: "${FORMATION_UID:-1000}:${FORMATION_GID:-1000}"
+    volumes:
+      - ./runs:/app/runs
     environment:
       <<: *formation-env
       FORMATION_PLANNER_WORKERS: ${FORMATION_PLANNER_WORKERS:-2}
+      # every request answered without a plan is kept here (at most 50 per planner process), to
+      # replay on the host with `formation plan --request runs/failed-requests/<file>`; empty: none
+      FORMATION_KEEP_FAILED: ${FORMATION_KEEP_FAILED-/app/runs/failed-requests}
 
   leader:
     <<: *formation

@@ -241,25 +241,48 @@ def test_followers_are_exactly_agents_1_to_n_minus_1_of_the_scenario() -> None:
     assert sorted(ids) == list(range(1, sc.n)), f"scenario {sc.name!r} has N = {sc.n}: followers must be 1..{sc.n - 1}, got {sorted(ids)}"
 
 
-def test_recorder_writes_the_recording_to_the_host_runs_folder() -> None:
-    recorders = [svc for svc in agent_services(resolved()).values() if command(svc)[:1] == ["recorder"]]
-    assert len(recorders) == 1
-    (rec,) = recorders
+def the_service(role: str, doc: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The one service whose command is this role."""
+    found = [svc for svc in agent_services(doc or resolved()).values() if command(svc)[:1] == [role]]
+    assert len(found) == 1, f"{len(found)} services run {role!r}"
+    return found[0]
+
+
+def assert_mounts_host_runs(svc: dict[str, Any], role: str) -> None:
+    """The service mounts ./runs read-write at /app/runs and runs as the recorder's (host) user."""
     mounts = []
-    for v in rec.get("volumes", []):
+    for v in svc.get("volumes", []):
         if isinstance(v, str):
             parts = v.split(":")
             mounts.append((parts[0], parts[1] if len(parts) > 1 else parts[0], "ro" in parts[2:]))
         else:
             mounts.append((v.get("source", ""), v.get("target", ""), bool(v.get("read_only"))))
     assert any(Path(ROOT, s).resolve() == ROOT / "runs" and t == APP_RUNS and not ro for s, t, ro in mounts), (
-        f"the recorder does not mount ./runs read-write at {APP_RUNS}: {mounts}"
+        f"the {role} does not mount ./runs read-write at {APP_RUNS}: {mounts}"
     )
+    assert svc.get("user") == "1000:1000", f"the {role} runs as {svc.get('user')!r}, not the owner of ./runs (FORMATION_UID:FORMATION_GID)"
+
+
+def test_recorder_writes_the_recording_to_the_host_runs_folder() -> None:
+    rec = the_service("recorder")
+    assert_mounts_host_runs(rec, "recorder")
     env = environment(rec)
     out = env.get("FORMATION_OUT", "runs")
     rrd = env.get("FORMATION_RRD", "")
     assert out == APP_RUNS or out.startswith(APP_RUNS + "/"), f"FORMATION_OUT={out!r} is not under {APP_RUNS}"
     assert not rrd or rrd.startswith(APP_RUNS + "/"), f"FORMATION_RRD={rrd!r} is not under {APP_RUNS}"
+
+
+def test_the_planner_keeps_failed_requests_in_the_host_runs_folder_unless_told_not_to(monkeypatch: pytest.MonkeyPatch) -> None:
+    planner = the_service("planner")
+    assert_mounts_host_runs(planner, "planner")
+    keep = environment(planner).get("FORMATION_KEEP_FAILED", "")
+    assert keep.startswith(APP_RUNS + "/"), f"FORMATION_KEEP_FAILED={keep!r} is not under {APP_RUNS}"
+    assert parse_command(["planner", "--keep-failed", keep]).keep_failed == keep
+    # FORMATION_KEEP_FAILED= (empty) in the shell or .env turns it off, as the comment says
+    off = environment(the_service("planner", resolved({"FORMATION_KEEP_FAILED": ""}))).get("FORMATION_KEEP_FAILED", "")
+    monkeypatch.setenv("FORMATION_KEEP_FAILED", off)
+    assert off == "" and not parse_command(["planner"]).keep_failed
 
 
 def test_the_world_keeps_its_snapshot_on_a_named_volume_the_image_lets_it_write() -> None:
