@@ -22,14 +22,16 @@ class View:
 
     `team` lists the agents of the formation (leader first; the current plan's agents); `x` holds
     their positions in that order and `x_all` every robot's by id. Robots outside the team (lost
-    followers, which the world keeps where they stopped) are obstacles in `model`'s world, so the
-    barrier controller keeps clear of them; `obstacles` holds only the world's obstacle set.
+    followers, which the world keeps where they stopped, and followers closing in on the team) are
+    obstacles in `model`'s world, so the barrier controller keeps clear of them; `obstacles` holds
+    only the world's obstacle set, and `bare` is the model with only those.
     """
 
     def __init__(self, sc: Scenario) -> None:
         self.sc = sc
         self.n = sc.n
         self.model: Model = sc.model
+        self.bare: Model = sc.model  # the obstacle set alone: for a robot outside the team (every robot its neighbour)
         self.revision = -1
         self.obstacle_epoch = -1
         self.obstacles: dict[str, Box] = {}
@@ -91,6 +93,7 @@ class View:
         boxes = tuple(to_box(o) for o in s.obstacles)
         self.obstacles = {b.id: b for b in boxes}
         self.revision = s.revision
+        self.bare = dataclasses.replace(self.model, world=World(self.sc.world.bounds, boxes, self.sc.world.robot))
         self._rebuild()
         return True
 

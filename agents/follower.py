@@ -5,6 +5,10 @@ with neighbours taken from world state, so a formation switch moves each followe
 planner assigned it (slots are assigned to minimise travel when the plan is made) while the
 barriers keep it clear of neighbours and obstacles. It holds still when the leader, its status or
 its reference is lost.
+
+A follower outside the plan's team (one that came back too far from the team to be taken in)
+closes in on the team by itself, along the leader's planned path, until a team mate is within
+`REJOIN_DISTANCE_M`; the leader waits for it meanwhile and then takes it in (agents/leader.py).
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from collections.abc import Callable
 import numpy as np
 
 from agents.common import View, check_reference
-from formation.mission import follower_command
+from formation.mission import close_in_command, follower_command
 from formation.scenario import Scenario
 from protocol.bus import Bus
 from protocol.convert import reference_arrays
@@ -40,6 +44,7 @@ class Follower:
         self.status_at = -1e9
         self.leader_alive = False
         self.holding_reason = "waiting for the leader"
+        self.outside: tuple[int, ...] | None = None  # the plan's team, while this follower is not in it
         self._lock = threading.Lock()
         self.commands = 0
         k = bus.keys
@@ -80,8 +85,10 @@ class Follower:
             self.status, self.status_at = st, time.monotonic()
 
     def target(self) -> np.ndarray | None:
-        """Active slots (N, 2), or None (hold) with the reason in holding_reason."""
+        """Active slots (N, 2), or None (hold) with the reason in holding_reason; `outside` is then
+        the plan's team when this follower is not in it (and closes in on it)."""
         st, ref = self.status, self.ref
+        self.outside = None
         if not self.leader_alive:
             self.holding_reason = "no leader"
             return None
@@ -95,7 +102,8 @@ class Follower:
             self.holding_reason = f"reference {st.plan_id} not received yet"
             return None
         if self.id not in ref.agents:
-            self.holding_reason = f"not in the team of plan {ref.plan_id} (waiting for the leader to take me back)"
+            self.holding_reason = f"not in the team of plan {ref.plan_id}"
+            self.outside = ref.agents
             return None
         self.view.set_team(ref.agents)
         return self.offsets[min(st.waypoint, len(self.offsets) - 1)]
@@ -112,6 +120,8 @@ class Follower:
                 x = self.view.x  # the team's positions: the team may have changed with the plan
                 assert x is not None
                 u = follower_command(self.view.team.index(self.id), x, tau, self.view.model, self.view.horizon)
+            elif self.outside is not None and self.leader_xy is not None and self.view.x_all is not None:
+                u = close_in_command(self.id, self.view.x_all, self.outside, self.leader_xy, self.view.bare, self.view.horizon)
             tick = self.view.tick
             plan_id = self.ref.plan_id if tau is not None and self.ref is not None else ""
         self.bus.put(self.cmd_key, VelocityCommand(self.id, tick, (float(u[0]), float(u[1])), plan_id))

@@ -11,6 +11,7 @@ backoff when the planner fails or is away. It publishes its status on every chan
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -20,7 +21,16 @@ import numpy as np
 
 from agents.common import View
 from formation.geometry import Box, World
-from formation.mission import Pacing, Tracker, TrackStep, near_path, plan_conflict, resume_index, safe_command
+from formation.mission import (
+    REJOIN_DISTANCE_M,
+    Pacing,
+    Tracker,
+    TrackStep,
+    near_path,
+    plan_conflict,
+    resume_index,
+    safe_command,
+)
 from formation.scenario import Scenario
 from formation.shapes import from_offsets
 from formation.team import closest_formation, robot_boxes, team_of, within_reach
@@ -43,6 +53,8 @@ log = logging.getLogger("formation.leader")
 HARD_FAILURES = ("no_path", "infeasible_start", "infeasible_goal")  # the planner's answer, not a transient fault
 WORLD_JUMP_M = 1.0  # a restarted world that puts a robot this far from where it was: replan from there
 REACH_MARGIN_M = 0.5  # a follower must be this much inside r_s of the team to be taken into it
+STRAY_CHECK_S = 0.25  # world seconds between looks at the followers closing in on the team
+CLOSE_IN_PROGRESS_M = 0.25  # a follower closing in must come this much nearer within the patience
 
 
 @dataclass(frozen=True)
@@ -58,6 +70,9 @@ class LeaderOptions:
     # times the scenario's limit: the planner is deterministic, and the same request with the same
     # time (the team holds meanwhile) would run out again
     max_time_factor: float = 4.0
+    # world seconds the team waits for a follower closing in on it without coming nearer, then goes on
+    # (and still takes it in if it arrives later)
+    rejoin_patience_s: float = 10.0
 
 
 class Leader:
@@ -87,6 +102,12 @@ class Leader:
         self._ready_since: float | None = None  # when world, planner and obstacle set were first all there
         self._req_team: tuple[int, ...] = ()
         self._req_x: np.ndarray | None = None  # the request team's positions when the plan was asked for
+        # followers outside the team closing in on it: id -> (least distance to the team so far, world
+        # time it was reached); those the team no longer waits for; what the team waits for now
+        self._closing: dict[int, tuple[float, float]] = {}
+        self._given_up: set[int] = set()
+        self._waiting: str | None = None
+        self._strays_checked_t = -1e9
         self.pacing = Pacing()
         # plan ids are unique across leader restarts: followers tell a new plan from one they hold
         self._incarnation = f"{int(time.time() * 1000) % 10**8:08d}"
@@ -108,6 +129,8 @@ class Leader:
         with self._lock:
             if role == "follower" and ident.isdigit():
                 (self.followers_alive.add if alive else self.followers_alive.discard)(int(ident))
+                self._closing.pop(int(ident), None)
+                self._given_up.discard(int(ident))
                 self._check_team(f"follower {ident} {'joined' if alive else 'lost'}")
             elif role == "world":
                 self.world_alive = alive
@@ -133,16 +156,67 @@ class Leader:
     def _wanted_team(self, say: bool = False) -> tuple[int, ...]:
         """The leader and the live followers it can take: in id order, each within r_s (less a
         margin) of everyone taken so far, or the start is infeasible for the planner (the
-        connectivity barrier). A follower left out stays a stray: its robot is an obstacle."""
+        connectivity barrier). Once there is a plan, a follower coming back is taken only when a
+        team mate is within REJOIN_DISTANCE_M: until then it closes in on the team by itself
+        (formation.mission.close_in_command), and the team waits for it (`_stray_wait`). A follower
+        left out is a stray: its robot is an obstacle to the others."""
         team = team_of(self.sc.n, self.followers_alive)
         x_all = self.view.x_all
         if x_all is None:
             return team
+        if self.tracker is not None:  # the team's own members first, then those back and near
+            mates = [k for k in team if k in self.view.team]
+            team = (*mates, *(k for k in team if k not in self.view.team and self._gap(k, mates) <= REJOIN_DISTANCE_M))
         r_s = self.sc.model.safety.r_s
         taken, left = within_reach(team, x_all, r_s - REACH_MARGIN_M)
         for k, mate, d in left if say else ():
-            log.warning("follower %d is %.1f m from agent %d (r_s = %g m): left out of the team, where it stands", k, d, mate, r_s)
-        return taken
+            log.warning("follower %d is %.1f m from agent %d (r_s = %g m): left out of the team until it closes in", k, d, mate, r_s)
+        return tuple(sorted(taken))
+
+    def _gap(self, k: int, mates: list[int]) -> float:
+        """Distance from robot k to the nearest of these robots (inf when there is none)."""
+        x_all = self.view.x_all
+        if x_all is None or not mates:
+            return float("inf")
+        return float(np.min(np.linalg.norm(x_all[mates] - x_all[k], axis=1)))
+
+    def _stray_wait(self) -> str | None:
+        """What the team waits for: a live follower outside it closing in on it (None: nothing).
+        Looked at every STRAY_CHECK_S of world time. One that has closed in is taken in (a replan);
+        one that has not come CLOSE_IN_PROGRESS_M nearer for `rejoin_patience_s` is no longer waited
+        for (the team goes on; it is still taken in if it arrives)."""
+        if self.tracker is None or self.state in ("reached", "failed") or self.view.x_all is None or not self.world_alive:
+            return None
+        t = self.view.t
+        if t - self._strays_checked_t < STRAY_CHECK_S:
+            return self._waiting
+        self._strays_checked_t = t
+        back = sorted(k for k in self.followers_alive if k not in self.view.team and k < self.sc.n)
+        self._closing = {k: v for k, v in self._closing.items() if k in back}
+        self._waiting = None
+        if not back or self._plan_wanted.is_set():
+            return None
+        want = self._wanted_team()
+        if want != self.view.team:
+            came = [k for k in want if k not in self.view.team]
+            self.request_plan(f"follower(s) {came} closed in: team {list(self.view.team)} -> {list(want)}", background=False)
+            return None
+        for k in back:
+            gap = self._gap(k, list(self.view.team))
+            best, since = self._closing.get(k, (math.inf, t))
+            if gap < best - CLOSE_IN_PROGRESS_M:
+                best, since = gap, t
+            self._closing[k] = (best, since)
+            if k in self._given_up:
+                continue
+            if t - since > self.opts.rejoin_patience_s:
+                wait_s = self.opts.rejoin_patience_s
+                log.warning("follower %d has not closed in for %.0f s (%.1f m from the team): going on without it", k, wait_s, gap)
+                self._given_up.add(k)
+                continue
+            if self._waiting is None:
+                self._waiting = f"waiting for follower {k} to close in ({gap:.1f} m from the team)"
+        return self._waiting
 
     def _on_get_reference(self, query: Any) -> None:
         with query:
@@ -206,12 +280,15 @@ class Leader:
             if self.state == "idle" and self._team_ready():
                 self.request_plan("initial plan", background=False)
                 self._set("planning", "initial plan")
-            holding = self.tracker is None or self._conflict is not None or (self._plan_wanted.is_set() and not self._background)
+            waiting = self._stray_wait()  # (may ask for a plan: a follower closed in)
+            replanning = self._plan_wanted.is_set() and not self._background
+            holding = self.tracker is None or self._conflict is not None or replanning or waiting is not None
             step: TrackStep | None = None
             if self.tracker is not None and self.state not in ("reached", "failed"):
                 if holding:
-                    if self.state == "executing":
-                        self._set("holding", self._conflict or self._plan_reason)
+                    detail = self._conflict or (self._plan_reason if replanning else waiting) or self._plan_reason
+                    if self.state == "executing" or (self.state == "holding" and waiting is not None and detail != self.detail):
+                        self._set("holding", detail)
                     step = TrackStep(np.zeros(2), self.tracker.index, self.tracker.track_error(x), "waiting")
                 else:
                     step = self.tracker.step(x, self.view.dt)

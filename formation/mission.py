@@ -292,3 +292,52 @@ def near_path(leader: Array, start: int, centre: Array, radius: float) -> bool:
     t = np.clip(np.sum((centre - a) * ab, axis=1) / np.maximum(np.sum(ab * ab, axis=1), 1e-12), 0.0, 1.0)
     d = np.linalg.norm(a + t[:, None] * ab - centre, axis=1)
     return bool(d.min() <= radius)
+
+
+# --- a follower outside the team closing in on it ---------------------------------------------------
+REJOIN_DISTANCE_M = 3.0  # a follower outside the team closes in until a team mate is this near; only then is it taken in
+CLOSE_IN_LOOKAHEAD_M = 0.5  # how far along the leader's path ahead of its nearest point such a follower heads
+
+
+def nearest_on_path(path: Array, p: Array) -> float:
+    """The arc length along the polyline `path` (W, 2) of its point nearest p (2,)."""
+    if len(path) < 2:
+        return 0.0
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    seg = np.linalg.norm(ab, axis=1)
+    t = np.clip(np.sum((p - a) * ab, axis=1) / np.maximum(seg * seg, 1e-12), 0.0, 1.0)
+    i = int(np.argmin(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
+    return float(np.sum(seg[:i]) + t[i] * seg[i])
+
+
+def point_on_path(path: Array, s: float) -> Array:
+    """The point of the polyline `path` (W, 2) at arc length s (clipped to its ends)."""
+    if len(path) < 2:
+        return np.asarray(path[0], dtype=float).copy()
+    seg = np.linalg.norm(path[1:] - path[:-1], axis=1)
+    ends = np.concatenate([[0.0], np.cumsum(seg)])
+    s = min(max(s, 0.0), float(ends[-1]))
+    i = min(int(np.searchsorted(ends, s, side="right")) - 1, len(seg) - 1)
+    f = 0.0 if seg[i] <= 0 else (s - ends[i]) / seg[i]
+    return np.asarray(path[i] + f * (path[i + 1] - path[i]), dtype=float)
+
+
+def close_in_command(agent: int, x: Array, team: tuple[int, ...], path: Array, model: Model, dt: float) -> Array:
+    """The velocity of robot `agent`, outside the team, closing in on it: along the leader's path
+    (W, 2; planned clear of the obstacles) from its own nearest point of it towards the leader's,
+    `CLOSE_IN_LOOKAHEAD_M` ahead, at v_max; zero once a team mate is within `REJOIN_DISTANCE_M`.
+    x (n, 2) holds every robot by id (the team first among them: team[0] is the leader); `model`'s
+    world the obstacles only (the other robots are neighbours in x). Made safe for a step of dt, as
+    every command (it holds where the way is blocked)."""
+    mates = x[list(team)]
+    if float(np.min(np.linalg.norm(mates - x[agent], axis=1))) <= REJOIN_DISTANCE_M:
+        return np.zeros(2)
+    s_me, s_lead = nearest_on_path(path, x[agent]), nearest_on_path(path, x[team[0]])
+    ahead = math.copysign(min(CLOSE_IN_LOOKAHEAD_M, abs(s_lead - s_me)), s_lead - s_me)
+    target = point_on_path(path, s_me + ahead)
+    if float(np.linalg.norm(target - x[agent])) < 1e-6:  # on the path at the leader's point: straight at the leader
+        target = x[team[0]]
+    d = target - x[agent]
+    u = model.control.v_max * d / max(float(np.linalg.norm(d)), 1e-12)
+    return safe_command(agent, u, x, model, dt)

@@ -9,10 +9,13 @@ import signal
 import time
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 
-from protocol.messages import Obstacle
+from formation.mission import REJOIN_DISTANCE_M
+from protocol.convert import to_obstacle
+from protocol.messages import AgentState, Obstacle, ObstacleSet, WorldState
 from tests.e2e.harness import Observer, RunProcess, Seen
 from tests.faults.fleet import Fleet
 
@@ -24,8 +27,9 @@ def _executing_at(wp: int):
 
 
 # At speed 2 the team of five finished the mission 18 s after its plan, and a follower process
-# restarted under load came up 14 s after the kill: 21 m behind the leader, out of reach (r_s = 20 m),
-# so the leader rightly went on without it. At speed 1 it comes up with the team still in reach.
+# restarted under load came up 14 s after the kill, 21 m behind the leader: out of reach (r_s = 20 m).
+# It now closes in while the team waits (the next test), but one that came up after the goal would
+# not be taken back. At speed 1 it comes up with the mission well under way.
 @pytest.mark.fleet_speed(1.0)
 def test_follower_killed_leader_replans_for_the_rest_and_takes_it_back(fleet: Fleet) -> None:
     obs = fleet.start_all()
@@ -62,6 +66,44 @@ def test_follower_killed_leader_replans_for_the_rest_and_takes_it_back(fleet: Fl
     assert not obs.seen.collisions(), obs.seen.collisions()
     d_s = fleet.sc.model.safety.d_s
     assert fleet.min_pair_distance() >= d_s - 1e-6, f"closest pair {fleet.min_pair_distance():.3f} m < d_s {d_s}"
+
+
+def _world_snapshot(fleet: Fleet, moved: dict[int, tuple[float, float]]) -> None:
+    """A state file the world starts from (as a world restarted where its robots stood): the
+    scenario's start with these robots elsewhere."""
+    sc = fleet.sc
+    assert fleet.state_file is not None
+    start = sc.library[[f.name for f in sc.library].index(sc.start_formation)]
+    x = np.asarray(sc.start, dtype=float)[None] + start.offsets
+    for k, p in moved.items():
+        x[k] = p
+    agents = tuple(AgentState(i, (float(x[i, 0]), float(x[i, 1])), (0.0, 0.0)) for i in range(sc.n))
+    (lo, hi) = sc.world.bounds
+    obstacles = ObstacleSet(0, tuple(to_obstacle(b) for b in sc.world.obstacles), ((lo[0], lo[1]), (hi[0], hi[1])))
+    doc = {"scenario": sc.name, "epoch": 0, "state": WorldState(0.0, 0, agents).to_wire(), "obstacle_set": obstacles.to_wire()}
+    fleet.state_file.write_bytes(msgpack.packb(doc, use_bin_type=True))
+
+
+def test_a_follower_out_of_reach_closes_in_through_the_passage_and_the_team_takes_it_in(fleet: Fleet) -> None:
+    """Follower 3's robot stands beyond the wall, 25 m from the team (r_s = 20 m), as after a restart
+    far from the team. The leader plans for the others and waits; follower 3 closes in on the team
+    along the leader's path, back through the passage; the leader takes it in once a team mate is
+    within REJOIN_DISTANCE_M, and the team of six completes the mission without a collision."""
+    _world_snapshot(fleet, {3: (29.0, 17.0)})
+    obs = fleet.start_all()
+    n = fleet.sc.n
+    first = obs.wait_for(lambda s: s.references[-1] if s.references else None, 90, "the first reference")
+    assert first.agents == tuple(i for i in range(n) if i != 3)
+    obs.wait_for(
+        lambda s: any(st.state == "holding" and "waiting for follower 3" in st.detail for st in s.statuses), 30, "the team waiting"
+    )
+    back = obs.wait_for(lambda s: next((r for r in s.references if 3 in r.agents), None), 120, "a reference that takes follower 3 in")
+    assert back.agents == tuple(range(n))
+    # taken in once near the team (the world state as the plan came; the team held while it was made)
+    x = obs.seen.states[-1][1]
+    gap = float(np.min(np.linalg.norm(np.delete(x, 3, axis=0) - x[3], axis=1)))
+    assert gap <= REJOIN_DISTANCE_M + 0.5, f"follower 3 was taken in {gap:.1f} m from the team"
+    _goal_without_collision(fleet)
 
 
 def _goal_without_collision(fleet: Fleet, timeout: float = 150) -> None:

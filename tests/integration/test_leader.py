@@ -12,11 +12,13 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
+from agents.follower import Follower
 from agents.leader import Leader, LeaderOptions
+from formation.mission import REJOIN_DISTANCE_M
 from formation.scenario import Scenario
 from planner_service.service import answer
 from protocol.codec import decode_as, encode
-from protocol.messages import LeaderStatus, Obstacle, ObstacleSet, PlanError, PlanRequest, Reference
+from protocol.messages import LeaderStatus, Obstacle, ObstacleSet, PlanError, PlanRequest, Reference, WorldEvent
 from tests.integration.conftest import client
 from tests.integration.test_world import Running, collect, until
 
@@ -167,3 +169,91 @@ def test_a_request_the_planner_ran_out_of_time_on_is_asked_again_with_more_time(
             assert limits == [base, 2 * base, 4 * base, 4 * base]  # doubled, then capped
             until(refs, lambda r: True, timeout=30)
             assert requests.get(timeout=30).time_limit_s == base  # the next request after a plan
+
+
+def drained(q: queue.Queue) -> list:
+    """What the queue holds now."""
+    out = []
+    while True:
+        try:
+            out.append(q.get_nowait())
+        except queue.Empty:
+            return out
+
+
+def _planner(router: str, fleet: str, requests: queue.Queue[PlanRequest]):
+    """A planner session answering every request with the real planning, each request recorded."""
+    pb = client(router, fleet, "planner")
+
+    def on_query(query):
+        req = decode_as(query.payload.to_bytes(), PlanRequest)
+        requests.put(req)
+        out = answer(req)
+        if isinstance(out, PlanError):
+            query.reply_err(encode(out))
+        else:
+            query.reply(pb.keys.plan, encode(out))
+        query.drop()
+
+    pb.queryable(pb.keys.plan, on_query)
+    return pb
+
+
+def test_a_follower_that_comes_back_far_from_the_team_closes_in_while_the_team_waits_and_is_taken_in(router, fleet):
+    """Follower 2 comes up 9 m from the team after the first plan (made without it): the leader holds,
+    saying it waits for follower 2, while follower 2 (the real follower logic) closes in along the
+    leader's path; once a team mate is within REJOIN_DISTANCE_M the leader takes it into a plan."""
+    requests: queue.Queue[PlanRequest] = queue.Queue()
+    w = Running(router, fleet)
+    w.sim.x[2] = (12.0, 9.0)
+    with w, _planner(router, fleet, requests), client(router, fleet) as c, client(router, fleet, "follower", 1) as _f1:
+        refs = collect(c, c.keys.reference, Reference)
+        statuses = collect(c, c.keys.status, LeaderStatus)
+        events = collect(c, c.keys.events, WorldEvent)
+        lb = client(router, fleet, "leader")
+        try:
+            leader = Leader(lb, w.sc, LeaderOptions(join_wait_s=0.5))
+            threading.Thread(target=leader.planning_loop, daemon=True).start()
+            first = until(refs, lambda r: True, timeout=30)
+            assert first.agents == (0, 1)  # follower 2 was not there
+            with client(router, fleet, "follower", 2) as fb:
+                Follower(fb, w.sc, 2)
+                waiting = until(statuses, lambda s: s.state == "holding" and "waiting for follower 2" in s.detail, timeout=30)
+                back = until(refs, lambda r: 2 in r.agents, timeout=60)
+                assert back.agents == (0, 1, 2)
+                req = next(r for r in drained(requests) if r.request_id == back.plan_id)
+                x2, team = np.asarray(req.followers[1]), np.vstack([req.start, req.followers[0]])
+                gap = float(np.min(np.linalg.norm(team - x2, axis=1)))
+                assert gap <= REJOIN_DISTANCE_M + 0.05, f"taken in {gap:.2f} m from the team"  # closed in first
+                assert float(waiting.detail.split("(")[1].split(" m")[0]) > REJOIN_DISTANCE_M
+        finally:
+            lb.close()
+        assert [e for e in drained(events) if e.kind == "collision"] == []
+
+
+def test_the_team_waits_for_a_follower_closing_in_only_while_it_comes_nearer(router, fleet):
+    """Follower 2's process is there (its token) but its robot never moves: the team waits
+    rejoin_patience_s of world time for it, then goes on without it, never asking for it."""
+    requests: queue.Queue[PlanRequest] = queue.Queue()
+    w = Running(router, fleet)
+    w.sim.x[2] = (12.0, 9.0)
+    with w, _planner(router, fleet, requests), client(router, fleet) as c, client(router, fleet, "follower", 1) as _f1:
+        refs = collect(c, c.keys.reference, Reference)
+        statuses = collect(c, c.keys.status, LeaderStatus)
+        lb = client(router, fleet, "leader")
+        try:
+            leader = Leader(lb, w.sc, LeaderOptions(join_wait_s=0.5, rejoin_patience_s=2.0))
+            threading.Thread(target=leader.planning_loop, daemon=True).start()
+            until(refs, lambda r: True, timeout=30)
+            with client(router, fleet, "follower", 2):
+                held = until(statuses, lambda s: s.state == "holding" and "waiting for follower 2" in s.detail, timeout=30)
+                went_on = until(statuses, lambda s: s.state == "executing", timeout=30)
+                waited = went_on.t - held.t
+                assert 2.0 <= waited <= 2.0 + 1.0, f"waited {waited:.2f} s of world time"
+                later: list[LeaderStatus] = []
+                until(statuses, lambda s: later.append(s) or s.t > went_on.t + 1.0, timeout=30)
+                assert not [s for s in later if "waiting for follower" in s.detail]  # and does not wait again
+        finally:
+            lb.close()
+        asked = drained(requests)
+        assert asked and all(len(r.followers or ()) == 1 for r in asked), [len(r.followers or ()) for r in asked]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 
 import msgpack
 import numpy as np
@@ -43,8 +44,11 @@ def collect(bus, key, cls):
 
 
 def until(q: queue.Queue, pred, timeout: float = 10.0):
+    """The first message from q that satisfies pred, within `timeout` seconds in all (queue.Empty
+    fails the test after that, however many other messages keep coming)."""
+    end = time.monotonic() + timeout
     while True:
-        m = q.get(timeout=timeout)  # queue.Empty fails the test after the bound
+        m = q.get(timeout=max(0.0, end - time.monotonic()))
         if pred(m):
             return m
 

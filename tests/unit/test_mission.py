@@ -3,20 +3,26 @@ closed loop: the same decisions the leader and follower processes make, without 
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
 from formation.control import min_pair_distance
 from formation.geometry import Box, FclWorld, World
 from formation.mission import (
+    REJOIN_DISTANCE_M,
     Pacing,
     Tracker,
+    close_in_command,
     collisions,
     follower_command,
     integrate,
     near_path,
+    nearest_on_path,
     obstacles_on_robots,
     plan_conflict,
+    point_on_path,
     resume_index,
     safe_command,
 )
@@ -271,3 +277,77 @@ def test_obstacles_on_robots_names_each_obstacle_with_the_robots_it_overlaps() -
     x = np.array([[2.0, 2.0], [2.6, 2.0], [5.0, 5.0]])  # robot 1's box reaches into a; nobody near b
     assert obstacles_on_robots(x, world) == [("a", [0, 1])]
     assert obstacles_on_robots(np.array([[5.0, 5.0]]), world) == []
+
+
+def test_the_nearest_point_of_a_path_and_the_point_at_an_arc_length_agree_with_dense_sampling():
+    rng = np.random.default_rng(2)
+    path = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 3.0], [4.0, 3.0], [9.0, 5.0]])  # a repeated point too
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    dense_s = np.linspace(0.0, seg.sum(), 20001)
+    dense = np.array([point_on_path(path, float(t)) for t in dense_s[::20]])
+    for _ in range(50):
+        p = rng.uniform(-2, 11, 2)
+        s = nearest_on_path(path, p)
+        best = float(np.min(np.linalg.norm(dense - p, axis=1)))
+        assert float(np.linalg.norm(point_on_path(path, s) - p)) <= best + 1e-9
+    assert np.allclose(point_on_path(path, -1.0), path[0]) and np.allclose(point_on_path(path, 1e9), path[-1])
+    assert np.allclose(point_on_path(path, 5.5), [4.0, 1.5])
+    assert nearest_on_path(path[:1], np.array([3.0, 3.0])) == 0.0
+
+
+def _close_in(sc, path, x, agent, team, straight=False, max_ticks=6000, dt=0.02):
+    """Move robot `agent` alone (the team stands) with close_in_command until it stops; returns its
+    track, the FCL hits and the least pair distance."""
+    model, fw = sc.model, FclWorld(sc.model.world)
+    x = x.copy()
+    track, hits, min_pair = [x[agent].copy()], [], np.inf
+    for _ in range(max_ticks):
+        if straight:  # for comparison: straight at the leader, made safe the same way
+            d = x[team[0]] - x[agent]
+            u = safe_command(agent, model.control.v_max * d / np.linalg.norm(d), x, model, dt)
+        else:
+            u = close_in_command(agent, x, team, path, model, dt)
+        if float(np.linalg.norm(u)) < 1e-9:
+            break
+        x[agent] = x[agent] + u * dt
+        track.append(x[agent].copy())
+        hits += collisions(x, fw)
+        min_pair = min(min_pair, min_pair_distance(x))
+    return np.array(track), hits, min_pair
+
+
+def test_a_follower_outside_the_team_closes_in_along_the_leaders_path_through_the_passage(narrow_plan):
+    # The team stands at the goal, past the wall; the follower is back at the start, 25 m behind and
+    # above the passage's line, so heading straight at the leader it runs into the wall and stops.
+    # Along the leader's path it comes through the passage to a team mate, safely, and stops there.
+    sc, res = narrow_plan
+    path = np.array([w.leader for w in res.waypoints])
+    x = res.waypoints[-1].positions().copy()
+    stray = 3
+    x[stray] = (5.0, 23.0)
+    team = tuple(i for i in range(sc.n) if i != stray)
+    track, hits, min_pair = _close_in(sc, path, x, stray, team)
+    x[stray] = track[-1]
+    gap = float(np.min(np.linalg.norm(x[list(team)] - x[stray], axis=1)))
+    assert gap <= REJOIN_DISTANCE_M, f"stopped {gap:.1f} m from the team at {track[-1]}"
+    assert hits == [] and min_pair >= sc.model.pair_min
+    assert float(np.max(track[:, 0])) > 22.0  # into the wall's x range (19.5..25.5): in the passage
+    assert np.allclose(close_in_command(stray, x, team, path, sc.model, 0.02), 0.0)  # and it stays
+
+    x[stray] = (5.0, 23.0)
+    straight, hits, _ = _close_in(sc, path, x, stray, team, straight=True)
+    assert hits == [] and float(np.max(straight[:, 0])) < 19.5  # held before the wall
+
+
+def test_a_follower_ahead_of_the_team_on_its_path_comes_back_along_it(narrow_plan):
+    sc, res = narrow_plan
+    path = np.array([w.leader for w in res.waypoints])
+    x = res.waypoints[0].positions().copy()
+    stray = 2
+    x[stray] = point_on_path(path, 20.0)
+    team = tuple(i for i in range(sc.n) if i != stray)
+    track, hits, _ = _close_in(sc, path, x, stray, team)
+    assert hits == []
+    assert float(np.min(np.linalg.norm(x[list(team)] - track[-1], axis=1))) <= REJOIN_DISTANCE_M
+    s = [nearest_on_path(path, p) for p in track[::25]]
+    assert all(b <= a + 1e-6 for a, b in itertools.pairwise(s))  # back along the path, never ahead
