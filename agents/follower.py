@@ -83,6 +83,18 @@ class Follower:
     def _on_status(self, st: LeaderStatus) -> None:
         with self._lock:
             self.status, self.status_at = st, time.monotonic()
+            missed = bool(st.plan_id) and (self.ref is None or self.ref.plan_id != st.plan_id)
+        if missed:  # published while this follower was away (a cut link, a late start): ask the leader
+            self.bus.ask(self.bus.keys.reference, Reference, self._on_asked_reference)
+
+    def _on_asked_reference(self, ref: Reference) -> None:
+        """A reference asked for: taken only while it is the plan the leader's status names and not
+        already held (an answer overtaken by a newer plan is not taken over it)."""
+        with self._lock:
+            held = self.ref.plan_id if self.ref is not None else None
+            wanted = self.status is not None and ref.plan_id == self.status.plan_id and ref.plan_id != held
+        if wanted:
+            self._on_reference(ref)
 
     def target(self) -> np.ndarray | None:
         """Active slots (N, 2), or None (hold) with the reason in holding_reason; `outside` is then

@@ -51,6 +51,7 @@ class Bus:
         self._threads: list[threading.Thread] = []
         self._log_window: dict[str, tuple[float, int, int]] = {}  # key -> (window start, lines logged, unlogged drops)
         self._drop_lock = threading.Lock()
+        self._asking: set[str] = set()  # keys with an `ask` out (guarded by _drop_lock)
         self._entities: list[Any] = []
         self._closed: bool | None = None  # None: open; then whether the session closed in time
         # Zenoh's callbacks only queue what arrived; one thread runs the handlers, in arrival order
@@ -295,6 +296,32 @@ class Bus:
             except DecodeError as e:
                 self.drop(key, str(e))
         return None
+
+    def ask(self, key: str, cls: type[M], handler: Callable[[M], None], timeout_s: float = 2.0) -> threading.Thread | None:
+        """`get_one` in a background thread, its answer (if any) handed to handler on the dispatcher
+        thread, in order with what the subscriptions deliver (so handler may assume the handlers'
+        usual single thread and drop an answer older than what they already have). For what was
+        published before this process subscribed, without holding up the caller. One get per key
+        at a time: None (nothing started) while one is out; else the thread (tests join it)."""
+        with self._drop_lock:
+            if key in self._asking:
+                return None
+            self._asking.add(key)
+
+        def work() -> None:
+            try:
+                got = self.get_one(key, cls, timeout_s=timeout_s)
+                if got is not None:
+                    self.dispatch(key, self._guard, (key, lambda: handler(got)))
+            except Exception as e:  # the session closing under it at shutdown
+                log.debug("asking for %s failed: %s", key, e)
+            finally:
+                with self._drop_lock:
+                    self._asking.discard(key)
+
+        th = threading.Thread(target=work, name=f"ask {key.rsplit('/', 1)[-1]}", daemon=True)
+        th.start()
+        return th
 
     def watch_alive(self, handler: Callable[[str, str, bool], None]) -> None:
         """handler(role, id, alive) for every liveliness token of the fleet, current ones first;

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import rerun as rr
@@ -87,7 +89,6 @@ class Recorder:
         self.events = 0
         self._plan_ids: set[str] = set()  # the plans recorded
         self._obstacles_at: tuple[int, int] | None = None  # (epoch, revision) of the obstacle set recorded
-        self._asking = threading.Lock()  # held while a get for a missed plan is out
         self.rec.set_time("sim_time", duration=0.0)
         self._log_bounds()
         self._log_obstacles()
@@ -104,25 +105,12 @@ class Recorder:
         self.asked: list[threading.Thread] = []  # the gets running or just ended (tests join them)
         self._ask(k.obstacle_set, ObstacleSet, self._on_obstacles)
 
-    def _ask(self, key: str, cls: type[ObstacleSet] | type[Reference], handler: object) -> None:
-        """Get key's latest in a thread and hand it to handler on the dispatcher thread, in order with
-        what the subscriptions deliver (the handlers drop what is older than what they have)."""
-        if not self._asking.acquire(blocking=False):
-            return  # one get at a time; a later status asks again
-
-        def work() -> None:
-            try:
-                got = self.bus.get_one(key, cls, timeout_s=2.0)
-                if got is not None:
-                    self.bus.dispatch(key, self._guarded, (handler, got))
-            except Exception as e:  # the session closing under it at shutdown
-                log.debug("asking for %s failed: %s", key, e)
-            finally:
-                self._asking.release()
-
-        th = threading.Thread(target=work, name=f"ask {key}", daemon=True)
-        self.asked = [t for t in self.asked if t.is_alive()] + [th]
-        th.start()
+    def _ask(self, key: str, cls: type[ObstacleSet] | type[Reference], handler: Callable[[Any], None]) -> None:
+        """Get key's latest in the background (`Bus.ask`: one get at a time, a later status asks
+        again) and hand it to handler under the lock; the handlers drop what is older than what they have."""
+        th = self.bus.ask(key, cls, lambda m: self._guarded(handler, m))
+        if th is not None:
+            self.asked = [t for t in self.asked if t.is_alive()] + [th]
 
     def _guarded(self, fn: object, msg: object) -> None:
         with self._lock:

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import rerun
 
+from protocol.bus import Bus
 from protocol.keys import Keys
 from protocol.messages import AgentState, LeaderStatus, Reference, RefWaypoint, WorldState
 from tests.conftest import load
@@ -13,13 +16,21 @@ from world_sim.recorder import Recorder
 
 class _NoBus:
     """Subscriptions go nowhere; a get answers with what `latest` holds for its key, and what the
-    recorder dispatches runs at once (the bus's dispatcher thread, in order)."""
+    recorder dispatches runs at once (the bus's dispatcher thread, in order). `ask` is the real one."""
 
     keys = Keys("rec-test")
+    ask = Bus.ask
+    _guard = Bus._guard
 
     def __init__(self, latest: dict[str, object] | None = None) -> None:
         self.latest = latest or {}
         self.gets: list[str] = []
+        self.stop = threading.Event()
+        self._drop_lock = threading.Lock()
+        self._asking: set[str] = set()
+
+    def drop(self, key: str, why: str) -> None:
+        raise AssertionError(f"dropped on {key}: {why}")
 
     def subscribe(self, *_a: object) -> None:
         pass
