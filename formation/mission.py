@@ -327,9 +327,9 @@ def close_in_command(agent: int, x: Array, team: tuple[int, ...], path: Array, m
     """The velocity of robot `agent`, outside the team, closing in on it: along the leader's path
     (W, 2; planned clear of the obstacles) from its own nearest point of it towards the leader's,
     `CLOSE_IN_LOOKAHEAD_M` ahead, at v_max; zero once a team mate is within `REJOIN_DISTANCE_M`.
-    x (n, 2) holds every robot by id (the team first among them: team[0] is the leader); `model`'s
-    world the obstacles only (the other robots are neighbours in x). Made safe for a step of dt, as
-    every command (it holds where the way is blocked)."""
+    x (n, 2) holds every robot by id; team lists the plan's agents, the leader first; `model`'s
+    world holds the obstacles only (the other robots are neighbours in x). Made safe for a step of
+    dt like every command (it holds where the way is blocked)."""
     mates = x[list(team)]
     if float(np.min(np.linalg.norm(mates - x[agent], axis=1))) <= REJOIN_DISTANCE_M:
         return np.zeros(2)

@@ -51,7 +51,8 @@ class Bus:
         self._threads: list[threading.Thread] = []
         self._log_window: dict[str, tuple[float, int, int]] = {}  # key -> (window start, lines logged, unlogged drops)
         self._drop_lock = threading.Lock()
-        self._asking: set[str] = set()  # keys with an `ask` out (guarded by _drop_lock)
+        self._ask_lock = threading.Lock()
+        self._asking: set[str] = set()  # keys with an `ask` out (guarded by _ask_lock)
         self._entities: list[Any] = []
         self._closed: bool | None = None  # None: open; then whether the session closed in time
         # Zenoh's callbacks only queue what arrived; one thread runs the handlers, in arrival order
@@ -303,7 +304,7 @@ class Bus:
         usual single thread and drop an answer older than what they already have). For what was
         published before this process subscribed, without holding up the caller. One get per key
         at a time: None (nothing started) while one is out; else the thread (tests join it)."""
-        with self._drop_lock:
+        with self._ask_lock:
             if key in self._asking:
                 return None
             self._asking.add(key)
@@ -316,7 +317,7 @@ class Bus:
             except Exception as e:  # the session closing under it at shutdown
                 log.debug("asking for %s failed: %s", key, e)
             finally:
-                with self._drop_lock:
+                with self._ask_lock:
                     self._asking.discard(key)
 
         th = threading.Thread(target=work, name=f"ask {key.rsplit('/', 1)[-1]}", daemon=True)

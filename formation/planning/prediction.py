@@ -73,11 +73,11 @@ def _fast_translations(reqs: list[EdgeRequest], model: Model) -> list[EdgeOutcom
     Proposition (why this is the controller's answer): if every follower starts in its slot (error
     <= settle_tol) and no barrier can become active on the way, the slot errors are identical, the
     follower-follower terms vanish, and all followers move rigidly along the leader's displacement,
-    settling in their slots. Each robot then stays on the segment from its start slot to its end
-    slot. Barriers stay inactive when every robot's clearance at both ends exceeds c_c + L/2
-    (+ tolerance; clearance is 1-Lipschitz) or, failing that, along its whole segment (`_swept_free`),
-    every leader-follower distance over the lag
-    stays >= d_c, follower pairs are >= d_c, and all pairs stay below r_a.
+    settling in their slots; each robot stays on the segment from its start slot to its end slot.
+    Barriers stay inactive when every robot's clearance exceeds c_c (+ tolerance) at both ends with
+    L/2 to spare (clearance is 1-Lipschitz) or, failing that, along its whole segment
+    (`_swept_free`); when every leader-follower distance over the lag stays >= d_c; when follower
+    pairs are >= d_c; and when all pairs stay below r_a.
     """
     out: list[EdgeOutcome | None] = [None] * len(reqs)
     if not reqs:

@@ -26,7 +26,7 @@ class _NoBus:
         self.latest = latest or {}
         self.gets: list[str] = []
         self.stop = threading.Event()
-        self._drop_lock = threading.Lock()
+        self._ask_lock = threading.Lock()
         self._asking: set[str] = set()
 
     def drop(self, key: str, why: str) -> None:
