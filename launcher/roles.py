@@ -7,10 +7,12 @@ shutdown, 1 runtime failure, 2 bad input (scenario, flags, config).
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import gc
 import logging
 import os
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -20,6 +22,10 @@ from protocol.bus import Bus, BusError, setup_logging
 from protocol.config import add_bus_arguments, bus_options
 
 EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT = 0, 1, 2
+# seconds a role has to exit once told to stop (SIGTERM/SIGINT, or its main loop ending); the
+# recorder flushes its recording on the way out (docker-compose.yml gives it 30 s, others 10 s)
+STOP_DEADLINE_S = {"recorder": 25.0}
+STOP_DEADLINE_DEFAULT_S = 8.0
 ROLE_HELP = {
     "router": "a Zenoh router (the embedded default; containers use the official image)",
     "world": "the world simulator: time, physics, obstacles, ground truth, events",
@@ -141,6 +147,28 @@ def _scenario(args: argparse.Namespace) -> Scenario:
     return load_scenario(args.scenario)
 
 
+def exit_watchdog(
+    stop: threading.Event, after_s: float, log: logging.Logger, exit_fn: Callable[[int], object] = os._exit
+) -> threading.Thread:
+    """Once `stop` is set, give the process `after_s` to exit; after that log it, dump every
+    thread's stack to stderr (where it hangs) and exit with EXIT_FAIL. A stop that hangs (seen once
+    in CI: a world that did not react to SIGTERM for 10 s, until it was killed, without a trace)
+    would otherwise wait for SIGKILL and say nothing. A daemon thread: a normal exit ends it."""
+
+    def watch() -> None:
+        stop.wait()
+        if threading.Event().wait(after_s):  # never set: a plain bounded wait
+            return
+        log.error("still running %.0f s after being told to stop: exiting; where each thread is:", after_s)
+        faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+        sys.stderr.flush()
+        exit_fn(EXIT_FAIL)
+
+    th = threading.Thread(target=watch, name="exit-watchdog", daemon=True)
+    th.start()
+    return th
+
+
 def run_role(args: argparse.Namespace) -> int:
     role = args.command
     ident = getattr(args, "id", 0) if role == "follower" else 0
@@ -163,6 +191,7 @@ def run_role(args: argparse.Namespace) -> int:
         print(f"formation {role}: error: {e}", file=sys.stderr)
         return EXIT_FAIL
     bus.install_signal_handlers()
+    exit_watchdog(bus.stop, STOP_DEADLINE_S.get(role, STOP_DEADLINE_DEFAULT_S), log)
     t0 = time.monotonic()
     try:
         main = _role_main(args, role, ident, bus, sc, lockstep)

@@ -91,3 +91,23 @@ def test_a_bad_request_file_or_a_mixed_command_line_is_a_clear_error_and_exit_2(
         path.write_bytes(content)
     code, out, err = plan("--request", str(path), "--no-files", *args)
     assert code == 2 and out == "" and err.startswith("error: ") and message in err, err
+
+
+def test_a_role_that_does_not_exit_after_being_told_to_stop_says_where_it_hangs_and_exits(capfd):
+    import logging
+    import threading
+
+    from launcher.roles import EXIT_FAIL, exit_watchdog
+
+    stop, exits = threading.Event(), []
+    hung = threading.Event()
+    blocker = threading.Thread(target=hung.wait, args=(30,), name="stuck-in-a-put", daemon=True)
+    blocker.start()
+    th = exit_watchdog(stop, 0.2, logging.getLogger("formation.test"), exits.append)
+    assert exits == []  # nothing while the role runs
+    stop.set()
+    th.join(timeout=10)
+    hung.set()
+    assert not th.is_alive() and exits == [EXIT_FAIL]
+    err = capfd.readouterr().err
+    assert "Thread 0x" in err and 'threading.py", line' in err, err[-2000:]  # every thread's stack
