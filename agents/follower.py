@@ -8,7 +8,7 @@ its reference is lost.
 
 A follower outside the plan's team (one that came back too far from the team to be taken in)
 closes in on the team by itself, along the leader's planned path, until a team mate is within
-`REJOIN_DISTANCE_M`; the leader waits for it meanwhile and then takes it in (agents/leader.py).
+`formation.team.REJOIN_DISTANCE_M`; the leader waits for it meanwhile and then takes it in (agents/leader.py).
 """
 
 from __future__ import annotations

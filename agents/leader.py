@@ -21,19 +21,10 @@ import numpy as np
 
 from agents.common import View
 from formation.geometry import Box, World
-from formation.mission import (
-    REJOIN_DISTANCE_M,
-    Pacing,
-    Tracker,
-    TrackStep,
-    near_path,
-    plan_conflict,
-    resume_index,
-    safe_command,
-)
+from formation.mission import Pacing, Tracker, TrackStep, near_path, plan_conflict, resume_index, safe_command
 from formation.scenario import Scenario
 from formation.shapes import from_offsets
-from formation.team import closest_formation, robot_boxes, team_of, within_reach
+from formation.team import closest_formation, gap_to, has_closed_in, robot_boxes, team_of, within_reach
 from protocol.bus import Bus
 from protocol.codec import decode_as, encode
 from protocol.convert import plan_request, predicted_offsets, reference_arrays, reference_from_reply, to_obstacle
@@ -157,7 +148,7 @@ class Leader:
         """The leader and the live followers it can take: in id order, each within r_s (less a
         margin) of everyone taken so far, or the start is infeasible for the planner (the
         connectivity barrier). Once there is a plan, a follower coming back is taken only when a
-        team mate is within REJOIN_DISTANCE_M: until then it closes in on the team by itself
+        team mate is within REJOIN_DISTANCE_M (`has_closed_in`): until then it closes in on the team by itself
         (formation.mission.close_in_command), and the team waits for it (`_stray_wait`). A follower
         left out is a stray: its robot is an obstacle to the others."""
         team = team_of(self.sc.n, self.followers_alive)
@@ -166,26 +157,20 @@ class Leader:
             return team
         if self.tracker is not None:  # the team's own members first, then those back and near
             mates = [k for k in team if k in self.view.team]
-            team = (*mates, *(k for k in team if k not in self.view.team and self._gap(k, mates) <= REJOIN_DISTANCE_M))
+            team = (*mates, *(k for k in team if k not in self.view.team and has_closed_in(x_all, k, mates)))
         r_s = self.sc.model.safety.r_s
         taken, left = within_reach(team, x_all, r_s - REACH_MARGIN_M)
         for k, mate, d in left if say else ():
             log.warning("follower %d is %.1f m from agent %d (r_s = %g m): left out of the team until it closes in", k, d, mate, r_s)
         return tuple(sorted(taken))
 
-    def _gap(self, k: int, mates: list[int]) -> float:
-        """Distance from robot k to the nearest of these robots (inf when there is none)."""
-        x_all = self.view.x_all
-        if x_all is None or not mates:
-            return float("inf")
-        return float(np.min(np.linalg.norm(x_all[mates] - x_all[k], axis=1)))
-
     def _stray_wait(self) -> str | None:
         """What the team waits for: a live follower outside it closing in on it (None: nothing).
         Looked at every STRAY_CHECK_S of world time. One that has closed in is taken in (a replan);
         one that has not come CLOSE_IN_PROGRESS_M nearer for `rejoin_patience_s` is no longer waited
         for (the team goes on; it is still taken in if it arrives)."""
-        if self.tracker is None or self.state in ("reached", "failed") or self.view.x_all is None or not self.world_alive:
+        x_all = self.view.x_all
+        if self.tracker is None or self.state in ("reached", "failed") or x_all is None or not self.world_alive:
             return None
         t = self.view.t
         if t - self._strays_checked_t < STRAY_CHECK_S:
@@ -202,7 +187,7 @@ class Leader:
             self.request_plan(f"follower(s) {came} closed in: team {list(self.view.team)} -> {list(want)}", background=False)
             return None
         for k in back:
-            gap = self._gap(k, list(self.view.team))
+            gap = gap_to(x_all, k, self.view.team)
             best, since = self._closing.get(k, (math.inf, t))
             if gap < best - CLOSE_IN_PROGRESS_M:
                 best, since = gap, t

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from formation.control import Model, follower_velocity
 from formation.geometry import FclWorld, World
+from formation.team import has_closed_in
 
 Array = NDArray[np.float64]
 
@@ -295,7 +296,6 @@ def near_path(leader: Array, start: int, centre: Array, radius: float) -> bool:
 
 
 # --- a follower outside the team closing in on it ---------------------------------------------------
-REJOIN_DISTANCE_M = 3.0  # a follower outside the team closes in until a team mate is this near; only then is it taken in
 CLOSE_IN_LOOKAHEAD_M = 0.5  # how far along the leader's path ahead of its nearest point such a follower heads
 
 
@@ -326,12 +326,12 @@ def point_on_path(path: Array, s: float) -> Array:
 def close_in_command(agent: int, x: Array, team: tuple[int, ...], path: Array, model: Model, dt: float) -> Array:
     """The velocity of robot `agent`, outside the team, closing in on it: along the leader's path
     (W, 2; planned clear of the obstacles) from its own nearest point of it towards the leader's,
-    `CLOSE_IN_LOOKAHEAD_M` ahead, at v_max; zero once a team mate is within `REJOIN_DISTANCE_M`.
+    `CLOSE_IN_LOOKAHEAD_M` ahead, at v_max; zero once a team mate is within
+    `formation.team.REJOIN_DISTANCE_M`.
     x (n, 2) holds every robot by id; team lists the plan's agents, the leader first; `model`'s
     world holds the obstacles only (the other robots are neighbours in x). Made safe for a step of
     dt like every command (it holds where the way is blocked)."""
-    mates = x[list(team)]
-    if float(np.min(np.linalg.norm(mates - x[agent], axis=1))) <= REJOIN_DISTANCE_M:
+    if has_closed_in(x, agent, team):
         return np.zeros(2)
     s_me, s_lead = nearest_on_path(path, x[agent]), nearest_on_path(path, x[team[0]])
     ahead = math.copysign(min(CLOSE_IN_LOOKAHEAD_M, abs(s_lead - s_me)), s_lead - s_me)

@@ -20,6 +20,9 @@ from formation.shapes import Formation, scales_for
 
 Array = np.ndarray
 STRAY_PREFIX = "robot-"  # obstacle ids of robots outside the team
+# a follower outside the team closes in on it until a team mate is this near, and only then does
+# the leader take it in (formation.mission.close_in_command, agents/leader.py): one rule for both
+REJOIN_DISTANCE_M = 3.0
 
 
 def robot_boxes(ids: Iterable[int], x_all: Array, robot: Robot) -> tuple[Box, ...]:
@@ -28,6 +31,19 @@ def robot_boxes(ids: Iterable[int], x_all: Array, robot: Robot) -> tuple[Box, ..
     return tuple(
         Box(f"{STRAY_PREFIX}{i}", (float(x_all[i, 0]), float(x_all[i, 1]), h / 2), (robot.size[0], robot.size[1], h), 0.0) for i in ids
     )
+
+
+def gap_to(x_all: Array, k: int, mates: Iterable[int]) -> float:
+    """Distance from robot k to the nearest of the robots `mates` (positions by id; inf for none)."""
+    ids = list(mates)
+    if not ids:
+        return float("inf")
+    return float(np.min(np.linalg.norm(x_all[ids] - x_all[k], axis=1)))
+
+
+def has_closed_in(x_all: Array, k: int, mates: Iterable[int]) -> bool:
+    """Is robot k within REJOIN_DISTANCE_M of one of `mates`?"""
+    return gap_to(x_all, k, mates) <= REJOIN_DISTANCE_M
 
 
 def team_of(n: int, alive_followers: Iterable[int]) -> tuple[int, ...]:

@@ -13,7 +13,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from formation.mission import REJOIN_DISTANCE_M
+from formation.team import REJOIN_DISTANCE_M
 from protocol.convert import to_obstacle
 from protocol.messages import AgentState, Obstacle, ObstacleSet, WorldState
 from tests.e2e.harness import Observer, RunProcess, Seen

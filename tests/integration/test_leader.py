@@ -14,15 +14,24 @@ import pytest
 
 from agents.follower import Follower
 from agents.leader import Leader, LeaderOptions
-from formation.mission import REJOIN_DISTANCE_M
 from formation.scenario import Scenario
+from formation.team import REJOIN_DISTANCE_M
 from planner_service.service import answer
 from protocol.codec import decode_as, encode
-from protocol.messages import LeaderStatus, Obstacle, ObstacleSet, PlanError, PlanRequest, Reference, WorldEvent
+from protocol.messages import LeaderStatus, Obstacle, ObstacleSet, PlanError, PlanReply, PlanRequest, Reference, WorldEvent
 from tests.integration.conftest import client
 from tests.integration.test_world import Running, collect, until
 
 pytestmark = pytest.mark.timeout(90)
+
+
+def reply(query, pb, out: PlanReply | PlanError) -> None:
+    """Answer a plan query as the planner service does: a plan as a reply, an error as an error reply."""
+    if isinstance(out, PlanError):
+        query.reply_err(encode(out))
+    else:
+        query.reply(pb.keys.plan, encode(out))
+    query.drop()
 
 
 @contextlib.contextmanager
@@ -154,12 +163,11 @@ def test_a_request_the_planner_ran_out_of_time_on_is_asked_again_with_more_time(
             req = decode_as(query.payload.to_bytes(), PlanRequest)
             requests.put(req)
             asked[0] += 1
-            out = answer(req) if asked[0] in (4, 5) else PlanError(req.request_id, "timeout", "no path found within the time limit")
-            if isinstance(out, PlanError):
-                query.reply_err(encode(out))
-            else:
-                query.reply(pb.keys.plan, encode(out))
-            query.drop()
+            reply(
+                query,
+                pb,
+                answer(req) if asked[0] in (4, 5) else PlanError(req.request_id, "timeout", "no path found within the time limit"),
+            )
 
         pb.queryable(pb.keys.plan, on_query)
         refs = collect(c, c.keys.reference, Reference)
@@ -188,12 +196,7 @@ def _planner(router: str, fleet: str, requests: queue.Queue[PlanRequest]):
     def on_query(query):
         req = decode_as(query.payload.to_bytes(), PlanRequest)
         requests.put(req)
-        out = answer(req)
-        if isinstance(out, PlanError):
-            query.reply_err(encode(out))
-        else:
-            query.reply(pb.keys.plan, encode(out))
-        query.drop()
+        reply(query, pb, answer(req))
 
     pb.queryable(pb.keys.plan, on_query)
     return pb

@@ -11,7 +11,6 @@ import pytest
 from formation.control import min_pair_distance
 from formation.geometry import Box, FclWorld, World
 from formation.mission import (
-    REJOIN_DISTANCE_M,
     Pacing,
     Tracker,
     close_in_command,
@@ -28,6 +27,7 @@ from formation.mission import (
 )
 from formation.params import Robot
 from formation.planning import Deadline, astar
+from formation.team import REJOIN_DISTANCE_M
 from tests.conftest import load
 
 
