@@ -230,20 +230,21 @@ class World:
         grid = np.broadcast_to(cols, (m, cols.size))
         return np.repeat(np.arange(m), cols.size), grid.reshape(-1)
 
-    def deeper_than(self, p: Array, depth: float) -> NDArray[np.bool_]:
-        """Where a robot box at p (M, 2) penetrates some obstacle by more than depth >= 0 (clearance
-        < -depth), for many points: obstacle by obstacle, only the points inside its bounding box
-        shrunk by depth are measured."""
+    def closer_than(self, p: Array, c: float) -> NDArray[np.bool_]:
+        """Where a robot box at p (M, 2) has a clearance below c (c < 0: penetrates some obstacle by
+        more than -c), for many points: obstacle by obstacle, only the points within c of its
+        Minkowski bounding box are measured (the clearance is at least the distance to it, and at
+        least the vertical gap)."""
         p = np.asarray(p, dtype=float).reshape(-1, 2)
         out = np.zeros(p.shape[0], dtype=bool)
         for k in range(self.n_obstacles):
-            if self._dz[k] > 0:
-                continue  # above or below the robots: clearance >= the vertical gap > 0
-            lo, hi = self._mlo[k] + depth, self._mhi[k] - depth
+            if self._dz[k] > 0 and self._dz[k] >= c:
+                continue  # above or below the robots: clearance >= the vertical gap >= c
+            lo, hi = self._mlo[k] - c, self._mhi[k] + c
             inside = np.nonzero((p[:, 0] > lo[0]) & (p[:, 0] < hi[0]) & (p[:, 1] > lo[1]) & (p[:, 1] < hi[1]) & ~out)[0]
             if inside.size:
                 d, _ = self.measure(p[inside], np.full(inside.size, k), grad=False)
-                out[inside[d < -depth]] = True
+                out[inside[d < c]] = True
         return out
 
     def boxes_clear(self, lo: Array, hi: Array, margin: float) -> NDArray[np.bool_]:

@@ -294,7 +294,7 @@ def leader_can_reach(model: Model, start: Array, goal: Array, tol: float) -> boo
     ok = (pts[:, 0] - hx >= x0 - slack) & (pts[:, 0] + hx <= x1 + slack) & (pts[:, 1] - hy >= y0 - slack) & (pts[:, 1] + hy <= y1 + slack)
     grid = ok.reshape(gx.shape)
     if w.n_obstacles and model.clear.c_s <= slack:  # open unless deeper than slack - c_s in an obstacle
-        grid &= ~w.deeper_than(pts, slack - model.clear.c_s).reshape(gx.shape)
+        grid &= ~w.closer_than(pts, model.clear.c_s - slack).reshape(gx.shape)
     elif w.n_obstacles:
         need = model.clear.c_s - slack
         tile = 48
@@ -383,7 +383,7 @@ class CostToGo:
         return max((d - k * budget for d, k in zip(row[1:], self.slopes, strict=True)), default=-math.inf)
 
 
-def _backward_dijkstra(free: NDArray[np.bool_], sources: NDArray[np.bool_], res: float, w_length: float, into: tuple[Array, ...]) -> Array:
+def grid_dijkstra(free: NDArray[np.bool_], sources: NDArray[np.bool_], res: float, w_length: float, into: tuple[Array, ...]) -> Array:
     """Grid Dijkstra towards `sources` over 8-neighbour moves between free cells; an edge into cell
     q costs w_length L + into[0][q] (straight moves) or into[1][q] (diagonal). Every edge costs at
     least w_length res > 0. Runs in scipy's compiled Dijkstra on the reversed graph."""
@@ -485,7 +485,7 @@ def leader_cost_to_go(
         cand = np.nonzero(free)[0]
         for offs in team.offsets:
             slots = pts[cand][:, None, :] + offs[None]  # (P, N, 2)
-            deep = model.world.deeper_than(slots.reshape(-1, 2), team.stall_tol).reshape(slots.shape[:2]).any(axis=1)
+            deep = model.world.closer_than(slots.reshape(-1, 2), -team.stall_tol).reshape(slots.shape[:2]).any(axis=1)
             ok = cand[~deep]
             fits[ok] = True
             least = np.minimum(cl, _least_follower_clearance(cl.reshape(nx, ny), offs, res, team.stall_tol).ravel())
@@ -498,7 +498,7 @@ def leader_cost_to_go(
     # a e^{-a L} is unimodal in a (it falls once a L > 1, as for diagonal moves with a near 1): over
     # a in [a_q, 1] its least value is at an end
     base_into = tuple(w_o * np.minimum(a_cell * np.exp(-a_cell * res * f), math.exp(-res * f)) for f in (1.0, math.sqrt(2)))
-    dists = [_backward_dijkstra(free_grid, near_goal, res, weights.length, base_into)]
+    dists = [grid_dijkstra(free_grid, near_goal, res, weights.length, base_into)]
     slopes: list[float] = []
     c_goal = o_s
     a_min = float(a_cell[free_grid].min()) if free_grid.any() else 0.0
@@ -511,7 +511,7 @@ def leader_cost_to_go(
             psi = np.minimum(_phi(a_safe, lam), _phi(np.ones(1), lam))
             if float(psi.min()) < 0.0:
                 continue
-            dists.append(_backward_dijkstra(free_grid, near_goal, res, weights.length, (w_o * psi, w_o * psi)))
+            dists.append(grid_dijkstra(free_grid, near_goal, res, weights.length, (w_o * psi, w_o * psi)))
             slopes.append(w_o * lam)
     return CostToGo(np.stack(dists, axis=-1).tolist(), (ix0, iy0), tuple(slopes), c_goal, o_s)
 

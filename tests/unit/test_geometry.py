@@ -103,12 +103,12 @@ def test_exact_clearance_of_many_points_measures_only_the_obstacles_that_can_be_
     assert np.allclose(world.clearance(p), every, rtol=0, atol=1e-12)
 
 
-@given(scene=st.lists(boxes, min_size=1, max_size=8), seed=st.integers(0, 1000), depth=st.floats(0.0, 1.5))
+@given(scene=st.lists(boxes, min_size=1, max_size=8), seed=st.integers(0, 1000), c=st.floats(-1.5, 1.5))
 @settings(max_examples=60, deadline=None)
-def test_deeper_than_matches_the_exact_clearance(scene, seed, depth):
+def test_closer_than_matches_the_exact_clearance(scene, seed, c):
     world = World(((-20, -20), (20, 20)), tuple(Box(f"b{i}", b.center, b.size, b.yaw) for i, b in enumerate(scene)), Robot())
     p = np.random.default_rng(seed).uniform(-7, 7, (400, 2))
-    assert np.array_equal(world.deeper_than(p, depth), world.clearance(p) < -depth)
+    assert np.array_equal(world.closer_than(p, c), world.clearance(p) < c)
 
 
 @given(scene=st.lists(boxes, min_size=1, max_size=8), seed=st.integers(0, 1000), margin=st.floats(0.0, 2.0))
