@@ -7,8 +7,8 @@ barriers keep it clear of neighbours and obstacles. It holds still when the lead
 its reference is lost.
 
 A follower outside the plan's team (one that came back too far from the team to be taken in)
-closes in on the team by itself, along the leader's planned path, until a team mate is within
-`formation.team.REJOIN_DISTANCE_M`; the leader waits for it meanwhile and then takes it in (agents/leader.py).
+closes in on the team by itself, along a grid route round the obstacles (`formation.mission.CloseIn`),
+until a team mate is within `formation.team.REJOIN_DISTANCE_M`; the leader waits for it meanwhile and then takes it in (agents/leader.py).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from collections.abc import Callable
 import numpy as np
 
 from agents.common import View, check_reference
-from formation.mission import close_in_command, follower_command
+from formation.mission import CloseIn, follower_command
 from formation.scenario import Scenario
 from protocol.bus import Bus
 from protocol.convert import reference_arrays
@@ -38,13 +38,13 @@ class Follower:
         self.bus, self.sc, self.id = bus, sc, agent
         self.view = View(sc)
         self.ref: Reference | None = None
-        self.leader_xy: np.ndarray | None = None
         self.offsets: np.ndarray | None = None
         self.status: LeaderStatus | None = None
         self.status_at = -1e9
         self.leader_alive = False
         self.holding_reason = "waiting for the leader"
         self.outside: tuple[int, ...] | None = None  # the plan's team, while this follower is not in it
+        self.closing = CloseIn(agent)
         self._lock = threading.Lock()
         self.commands = 0
         k = bus.keys
@@ -75,9 +75,9 @@ class Follower:
         why = check_reference(ref, self.sc.n)
         if why:
             return self.bus.drop(self.bus.keys.reference, why)
-        lead, offs = reference_arrays(ref)
+        _, offs = reference_arrays(ref)
         with self._lock:
-            self.ref, self.leader_xy, self.offsets = ref, lead, offs
+            self.ref, self.offsets = ref, offs
         log.info("reference %s: %d waypoints", ref.plan_id, len(ref.waypoints))
 
     def _on_status(self, st: LeaderStatus) -> None:
@@ -132,8 +132,8 @@ class Follower:
                 x = self.view.x  # the team's positions: the team may have changed with the plan
                 assert x is not None
                 u = follower_command(self.view.team.index(self.id), x, tau, self.view.model, self.view.horizon)
-            elif self.outside is not None and self.leader_xy is not None and self.view.x_all is not None:
-                u = close_in_command(self.id, self.view.x_all, self.outside, self.leader_xy, self.view.bare, self.view.horizon)
+            elif self.outside is not None and self.view.x_all is not None:
+                u = self.closing.command(self.view.x_all, self.outside, self.view.bare, self.view.horizon)
             tick = self.view.tick
             plan_id = self.ref.plan_id if tau is not None and self.ref is not None else ""
         self.bus.put(self.cmd_key, VelocityCommand(self.id, tick, (float(u[0]), float(u[1])), plan_id))

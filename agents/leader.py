@@ -149,7 +149,7 @@ class Leader:
         margin) of everyone taken so far, or the start is infeasible for the planner (the
         connectivity barrier). Once there is a plan, a follower coming back is taken only when a
         team mate is within REJOIN_DISTANCE_M (`has_closed_in`): until then it closes in on the team by itself
-        (formation.mission.close_in_command), and the team waits for it (`_stray_wait`). A follower
+        (formation.mission.CloseIn), and the team waits for it (`_stray_wait`). A follower
         left out is a stray: its robot is an obstacle to the others."""
         team = team_of(self.sc.n, self.followers_alive)
         x_all = self.view.x_all

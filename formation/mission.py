@@ -21,7 +21,8 @@ from numpy.typing import NDArray
 
 from formation.control import Model, follower_velocity
 from formation.geometry import FclWorld, World
-from formation.team import has_closed_in
+from formation.planning.common import MOVES8, grid_dijkstra
+from formation.team import REJOIN_DISTANCE_M, has_closed_in
 
 Array = NDArray[np.float64]
 
@@ -296,7 +297,10 @@ def near_path(leader: Array, start: int, centre: Array, radius: float) -> bool:
 
 
 # --- a follower outside the team closing in on it ---------------------------------------------------
-CLOSE_IN_LOOKAHEAD_M = 0.5  # how far along the leader's path ahead of its nearest point such a follower heads
+CLOSE_IN_LOOKAHEAD_M = 0.5  # how far along its route ahead of its nearest point such a follower heads
+ROUTE_RES_M = 0.25  # the grid of its route
+ROUTE_END_M = REJOIN_DISTANCE_M - 0.5  # the route ends this near a team mate (it stops at REJOIN_DISTANCE_M)
+ROUTE_STALE_M = 1.0  # the route is made again when the team has moved, or the robot is off it, by this much
 
 
 def nearest_on_path(path: Array, p: Array) -> float:
@@ -323,21 +327,79 @@ def point_on_path(path: Array, s: float) -> Array:
     return np.asarray(path[i] + f * (path[i + 1] - path[i]), dtype=float)
 
 
-def close_in_command(agent: int, x: Array, team: tuple[int, ...], path: Array, model: Model, dt: float) -> Array:
-    """The velocity of robot `agent`, outside the team, closing in on it: along the leader's path
-    (W, 2; planned clear of the obstacles) from its own nearest point of it towards the leader's,
-    `CLOSE_IN_LOOKAHEAD_M` ahead, at v_max; zero once a team mate is within
-    `formation.team.REJOIN_DISTANCE_M`.
-    x (n, 2) holds every robot by id; team lists the plan's agents, the leader first; `model`'s
-    world holds the obstacles only (the other robots are neighbours in x). Made safe for a step of
-    dt like every command (it holds where the way is blocked)."""
-    if has_closed_in(x, agent, team):
-        return np.zeros(2)
-    s_me, s_lead = nearest_on_path(path, x[agent]), nearest_on_path(path, x[team[0]])
-    ahead = math.copysign(min(CLOSE_IN_LOOKAHEAD_M, abs(s_lead - s_me)), s_lead - s_me)
-    target = point_on_path(path, s_me + ahead)
-    if float(np.linalg.norm(target - x[agent])) < 1e-6:  # on the path at the leader's point: straight at the leader
-        target = x[team[0]]
-    d = target - x[agent]
-    u = model.control.v_max * d / max(float(np.linalg.norm(d)), 1e-12)
-    return safe_command(agent, u, x, model, dt)
+def grid_route(world: World, start: Array, near: Array, radius: float, c_min: float, res: float = ROUTE_RES_M) -> Array | None:
+    """The shortest 8-connected grid route (points start + res (i, j)) for one robot from start (2,)
+    to within `radius` of one of the points `near` (K, 2), through grid points where its box is
+    inside the bounds with a clearance of at least c_min (the start's own point is always open, the
+    robot standing there); a diagonal move needs both of its points open. As (W, 2) from start, or
+    None when no such route exists."""
+    (x0, y0), (x1, y1) = world.bounds
+    ix0, ix1 = min(0, math.floor((x0 - start[0]) / res)), max(0, math.ceil((x1 - start[0]) / res))
+    iy0, iy1 = min(0, math.floor((y0 - start[1]) / res)), max(0, math.ceil((y1 - start[1]) / res))
+    gx, gy = np.meshgrid(np.arange(ix0, ix1 + 1), np.arange(iy0, iy1 + 1), indexing="ij")
+    pts = start + res * np.stack([gx.ravel(), gy.ravel()], axis=1).astype(float)
+    free = world.in_bounds(pts)
+    if world.n_obstacles:
+        free &= ~world.closer_than(pts, c_min)
+    home = (-ix0, -iy0)
+    free_grid = free.reshape(gx.shape)
+    free_grid[home] = True
+    goal = (np.min(np.linalg.norm(pts[:, None, :] - near[None], axis=2), axis=1) <= radius).reshape(gx.shape) & free_grid
+    dist = grid_dijkstra(free_grid, goal, res, 1.0, (np.zeros(gx.shape), np.zeros(gx.shape)))
+    if not math.isfinite(float(dist[home])):
+        return None
+    cell, out = home, [np.asarray(start, dtype=float).copy()]
+    nx, ny = gx.shape
+    while dist[cell] > 0:
+        cell = min(
+            ((cell[0] + dx, cell[1] + dy) for dx, dy in MOVES8 if 0 <= cell[0] + dx < nx and 0 <= cell[1] + dy < ny),
+            key=lambda c: float(dist[c]),
+        )
+        out.append(pts[cell[0] * ny + cell[1]])
+    return np.array(out)
+
+
+class CloseIn:
+    """Robot `agent`, outside the team, closing in on it: along a grid route (`grid_route`, obstacles
+    only: the other robots are neighbours, met by the safe command) to within ROUTE_END_M of a team
+    mate, so that it goes round what stands between, at v_max; it stops once a team mate is within
+    `formation.team.REJOIN_DISTANCE_M`. The route keeps the barrier's activation clearance c_c where
+    it can (c_s where only that fits) and is made again when the obstacles change (a new `model`),
+    the team has moved ROUTE_STALE_M since, or the robot is that far off it (pushed by a neighbour).
+    Without any route it heads straight at the nearest team mate. Every command is made safe for a
+    step of dt like any other (it holds where the way is blocked)."""
+
+    def __init__(self, agent: int) -> None:
+        self.agent = agent
+        self.route: Array | None = None
+        self._made_for: tuple[Model, tuple[int, ...], Array] | None = None
+
+    def command(self, x: Array, team: tuple[int, ...], model: Model, dt: float) -> Array:
+        """The velocity for x (n, 2; every robot by id) and the plan's team (agent ids, the leader first)."""
+        me = x[self.agent]
+        if has_closed_in(x, self.agent, team):
+            return np.zeros(2)
+        if self._stale(x, team, model):
+            self._made_for = (model, team, x[list(team)].copy())
+            for c_min in (model.clear.c_c, model.clear.c_s):
+                self.route = grid_route(model.world, me, x[list(team)], ROUTE_END_M, c_min)
+                if self.route is not None:
+                    break
+        if self.route is None:
+            target = x[list(team)][int(np.argmin(np.linalg.norm(x[list(team)] - me, axis=1)))]
+        else:
+            target = point_on_path(self.route, nearest_on_path(self.route, me) + CLOSE_IN_LOOKAHEAD_M)
+        d = target - me
+        u = model.control.v_max * d / max(float(np.linalg.norm(d)), 1e-12)
+        return safe_command(self.agent, u, x, model, dt)
+
+    def _stale(self, x: Array, team: tuple[int, ...], model: Model) -> bool:
+        if self._made_for is None:
+            return True
+        made_model, made_team, at = self._made_for
+        if made_model is not model or made_team != team or float(np.max(np.linalg.norm(x[list(team)] - at, axis=1))) > ROUTE_STALE_M:
+            return True
+        if self.route is None:
+            return False  # none to be had until the world or the team changes
+        s = nearest_on_path(self.route, x[self.agent])
+        return float(np.linalg.norm(point_on_path(self.route, s) - x[self.agent])) > ROUTE_STALE_M

@@ -21,7 +21,7 @@ from formation.shapes import Formation, scales_for
 Array = np.ndarray
 STRAY_PREFIX = "robot-"  # obstacle ids of robots outside the team
 # a follower outside the team closes in on it until a team mate is this near, and only then does
-# the leader take it in (formation.mission.close_in_command, agents/leader.py): one rule for both
+# the leader take it in (formation.mission.CloseIn, agents/leader.py): one rule for both
 REJOIN_DISTANCE_M = 3.0
 
 

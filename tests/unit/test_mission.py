@@ -3,7 +3,7 @@ closed loop: the same decisions the leader and follower processes make, without 
 
 from __future__ import annotations
 
-import itertools
+import dataclasses
 
 import numpy as np
 import pytest
@@ -11,11 +11,12 @@ import pytest
 from formation.control import min_pair_distance
 from formation.geometry import Box, FclWorld, World
 from formation.mission import (
+    CloseIn,
     Pacing,
     Tracker,
-    close_in_command,
     collisions,
     follower_command,
+    grid_route,
     integrate,
     near_path,
     nearest_on_path,
@@ -295,10 +296,10 @@ def test_the_nearest_point_of_a_path_and_the_point_at_an_arc_length_agree_with_d
     assert nearest_on_path(path[:1], np.array([3.0, 3.0])) == 0.0
 
 
-def _close_in(sc, path, x, agent, team, straight=False, max_ticks=6000, dt=0.02):
-    """Move robot `agent` alone (the team stands) with close_in_command until it stops; returns its
-    track, the FCL hits and the least pair distance."""
-    model, fw = sc.model, FclWorld(sc.model.world)
+def _close_in(model, x, agent, team, straight=False, max_ticks=6000, dt=0.02):
+    """Move robot `agent` alone (the team stands) with CloseIn until it stops; returns its track,
+    the FCL hits and the least pair distance."""
+    fw, closing = FclWorld(model.world), CloseIn(agent)
     x = x.copy()
     track, hits, min_pair = [x[agent].copy()], [], np.inf
     for _ in range(max_ticks):
@@ -306,7 +307,7 @@ def _close_in(sc, path, x, agent, team, straight=False, max_ticks=6000, dt=0.02)
             d = x[team[0]] - x[agent]
             u = safe_command(agent, model.control.v_max * d / np.linalg.norm(d), x, model, dt)
         else:
-            u = close_in_command(agent, x, team, path, model, dt)
+            u = closing.command(x, team, model, dt)
         if float(np.linalg.norm(u)) < 1e-9:
             break
         x[agent] = x[agent] + u * dt
@@ -316,38 +317,111 @@ def _close_in(sc, path, x, agent, team, straight=False, max_ticks=6000, dt=0.02)
     return np.array(track), hits, min_pair
 
 
-def test_a_follower_outside_the_team_closes_in_along_the_leaders_path_through_the_passage(narrow_plan):
+def _gap(x, team, p):
+    return float(np.min(np.linalg.norm(x[list(team)] - p, axis=1)))
+
+
+def test_a_follower_outside_the_team_closes_in_through_the_passage(narrow_plan):
     # The team stands at the goal, past the wall; the follower is back at the start, 25 m behind and
     # above the passage's line, so heading straight at the leader it runs into the wall and stops.
-    # Along the leader's path it comes through the passage to a team mate, safely, and stops there.
+    # Along its route it comes through the passage to a team mate, safely, and stops there.
     sc, res = narrow_plan
-    path = np.array([w.leader for w in res.waypoints])
     x = res.waypoints[-1].positions().copy()
     stray = 3
     x[stray] = (5.0, 23.0)
     team = tuple(i for i in range(sc.n) if i != stray)
-    track, hits, min_pair = _close_in(sc, path, x, stray, team)
+    track, hits, min_pair = _close_in(sc.model, x, stray, team)
     x[stray] = track[-1]
-    gap = float(np.min(np.linalg.norm(x[list(team)] - x[stray], axis=1)))
-    assert gap <= REJOIN_DISTANCE_M, f"stopped {gap:.1f} m from the team at {track[-1]}"
+    assert _gap(x, team, x[stray]) <= REJOIN_DISTANCE_M, f"stopped {_gap(x, team, x[stray]):.1f} m from the team at {track[-1]}"
     assert hits == [] and min_pair >= sc.model.pair_min
     assert float(np.max(track[:, 0])) > 22.0  # into the wall's x range (19.5..25.5): in the passage
-    assert np.allclose(close_in_command(stray, x, team, path, sc.model, 0.02), 0.0)  # and it stays
+    assert np.allclose(CloseIn(stray).command(x, team, sc.model, 0.02), 0.0)  # and it stays
 
     x[stray] = (5.0, 23.0)
-    straight, hits, _ = _close_in(sc, path, x, stray, team, straight=True)
+    straight, hits, _ = _close_in(sc.model, x, stray, team, straight=True)
     assert hits == [] and float(np.max(straight[:, 0])) < 19.5  # held before the wall
 
 
-def test_a_follower_ahead_of_the_team_on_its_path_comes_back_along_it(narrow_plan):
-    sc, res = narrow_plan
-    path = np.array([w.leader for w in res.waypoints])
-    x = res.waypoints[0].positions().copy()
-    stray = 2
-    x[stray] = point_on_path(path, 20.0)
-    team = tuple(i for i in range(sc.n) if i != stray)
-    track, hits, _ = _close_in(sc, path, x, stray, team)
-    assert hits == []
-    assert float(np.min(np.linalg.norm(x[list(team)] - track[-1], axis=1))) <= REJOIN_DISTANCE_M
-    s = [nearest_on_path(path, p) for p in track[::25]]
-    assert all(b <= a + 1e-6 for a, b in itertools.pairwise(s))  # back along the path, never ahead
+def _cup_model(sc, extra=()):
+    """A cup open to the west (back wall at x = 10) in a 40 x 20 m world: a robot inside it at
+    (8, 10) and a team at x = 20 on the other side of its back wall."""
+    boxes = (
+        Box("back", (10.0, 10.0, 1.0), (1.0, 7.0, 2.0)),
+        Box("north", (7.75, 13.0, 1.0), (5.5, 1.0, 2.0)),
+        Box("south", (7.75, 7.0, 1.0), (5.5, 1.0, 2.0)),
+        *extra,
+    )
+    return dataclasses.replace(sc.model, world=World(((0.0, 0.0), (40.0, 20.0)), boxes, sc.model.world.robot))
+
+
+def _team_at(sc, stray, centre):
+    x = np.array(centre) + 1.5 * np.stack([np.cos(np.arange(sc.n)), np.sin(np.arange(sc.n))], axis=1)
+    x[stray] = (8.0, 10.0)
+    return x, tuple(i for i in range(sc.n) if i != stray)
+
+
+def test_a_follower_in_a_pocket_facing_away_from_the_team_goes_round_to_it(narrow_plan):
+    # Straight at the team (and so along any path of the team's, which starts beyond the back wall)
+    # the robot is held at the cup's back wall; its route leads out of the open side and round.
+    sc, _ = narrow_plan
+    model, stray = _cup_model(sc), 3
+    x, team = _team_at(sc, stray, (20.0, 10.0))
+    track, hits, min_pair = _close_in(model, x, stray, team)
+    assert hits == [] and min_pair >= model.pair_min
+    assert _gap(x, team, track[-1]) <= REJOIN_DISTANCE_M, f"stopped {_gap(x, team, track[-1]):.1f} m from the team at {track[-1]}"
+    assert float(np.min(track[:, 0])) < 5.0  # out through the open side
+    straight, hits, _ = _close_in(model, x, stray, team, straight=True)
+    assert hits == [] and float(np.max(straight[:, 0])) < 9.5 and _gap(x, team, straight[-1]) > 9.0
+
+
+def test_the_route_is_made_again_when_an_obstacle_appears_on_it_or_the_team_moves_away(narrow_plan):
+    sc, _ = narrow_plan
+    model, stray = _cup_model(sc), 3
+    x, team = _team_at(sc, stray, (20.0, 10.0))
+    closing = CloseIn(stray)
+    closing.command(x, team, model, 0.02)
+    first = closing.route
+    assert first is not None
+    north = float(np.max(first[:, 1])) > 13.5  # round one side of the cup (y 6.5..13.5) ...
+    assert north or float(np.min(first[:, 1])) < 6.5
+    # ... until a wall appears there: the new world's route goes round the other side
+    wall = Box("new", (7.0, 16.5 if north else 3.5, 1.0), (12.0, 6.0, 2.0))
+    walled = _cup_model(sc, (wall,))
+    closing.command(x, team, walled, 0.02)
+    assert closing.route is not None
+    assert float(np.max(closing.route[:, 1])) <= 13.5 if north else float(np.min(closing.route[:, 1])) >= 6.5
+    assert float(np.min(walled.world.clearance(closing.route[1:]))) >= walled.clear.c_c
+    # the team moving 0.5 m leaves the route alone; 2 m away, the route follows it
+    kept = closing.route
+    x[list(team)] += (0.0, -0.5)
+    closing.command(x, team, walled, 0.02)
+    assert closing.route is kept
+    x[list(team)] += (0.0, -1.5)
+    closing.command(x, team, walled, 0.02)
+    assert closing.route is not kept and _gap(x, team, closing.route[-1]) <= REJOIN_DISTANCE_M - 0.5 + 1e-9
+
+
+def test_a_grid_route_keeps_its_clearance_moves_by_grid_steps_and_ends_near_a_target(narrow_plan):
+    sc, _ = narrow_plan
+    world = sc.model.world
+    rng = np.random.default_rng(5)
+    lo, hi = world.centre_box()
+    starts = 0
+    while starts < 8:
+        p, near = rng.uniform(lo, hi), rng.uniform(lo, hi, (3, 2))
+        if float(world.clearance(p[None])[0]) < 0.0 or float(world.clearance(near).min()) < 1.0:
+            continue
+        starts += 1
+        r = grid_route(world, p, near, 1.0, sc.model.clear.c_c)
+        assert r is not None and np.allclose(r[0], p)  # every open place of this world connects
+        steps = np.linalg.norm(np.diff(r, axis=0), axis=1)
+        assert np.all((np.isclose(steps, 0.25)) | np.isclose(steps, 0.25 * np.sqrt(2)))
+        assert float(np.min(world.clearance(r[1:]))) >= sc.model.clear.c_c and bool(np.all(world.in_bounds(r[1:])))
+        assert float(np.min(np.linalg.norm(near - r[-1], axis=1))) <= 1.0
+    # a robot walled in all round has no route
+    ring = tuple(
+        Box(f"r{k}", c, s)
+        for k, (c, s) in enumerate([((5, 18, 1), (6, 1, 2)), ((5, 12, 1), (6, 1, 2)), ((2, 15, 1), (1, 6, 2)), ((8, 15, 1), (1, 6, 2))])
+    )
+    closed = World(world.bounds, ring, world.robot)
+    assert grid_route(closed, np.array([5.0, 15.0]), np.array([[20.0, 15.0]]), 1.0, sc.model.clear.c_s) is None
