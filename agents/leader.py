@@ -168,9 +168,10 @@ class Leader:
         """What the team waits for: a live follower outside it closing in on it (None: nothing).
         Looked at every STRAY_CHECK_S of world time. One that has closed in is taken in (a replan);
         one that has not come CLOSE_IN_PROGRESS_M nearer for `rejoin_patience_s` is no longer waited
-        for (the team goes on; it is still taken in if it arrives)."""
+        for (the team goes on; it is still taken in if it arrives). After the goal is reached one
+        that closes in is taken in too: the plan from there re-forms the team at the goal."""
         x_all = self.view.x_all
-        if self.tracker is None or self.state in ("reached", "failed") or x_all is None or not self.world_alive:
+        if self.tracker is None or self.state == "failed" or x_all is None or not self.world_alive:
             return None
         t = self.view.t
         if t - self._strays_checked_t < STRAY_CHECK_S:
@@ -182,10 +183,14 @@ class Leader:
         if not back or self._plan_wanted.is_set():
             return None
         want = self._wanted_team()
-        if want != self.view.team:
-            came = [k for k in want if k not in self.view.team]
-            self.request_plan(f"follower(s) {came} closed in: team {list(self.view.team)} -> {list(want)}", background=False)
+        came = [k for k in want if k not in self.view.team]
+        reached = self.state == "reached"
+        if want != self.view.team and (came or not reached):  # (at the goal, one lost changes nothing)
+            where = " after the goal: re-forming there" if reached else ""
+            self.request_plan(f"follower(s) {came} closed in{where}: team {list(self.view.team)} -> {list(want)}", background=False)
             return None
+        if reached:
+            return None  # the team stands at the goal: nobody to hold
         for k in back:
             gap = gap_to(x_all, k, self.view.team)
             best, since = self._closing.get(k, (math.inf, t))

@@ -234,6 +234,38 @@ def test_a_follower_that_comes_back_far_from_the_team_closes_in_while_the_team_w
         assert [e for e in drained(events) if e.kind == "collision"] == []
 
 
+def test_a_follower_that_comes_back_after_the_goal_closes_in_and_the_team_re_forms_there(router, fleet):
+    """The team (0, 1) reaches the goal; then follower 2 comes up 9 m away. It closes in, and the
+    leader takes it in with a plan from the goal, which re-forms the team of three there."""
+    requests: queue.Queue[PlanRequest] = queue.Queue()
+    w = Running(router, fleet)
+    w.sim.x[2] = (12.0, 9.0)
+    with w, _planner(router, fleet, requests), client(router, fleet) as c, client(router, fleet, "follower", 1) as f1:
+        Follower(f1, w.sc, 1)
+        refs = collect(c, c.keys.reference, Reference)
+        statuses = collect(c, c.keys.status, LeaderStatus)
+        events = collect(c, c.keys.events, WorldEvent)
+        lb = client(router, fleet, "leader")
+        try:
+            leader = Leader(lb, w.sc, LeaderOptions(join_wait_s=0.5))
+            threading.Thread(target=leader.planning_loop, daemon=True).start()
+            assert until(refs, lambda r: True, timeout=30).agents == (0, 1)
+            until(statuses, lambda s: s.state == "reached", timeout=60)
+            with client(router, fleet, "follower", 2) as fb:
+                Follower(fb, w.sc, 2)
+                back = until(refs, lambda r: 2 in r.agents, timeout=60)
+                again = until(statuses, lambda s: s.state == "reached" and s.plan_id == back.plan_id, timeout=60)
+                x = np.array(w.sim.x)
+        finally:
+            lb.close()
+        req = next(r for r in drained(requests) if r.request_id == back.plan_id)
+        goal = np.asarray(w.sc.goal)
+        assert float(np.linalg.norm(np.asarray(req.start) - goal)) <= w.sc.goal_tolerance  # planned from the goal
+        slots = x[0] + np.asarray(back.waypoints[-1].offsets)
+        assert float(np.max(np.linalg.norm(x - slots, axis=1))) < 0.3, f"not re-formed: {x.round(2).tolist()} (at {again.t:.1f} s)"
+        assert [e for e in drained(events) if e.kind == "collision"] == []
+
+
 def test_the_team_waits_for_a_follower_closing_in_only_while_it_comes_nearer(router, fleet):
     """Follower 2's process is there (its token) but its robot never moves: the team waits
     rejoin_patience_s of world time for it, then goes on without it, never asking for it."""
