@@ -126,22 +126,27 @@ def scaling_world() -> World:
     return World(((0.0, 0.0), (60.0, 30.0)), tuple(boxes))
 
 
+SCALING_OPTIONS = AStarOptions(resolution=1.0)
+
+
+def scaling_problem(n: int) -> Problem:
+    """N robots in one shape (a grid at 1.5 m spacing, clear of the barrier band) across the
+    scaling world, with the paper's weights."""
+    model = Model(scaling_world(), Safety(r_s=120.0))  # r_s large enough that condition 3 admits a grid of 50
+    return Problem(model, load("narrow_passage").weights, (make("grid", n, 1.5),), (12.0, 15.0), "grid", (55.0, 15.0), None, 1.0)
+
+
 def bench_scaling(ns: list[int], repeats: int) -> None:
-    """The paper's claim is about the neighbour-generating step, so both searches use one shape (a
-    grid at 1.5 m spacing, clear of the barrier band) and the same grid; the per-node ratio is the
-    cost of predicting the followers."""
+    """The paper's claim is about the neighbour-generating step, so both searches use one shape and
+    the same grid (`scaling_problem`); the per-node ratio is the cost of predicting the followers."""
     print("\n## formation-aware A* vs leader-only A* on the same grid (resolution 1 m, one shape: grid at 1.5 m)")
     print("   N | formation A* (s) | leader-only A* (s) | ratio | nodes (formation / leader) | per-node ratio | status")
-    world = scaling_world()
-    safety = Safety(r_s=120.0)  # large enough that condition 3 admits a grid of 50
-    model = Model(world, safety)
-    sc = load("narrow_passage")
-    opts = AStarOptions(resolution=1.0)
+    opts = SCALING_OPTIONS
     for n in ns:
-        lib = (make("grid", n, 1.5),)
-        problem = Problem(model, sc.weights, lib, (12.0, 15.0), "grid", (55.0, 15.0), None, 1.0)
-        t_f, r_f = median_time(lambda p=problem: astar.plan(p, opts, deadline(600)), repeats)
-        t_l, r_l = median_time(lambda p=problem: astar.plan(leader_only(p), opts, deadline(600)), repeats)
+        problem = scaling_problem(n)
+        alone = leader_only(problem)
+        t_f, r_f = median_time(lambda: astar.plan(problem, opts, deadline(600)), repeats)  # noqa: B023 (called at once)
+        t_l, r_l = median_time(lambda: astar.plan(alone, opts, deadline(600)), repeats)  # noqa: B023
         nodes = f"{r_f.stats.nodes_expanded:>10} / {r_l.stats.nodes_expanded:<10}"
         per_node = (t_f / max(r_f.stats.nodes_expanded, 1)) / (t_l / max(r_l.stats.nodes_expanded, 1))
         print(f"{n:4d} | {t_f:16.3f} | {t_l:18.3f} | {t_f / t_l:5.1f}x | {nodes}     | {per_node:13.1f}x | {r_f.status}")

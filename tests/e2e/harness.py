@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -72,7 +73,7 @@ class Observer:
 
     def _on_cmd(self, _k: str, c: VelocityCommand) -> None:
         with self.cond:
-            self.seen.cmds.append((time.monotonic(), c.id, float(np.hypot(*c.u))))
+            self.seen.cmds.append((time.monotonic(), c.id, math.hypot(c.u[0], c.u[1])))
             self.seen.cmd_plan_ids.add((c.id, c.plan_id))
             cur = self.seen.cmd_plan.get(c.id)
             if cur is None or cur[0] != c.plan_id:

@@ -1,0 +1,26 @@
+"""The benchmark's own instruments (bench/): they measure what they say and leave the planner as it was."""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+
+import formation.planning.prediction as prediction
+from bench.breakdown import PARTS, timed_parts
+from formation.planning import Deadline, astar
+from tests.conftest import load
+
+
+def test_the_breakdown_times_the_controller_steps_inside_a_plan_and_restores_the_planner():
+    sc = load("open_field")
+    before = {name: getattr(obj, attr) for name, (obj, attr) in PARTS.items()}
+    acc: dict[str, float] = defaultdict(float)
+    with timed_parts(acc):
+        t = time.perf_counter()
+        res = astar.plan(sc.problem(), sc.planner.astar, Deadline(60))
+        whole = time.perf_counter() - t
+    assert res.status == "ok"
+    steps = acc["controller steps (search and final pass)"]
+    assert 0.0 < steps < whole and 0.0 < acc["final pass (with its own steps)"] < whole
+    assert {name: getattr(obj, attr) for name, (obj, attr) in PARTS.items()} == before
+    assert prediction._Run._step is before["controller steps (search and final pass)"]
