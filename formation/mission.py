@@ -365,9 +365,10 @@ class CloseIn:
     mate, so that it goes round what stands between, at v_max; it stops once a team mate is within
     `formation.team.REJOIN_DISTANCE_M`. The route keeps the barrier's activation clearance c_c where
     it can (c_s where only that fits) and is made again when the obstacles change (a new `model`),
-    the team has moved ROUTE_STALE_M since, or the robot is that far off it (pushed by a neighbour).
-    Without any route it heads straight at the nearest team mate. Every command is made safe for a
-    step of dt like any other (it holds where the way is blocked)."""
+    the team has moved ROUTE_STALE_M since, or the robot is that far off it (pushed by a neighbour),
+    or it is at the route's end without having closed in (the team moved a little). Without any
+    route it heads straight at the nearest team mate. Every command is made safe for a step of dt
+    like any other (it holds where the way is blocked)."""
 
     def __init__(self, agent: int) -> None:
         self.agent = agent
@@ -402,4 +403,5 @@ class CloseIn:
         if self.route is None:
             return False  # none to be had until the world or the team changes
         s = nearest_on_path(self.route, x[self.agent])
-        return float(np.linalg.norm(point_on_path(self.route, s) - x[self.agent])) > ROUTE_STALE_M
+        at_end = s >= float(np.sum(np.linalg.norm(np.diff(self.route, axis=0), axis=1))) - 1e-6
+        return at_end or float(np.linalg.norm(point_on_path(self.route, s) - x[self.agent])) > ROUTE_STALE_M

@@ -401,6 +401,23 @@ def test_the_route_is_made_again_when_an_obstacle_appears_on_it_or_the_team_move
     assert closing.route is not kept and _gap(x, team, closing.route[-1]) <= REJOIN_DISTANCE_M - 0.5 + 1e-9
 
 
+def test_a_follower_at_its_routes_end_but_not_yet_near_the_team_goes_on(narrow_plan):
+    # the route ends ROUTE_END_M from where a team mate stood; the team stepped back 0.9 m since
+    # (less than would make the route stale), so its end is beyond REJOIN_DISTANCE_M of everyone
+    sc, _ = narrow_plan
+    model, stray = _cup_model(sc), 3
+    x, team = _team_at(sc, stray, (20.0, 10.0))
+    x[stray] = (14.0, 10.0)
+    closing = CloseIn(stray)
+    closing.command(x, team, model, 0.02)
+    assert closing.route is not None
+    x[stray] = closing.route[-1]
+    x[list(team)] += (0.9, 0.0)
+    assert _gap(x, team, x[stray]) > REJOIN_DISTANCE_M
+    u = closing.command(x, team, model, 0.02)
+    assert float(np.linalg.norm(u)) > 0.5 * model.control.v_max and float(u[0]) > 0.0  # towards the team
+
+
 def test_a_grid_route_keeps_its_clearance_moves_by_grid_steps_and_ends_near_a_target(narrow_plan):
     sc, _ = narrow_plan
     world = sc.model.world
