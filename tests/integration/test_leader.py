@@ -202,93 +202,90 @@ def _planner(router: str, fleet: str, requests: queue.Queue[PlanRequest]):
     return pb
 
 
-def test_a_follower_that_comes_back_far_from_the_team_closes_in_while_the_team_waits_and_is_taken_in(router, fleet):
-    """Follower 2 comes up 9 m from the team after the first plan (made without it): the leader holds,
-    saying it waits for follower 2, while follower 2 (the real follower logic) closes in along the
-    leader's path; once a team mate is within REJOIN_DISTANCE_M the leader takes it into a plan."""
+@dataclasses.dataclass
+class StrayFleet:
+    """open_field with robot 2 standing 9 m from the team's way, a world, a real planner, follower
+    1 and a leader with its planning thread; what the test watches."""
+
+    w: Running
+    refs: queue.Queue[Reference]
+    statuses: queue.Queue[LeaderStatus]
+    events: queue.Queue[WorldEvent]
+    requests: queue.Queue[PlanRequest]
+
+
+@contextlib.contextmanager
+def stray_fleet(router: str, fleet: str, opts: LeaderOptions, follower_1_moves: bool = False) -> Iterator[StrayFleet]:
+    """The first plan is made without follower 2 (its process is not there yet). Follower 1 runs
+    the real follower logic when follower_1_moves, else it is only its token (its robot stands)."""
     requests: queue.Queue[PlanRequest] = queue.Queue()
     w = Running(router, fleet)
     w.sim.x[2] = (12.0, 9.0)
-    with w, _planner(router, fleet, requests), client(router, fleet) as c, client(router, fleet, "follower", 1) as _f1:
-        refs = collect(c, c.keys.reference, Reference)
-        statuses = collect(c, c.keys.status, LeaderStatus)
-        events = collect(c, c.keys.events, WorldEvent)
+    with w, _planner(router, fleet, requests), client(router, fleet) as c, client(router, fleet, "follower", 1) as f1:
+        if follower_1_moves:
+            Follower(f1, w.sc, 1)
+        s = StrayFleet(
+            w,
+            collect(c, c.keys.reference, Reference),
+            collect(c, c.keys.status, LeaderStatus),
+            collect(c, c.keys.events, WorldEvent),
+            requests,
+        )
         lb = client(router, fleet, "leader")
         try:
-            leader = Leader(lb, w.sc, LeaderOptions(join_wait_s=0.5))
+            leader = Leader(lb, w.sc, opts)
             threading.Thread(target=leader.planning_loop, daemon=True).start()
-            first = until(refs, lambda r: True, timeout=30)
-            assert first.agents == (0, 1)  # follower 2 was not there
-            with client(router, fleet, "follower", 2) as fb:
-                Follower(fb, w.sc, 2)
-                waiting = until(statuses, lambda s: s.state == "holding" and "waiting for follower 2" in s.detail, timeout=30)
-                back = until(refs, lambda r: 2 in r.agents, timeout=60)
-                assert back.agents == (0, 1, 2)
-                req = next(r for r in drained(requests) if r.request_id == back.plan_id)
-                x2, team = np.asarray(req.followers[1]), np.vstack([req.start, req.followers[0]])
-                gap = float(np.min(np.linalg.norm(team - x2, axis=1)))
-                assert gap <= REJOIN_DISTANCE_M + 0.05, f"taken in {gap:.2f} m from the team"  # closed in first
-                assert float(waiting.detail.split("(")[1].split(" m")[0]) > REJOIN_DISTANCE_M
+            assert until(s.refs, lambda r: True, timeout=30).agents == (0, 1)  # follower 2 was not there
+            yield s
         finally:
             lb.close()
-        assert [e for e in drained(events) if e.kind == "collision"] == []
+
+
+def test_a_follower_that_comes_back_far_from_the_team_closes_in_while_the_team_waits_and_is_taken_in(router, fleet):
+    """Follower 2 comes up 9 m from the team after the first plan (made without it): the leader holds,
+    saying it waits for follower 2, while follower 2 (the real follower logic) closes in along its
+    route; once a team mate is within REJOIN_DISTANCE_M the leader takes it into a plan."""
+    with stray_fleet(router, fleet, LeaderOptions(join_wait_s=0.5)) as s, client(router, fleet, "follower", 2) as fb:
+        Follower(fb, s.w.sc, 2)
+        waiting = until(s.statuses, lambda m: m.state == "holding" and "waiting for follower 2" in m.detail, timeout=30)
+        back = until(s.refs, lambda r: 2 in r.agents, timeout=60)
+        assert back.agents == (0, 1, 2)
+        req = next(r for r in drained(s.requests) if r.request_id == back.plan_id)
+        x2, team = np.asarray(req.followers[1]), np.vstack([req.start, req.followers[0]])
+        gap = float(np.min(np.linalg.norm(team - x2, axis=1)))
+        assert gap <= REJOIN_DISTANCE_M + 0.05, f"taken in {gap:.2f} m from the team"  # closed in first
+        assert float(waiting.detail.split("(")[1].split(" m")[0]) > REJOIN_DISTANCE_M
+    assert [e for e in drained(s.events) if e.kind == "collision"] == []
 
 
 def test_a_follower_that_comes_back_after_the_goal_closes_in_and_the_team_re_forms_there(router, fleet):
     """The team (0, 1) reaches the goal; then follower 2 comes up 9 m away. It closes in, and the
     leader takes it in with a plan from the goal, which re-forms the team of three there."""
-    requests: queue.Queue[PlanRequest] = queue.Queue()
-    w = Running(router, fleet)
-    w.sim.x[2] = (12.0, 9.0)
-    with w, _planner(router, fleet, requests), client(router, fleet) as c, client(router, fleet, "follower", 1) as f1:
-        Follower(f1, w.sc, 1)
-        refs = collect(c, c.keys.reference, Reference)
-        statuses = collect(c, c.keys.status, LeaderStatus)
-        events = collect(c, c.keys.events, WorldEvent)
-        lb = client(router, fleet, "leader")
-        try:
-            leader = Leader(lb, w.sc, LeaderOptions(join_wait_s=0.5))
-            threading.Thread(target=leader.planning_loop, daemon=True).start()
-            assert until(refs, lambda r: True, timeout=30).agents == (0, 1)
-            until(statuses, lambda s: s.state == "reached", timeout=60)
-            with client(router, fleet, "follower", 2) as fb:
-                Follower(fb, w.sc, 2)
-                back = until(refs, lambda r: 2 in r.agents, timeout=60)
-                again = until(statuses, lambda s: s.state == "reached" and s.plan_id == back.plan_id, timeout=60)
-                x = np.array(w.sim.x)
-        finally:
-            lb.close()
-        req = next(r for r in drained(requests) if r.request_id == back.plan_id)
-        goal = np.asarray(w.sc.goal)
-        assert float(np.linalg.norm(np.asarray(req.start) - goal)) <= w.sc.goal_tolerance  # planned from the goal
-        slots = x[0] + np.asarray(back.waypoints[-1].offsets)
-        assert float(np.max(np.linalg.norm(x - slots, axis=1))) < 0.3, f"not re-formed: {x.round(2).tolist()} (at {again.t:.1f} s)"
-        assert [e for e in drained(events) if e.kind == "collision"] == []
+    with stray_fleet(router, fleet, LeaderOptions(join_wait_s=0.5), follower_1_moves=True) as s:
+        until(s.statuses, lambda m: m.state == "reached", timeout=60)
+        with client(router, fleet, "follower", 2) as fb:
+            Follower(fb, s.w.sc, 2)
+            back = until(s.refs, lambda r: 2 in r.agents, timeout=60)
+            again = until(s.statuses, lambda m: m.state == "reached" and m.plan_id == back.plan_id, timeout=60)
+            x = np.array(s.w.sim.x)
+    req = next(r for r in drained(s.requests) if r.request_id == back.plan_id)
+    goal = np.asarray(s.w.sc.goal)
+    assert float(np.linalg.norm(np.asarray(req.start) - goal)) <= s.w.sc.goal_tolerance  # planned from the goal
+    slots = x[0] + np.asarray(back.waypoints[-1].offsets)
+    assert float(np.max(np.linalg.norm(x - slots, axis=1))) < 0.3, f"not re-formed: {x.round(2).tolist()} (at {again.t:.1f} s)"
+    assert [e for e in drained(s.events) if e.kind == "collision"] == []
 
 
 def test_the_team_waits_for_a_follower_closing_in_only_while_it_comes_nearer(router, fleet):
     """Follower 2's process is there (its token) but its robot never moves: the team waits
     rejoin_patience_s of world time for it, then goes on without it, never asking for it."""
-    requests: queue.Queue[PlanRequest] = queue.Queue()
-    w = Running(router, fleet)
-    w.sim.x[2] = (12.0, 9.0)
-    with w, _planner(router, fleet, requests), client(router, fleet) as c, client(router, fleet, "follower", 1) as _f1:
-        refs = collect(c, c.keys.reference, Reference)
-        statuses = collect(c, c.keys.status, LeaderStatus)
-        lb = client(router, fleet, "leader")
-        try:
-            leader = Leader(lb, w.sc, LeaderOptions(join_wait_s=0.5, rejoin_patience_s=2.0))
-            threading.Thread(target=leader.planning_loop, daemon=True).start()
-            until(refs, lambda r: True, timeout=30)
-            with client(router, fleet, "follower", 2):
-                held = until(statuses, lambda s: s.state == "holding" and "waiting for follower 2" in s.detail, timeout=30)
-                went_on = until(statuses, lambda s: s.state == "executing", timeout=30)
-                waited = went_on.t - held.t
-                assert 2.0 <= waited <= 2.0 + 1.0, f"waited {waited:.2f} s of world time"
-                later: list[LeaderStatus] = []
-                until(statuses, lambda s: later.append(s) or s.t > went_on.t + 1.0, timeout=30)
-                assert not [s for s in later if "waiting for follower" in s.detail]  # and does not wait again
-        finally:
-            lb.close()
-        asked = drained(requests)
-        assert asked and all(len(r.followers or ()) == 1 for r in asked), [len(r.followers or ()) for r in asked]
+    with stray_fleet(router, fleet, LeaderOptions(join_wait_s=0.5, rejoin_patience_s=2.0)) as s, client(router, fleet, "follower", 2):
+        held = until(s.statuses, lambda m: m.state == "holding" and "waiting for follower 2" in m.detail, timeout=30)
+        went_on = until(s.statuses, lambda m: m.state == "executing", timeout=30)
+        waited = went_on.t - held.t
+        assert 2.0 <= waited <= 2.0 + 1.0, f"waited {waited:.2f} s of world time"
+        later: list[LeaderStatus] = []
+        until(s.statuses, lambda m: later.append(m) or m.t > went_on.t + 1.0, timeout=30)
+        assert not [m for m in later if "waiting for follower" in m.detail]  # and does not wait again
+    asked = drained(s.requests)
+    assert asked and all(len(r.followers or ()) == 1 for r in asked), [len(r.followers or ()) for r in asked]
