@@ -29,7 +29,8 @@ from protocol.messages import DecodeError, Health, Message
 M = TypeVar("M", bound=Message)
 log = logging.getLogger("formation.bus")
 LOG_BURST = 5  # log lines a second per key for dropped messages
-CLOSE_TIMEOUT_S = 3.0
+CLOSE_TIMEOUT_S = 3.0  # for the Zenoh session's close
+JOIN_BUDGET_S = 3.0  # for the bus's own threads (latest-only workers, the dispatcher) together
 MAX_BACKLOG = 10_000  # received messages waiting for this process's handlers; beyond, new ones are dropped
 
 
@@ -86,18 +87,27 @@ class Bus:
         signal.signal(signal.SIGTERM, handler)
 
     def close(self) -> None:
+        """Stop the handlers and close the session, in bounded time: the bus's threads get
+        JOIN_BUDGET_S together (a handler still running then is left behind: they are daemons),
+        the session CLOSE_TIMEOUT_S. Before, each thread had 2 s of its own, so a process with a
+        few busy handlers could take longer to stop than its supervisor waits."""
         self.stop.set()
+        end = time.monotonic() + JOIN_BUDGET_S
+
+        def left() -> float:
+            return max(0.0, end - time.monotonic())
+
         for th in self._threads:
             if th is not threading.current_thread():
-                th.join(timeout=2.0)
+                th.join(timeout=left())
         for e in reversed(self._entities):
             with contextlib.suppress(Exception):  # already gone with the session
                 e.undeclare()
         self._entities.clear()
         if self._dispatcher is not threading.current_thread():
             with contextlib.suppress(queue.Full):
-                self._inbox.put(None, timeout=1.0)
-            self._dispatcher.join(timeout=2.0)
+                self._inbox.put(None, timeout=min(1.0, left()))
+            self._dispatcher.join(timeout=left())
         if self._token is not None:
             with contextlib.suppress(Exception):
                 self._token.undeclare()

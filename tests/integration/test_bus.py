@@ -5,11 +5,12 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import time
 
 import pytest
 
 from launcher.health_cmd import collect
-from protocol.bus import LOG_BURST
+from protocol.bus import CLOSE_TIMEOUT_S, JOIN_BUDGET_S, LOG_BURST
 from protocol.messages import AgentState, WorldEvent, WorldState
 from tests.integration.conftest import client
 
@@ -74,6 +75,36 @@ def test_a_handler_that_hangs_neither_stalls_the_publisher_nor_other_receivers_n
         with handled:
             assert handled.wait_for(lambda: len(got) == n, timeout=20), f"{len(got)} of {n} handled"
         assert got == list(range(n)) and not stuck.dropped
+
+
+def test_a_bus_whose_handlers_hang_still_closes_within_its_budget(router, fleet):
+    # four latest-only handlers stuck at once: each used to get 2 s to end (8 s here, more than a
+    # role's exit watchdog allows); together they get JOIN_BUDGET_S, the session CLOSE_TIMEOUT_S
+    release = threading.Event()
+    entered = threading.Semaphore(0)
+    with client(router, fleet) as pub:
+        sub = client(router, fleet)
+        keys = [f"{sub.keys.fleet}/test-hang/{k}" for k in range(4)]
+
+        def stuck(_k: str, _ws: WorldState) -> None:
+            entered.release()
+            release.wait(30)
+
+        try:
+            for key in keys:
+                sub.subscribe_latest(key, WorldState, stuck)
+            for key in keys:
+                p = pub.publisher(key)
+                assert pub.wait_matching(p, 10)
+                pub.put(key, WorldState(0.0, 0, (AgentState(0, (0.0, 0.0), (0.0, 0.0)),)))
+            assert all(entered.acquire(timeout=10) for _ in keys)  # every handler is stuck now
+            t0 = time.monotonic()
+            sub.close()
+            took = time.monotonic() - t0
+        finally:
+            release.set()
+            sub.close()
+    assert took <= JOIN_BUDGET_S + CLOSE_TIMEOUT_S + 1.0, f"close took {took:.1f} s"
 
 
 def test_liveliness_tokens_are_seen_and_their_loss_too(router, fleet):
