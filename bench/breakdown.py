@@ -1,10 +1,10 @@
-"""Where the N = 50 formation-aware A* spends its time: `python -m bench.breakdown [--n N] [--repeats R]`.
+"""Where the formation-aware A* spends its time: `python -m bench.breakdown [--n N | --scenario NAME] [--repeats R]`.
 
 Times the controller steps (the search's and the final pass's), the final pass and the closed-form
-translations inside each plan of the scaling benchmark (bench.run.scaling_problem), each plan beside
-a leader-only search in the same run, and prints what the ratio to the leader-only search would be
-with the controller steps at zero cost (the most a compiled step kernel could give). Prints
-numbers; asserts nothing.
+translations inside each plan of the scaling benchmark (bench.run.scaling_problem, N robots) or of
+a shipped scenario (its own A* options), each plan beside a leader-only search in the same run,
+and prints what the ratio to the leader-only search would be with the controller steps at zero
+cost (the most a compiled step kernel could give). Prints numbers; asserts nothing.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from typing import Any
 
 import formation.planning.astar as astar_module
 import formation.planning.prediction as prediction
-from bench.run import SCALING_OPTIONS, deadline, leader_only, machine, scaling_problem
+from bench.run import SCALING_OPTIONS, deadline, leader_only, load, machine, scaling_problem
 from formation.planning import astar
 
 PARTS = {
@@ -56,23 +56,28 @@ def timed_parts(acc: dict[str, float]) -> Iterator[None]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.breakdown", description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=50, help="robots (default 50)")
+    ap.add_argument("--n", type=int, default=50, help="robots of the scaling benchmark (default 50)")
+    ap.add_argument("--scenario", metavar="NAME", help="a shipped scenario (scenarios/NAME.toml) instead")
     ap.add_argument("--repeats", type=int, default=5, help="plans measured (default 5)")
     args = ap.parse_args(argv)
-    problem = scaling_problem(args.n)
+    if args.scenario:
+        sc = load(args.scenario)
+        problem, opts, what = sc.problem(), sc.planner.astar, args.scenario
+    else:
+        problem, opts, what = scaling_problem(args.n), SCALING_OPTIONS, f"N = {args.n}"
     print(machine())
-    astar.plan(problem, SCALING_OPTIONS, deadline(600))  # first-call costs out of the numbers
+    astar.plan(problem, opts, deadline(600))  # first-call costs out of the numbers
     names = list(PARTS)
-    print(f"N = {args.n}: whole plan | " + " | ".join(names) + " | leader-only | (whole - steps) / leader-only")
+    print(f"{what}: whole plan | " + " | ".join(names) + " | leader-only | (whole - steps) / leader-only")
     rows = []
     for _ in range(max(1, args.repeats)):
         acc: dict[str, float] = defaultdict(float)
         with timed_parts(acc):
             t = time.perf_counter()
-            astar.plan(problem, SCALING_OPTIONS, deadline(600))
+            astar.plan(problem, opts, deadline(600))
             whole = time.perf_counter() - t
         t = time.perf_counter()
-        astar.plan(leader_only(problem), SCALING_OPTIONS, deadline(600))
+        astar.plan(leader_only(problem), opts, deadline(600))
         lead = time.perf_counter() - t
         rows.append([whole, *(acc[k] for k in names), lead, (whole - acc[names[0]]) / lead])
         print("   " + " | ".join(f"{v:.3f}" for v in rows[-1][:-1]) + f" | {rows[-1][-1]:.1f}x")
