@@ -24,3 +24,15 @@ def test_the_breakdown_times_the_controller_steps_inside_a_plan_and_restores_the
     assert 0.0 < steps < whole and 0.0 < acc["final pass (with its own steps)"] < whole
     assert {name: getattr(obj, attr) for name, (obj, attr) in PARTS.items()} == before
     assert prediction._Run._step is before["controller steps (search and final pass)"]
+
+
+def test_the_breakdown_prints_each_plans_parts_and_their_medians_for_a_scenario(capsys):
+    from bench.breakdown import main
+
+    assert main(["--scenario", "open_field", "--repeats", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    rows = [ln for ln in lines if ln.startswith("   ")]
+    med = next(ln for ln in lines if ln.startswith("median: "))
+    assert len(rows) == 2 and lines[1].startswith("open_field: whole plan")
+    whole, steps, *_rest, ratio = med.removeprefix("median: ").split(" | ")
+    assert 0.0 < float(steps) < float(whole) and ratio.endswith("x")
