@@ -53,7 +53,7 @@ class Bus:
         self._log_window: dict[str, tuple[float, int, int]] = {}  # key -> (window start, lines logged, unlogged drops)
         self._drop_lock = threading.Lock()
         self._ask_lock = threading.Lock()
-        self._asking: set[str] = set()  # keys with an `ask` out (guarded by _ask_lock)
+        self._asking: dict[str, threading.Thread] = {}  # key -> the thread of its `ask` out (guarded by _ask_lock)
         self._entities: list[Any] = []
         self._closed: bool | None = None  # None: open; then whether the session closed in time
         # Zenoh's callbacks only queue what arrived; one thread runs the handlers, in arrival order
@@ -126,6 +126,15 @@ class Bus:
             self._closed = done.wait(CLOSE_TIMEOUT_S)
             if not self._closed:
                 log.warning("the Zenoh session did not close within %.0f s; exiting without it", CLOSE_TIMEOUT_S)
+        # gets still out end with the session: let their threads leave Zenoh's code now, not while
+        # the interpreter exits (a thread coming back from Rust into a finalized interpreter is ended
+        # by a forced unwind through Rust's frames, and the process aborts: "FATAL: exception not
+        # rethrown", seen once at the end of a local test run)
+        with self._ask_lock:
+            asks = list(self._asking.values())
+        for th in asks:
+            if th is not threading.current_thread():
+                th.join(timeout=1.0)
 
     @property
     def closed_cleanly(self) -> bool:
@@ -313,11 +322,8 @@ class Bus:
         thread, in order with what the subscriptions deliver (so handler may assume the handlers'
         usual single thread and drop an answer older than what they already have). For what was
         published before this process subscribed, without holding up the caller. One get per key
-        at a time: None (nothing started) while one is out; else the thread (tests join it)."""
-        with self._ask_lock:
-            if key in self._asking:
-                return None
-            self._asking.add(key)
+        at a time: None (nothing started) while one is out or the bus is closing; else the thread
+        (tests join it; `close` does too)."""
 
         def work() -> None:
             try:
@@ -328,9 +334,13 @@ class Bus:
                 log.debug("asking for %s failed: %s", key, e)
             finally:
                 with self._ask_lock:
-                    self._asking.discard(key)
+                    self._asking.pop(key, None)
 
         th = threading.Thread(target=work, name=f"ask {key.rsplit('/', 1)[-1]}", daemon=True)
+        with self._ask_lock:
+            if key in self._asking or self.stop.is_set():
+                return None
+            self._asking[key] = th
         th.start()
         return th
 

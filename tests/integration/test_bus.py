@@ -107,6 +107,42 @@ def test_a_bus_whose_handlers_hang_still_closes_within_its_budget(router, fleet)
     assert took <= JOIN_BUDGET_S + CLOSE_TIMEOUT_S + 1.0, f"close took {took:.1f} s"
 
 
+def test_a_get_still_out_when_the_bus_closes_has_ended_when_close_returns(router, fleet):
+    # a replier that never answers keeps the get out for its whole timeout; close ends the session,
+    # and with it the get, and waits for the asking thread (so it is not left inside Zenoh's code
+    # while the interpreter exits)
+    held, asked = [], threading.Event()
+    with client(router, fleet) as replier:
+
+        def keep(query) -> None:
+            held.append(query)
+            asked.set()
+
+        key = f"{replier.keys.fleet}/test-slow"
+        replier.queryable(key, keep)
+        bus = client(router, fleet)
+        real_get = bus.get_one
+
+        def slow_get(*args, **kwargs):  # the get's thread takes a while to leave Zenoh's code
+            try:
+                return real_get(*args, **kwargs)
+            finally:
+                threading.Event().wait(0.5)
+
+        bus.get_one = slow_get  # type: ignore[method-assign]
+        try:
+            th = bus.ask(key, WorldState, lambda _m: None, timeout_s=30.0)
+            assert th is not None and asked.wait(10)
+            assert bus.ask(key, WorldState, lambda _m: None) is None  # one at a time per key
+            bus.close()
+            assert not th.is_alive()
+            assert bus.ask(key, WorldState, lambda _m: None) is None  # and none once closing
+        finally:
+            bus.close()
+            for q in held:
+                q.drop()
+
+
 def test_liveliness_tokens_are_seen_and_their_loss_too(router, fleet):
     events: list[tuple[str, str, bool]] = []
     changed = threading.Condition()

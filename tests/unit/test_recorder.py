@@ -27,7 +27,7 @@ class _NoBus:
         self.gets: list[str] = []
         self.stop = threading.Event()
         self._ask_lock = threading.Lock()
-        self._asking: set[str] = set()
+        self._asking: dict[str, threading.Thread] = {}
 
     def drop(self, key: str, why: str) -> None:
         raise AssertionError(f"dropped on {key}: {why}")
