@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from formation.control import Model, follower_velocity
 from formation.geometry import FclWorld, World
 from formation.planning.common import MOVES8, grid_dijkstra
-from formation.team import REJOIN_DISTANCE_M, has_closed_in
+from formation.team import REJOIN_DISTANCE_M, has_closed_in, robot_boxes
 
 Array = NDArray[np.float64]
 
@@ -360,30 +360,37 @@ def grid_route(world: World, start: Array, near: Array, radius: float, c_min: fl
 
 
 class CloseIn:
-    """Robot `agent`, outside the team, closing in on it: along a grid route (`grid_route`, obstacles
-    only: the other robots are neighbours, met by the safe command) to within ROUTE_END_M of a team
-    mate, so that it goes round what stands between, at v_max; it stops once a team mate is within
-    `formation.team.REJOIN_DISTANCE_M`. The route keeps the barrier's activation clearance c_c where
-    it can (c_s where only that fits) and is made again when the obstacles change (a new `model`),
-    the team has moved ROUTE_STALE_M since, or the robot is that far off it (pushed by a neighbour),
-    or it is at the route's end without having closed in (the team moved a little). Without any
-    route it heads straight at the nearest team mate. Every command is made safe for a step of dt
-    like any other (it holds where the way is blocked)."""
+    """Robot `agent`, outside the team, closing in on it: along a grid route (`grid_route`) to
+    within ROUTE_END_M of a team mate, so that it goes round what stands between, at v_max; it
+    stops once a team mate is within `formation.team.REJOIN_DISTANCE_M`. The route goes round the
+    obstacles and the other robots outside the team, which stand (the team's robots are
+    neighbours, met by the safe command). It keeps the barrier's activation clearance c_c where it
+    can (c_s where only that fits) and is made again when the obstacles change (a new `model`), a
+    robot has moved ROUTE_STALE_M since, or the robot is that far off it (pushed by a neighbour), or
+    it is at the route's end without having closed in (the team moved a little). Without any route
+    it heads straight at the nearest team mate. Every command is made safe for a step of dt like any
+    other (it holds where the way is blocked)."""
 
     def __init__(self, agent: int) -> None:
         self.agent = agent
         self.route: Array | None = None
-        self._made_for: tuple[Model, tuple[int, ...], Array] | None = None
+        self._made_for: tuple[Model, tuple[int, ...], Array, Array] | None = None  # model, team, team and others at
 
     def command(self, x: Array, team: tuple[int, ...], model: Model, dt: float) -> Array:
         """The velocity for x (n, 2; every robot by id) and the plan's team (agent ids, the leader first)."""
         me = x[self.agent]
         if has_closed_in(x, self.agent, team):
             return np.zeros(2)
-        if self._stale(x, team, model):
-            self._made_for = (model, team, x[list(team)].copy())
+        others = [i for i in range(x.shape[0]) if i != self.agent and i not in team]
+        if self._stale(x, team, others, model):
+            self._made_for = (model, team, x[list(team)].copy(), x[others].copy())
+            # the other robots outside the team stand where they are (a lost follower's robot stays
+            # where it stopped): the route goes round them too
+            w = model.world
+            if others:
+                w = World(w.bounds, (*w.obstacles, *robot_boxes(others, x, w.robot)), w.robot)
             for c_min in (model.clear.c_c, model.clear.c_s):
-                self.route = grid_route(model.world, me, x[list(team)], ROUTE_END_M, c_min)
+                self.route = grid_route(w, me, x[list(team)], ROUTE_END_M, c_min)
                 if self.route is not None:
                     break
         if self.route is None:
@@ -394,11 +401,14 @@ class CloseIn:
         u = model.control.v_max * d / max(float(np.linalg.norm(d)), 1e-12)
         return safe_command(self.agent, u, x, model, dt)
 
-    def _stale(self, x: Array, team: tuple[int, ...], model: Model) -> bool:
+    def _stale(self, x: Array, team: tuple[int, ...], others: list[int], model: Model) -> bool:
         if self._made_for is None:
             return True
-        made_model, made_team, at = self._made_for
-        if made_model is not model or made_team != team or float(np.max(np.linalg.norm(x[list(team)] - at, axis=1))) > ROUTE_STALE_M:
+        made_model, made_team, at, others_at = self._made_for
+        if made_model is not model or made_team != team or others_at.shape[0] != len(others):
+            return True
+        moved = np.linalg.norm(np.concatenate([x[list(team)] - at, x[others] - others_at]), axis=1)
+        if float(np.max(moved)) > ROUTE_STALE_M:
             return True
         if self.route is None:
             return False  # none to be had until the world or the team changes

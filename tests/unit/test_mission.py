@@ -28,7 +28,7 @@ from formation.mission import (
 )
 from formation.params import Robot
 from formation.planning import Deadline, astar
-from formation.team import REJOIN_DISTANCE_M
+from formation.team import REJOIN_DISTANCE_M, robot_boxes
 from tests.conftest import load
 
 
@@ -399,6 +399,25 @@ def test_the_route_is_made_again_when_an_obstacle_appears_on_it_or_the_team_move
     x[list(team)] += (0.0, -1.5)
     closing.command(x, team, walled, 0.02)
     assert closing.route is not kept and _gap(x, team, closing.route[-1]) <= REJOIN_DISTANCE_M - 0.5 + 1e-9
+
+
+def test_the_route_goes_round_a_lost_robot_standing_on_it(narrow_plan):
+    sc, _ = narrow_plan
+    model, stray = _cup_model(sc), 3
+    x, team = _team_at(sc, stray, (20.0, 10.0))
+    lost = 4  # follower 4 is out of the team, its robot far away ...
+    team = tuple(i for i in team if i != lost)
+    x[lost] = (35.0, 18.0)
+    closing = CloseIn(stray)
+    closing.command(x, team, model, 0.02)
+    free_route = closing.route
+    assert free_route is not None
+    x[lost] = free_route[len(free_route) // 2]  # ... until it stops (lost) half-way along the route
+    closing.command(x, team, model, 0.02)
+    assert closing.route is not None
+    body = World(model.world.bounds, robot_boxes([lost], x, model.world.robot), model.world.robot)
+    gap = float(np.min(body.clearance(closing.route[1:])))
+    assert gap >= model.clear.c_c, f"the route passes {gap:.2f} m from the lost robot"
 
 
 def test_a_follower_at_its_routes_end_but_not_yet_near_the_team_goes_on(narrow_plan):
