@@ -259,21 +259,33 @@ class Run:
         bus.subscribe(k.obstacle_set, ObstacleSet, obstacles)
 
     def progress(self, stream: IO[str], final: bool = False) -> None:
-        w = self.watch
-        st = w.status
-        if st is None:
-            msg = f"t = {w.t:6.1f} s  starting: {len(w.alive & self.expected())}/{len(self.expected())} processes up"
-        else:
-            n_wp = len(w.plans[-1].waypoints) if w.plans else 0
-            msg = (
-                f"t = {w.t:6.1f} s  leader {st.state:<9} waypoint {st.waypoint:>3}/{max(n_wp - 1, 0):<3} {st.formation:<10} "
-                f"slot error {st.error:4.2f} m  plans {len(w.plans)}  collisions {w.collisions}"
-            )
+        msg = progress_line(self.watch, self.expected())
         if stream.isatty():
-            stream.write("\r" + msg.ljust(110) + ("\n" if final else ""))
+            stream.write("\r" + msg.ljust(160) + ("\n" if final else ""))
         else:
             stream.write(msg + "\n")
         stream.flush()
+
+
+DETAIL_CHARS = 72  # of the leader's reason shown on the progress line
+
+
+def progress_line(w: Watch, expected: set[tuple[str, str]]) -> str:
+    """The live progress line: processes up while starting, then the leader's state, waypoint,
+    formation, slot error, plans and collisions, and why it holds, plans or failed (its status
+    detail: "waiting for follower 3 to close in (7.2 m from the team)", a replan's reason)."""
+    st = w.status
+    if st is None:
+        return f"t = {w.t:6.1f} s  starting: {len(w.alive & expected)}/{len(expected)} processes up"
+    n_wp = len(w.plans[-1].waypoints) if w.plans else 0
+    msg = (
+        f"t = {w.t:6.1f} s  leader {st.state:<9} waypoint {st.waypoint:>3}/{max(n_wp - 1, 0):<3} {st.formation:<10} "
+        f"slot error {st.error:4.2f} m  plans {len(w.plans)}  collisions {w.collisions}"
+    )
+    if st.state in ("holding", "planning", "failed") and st.detail:
+        why = st.detail if len(st.detail) <= DETAIL_CHARS else st.detail[: DETAIL_CHARS - 1] + "…"
+        msg += f"  ({why})"
+    return msg
 
 
 def _failed_lines(folder: Path) -> list[str]:

@@ -111,3 +111,20 @@ def test_a_role_that_does_not_exit_after_being_told_to_stop_says_where_it_hangs_
     assert not th.is_alive() and exits == [EXIT_FAIL]
     err = capfd.readouterr().err
     assert "Thread 0x" in err and 'threading.py", line' in err, err[-2000:]  # every thread's stack
+
+
+def test_the_progress_line_says_why_the_leader_holds_and_nothing_more_while_it_executes():
+    from launcher.run_cmd import DETAIL_CHARS, Watch, progress_line
+    from protocol.messages import LeaderStatus
+
+    up = {("world", "0"), ("leader", "0")}
+    w = Watch(alive={("world", "0")}, t=3.0)
+    assert progress_line(w, up).endswith("starting: 1/2 processes up")
+    w.status = LeaderStatus(12.5, "holding", "p1", 7, "circle", "waiting for follower 3 to close in (7.2 m from the team)", 0.4)
+    line = progress_line(w, up)
+    assert "leader holding" in line and line.endswith("(waiting for follower 3 to close in (7.2 m from the team))")
+    w.status = LeaderStatus(13.0, "executing", "p1", 8, "circle", "plan p1", 0.3)
+    assert "plan p1" not in progress_line(w, up) and progress_line(w, up).endswith("collisions 0")
+    w.status = LeaderStatus(14.0, "holding", "p1", 8, "circle", "replan: " + "x" * 200, 0.3)
+    why = progress_line(w, up).split("  (", 1)[1]
+    assert len(why) == DETAIL_CHARS + 1 and why.endswith("…)")
