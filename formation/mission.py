@@ -300,7 +300,7 @@ def near_path(leader: Array, start: int, centre: Array, radius: float) -> bool:
 CLOSE_IN_LOOKAHEAD_M = 0.5  # how far along its route ahead of its nearest point such a follower heads
 ROUTE_RES_M = 0.25  # the grid of its route
 ROUTE_END_M = REJOIN_DISTANCE_M - 0.5  # the route ends this near a team mate (it stops at REJOIN_DISTANCE_M)
-ROUTE_STALE_M = 1.0  # the route is made again when the team has moved, or the robot is off it, by this much
+ROUTE_STALE_M = 1.0  # the route is made again when a robot has moved, or this one is off it, by this much
 
 
 def nearest_on_path(path: Array, p: Array) -> float:
@@ -378,23 +378,23 @@ class CloseIn:
 
     def command(self, x: Array, team: tuple[int, ...], model: Model, dt: float) -> Array:
         """The velocity for x (n, 2; every robot by id) and the plan's team (agent ids, the leader first)."""
-        me = x[self.agent]
+        me, mates = x[self.agent], x[list(team)]
         if has_closed_in(x, self.agent, team):
             return np.zeros(2)
         others = [i for i in range(x.shape[0]) if i != self.agent and i not in team]
         if self._stale(x, team, others, model):
-            self._made_for = (model, team, x[list(team)].copy(), x[others].copy())
+            self._made_for = (model, team, mates.copy(), x[others].copy())
             # the other robots outside the team stand where they are (a lost follower's robot stays
             # where it stopped): the route goes round them too
             w = model.world
             if others:
                 w = World(w.bounds, (*w.obstacles, *robot_boxes(others, x, w.robot)), w.robot)
             for c_min in (model.clear.c_c, model.clear.c_s):
-                self.route = grid_route(w, me, x[list(team)], ROUTE_END_M, c_min)
+                self.route = grid_route(w, me, mates, ROUTE_END_M, c_min)
                 if self.route is not None:
                     break
         if self.route is None:
-            target = x[list(team)][int(np.argmin(np.linalg.norm(x[list(team)] - me, axis=1)))]
+            target = mates[int(np.argmin(np.linalg.norm(mates - me, axis=1)))]
         else:
             target = point_on_path(self.route, nearest_on_path(self.route, me) + CLOSE_IN_LOOKAHEAD_M)
         d = target - me
@@ -405,7 +405,7 @@ class CloseIn:
         if self._made_for is None:
             return True
         made_model, made_team, at, others_at = self._made_for
-        if made_model is not model or made_team != team or others_at.shape[0] != len(others):
+        if made_model is not model or made_team != team:  # (the same team: the same others)
             return True
         moved = np.linalg.norm(np.concatenate([x[list(team)] - at, x[others] - others_at]), axis=1)
         if float(np.max(moved)) > ROUTE_STALE_M:
