@@ -145,3 +145,39 @@ def run_figure(
             for i, p in enumerate(x):
                 ax.add_patch(Rectangle((p[0] - sx / 2, p[1] - sy / 2), sx, sy, fc="#d62728" if i == 0 else col, ec="k", lw=0.5, zorder=5))
     _finish(fig, ax, path, title, goal, legend=True)
+
+
+def close_in_figure(
+    world: World,
+    x: np.ndarray,
+    team: tuple[int, ...],
+    tracks: list[tuple[str, np.ndarray, str]],
+    route: np.ndarray | None,
+    path: Path,
+    title: str,
+) -> None:
+    """A follower outside the team closing in on it: obstacles, the team's robots (dark), the other
+    robots outside it (light), each labelled track (label, (T, 2) positions, colour) ending in the
+    robot where it stopped, and the first route it followed (dotted)."""
+    fig, ax = _axes(world)
+    for box in world.obstacles:
+        ax.add_patch(Polygon(box.corners_xy(), closed=True, fc="0.55", ec="0.3", lw=0.8, zorder=2))
+    sx, sy = world.robot.size[:2]
+    for i, p in enumerate(x):
+        fc = "0.25" if i in team else "0.8"
+        ax.add_patch(Rectangle((p[0] - sx / 2, p[1] - sy / 2), sx, sy, fc=fc, ec="k", lw=0.5, zorder=5))
+    if route is not None:
+        ax.plot(route[:, 0], route[:, 1], ls=":", color="0.2", lw=1.2, zorder=3, label="its route (first made)")
+    for label, track, color in tracks:
+        ax.plot(track[:, 0], track[:, 1], color=color, lw=2.0, zorder=4, label=label)
+        end = track[-1]
+        ax.add_patch(Rectangle((end[0] - sx / 2, end[1] - sy / 2), sx, sy, fc=color, ec="k", lw=0.5, zorder=6))
+    ax.plot(*tracks[0][1][0], marker="o", ms=7, color="k", zorder=7)
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import time
 from collections import defaultdict
 
+import numpy as np
+
 import formation.planning.prediction as prediction
 from bench.breakdown import PARTS, timed_parts
 from formation.planning import Deadline, astar
@@ -36,3 +38,13 @@ def test_the_breakdown_prints_each_plans_parts_and_their_medians_for_a_scenario(
     assert len(rows) == 2 and lines[1].startswith("open_field: whole plan")
     whole, steps, *_rest, ratio = med.removeprefix("median: ").split(" | ")
     assert 0.0 < float(steps) < float(whole) and ratio.endswith("x")
+
+
+def test_the_close_in_figure_shows_the_routed_follower_reaching_the_team_and_the_straight_one_held(tmp_path):
+    from bench.figures import close_in
+    from formation.team import REJOIN_DISTANCE_M
+
+    path, routed, held, x, team = close_in(tmp_path)
+    assert path.stat().st_size > 10_000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert float(np.min(np.linalg.norm(x[list(team)] - routed[-1], axis=1))) <= REJOIN_DISTANCE_M
+    assert float(np.max(held[:, 0])) < 9.5  # held at the pocket's back wall (x 9.5..10.5)
