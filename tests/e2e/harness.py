@@ -36,6 +36,7 @@ class Seen:
     cmds: list[tuple[float, int, float]] = field(default_factory=list)  # (wall time, agent, speed commanded)
     cmd_plan_ids: set[tuple[int, str]] = field(default_factory=set)  # every (agent, plan_id) a command carried
     world_collisions: int = 0  # the world's running total from its states: right even if an event was missed
+    alive: set[tuple[str, str]] = field(default_factory=set)  # (role, id) of the liveliness tokens up now
 
     def collisions(self) -> list[str]:
         """Every collision: the events' details, and a line for those the world counted but whose
@@ -59,6 +60,12 @@ class Observer:
         self.bus.subscribe(k.obstacle_set, ObstacleSet, lambda _k, m: self._add(self.seen.obstacle_sets, m))
         self.bus.subscribe(k.state, WorldState, self._on_state)
         self.bus.subscribe(k.cmd_all, VelocityCommand, self._on_cmd)
+        self.bus.watch_alive(self._on_alive)
+
+    def _on_alive(self, role: str, ident: str, up: bool) -> None:
+        with self.cond:
+            (self.seen.alive.add if up else self.seen.alive.discard)((role, ident))
+            self.cond.notify_all()
 
     def _add(self, lst: list, item: object) -> None:
         with self.cond:
