@@ -51,16 +51,22 @@ def leading(router: str, fleet: str, sc: Scenario, opts: LeaderOptions) -> Itera
 
 def test_an_obstacle_added_while_planning_is_checked_when_the_plan_arrives(router, fleet):
     requests: queue.Queue[PlanRequest] = queue.Queue()
-    release = threading.Event()
+    release, seen_hold = threading.Event(), threading.Event()
+    asked = [0]
     with Running(router, fleet) as w, client(router, fleet, "planner") as pb, client(router, fleet) as c:
-        # the real planning (planner_service.answer), but answered only when the test says so
+        # the real planning (planner_service.answer), but answered only when the test says so: the
+        # first plan once the rock is down, the second once the leader was seen holding for it
 
         def on_query(query):
             req = decode_as(query.payload.to_bytes(), PlanRequest)
+            n = asked[0]
+            asked[0] += 1
             requests.put(req)
 
             def respond():
                 release.wait(30)
+                if n == 1:
+                    seen_hold.wait(30)
                 out = answer(req)
                 query.reply(pb.keys.plan, encode(out))
                 query.drop()
@@ -83,11 +89,15 @@ def test_an_obstacle_added_while_planning_is_checked_when_the_plan_arrives(route
                 assert ref1.obstacle_revision == 0  # made against the set without the rock
                 second = requests.get(timeout=30)  # ... so the leader asks again at once
                 assert "rock" in {o.id for o in second.obstacles}
-                until(statuses, lambda s: s.state == "holding" and "while planning" in s.detail, timeout=30)
+                try:
+                    until(statuses, lambda s: s.state == "holding" and "while planning" in s.detail, timeout=30)
+                finally:
+                    seen_hold.set()
                 ref2 = until(refs, lambda r: r.plan_id != ref1.plan_id, timeout=60)
                 assert ref2.obstacle_revision >= 1
         finally:
             release.set()
+            seen_hold.set()
 
 
 def test_the_leader_replans_periodically_from_where_the_team_stands_and_keeps_executing(router, fleet):
@@ -119,8 +129,11 @@ def test_the_leader_replans_periodically_from_where_the_team_stands_and_keeps_ex
 def test_a_plan_that_no_longer_starts_where_the_team_is_is_not_taken_and_the_leader_asks_again_from_there(router, fleet):
     """A background replan answered with a plan for a team 3 m to the side (as a plan that comes back
     after the team has moved on): the leader never publishes it, holds, and asks again from where it
-    stands; that plan is taken."""
+    stands; that plan is taken. The answer to the request after the stale plan waits until the test
+    has seen the leader hold (a CI run's planner answered it before the leader published a status,
+    and the hold was never seen)."""
     requests: queue.Queue[PlanRequest] = queue.Queue()
+    seen_hold = threading.Event()
     with Running(router, fleet) as w, client(router, fleet, "planner") as pb, client(router, fleet) as c:
         shift = np.array([0.0, 3.0])
         asked = [0]
@@ -132,8 +145,15 @@ def test_a_plan_that_no_longer_starts_where_the_team_is_is_not_taken_and_the_lea
             if asked[0] == 2:  # the first periodic replan: planned for the team elsewhere
                 fol = tuple((float(p[0] + shift[0]), float(p[1] + shift[1])) for p in np.asarray(req.followers))
                 req = dataclasses.replace(req, start=(req.start[0] + shift[0], req.start[1] + shift[1]), followers=fol)
-            query.reply(pb.keys.plan, encode(answer(req)))
-            query.drop()
+            out, n = answer(req), asked[0]
+
+            def respond():
+                if n == 3:
+                    seen_hold.wait(30)
+                query.reply(pb.keys.plan, encode(out))
+                query.drop()
+
+            threading.Thread(target=respond, daemon=True).start()
 
         pb.queryable(pb.keys.plan, on_query)
         refs = collect(c, c.keys.reference, Reference)
@@ -141,7 +161,10 @@ def test_a_plan_that_no_longer_starts_where_the_team_is_is_not_taken_and_the_lea
         with leading(router, fleet, w.sc, LeaderOptions(replan_period_s=1.0)):
             first = requests.get(timeout=30)
             stale = requests.get(timeout=30)
-            held = until(statuses, lambda s: s.state == "holding" and "stale" in s.detail, timeout=30)
+            try:
+                held = until(statuses, lambda s: s.state == "holding" and "stale" in s.detail, timeout=30)
+            finally:
+                seen_hold.set()
             assert stale.request_id in held.detail
             third = requests.get(timeout=30)
             # asked again from where the leader stands, not from the stale plan's start
