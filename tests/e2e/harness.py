@@ -114,6 +114,14 @@ class Observer:
                     self.seen.references.insert(0, r)
                     self.cond.notify_all()
 
+    def wait_recording(self, seconds: float = 1.0, timeout: float = 60.0) -> None:
+        """Until the recorder is up and `seconds` of world states have passed since: the leader does
+        not wait for the recorder, which on a loaded host comes up later (a CI run sent Ctrl-C 1 s
+        after it started, with nothing recorded yet)."""
+        self.wait_for(lambda s: ("recorder", "0") in s.alive and bool(s.states), timeout, "the recorder")
+        t_up = self.seen.states[-1][0]
+        self.wait_for(lambda s: s.states[-1][0] >= t_up + seconds, timeout, f"{seconds:.0f} s of states recorded")
+
     def close(self) -> None:
         self.bus.close()
 

@@ -144,11 +144,7 @@ def test_ctrl_c_tears_every_child_down_and_the_recording_is_flushed(tmp_path):
     obs = Observer(run.endpoint, run.fleet)
     try:
         obs.wait_for(lambda s: any(st.state == "executing" for st in s.statuses), 90, "the leader executing")
-        # the leader does not wait for the recorder, which on a loaded host comes up later (a CI run
-        # sent Ctrl-C 1 s after it started: nothing was recorded yet): a second of states after it is up
-        obs.wait_for(lambda s: ("recorder", "0") in s.alive and bool(s.states), 60, "the recorder")
-        t_up = obs.seen.states[-1][0]
-        obs.wait_for(lambda s: s.states[-1][0] >= t_up + 1.0, 60, "a second of states recorded")
+        obs.wait_recording()
         assert len(_processes_with(run.fleet)) >= 7  # launcher + router, world, planner, recorder, leader, 2 followers
         run.proc.send_signal(signal.SIGINT)
         code = run.wait(60)

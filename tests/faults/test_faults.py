@@ -199,9 +199,11 @@ def test_router_killed_everything_reconnects_when_it_is_back(fleet: Fleet) -> No
 
 
 def test_sigterm_makes_every_role_exit_cleanly_within_two_seconds(fleet: Fleet) -> None:
-    """One process after the other, mid-run, the recorder first (its recording must read back)."""
+    """One process after the other, mid-run, the recorder first (its recording must read back, so
+    the recorder has been up for a second of states)."""
     obs = fleet.start_all()
     obs.wait_for(_executing_at(2), 90, "the leader under way")
+    obs.wait_recording()
     for name in ("recorder", "follower-2", "planner", "world", "leader", "follower-1", "router"):
         t = fleet.kill(name, signal.SIGTERM)
         rc = fleet.wait_exit(name, 10)

@@ -18,7 +18,7 @@ from formation.scenario import Scenario
 from formation.team import REJOIN_DISTANCE_M
 from planner_service.service import answer
 from protocol.codec import decode_as, encode
-from protocol.messages import LeaderStatus, Obstacle, ObstacleSet, PlanError, PlanReply, PlanRequest, Reference, WorldEvent
+from protocol.messages import LeaderStatus, Obstacle, PlanError, PlanReply, PlanRequest, Reference, WorldEvent, WorldState
 from tests.integration.conftest import client
 from tests.integration.test_world import Running, collect, until
 
@@ -76,14 +76,14 @@ def test_an_obstacle_added_while_planning_is_checked_when_the_plan_arrives(route
         pb.queryable(pb.keys.plan, on_query)
         refs = collect(c, c.keys.reference, Reference)
         statuses = collect(c, c.keys.status, LeaderStatus)
-        sets = collect(c, c.keys.obstacle_set, ObstacleSet)
+        states = collect(c, c.keys.state, WorldState)
         try:
-            with leading(router, fleet, w.sc, LeaderOptions()):
+            with leading(router, fleet, w.sc, LeaderOptions()) as leader:
                 first = requests.get(timeout=30)
                 assert {o.id for o in first.obstacles} == {"box-a", "box-b"}
                 rock = Obstacle("rock", (8.0, 5.0, 1.0), (1.0, 1.0, 2.0))  # on the straight path y = 5
                 c.put(c.keys.obstacle("rock"), rock)
-                until(sets, lambda s: any(o.id == "rock" for o in s.obstacles))
+                until(states, lambda _s: "rock" in leader.view.obstacles)  # the leader has it, not only this client
                 release.set()
                 ref1 = until(refs, lambda r: True, timeout=30)
                 assert ref1.obstacle_revision == 0  # made against the set without the rock

@@ -44,13 +44,31 @@ def collect(bus, key, cls):
 
 
 def until(q: queue.Queue, pred, timeout: float = 10.0):
-    """The first message from q that satisfies pred, within `timeout` seconds in all (queue.Empty
-    fails the test after that, however many other messages keep coming)."""
+    """The first message from q that satisfies pred, within `timeout` seconds in all: the test fails
+    after that, however many other messages keep coming."""
     end = time.monotonic() + timeout
+    seen = 0
     while True:
-        m = q.get(timeout=max(0.0, end - time.monotonic()))
+        left = end - time.monotonic()
+        try:
+            if left <= 0:
+                raise queue.Empty
+            m = q.get(timeout=left)
+        except queue.Empty:
+            raise AssertionError(f"no message met the condition within {timeout:.0f} s ({seen} others seen)") from None
         if pred(m):
             return m
+        seen += 1
+
+
+def assert_dropped(w: Running, states: queue.Queue, n: int) -> None:
+    """The world has dropped n messages, and no more 10 ticks after it got there: waited for on the
+    state stream (the world's dispatcher may count the last bad message after the state the test
+    would otherwise have looked at)."""
+    until(states, lambda _s: sum(w.bus.dropped.values()) >= n)
+    t = w.sim.tick
+    until(states, lambda s: s.tick >= t + 10)
+    assert sum(w.bus.dropped.values()) == n, dict(w.bus.dropped)
 
 
 def test_obstacles_are_added_replaced_removed_and_served(router, fleet):
@@ -79,7 +97,9 @@ def test_a_command_moves_its_robot_for_its_time_to_live_then_the_robot_stops(rou
         states = collect(c, c.keys.state, WorldState)
         st = until(states, lambda s: s.tick >= 2)
         p0 = np.array(st.agents[2].p)
-        c.put(c.keys.cmd(2), VelocityCommand(2, st.tick, (0.0, -1.0)))
+        # stamped with the world's tick now, not the state's: at speed 5 the time-to-live is 20 ms of
+        # wall time, and the state taken from the queue may already be a few ticks old
+        c.put(c.keys.cmd(2), VelocityCommand(2, w.sim.tick, (0.0, -1.0)))
         moved = until(states, lambda s: s.agents[2].vel[1] < 0)
         # it stops once the command is older than its time-to-live, without any new command
         stopped = until(states, lambda s: s.tick > moved.tick and s.agents[2].vel == (0.0, 0.0))
@@ -98,8 +118,7 @@ def test_bad_commands_are_dropped_and_counted_without_moving_anything(router, fl
         raw["u"] = [float("nan"), 0.0]
         c.session.put(c.keys.cmd(1), msgpack.packb(raw))
         c.put(c.keys.cmd(9), VelocityCommand(9, st.tick, (1.0, 0.0)))  # no such agent
-        until(states, lambda s: s.tick >= st.tick + 10)
-        assert sum(w.bus.dropped.values()) == 4
+        assert_dropped(w, states, 4)
         assert all(a.vel == (0.0, 0.0) for a in until(states, lambda s: True).agents)
 
 
@@ -115,8 +134,9 @@ def test_collisions_and_the_goal_are_reported_from_ground_truth(router, fleet):
             to_goal = goal - p[0]
             u0 = to_goal / max(np.linalg.norm(to_goal), 1e-9)
             u1 = (p[0] - p[1]) * 5.0
-            c.put(c.keys.cmd(0), VelocityCommand(0, st.tick, (float(u0[0]), float(u0[1]))))
-            c.put(c.keys.cmd(1), VelocityCommand(1, st.tick, (float(u1[0]), float(u1[1]))))
+            now = w.sim.tick  # the world's tick, not the state's: a lagging test would send stale commands
+            c.put(c.keys.cmd(0), VelocityCommand(0, now, (float(u0[0]), float(u0[1]))))
+            c.put(c.keys.cmd(1), VelocityCommand(1, now, (float(u1[0]), float(u1[1]))))
             st = until(states, lambda s, t=st.tick: s.tick > t)
             if w.sim.goal_reached and w.sim.collision_count:
                 # the world runs on its own clock: by now it may be ticks past the last state we have
@@ -136,8 +156,7 @@ def test_a_command_for_a_tick_that_has_not_happened_is_dropped(router, fleet):
         states = collect(c, c.keys.state, WorldState)
         st = until(states, lambda s: s.tick >= 2)
         c.put(c.keys.cmd(1), VelocityCommand(1, st.tick + 10_000, (1.0, 0.0)))  # from a world run before a restart
-        until(states, lambda s: s.tick >= st.tick + 10)
-        assert sum(w.bus.dropped.values()) == 1
+        assert_dropped(w, states, 1)
         assert until(states, lambda s: True).agents[1].vel == (0.0, 0.0)
 
 
@@ -149,10 +168,11 @@ def test_a_restarted_world_resumes_from_its_snapshot_in_a_new_epoch(router, flee
         c.put(c.keys.obstacle("rock"), Obstacle("rock", (8.0, 8.0, 1.0), (1.0, 1.0, 2.0)))
         # move agent 2 for a while, one command per tick
         while st.tick < 40:
-            c.put(c.keys.cmd(2), VelocityCommand(2, st.tick, (0.0, -1.0)))
+            c.put(c.keys.cmd(2), VelocityCommand(2, w.sim.tick, (0.0, -1.0)))
             st = until(states, lambda s, t=st.tick: s.tick > t)
         w.sim.collision_count = 3  # as if three contacts had happened: the snapshot keeps the count
-        until(states, lambda s: s.tick >= st.tick + 15)  # stopped, and a snapshot taken since
+        t_set = w.sim.tick  # counted from the world's tick: the queue's states may lag behind it
+        until(states, lambda s: s.tick >= t_set + 15)  # stopped, and a snapshot taken since
         last = until(states, lambda s: True)
         epoch, revision = w.sim.epoch, w.sim.revision
     assert state.exists()
