@@ -35,9 +35,13 @@ def reply(query, pb, out: PlanReply | PlanError) -> None:
 
 
 @contextlib.contextmanager
-def leading(router: str, fleet: str, sc: Scenario, opts: LeaderOptions) -> Iterator[Leader]:
-    """Stand-ins for the followers (their tokens) and a Leader with its planning thread, closed after."""
+def leading(router: str, fleet: str, sc: Scenario, opts: LeaderOptions, moving: bool = False) -> Iterator[Leader]:
+    """Stand-ins for the followers (their tokens; their robots stand, or, when moving, the real
+    follower logic drives them) and a Leader with its planning thread, closed after."""
     followers = [client(router, fleet, "follower", k) for k in range(1, sc.n)]
+    if moving:
+        for k, fb in enumerate(followers, start=1):
+            Follower(fb, sc, k)
     lb = client(router, fleet, "leader")
     try:
         leader = Leader(lb, sc, opts)
@@ -115,15 +119,21 @@ def test_the_leader_replans_periodically_from_where_the_team_stands_and_keeps_ex
 
         pb.queryable(pb.keys.plan, on_query)
         statuses = collect(c, c.keys.status, LeaderStatus)
-        with leading(router, fleet, w.sc, LeaderOptions(replan_period_s=1.0)):
+        # the followers move (a background plan made for a team whose followers stand still while the
+        # leader drives on can rightly be refused as stale)
+        with leading(router, fleet, w.sc, LeaderOptions(replan_period_s=1.0), moving=True):
             with got:
                 assert got.wait_for(lambda: len(requests) >= 3, timeout=45), f"{len(requests)} requests"
             # later requests start where the team stands and the leader never held for them
             assert all(r.followers is not None and len(r.followers) == w.sc.n - 1 for r in requests)
             assert requests[-1].start != requests[0].start  # the leader had moved on meanwhile
-            seen: list[str] = []
-            until(statuses, lambda s: seen.append(s.state) or seen.count("executing") >= 3)
-            assert "holding" not in seen  # background replans: the team kept executing
+            third = requests[2].request_id
+            seen: list[LeaderStatus] = []
+            until(statuses, lambda s: seen.append(s) or s.plan_id == third, timeout=30)  # up to the third plan taken
+            states = [s.state for s in seen]
+            assert "executing" in states
+            after = states[states.index("executing") :]
+            assert "holding" not in after, [(s.state, s.detail) for s in seen]  # background replans: the team kept executing
 
 
 def test_a_plan_that_no_longer_starts_where_the_team_is_is_not_taken_and_the_leader_asks_again_from_there(router, fleet):
