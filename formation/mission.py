@@ -298,6 +298,7 @@ def near_path(leader: Array, start: int, centre: Array, radius: float) -> bool:
 
 # --- a follower outside the team closing in on it ---------------------------------------------------
 CLOSE_IN_LOOKAHEAD_M = 0.5  # how far along its route ahead of its nearest point such a follower heads
+_LOOKAHEADS = (CLOSE_IN_LOOKAHEAD_M, 0.375, 0.25, 0.125)  # ... or less, where the straight way there cuts a corner
 ROUTE_RES_M = 0.25  # the grid of its route
 ROUTE_END_M = REJOIN_DISTANCE_M - 0.5  # the route ends this near a team mate (it stops at REJOIN_DISTANCE_M)
 ROUTE_STALE_M = 1.0  # the route is made again when a robot has moved, or this one is off it, by this much
@@ -374,7 +375,9 @@ class CloseIn:
     def __init__(self, agent: int) -> None:
         self.agent = agent
         self.route: Array | None = None
-        self._made_for: tuple[Model, tuple[int, ...], Array, Array] | None = None  # model, team, team and others at
+        self._world: World | None = None  # the obstacles and the other robots the route goes round
+        # model, team, and where this robot, the team and the others stood when the route was made
+        self._made_for: tuple[Model, tuple[int, ...], Array, Array, Array] | None = None
 
     def command(self, x: Array, team: tuple[int, ...], model: Model, dt: float) -> Array:
         """The velocity for x (n, 2; every robot by id) and the plan's team (agent ids, the leader first)."""
@@ -383,35 +386,59 @@ class CloseIn:
             return np.zeros(2)
         others = [i for i in range(x.shape[0]) if i != self.agent and i not in team]
         if self._stale(x, team, others, model):
-            self._made_for = (model, team, mates.copy(), x[others].copy())
+            self._made_for = (model, team, me.copy(), mates.copy(), x[others].copy())
             # the other robots outside the team stand where they are (a lost follower's robot stays
             # where it stopped): the route goes round them too
             w = model.world
             if others:
                 w = World(w.bounds, (*w.obstacles, *robot_boxes(others, x, w.robot)), w.robot)
-            for c_min in (model.clear.c_c, model.clear.c_s):
+            self._world = w
+            # c_s + half a diagonal grid step: the straight way between two grid points of the route
+            # then keeps c_s (clearance is 1-Lipschitz); c_s alone as the last resort
+            c_s = model.clear.c_s
+            for c_min in (model.clear.c_c, c_s + ROUTE_RES_M / math.sqrt(2.0), c_s):
                 self.route = grid_route(w, me, mates, ROUTE_END_M, c_min)
                 if self.route is not None:
                     break
-        if self.route is None:
+        if self.route is None or self._world is None:
             target = mates[int(np.argmin(np.linalg.norm(mates - me, axis=1)))]
         else:
-            target = point_on_path(self.route, nearest_on_path(self.route, me) + CLOSE_IN_LOOKAHEAD_M)
+            target = self._ahead(me, self.route, self._world, model.clear.c_s)
         d = target - me
         u = model.control.v_max * d / max(float(np.linalg.norm(d)), 1e-12)
         return safe_command(self.agent, u, x, model, dt)
 
+    @staticmethod
+    def _ahead(me: Array, route: Array, world: World, c_s: float) -> Array:
+        """The point the robot at me heads for: CLOSE_IN_LOOKAHEAD_M along the route ahead of its
+        nearest point, or less where the straight way there would come closer than c_s (or than the
+        robot stands now) to an obstacle: across a bend of the route beside a box the straight way
+        cuts the corner, and the safe command would hold the robot there for good. Where every
+        straight way does, the one that keeps the most clearance."""
+        s = nearest_on_path(route, me)
+        ahead = np.array([point_on_path(route, s + a) for a in _LOOKAHEADS])
+        if not world.n_obstacles:
+            return ahead[0]
+        t = np.linspace(0.0, 1.0, 11)[1:]  # points at most 0.05 m apart along each straight way
+        pts = me[None, None] + t[None, :, None] * (ahead - me)[:, None, :]  # (candidates, points, 2)
+        low = world.clearance(pts.reshape(-1, 2)).reshape(len(ahead), len(t)).min(axis=1)
+        floor = min(c_s, float(world.clearance(me[None])[0]))
+        fine = np.flatnonzero(low >= floor)
+        return ahead[int(fine[0]) if fine.size else int(np.argmax(low))]
+
     def _stale(self, x: Array, team: tuple[int, ...], others: list[int], model: Model) -> bool:
         if self._made_for is None:
             return True
-        made_model, made_team, at, others_at = self._made_for
+        made_model, made_team, me_at, at, others_at = self._made_for
         if made_model is not model or made_team != team:  # (the same team: the same others)
             return True
         moved = np.linalg.norm(np.concatenate([x[list(team)] - at, x[others] - others_at]), axis=1)
         if float(np.max(moved)) > ROUTE_STALE_M:
             return True
         if self.route is None:
-            return False  # none to be had until the world or the team changes
+            # none to be had from where it stood (say, inside an obstacle that landed on it): again
+            # once it has moved that far (heading straight at the team), else when the world or the team changes
+            return float(np.linalg.norm(x[self.agent] - me_at)) > ROUTE_STALE_M
         s = nearest_on_path(self.route, x[self.agent])
         at_end = s >= float(np.sum(np.linalg.norm(np.diff(self.route, axis=0), axis=1))) - 1e-6
         return at_end or float(np.linalg.norm(point_on_path(self.route, s) - x[self.agent])) > ROUTE_STALE_M

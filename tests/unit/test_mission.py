@@ -11,6 +11,7 @@ import pytest
 from formation.control import min_pair_distance
 from formation.geometry import Box, FclWorld, World
 from formation.mission import (
+    CLOSE_IN_LOOKAHEAD_M,
     CloseIn,
     Pacing,
     Tracker,
@@ -435,6 +436,51 @@ def test_a_follower_at_its_routes_end_but_not_yet_near_the_team_goes_on(narrow_p
     assert _gap(x, team, x[stray]) > REJOIN_DISTANCE_M
     u = closing.command(x, team, model, 0.02)
     assert float(np.linalg.norm(u)) > 0.5 * model.control.v_max and float(u[0]) > 0.0  # towards the team
+
+
+def test_a_follower_going_round_a_corner_of_its_route_does_not_head_into_the_box(narrow_plan):
+    # A route hugging a box at 6 cm, east along its north face and south down its east face. From
+    # 0.1 m before the corner the point CLOSE_IN_LOOKAHEAD_M ahead lies on the east face, and the
+    # straight way there cuts through the box: heading for it, the safe command would hold the robot
+    # for good (a review found that for one robot in 30 in random worlds). It heads for a nearer
+    # point instead and gets round, never closer than c_s.
+    sc, _ = narrow_plan
+    robot = sc.model.world.robot
+    model = dataclasses.replace(sc.model, world=World(((0.0, 0.0), (20.0, 20.0)), (Box("b", (10.0, 10.0, 1.0), (2.0, 2.0, 2.0)),), robot))
+    hx, hy = 1.0 + robot.size[0] / 2 + 0.06, 1.0 + robot.size[1] / 2 + 0.06  # centres 6 cm clear of the box
+    route = np.array([[7.0, 10.0 + hy], [10.0 + hx, 10.0 + hy], [10.0 + hx, 5.0]])
+    x = np.array([[10.0 + hx, 1.0], [10.0 + hx - 0.1, 10.0 + hy]])  # the mate far south; robot 1 before the corner
+    world, c_s = model.world, model.clear.c_s
+    cut = point_on_path(route, nearest_on_path(route, x[1]) + CLOSE_IN_LOOKAHEAD_M)
+    assert float(world.clearance(np.linspace(x[1], cut, 50)).min()) < 0.0  # the straight way into the box
+    closing = CloseIn(1)
+    closing.command(x, (0,), model, 0.1)
+    closing.route = route  # as if its own grid had come out this way
+    low = np.inf
+    for _ in range(200):  # whole steps of dt, each made safe for where it ends
+        u = closing.command(x, (0,), model, 0.1)
+        x[1] = x[1] + u * 0.1
+        low = min(low, float(world.clearance(x[1:2])[0]))
+        if x[1, 1] < 8.0:
+            break
+    assert x[1, 1] < 8.0, f"held at {x[1]} (|u| = {np.linalg.norm(u):.2f})"
+    assert low >= c_s - 1e-9
+
+
+def test_a_follower_without_a_route_looks_again_once_it_has_moved(narrow_plan):
+    # An obstacle landed on the robot: no grid point round it is open, so no route. Heading straight
+    # at the team it gets out; from 2 m away a route exists and is made (before, only the team or
+    # the world changing would make one).
+    sc, _ = narrow_plan
+    boxes = (Box("rock", (5.0, 10.0, 1.0), (2.0, 2.0, 2.0)), Box("wall", (10.0, 10.0, 1.0), (1.0, 12.0, 2.0)))
+    model = dataclasses.replace(sc.model, world=World(((0.0, 0.0), (20.0, 20.0)), boxes, sc.model.world.robot))
+    x = np.array([[15.0, 10.0], [5.0, 10.0]])
+    closing = CloseIn(1)
+    closing.command(x, (0,), model, 0.1)
+    assert closing.route is None
+    x[1] = (5.0, 12.0)
+    closing.command(x, (0,), model, 0.1)
+    assert closing.route is not None and float(np.max(closing.route[:, 1])) > 16.0  # round the wall's end
 
 
 def test_a_grid_route_keeps_its_clearance_moves_by_grid_steps_and_ends_near_a_target(narrow_plan):
