@@ -97,6 +97,9 @@ class Leader:
         # time it was reached); those the team no longer waits for; what the team waits for now
         self._closing: dict[int, tuple[float, float]] = {}
         self._given_up: set[int] = set()
+        # after the goal: the followers a plan from the goal is asked for now, and those such a plan failed for
+        self._goal_take_in: list[int] = []
+        self._goal_refused: set[int] = set()
         self._waiting: str | None = None
         self._strays_checked_t = -1e9
         self.pacing = Pacing()
@@ -185,8 +188,11 @@ class Leader:
         want = self._wanted_team()
         came = [k for k in want if k not in self.view.team]
         reached = self.state == "reached"
-        if want != self.view.team and (came or not reached):  # (at the goal, one lost changes nothing)
+        if reached:  # at the goal, one lost changes nothing, and one no plan could take in is not asked for again
+            came = [k for k in came if k not in self._goal_refused]
+        if want != self.view.team and (came or not reached):
             where = " after the goal: re-forming there" if reached else ""
+            self._goal_take_in = came if reached else []
             self.request_plan(f"follower(s) {came} closed in{where}: team {list(self.view.team)} -> {list(want)}", background=False)
             return None
         if reached:
@@ -372,6 +378,7 @@ class Leader:
                     self._time_factor = 1.0
                     if not self._adopt(out, time.monotonic() - t0, revision, team):
                         continue  # stale: asked again from where the team stands
+                    self._goal_take_in = []
                     # obstacles that changed while the planner worked: the plan never saw them
                     late = self.view.changed_since(snapshot)
                     why = self._conflict_with(late)
@@ -383,9 +390,18 @@ class Leader:
                         self._plan_wanted.clear()
                     continue
                 msg = out if isinstance(out, str) else f"{out.code}: {out.message}"
+                log.warning("plan request %s failed: %s", req.request_id, msg)
+                if self._goal_take_in:
+                    # the mission is done: a follower that closed in after it is not worth holding
+                    # (or failing) for; the team stays at the goal as it stands
+                    came, self._goal_take_in = self._goal_take_in, []
+                    self._goal_refused.update(came)
+                    log.warning("no plan takes follower(s) %s in at the goal: the team stays as it is", came)
+                    self._set("reached", f"goal reached; follower(s) {came} not taken in ({msg})")
+                    self._plan_wanted.clear()
+                    continue
                 if not background:
                     self._set("holding", f"no plan ({msg})")
-                log.warning("plan request %s failed: %s", req.request_id, msg)
                 hard = hard + 1 if isinstance(out, PlanError) and out.code in HARD_FAILURES else 0
                 if isinstance(out, PlanError) and out.code == "timeout" and self._time_factor < self.opts.max_time_factor:
                     self._time_factor = min(2.0 * self._time_factor, self.opts.max_time_factor)

@@ -7,13 +7,13 @@ import contextlib
 import dataclasses
 import queue
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
 
 from agents.follower import Follower
-from agents.leader import Leader, LeaderOptions
+from agents.leader import STRAY_CHECK_S, Leader, LeaderOptions
 from formation.scenario import Scenario
 from formation.team import REJOIN_DISTANCE_M
 from planner_service.service import answer
@@ -222,14 +222,15 @@ def drained(q: queue.Queue) -> list:
             return out
 
 
-def _planner(router: str, fleet: str, requests: queue.Queue[PlanRequest]):
-    """A planner session answering every request with the real planning, each request recorded."""
+def _planner(router: str, fleet: str, requests: queue.Queue[PlanRequest], refuse: Callable[[PlanRequest], bool] = lambda _r: False):
+    """A planner session answering every request with the real planning (no_path for those `refuse`
+    says), each request recorded."""
     pb = client(router, fleet, "planner")
 
     def on_query(query):
         req = decode_as(query.payload.to_bytes(), PlanRequest)
         requests.put(req)
-        reply(query, pb, answer(req))
+        reply(query, pb, PlanError(req.request_id, "no_path", "refused by the test") if refuse(req) else answer(req))
 
     pb.queryable(pb.keys.plan, on_query)
     return pb
@@ -248,13 +249,16 @@ class StrayFleet:
 
 
 @contextlib.contextmanager
-def stray_fleet(router: str, fleet: str, opts: LeaderOptions, follower_1_moves: bool = False) -> Iterator[StrayFleet]:
+def stray_fleet(
+    router: str, fleet: str, opts: LeaderOptions, follower_1_moves: bool = False, refuse: Callable[[PlanRequest], bool] = lambda _r: False
+) -> Iterator[StrayFleet]:
     """The first plan is made without follower 2 (its process is not there yet). Follower 1 runs
-    the real follower logic when follower_1_moves, else it is only its token (its robot stands)."""
+    the real follower logic when follower_1_moves, else it is only its token (its robot stands).
+    The planner answers no_path to the requests `refuse` says."""
     requests: queue.Queue[PlanRequest] = queue.Queue()
     w = Running(router, fleet)
     w.sim.x[2] = (12.0, 9.0)
-    with w, _planner(router, fleet, requests), client(router, fleet) as c, client(router, fleet, "follower", 1) as f1:
+    with w, _planner(router, fleet, requests, refuse), client(router, fleet) as c, client(router, fleet, "follower", 1) as f1:
         if follower_1_moves:
             Follower(f1, w.sc, 1)
         s = StrayFleet(
@@ -307,6 +311,24 @@ def test_a_follower_that_comes_back_after_the_goal_closes_in_and_the_team_re_for
     slots = x[0] + np.asarray(back.waypoints[-1].offsets)
     assert float(np.max(np.linalg.norm(x - slots, axis=1))) < 0.3, f"not re-formed: {x.round(2).tolist()} (at {again.t:.1f} s)"
     assert [e for e in drained(s.events) if e.kind == "collision"] == []
+
+
+def test_a_follower_no_plan_takes_in_after_the_goal_leaves_the_mission_reached(router, fleet):
+    """As above, but the planner finds no plan for the team of three: the leader goes back to
+    "reached" saying why (before, it held, and after three such answers reported "failed" for a
+    mission whose goal was reached) and does not ask for that follower again."""
+    with stray_fleet(router, fleet, LeaderOptions(join_wait_s=0.5), follower_1_moves=True, refuse=lambda r: r.n_agents == 3) as s:
+        until(s.statuses, lambda m: m.state == "reached", timeout=60)
+        with client(router, fleet, "follower", 2) as fb:
+            Follower(fb, s.w.sc, 2)
+            back = until(s.statuses, lambda m: m.state == "reached" and "not taken in" in m.detail, timeout=60)
+            assert "[2]" in back.detail and "no_path" in back.detail
+            asked = [r for r in drained(s.requests) if r.n_agents == 3]
+            assert len(asked) == 1
+            # three stray checks of world time later: still reached, not asked again
+            later = until(s.statuses, lambda m: m.t >= back.t + 3 * STRAY_CHECK_S + 0.5, timeout=30)
+            assert later.state == "reached"
+            assert [r for r in drained(s.requests) if r.n_agents == 3] == []
 
 
 def test_the_team_waits_for_a_follower_closing_in_only_while_it_comes_nearer(router, fleet):
