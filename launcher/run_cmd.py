@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -261,7 +262,10 @@ class Run:
     def progress(self, stream: IO[str], final: bool = False) -> None:
         msg = progress_line(self.watch, self.expected())
         if stream.isatty():
-            stream.write("\r" + msg.ljust(160) + ("\n" if final else ""))
+            # redrawn in place: cut to the terminal's width (a longer line wraps, and each redraw
+            # would leave a line behind) and padded to it (over what a longer line left)
+            width = max(20, shutil.get_terminal_size((160, 24)).columns - 1)
+            stream.write("\r" + msg[:width].ljust(width) + ("\n" if final else ""))
         else:
             stream.write(msg + "\n")
         stream.flush()

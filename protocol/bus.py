@@ -31,6 +31,7 @@ log = logging.getLogger("formation.bus")
 LOG_BURST = 5  # log lines a second per key for dropped messages
 CLOSE_TIMEOUT_S = 3.0  # for the Zenoh session's close
 JOIN_BUDGET_S = 3.0  # for the bus's own threads (latest-only workers, the dispatcher) together
+ASK_JOIN_S = 1.0  # for the threads of gets still out when the session has closed, together
 MAX_BACKLOG = 10_000  # received messages waiting for this process's handlers; beyond, new ones are dropped
 
 
@@ -132,9 +133,10 @@ class Bus:
         # rethrown", seen once at the end of a local test run)
         with self._ask_lock:
             asks = list(self._asking.values())
+        end = time.monotonic() + ASK_JOIN_S  # one budget for them all
         for th in asks:
             if th is not threading.current_thread():
-                th.join(timeout=1.0)
+                th.join(timeout=max(0.0, end - time.monotonic()))
 
     @property
     def closed_cleanly(self) -> bool:
@@ -341,7 +343,11 @@ class Bus:
             if key in self._asking or self.stop.is_set():
                 return None
             self._asking[key] = th
-        th.start()
+            try:
+                th.start()  # under the lock: close never sees a thread of _asking that has not started
+            except RuntimeError:  # no thread to be had (the interpreter shutting down, or none left)
+                del self._asking[key]
+                raise
         return th
 
     def watch_alive(self, handler: Callable[[str, str, bool], None]) -> None:

@@ -10,7 +10,7 @@ import time
 import pytest
 
 from launcher.health_cmd import collect
-from protocol.bus import CLOSE_TIMEOUT_S, JOIN_BUDGET_S, LOG_BURST
+from protocol.bus import ASK_JOIN_S, CLOSE_TIMEOUT_S, JOIN_BUDGET_S, LOG_BURST
 from protocol.messages import AgentState, WorldEvent, WorldState
 from tests.integration.conftest import client
 
@@ -141,6 +141,46 @@ def test_a_get_still_out_when_the_bus_closes_has_ended_when_close_returns(router
             bus.close()
             for q in held:
                 q.drop()
+
+
+def test_the_threads_of_gets_still_out_share_one_wait_on_close(router, fleet):
+    # four gets out on four keys whose threads each take 5 s to leave after the session ends: close
+    # waits ASK_JOIN_S for them together (before, ASK_JOIN_S each: 4 s), then leaves them (daemons)
+    held, asked = [], threading.Semaphore(0)
+    release = threading.Event()
+    with client(router, fleet) as replier:
+
+        def keep(query) -> None:
+            held.append(query)
+            asked.release()
+
+        keys = [f"{replier.keys.fleet}/test-slow-{k}" for k in range(4)]
+        for key in keys:
+            replier.queryable(key, keep)
+        bus = client(router, fleet)
+        real_get = bus.get_one
+
+        def slow_get(*args, **kwargs):
+            try:
+                return real_get(*args, **kwargs)
+            finally:
+                release.wait(5.0)
+
+        bus.get_one = slow_get  # type: ignore[method-assign]
+        try:
+            threads = [bus.ask(key, WorldState, lambda _m: None, timeout_s=30.0) for key in keys]
+            assert all(th is not None for th in threads)
+            assert all(asked.acquire(timeout=10) for _ in keys)  # every get is out
+            t0 = time.monotonic()
+            bus.close()
+            took = time.monotonic() - t0
+            assert any(th is not None and th.is_alive() for th in threads)  # left behind after the budget
+        finally:
+            release.set()
+            bus.close()
+            for q in held:
+                q.drop()
+    assert took < ASK_JOIN_S + 2.0, f"close took {took:.1f} s with four slow gets out"
 
 
 def test_liveliness_tokens_are_seen_and_their_loss_too(router, fleet):

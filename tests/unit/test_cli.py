@@ -128,3 +128,30 @@ def test_the_progress_line_says_why_the_leader_holds_and_nothing_more_while_it_e
     w.status = LeaderStatus(14.0, "holding", "p1", 8, "circle", "replan: " + "x" * 200, 0.3)
     why = progress_line(w, up).split("  (", 1)[1]
     assert len(why) == DETAIL_CHARS + 1 and why.endswith("…)")
+
+
+def test_the_progress_line_on_a_terminal_is_cut_and_padded_to_its_width(monkeypatch):
+    # redrawn in place with "\r": a line longer than the terminal wraps and leaves a line behind at
+    # every redraw, and one shorter than the last must cover what the last left
+    import os
+    import shutil
+    import types
+
+    from launcher.run_cmd import Run, Watch
+    from protocol.messages import LeaderStatus
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    monkeypatch.setattr(shutil, "get_terminal_size", lambda fallback=(80, 24): os.terminal_size((100, 30)))
+    w = Watch(alive={("world", "0")}, t=3.0)
+    w.status = LeaderStatus(12.5, "holding", "p1", 7, "circle", "x" * 72, 0.4)
+    run = types.SimpleNamespace(watch=w, expected=lambda: {("world", "0")})
+    out = Tty()
+    Run.progress(run, out)  # type: ignore[arg-type]
+    w.status = LeaderStatus(13.0, "executing", "p1", 8, "circle", "plan p1", 0.3)
+    Run.progress(run, out, final=True)  # type: ignore[arg-type]
+    lines = out.getvalue().split("\r")[1:]
+    assert [len(x.rstrip("\n")) for x in lines] == [99, 99]
+    assert lines[1].rstrip().endswith("collisions 0") and lines[1].endswith("\n")
