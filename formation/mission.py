@@ -164,8 +164,13 @@ def resume_index(leader: Array, offsets: Array, x_now: Array, x_planned: Array, 
     change there), provided the followers are within stop_error of that waypoint's slots, or no
     farther from them than they were from the plan's first slots when it was asked for. Else the
     prediction behind the plan no longer describes the team (say, a plan that waits 10 m back for
-    a joining follower while the team is already in the passage): None."""
+    a joining follower while the team is already in the passage): None. A plan that does not begin
+    within `tol` of where the leader was when it was asked for is stale too, whether or not the
+    leader has moved (a planner's plan begins there; a test's stand-in planner found the leader
+    standing, and a plan 3 m to the side was taken "from here")."""
     last = len(leader) - 1
+    if float(np.linalg.norm(leader[0] - x_planned[0])) > tol:
+        return None
     if float(np.linalg.norm(x_now[0] - x_planned[0])) <= pacing.arrive_tol:
         return min(1, last)
     near = np.linalg.norm(leader - x_now[0], axis=1) <= tol

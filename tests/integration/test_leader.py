@@ -137,11 +137,12 @@ def test_the_leader_replans_periodically_from_where_the_team_stands_and_keeps_ex
 
 
 def test_a_plan_that_no_longer_starts_where_the_team_is_is_not_taken_and_the_leader_asks_again_from_there(router, fleet):
-    """A background replan answered with a plan for a team 3 m to the side (as a plan that comes back
-    after the team has moved on): the leader never publishes it, holds, and asks again from where it
-    stands; that plan is taken. The answer to the request after the stale plan waits until the test
-    has seen the leader hold (a CI run's planner answered it before the leader published a status,
-    and the hold was never seen)."""
+    """A background replan answered with a plan 3 m to the side of the team (every waypoint moved:
+    a plan that comes back after the team has moved on, or a planner gone wrong): the leader never
+    publishes it, holds, and asks again from where it stands; that plan is taken. The answer after
+    the stale plan waits until the test has seen the leader hold. (Before 2026-12-18 the stand-in
+    planned from a start 3 m aside, and two CI runs failed: that plan came back to the goal's line,
+    and a leader pausing for the stand-in followers took it, from where it stood or joined late.)"""
     requests: queue.Queue[PlanRequest] = queue.Queue()
     seen_hold = threading.Event()
     with Running(router, fleet) as w, client(router, fleet, "planner") as pb, client(router, fleet) as c:
@@ -152,16 +153,21 @@ def test_a_plan_that_no_longer_starts_where_the_team_is_is_not_taken_and_the_lea
             req = decode_as(query.payload.to_bytes(), PlanRequest)
             requests.put(req)
             asked[0] += 1
-            if asked[0] == 2:  # the first periodic replan: planned for the team elsewhere
-                fol = tuple((float(p[0] + shift[0]), float(p[1] + shift[1])) for p in np.asarray(req.followers))
-                req = dataclasses.replace(req, start=(req.start[0] + shift[0], req.start[1] + shift[1]), followers=fol)
             out, n = answer(req), asked[0]
+            if n == 2 and isinstance(out, PlanReply):  # the first periodic replan: the plan of a team elsewhere
+
+                def aside(p):
+                    return (float(p[0] + shift[0]), float(p[1] + shift[1]))
+
+                wps = tuple(
+                    dataclasses.replace(wp, leader=aside(wp.leader), followers=tuple(map(aside, wp.followers))) for wp in out.waypoints
+                )
+                out = dataclasses.replace(out, waypoints=wps)
 
             def respond():
                 if n == 3:
                     seen_hold.wait(30)
-                query.reply(pb.keys.plan, encode(out))
-                query.drop()
+                reply(query, pb, out)
 
             threading.Thread(target=respond, daemon=True).start()
 

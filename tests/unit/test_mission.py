@@ -177,6 +177,9 @@ def test_a_plan_made_while_the_team_moved_on_is_joined_where_the_team_is_or_refu
     assert resume_index(lead, offs, now_join, asked_join, p) is None
     # ... while the team that waited for it where the plan begins is not
     assert resume_index(lead, offs, asked_join + np.array([0.3, 0.0]), asked_join, p) is not None
+    # a plan that does not begin where the team was asked from is stale, even with the team standing
+    aside = asked + np.array([0.0, 3.0])
+    assert resume_index(lead, offs, aside, aside, p) is None
 
 
 def test_safe_command_backs_off_before_a_neighbour():
