@@ -166,8 +166,7 @@ def resume_index(leader: Array, offsets: Array, x_now: Array, x_planned: Array, 
     prediction behind the plan no longer describes the team (say, a plan that waits 10 m back for
     a joining follower while the team is already in the passage): None. A plan that does not begin
     within `tol` of where the leader was when it was asked for is stale too, whether or not the
-    leader has moved (a planner's plan begins there; a test's stand-in planner found the leader
-    standing, and a plan 3 m to the side was taken "from here")."""
+    leader has moved (a planner's plan begins there; one that does not is not the team's)."""
     last = len(leader) - 1
     if float(np.linalg.norm(leader[0] - x_planned[0])) > tol:
         return None
@@ -426,8 +425,9 @@ class CloseIn:
             return ahead[0]
         t = np.linspace(0.0, 1.0, 11)[1:]  # points at most 0.05 m apart along each straight way
         pts = me[None, None] + t[None, :, None] * (ahead - me)[:, None, :]  # (candidates, points, 2)
-        low = world.clearance(pts.reshape(-1, 2)).reshape(len(ahead), len(t)).min(axis=1)
-        floor = min(c_s, float(world.clearance(me[None])[0]))
+        c = world.clearance(np.vstack([me[None], pts.reshape(-1, 2)]))  # here, then along each way
+        low = c[1:].reshape(len(ahead), len(t)).min(axis=1)
+        floor = min(c_s, float(c[0]))
         fine = np.flatnonzero(low >= floor)
         return ahead[int(fine[0]) if fine.size else int(np.argmax(low))]
 

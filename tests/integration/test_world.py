@@ -48,17 +48,15 @@ def until(q: queue.Queue, pred, timeout: float = 10.0):
     after that, however many other messages keep coming."""
     end = time.monotonic() + timeout
     seen = 0
-    while True:
-        left = end - time.monotonic()
+    while (left := end - time.monotonic()) > 0:
         try:
-            if left <= 0:
-                raise queue.Empty
             m = q.get(timeout=left)
         except queue.Empty:
-            raise AssertionError(f"no message met the condition within {timeout:.0f} s ({seen} others seen)") from None
+            break
         if pred(m):
             return m
         seen += 1
+    raise AssertionError(f"no message met the condition within {timeout:.0f} s ({seen} others seen)")
 
 
 def assert_dropped(w: Running, states: queue.Queue, n: int) -> None:
