@@ -8,7 +8,7 @@ from collections import defaultdict
 import numpy as np
 
 import formation.planning.prediction as prediction
-from bench.breakdown import PARTS, timed_parts
+from bench.breakdown import PARTS, REBATCH, timed_parts
 from formation.planning import Deadline, astar
 from tests.conftest import load
 
@@ -33,11 +33,32 @@ def test_the_breakdown_prints_each_plans_parts_and_their_medians_for_a_scenario(
 
     assert main(["--scenario", "open_field", "--repeats", "2"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    rows = [ln for ln in lines if ln.startswith("   ")]
     med = next(ln for ln in lines if ln.startswith("median: "))
+    rows = [ln for ln in lines[: lines.index(med)] if ln.startswith("   ")]
     assert len(rows) == 2 and lines[1].startswith("open_field: whole plan")
     whole, steps, *_rest, ratio = med.removeprefix("median: ").split(" | ")
     assert 0.0 < float(steps) < float(whole) and ratio.endswith("x")
+    floor = lines[lines.index(med) + 1 :]
+    assert floor[0].startswith("steps of one plan: ") and floor[1].startswith("   as they ran: ")
+    assert [ln.split(":")[0] for ln in floor[2:]] == [f"   re-batched by {k}" for k in REBATCH]
+
+
+def test_the_floor_re_steps_the_plans_own_step_inputs_and_batching_them_changes_no_state_beyond_rounding():
+    from bench.breakdown import kept_steps, rebatched
+
+    sc = load("narrow_passage")
+    inputs: list = []
+    saved = prediction.step_checked
+    with kept_steps(inputs):
+        assert astar.plan(sc.problem(), sc.planner.astar, Deadline(60)).status == "ok"
+    assert prediction.step_checked is saved and len(inputs) > 100
+    one: list = []
+    rebatched(inputs, 0, one)
+    joined: list = []
+    rebatched(inputs, 16, joined)
+    a, b = np.concatenate(one), np.concatenate(joined)
+    assert a.shape == b.shape and a.shape[0] == sum(i[0].shape[0] for i in inputs)
+    assert np.allclose(a, b, rtol=0.0, atol=1e-12)  # equal to rounding (sums in another order)
 
 
 def test_the_close_in_figure_shows_the_routed_follower_reaching_the_team_and_the_straight_one_held(tmp_path):
