@@ -35,7 +35,10 @@ def main(args: argparse.Namespace) -> int:
     with bus:
         got = collect(bus, args.wait)
     if not got:
-        print(f"no process of fleet {opts.fleet!r} answered within {args.wait:g} s", file=sys.stderr)
+        print(
+            f"formation health: no process of fleet {opts.fleet!r} answered (is the system running, on this endpoint and fleet?)",
+            file=sys.stderr,
+        )
         return 1
     print(f"{len(got)} processes of fleet {opts.fleet!r}:")
     for h in got:

@@ -9,12 +9,15 @@ import time
 
 from launcher import tool
 from protocol.config import bus_options
-from protocol.messages import Obstacle, ObstacleSet
+from protocol.keys import check_chunk
+from protocol.messages import Obstacle, ObstacleSet, WorldEvent
 
 
 def main(args: argparse.Namespace) -> int:
     try:
-        opts = bus_options(args)
+        if not args.wait > 0:
+            raise ValueError(f"--wait must be > 0 seconds, got {args.wait:g}")
+        opts = bus_options(args, default_timeout_s=tool.CONNECT_TIMEOUT_S)
         if args.action == "add":
             c = list(args.center)
             s = list(args.size)
@@ -24,10 +27,9 @@ def main(args: argparse.Namespace) -> int:
                 s.append(2.0)
             if len(c) == 2:
                 c.append(s[2] / 2)
+            check_chunk(args.id, "obstacle id")
             ob = Obstacle.from_wire(Obstacle(args.id, tuple(c), tuple(s), args.yaw).to_wire())  # validates like the world will
         elif args.action == "remove":
-            from protocol.keys import check_chunk
-
             check_chunk(args.id, "obstacle id")
     except ValueError as e:
         print(f"formation obstacle: error: {e}", file=sys.stderr)
@@ -37,16 +39,26 @@ def main(args: argparse.Namespace) -> int:
         return 1
     with bus:
         sets: queue.Queue[ObstacleSet] = queue.Queue()
+        events: queue.Queue[WorldEvent] = queue.Queue()
         bus.subscribe(bus.keys.obstacle_set, ObstacleSet, lambda _k, m: sets.put(m))
+        bus.subscribe(bus.keys.events, WorldEvent, lambda _k, m: events.put(m))
+        t0 = time.monotonic()
+        cur = bus.get_one(bus.keys.obstacle_set, ObstacleSet, timeout_s=args.wait)
+        if cur is None:
+            took = time.monotonic() - t0
+            within = f"within {args.wait:g} s" if took >= args.wait - 0.1 else "(no world is answering)"
+            print(f"formation obstacle: no world answered on fleet {opts.fleet!r} {within}; is a world running?", file=sys.stderr)
+            return 1
         if args.action == "list":
-            cur = bus.get_one(bus.keys.obstacle_set, ObstacleSet, timeout_s=args.wait)
-            if cur is None:
-                print(f"no world answered on fleet {opts.fleet!r} within {args.wait:g} s", file=sys.stderr)
-                return 1
             print(f"revision {cur.revision}, {len(cur.obstacles)} obstacles:")
             for o in cur.obstacles:
                 print(f"  {o.id:<16} center {list(o.center)}  size {list(o.size)}  yaw {o.yaw:g}")
             return 0
+        known = {o.id for o in cur.obstacles}
+        if args.action == "remove" and args.id not in known:
+            have = ", ".join(sorted(known)[:12]) + (", ..." if len(known) > 12 else "") or "none"
+            print(f"formation obstacle: error: the world has no obstacle {args.id!r} (it has: {have})", file=sys.stderr)
+            return 1
         if args.action == "add":
             bus.put(bus.keys.obstacle(ob.id), ob, must_arrive=True)
         else:
@@ -54,7 +66,7 @@ def main(args: argparse.Namespace) -> int:
 
         def done(s: ObstacleSet) -> bool:
             present = any(o.id == args.id for o in s.obstacles)
-            return present if args.action == "add" else not present
+            return s.revision > cur.revision and (present if args.action == "add" else not present)
 
         deadline = time.monotonic() + args.wait
         while (left := deadline - time.monotonic()) > 0:
@@ -63,9 +75,31 @@ def main(args: argparse.Namespace) -> int:
             except queue.Empty:
                 break
             if done(got):
-                verb = "added" if args.action == "add" else "removed"
+                verb = "removed" if args.action == "remove" else "moved" if args.id in known else "added"
                 print(f"obstacle {args.id!r} {verb}: the world is at revision {got.revision} with {len(got.obstacles)} obstacles")
+                if args.action == "add":
+                    _warn_overlap(events, args.id, got.revision)
                 return 0
-        hint = f"is a world running on fleet {opts.fleet!r}?" + (f" does {args.id!r} exist?" if args.action == "remove" else "")
-        print(f"the world did not confirm within {args.wait:g} s ({hint})", file=sys.stderr)
+        print(
+            f"formation obstacle: the world did not confirm within {args.wait:g} s (is a world running on fleet {opts.fleet!r}?)",
+            file=sys.stderr,
+        )
         return 1
+
+
+OVERLAP_WAIT_S = 1.0  # for the world's event of the change, which follows its obstacle set
+
+
+def _warn_overlap(events: queue.Queue[WorldEvent], oid: str, revision: int) -> None:
+    """Say so when the world reports that the obstacle landed on robots (they are in collision now)."""
+    tag = f"obstacle {oid!r}, revision {revision}"
+    end = time.monotonic() + OVERLAP_WAIT_S
+    while (left := end - time.monotonic()) > 0:
+        try:
+            ev = events.get(timeout=left)
+        except queue.Empty:
+            return
+        if ev.kind == "obstacle_added" and ev.detail.startswith(tag):
+            if ev.agents:
+                print(f"warning: the obstacle overlaps robots {list(ev.agents)}: the world counts them in collision", file=sys.stderr)
+            return

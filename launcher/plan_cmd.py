@@ -17,6 +17,7 @@ from formation.planning.astar import AStarOptions
 from formation.planning.rrtstar import RRTStarOptions
 from formation.planning.summary import margins, path_length, stretches
 from formation.scenario import Scenario, ScenarioError, loads
+from launcher.tool import check_writable
 
 EXIT_OK, EXIT_NO_PATH, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -183,15 +184,25 @@ def main(args: object, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> in
         err.write(f"error: {e}\n")
         return EXIT_BAD_INPUT
     algorithm = job.algorithm
+    stem = f"{job.name}-{algorithm}"
+    outdir = Path(a.out)  # type: ignore[attr-defined]
+    png = Path(a.png) if a.png else outdir / f"{stem}.png"  # type: ignore[attr-defined]
+    rrd = Path(a.rrd) if a.rrd else outdir / f"{stem}.rrd"  # type: ignore[attr-defined]
+    if a.no_files and (a.png or a.rrd):  # type: ignore[attr-defined]
+        err.write("error: --no-files does not go with --png or --rrd\n")
+        return EXIT_BAD_INPUT
+    if not a.no_files:  # type: ignore[attr-defined]
+        try:  # before planning: a path that cannot be written must not cost the plan
+            check_writable(png, "--png")
+            check_writable(rrd, "--rrd")
+        except ValueError as e:
+            err.write(f"error: {e}\n")
+            return EXIT_BAD_INPUT
     progress = ProgressLine(err)
     result = run_planner(job, progress)
     progress.done()
     text = summary_text(job, result)
     out.write(text + "\n")
-    stem = f"{job.name}-{algorithm}"
-    outdir = Path(a.out)  # type: ignore[attr-defined]
-    png = Path(a.png) if a.png else outdir / f"{stem}.png"  # type: ignore[attr-defined]
-    rrd = Path(a.rrd) if a.rrd else outdir / f"{stem}.rrd"  # type: ignore[attr-defined]
     written = []
     if not a.no_files:  # type: ignore[attr-defined]
         from launcher.figure import plan_figure

@@ -29,12 +29,19 @@ from formation.control import min_pair_distance
 from formation.geometry import World
 from formation.mission import obstacles_on_robots
 from formation.scenario import Scenario, ScenarioError
+from launcher.tool import check_writable
 from protocol.bus import Bus, BusError
-from protocol.config import DEFAULT_ENDPOINT, BusOptions
+from protocol.config import DEFAULT_ENDPOINT, BusOptions, check_endpoint
 from protocol.convert import reference_arrays, to_box
+from protocol.keys import check_chunk
 from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState
+from world_sim.recording import APP_ID, VIEWER_PORT, no_display, viewer_listening
 
 EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_INTERRUPTED = 130  # Ctrl-C (or SIGTERM), as shells report a command ended by SIGINT
+ROUTER_WAIT_S = 30.0  # for the router child to take connections (at most --timeout)
+JOIN_ATTEMPT_S = 2.0  # one connection attempt: between two, the launcher looks whether a child died
+VIEWER_START_S = 8.0  # for a spawned Rerun viewer to listen
 STARTUP_TIMEOUT_S = 60.0
 MAX_RESTARTS = 3  # per child, with --restart
 
@@ -63,6 +70,46 @@ def choose_endpoint(requested: str | None) -> tuple[str, str]:
         return DEFAULT_ENDPOINT, ""
     ep = f"tcp/127.0.0.1:{free_port()}"
     return ep, f"port 7447 is taken; using {ep}"
+
+
+def start_viewer(rrd: Path, port: int = VIEWER_PORT) -> tuple[bool, str]:
+    """(whether the recorder should stream to a viewer, what to tell the user): a viewer already
+    listening on 127.0.0.1:port is used; else one is spawned where a window can open."""
+    if viewer_listening(port):
+        return True, f"streaming the run to the Rerun viewer on 127.0.0.1:{port}"
+    later = f"recording to {rrd} only; open it afterwards with `rerun {rrd}`"
+    why = no_display()
+    if why is None:
+        try:
+            import rerun as rr
+
+            # spawn() needs an enabled recording to act on (without one it does nothing); it waits for the port
+            rr.spawn(port=port, connect=False, recording=rr.RecordingStream(APP_ID))
+        except Exception as e:
+            why = f"it did not start: {e}"
+        else:
+            if viewer_listening(port, VIEWER_START_S):
+                return True, f"started a Rerun viewer on 127.0.0.1:{port}"
+            why = f"it did not listen on 127.0.0.1:{port} within {VIEWER_START_S:g} s"
+    return False, f"no Rerun viewer: {why}; {later}, or start `rerun` first (it listens on port {port})"
+
+
+def _join(run: Run, budget_s: float) -> Bus | None:
+    """The launcher's own session, once the router takes connections; None after saying why not:
+    a child that exited (the router, say, whose port is taken) is reported as soon as it exits."""
+    end = time.monotonic() + budget_s
+    while True:
+        left = end - time.monotonic()
+        try:
+            return Bus(BusOptions(connect=(run.endpoint,), fleet=run.fleet, connect_timeout_s=max(0.5, min(JOIN_ATTEMPT_S, left))), "tool")
+        except BusError as e:
+            d = run.dead_child()
+            if d is not None:
+                print(f"error: {d.name} exited with code {d.proc.returncode} before the bus was up:\n{d.tail()}", file=sys.stderr)
+                return None
+            if time.monotonic() >= end:
+                print(f"error: the router at {run.endpoint} took no connection within {budget_s:g} s ({e})", file=sys.stderr)
+                return None
 
 
 def _new_run_dir(out: Path, base: str) -> str:
@@ -147,6 +194,7 @@ class Run:
         self.restarted: list[str] = []
         self.watch = Watch()
         self.fleet = args.fleet
+        self.viewer = False  # whether the recorder streams to a viewer (start_viewer)
         self._world: World = sc.world
 
     # --- processes ------------------------------------------------------------------------------
@@ -177,7 +225,7 @@ class Run:
         world = [*sc, "--speed", str(a.speed), "--state", str(self.state_file)] + (["--lockstep"] if a.lockstep else [])
         self.spawn("world", "world", *world)
         self.spawn("planner", "planner", "--keep-failed", str(self.failed_dir))
-        self.spawn("recorder", "recorder", *sc, "--rrd", str(self.rrd), "--run-id", self.run_id, *(["--viewer"] if a.viewer else []))
+        self.spawn("recorder", "recorder", *sc, "--rrd", str(self.rrd), "--run-id", self.run_id, *(["--viewer"] if self.viewer else []))
         for k in range(1, self.sc.n):
             self.spawn(f"follower-{k}", "follower", *sc, "--id", str(k))
         leader = [*sc, "--replan-period", str(a.replan_period)] + (["--algorithm", a.algorithm] if a.algorithm else [])
@@ -328,17 +376,21 @@ def main(args: argparse.Namespace) -> int:
         sc = load_scenario(args.scenario)
         if not (args.speed > 0 and args.timeout > 0):
             raise ValueError("--speed and --timeout must be > 0")
+        if not args.replan_period >= 0:
+            raise ValueError(f"--replan-period must be >= 0 seconds (0: never), got {args.replan_period:g}")
+        check_chunk(args.fleet, "fleet name")
+        if args.endpoint:
+            check_endpoint(args.endpoint)
+        for flag in ("rrd", "png"):  # before anything starts: not after the run
+            if getattr(args, flag):
+                check_writable(getattr(args, flag), f"--{flag}")
     except (ScenarioError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     run = Run(args, sc, args.scenario)
     if args.viewer:
-        try:
-            import rerun as rr
-
-            rr.spawn(connect=False)
-        except Exception as e:
-            print(f"cannot start the Rerun viewer ({e}); recording to {run.rrd} only", file=sys.stderr)
+        run.viewer, note = start_viewer(run.rrd)
+        print(note, file=sys.stderr)
     t0 = time.monotonic()
     stopping = threading.Event()
 
@@ -349,12 +401,8 @@ def main(args: argparse.Namespace) -> int:
     outcome, code = "interrupted", EXIT_FAIL
     try:
         run.start()
-        try:
-            bus = Bus(BusOptions(connect=(run.endpoint,), fleet=run.fleet, connect_timeout_s=30.0), "tool")
-        except BusError as e:
-            d = run.dead_child()
-            extra = f"\n  {d.name} exited:\n{d.tail()}" if d else ""
-            print(f"error: {e}{extra}", file=sys.stderr)
+        bus = _join(run, min(ROUTER_WAIT_S, args.timeout))
+        if bus is None:
             return EXIT_FAIL
         with bus:
             run.attach(bus)
@@ -405,7 +453,7 @@ def _supervise(run: Run, bus: Bus, stopping: threading.Event, t0: float) -> tupl
             if ref is not None and not any(r.plan_id == ref.plan_id for r in w.plans):
                 w.plans.append(ref)
         if stopping.is_set():
-            return "interrupted (Ctrl-C)", EXIT_FAIL
+            return "interrupted (Ctrl-C)", EXIT_INTERRUPTED
         dead = run.dead_child()
         if dead is not None and args.restart and dead.restarts < MAX_RESTARTS:
             print(

@@ -5,15 +5,19 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
+from pathlib import Path
 
 from protocol.bus import Bus, BusError
 from protocol.config import BusOptions, bus_options
+
+CONNECT_TIMEOUT_S = 5.0  # operator commands are interactive: the default wait for the router (--connect-timeout)
 
 
 def options(args: argparse.Namespace, prog: str) -> BusOptions | None:
     """The bus options of the flags, or None after printing why they are unusable (exit 2)."""
     try:
-        return bus_options(args)
+        return bus_options(args, default_timeout_s=CONNECT_TIMEOUT_S)
     except ValueError as e:
         print(f"formation {prog}: error: {e}", file=sys.stderr)
         return None
@@ -26,3 +30,19 @@ def connect(opts: BusOptions, prog: str) -> Bus | None:
     except BusError as e:
         print(f"formation {prog}: error: {e}", file=sys.stderr)
         return None
+
+
+def check_writable(path: str | Path, flag: str) -> Path:
+    """A file the command will write at the end of its work, checked before the work starts: not a
+    folder, and its folder exists (made if missing) and takes a new file. Raises ValueError naming
+    the flag and the reason."""
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{flag} {p}: is a folder, not a file")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=p.parent, prefix=".write-check-"):
+            pass
+    except OSError as e:
+        raise ValueError(f"{flag} {p}: cannot write there ({e.strerror or e})") from None
+    return p

@@ -22,7 +22,7 @@ from types import FrameType
 from typing import Any, TypeVar
 
 from protocol.codec import decode_as, encode
-from protocol.config import BusOptions, zenoh_config
+from protocol.config import BusOptions, zenoh_config, zenoh_message
 from protocol.keys import ROLES, Keys
 from protocol.messages import DecodeError, Health, Message
 
@@ -45,7 +45,10 @@ class Bus:
 
         self.zenoh = zenoh
         self.opts = opts
-        self.keys = Keys(opts.fleet)
+        try:
+            self.keys = Keys(opts.fleet)
+        except ValueError as e:
+            raise BusError(str(e)) from None
         self.role, self.ident = role, str(ident)
         self.stop = threading.Event()
         self.dropped: Counter[str] = Counter()
@@ -69,7 +72,11 @@ class Bus:
             self.session = zenoh.open(conf)
         except Exception as e:
             where = ", ".join(opts.connect) or ", ".join(opts.listen) or opts.config_file or "?"
-            raise BusError(f"cannot join the bus at {where} within {opts.connect_timeout_s:g} s ({e}); is the router running?") from None
+            why = zenoh_message(e)
+            if opts.listen and not opts.connect:  # a router, or a peer that only listens
+                hint = "; is another router or program on that port?" if "in use" in why else ""
+                raise BusError(f"cannot listen on {where} ({why}){hint}") from None
+            raise BusError(f"cannot join the bus at {where} within {opts.connect_timeout_s:g} s ({why}); is the router running?") from None
         self._dispatcher.start()
         self._token: Any = None  # declared by mark_ready: a live token means the process listens
         self._started = time.monotonic()

@@ -10,10 +10,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
-from protocol.keys import DEFAULT_FLEET
+from protocol.keys import DEFAULT_FLEET, check_chunk
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ENV = {
@@ -40,6 +41,33 @@ class BusOptions:
     connect_timeout_s: float = 30.0
     extra: dict[str, Any] = field(default_factory=dict)  # further json5 inserts
     tls: tuple[str, str, str] | None = None  # (CA, certificate, key) files: mutual TLS on tls/ endpoints
+
+
+def zenoh_message(e: BaseException) -> str:
+    """Zenoh's error text without the Rust source locations it carries (" at /root/.cargo/...rs:388")."""
+    return re.sub(r"\s+at\s+\S+\.rs:\d+(:\d+)?", "", str(e)).strip() or type(e).__name__
+
+
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_OTHER_PROTOCOLS = ("unixsock-stream", "unixpipe", "serial", "vsock")
+
+
+def check_endpoint(ep: str) -> str:
+    """A Zenoh endpoint reads <protocol>/<address> (tcp/127.0.0.1:7447, tls/[::1]:7447,
+    unixsock-stream//tmp/sock); the address of an IP protocol ends in a port. Raises ValueError
+    saying which part is wrong."""
+    example = "e.g. tcp/127.0.0.1:7447"
+    proto, sep, rest = ep.partition("/")
+    if not sep or not rest:
+        raise ValueError(f"endpoint {ep!r} is not of the form <protocol>/<address> ({example})")
+    if proto not in _IP_PROTOCOLS + _OTHER_PROTOCOLS:
+        raise ValueError(f"endpoint {ep!r}: unknown protocol {proto!r} (one of {', '.join(_IP_PROTOCOLS + _OTHER_PROTOCOLS)})")
+    if proto in _IP_PROTOCOLS:
+        addr = re.split(r"[#?]", rest, maxsplit=1)[0]
+        host, colon, port = addr.rpartition(":")
+        if not colon or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise ValueError(f"endpoint {ep!r}: the address must be host:port with a port in 0..65535 ({example})")
+    return ep
 
 
 KEEP_ALIVE = 4  # keep-alive messages per lease
@@ -89,10 +117,13 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def bus_options(args: argparse.Namespace, env: dict[str, str] | None = None, default_mode: str = "client") -> BusOptions:
+def bus_options(
+    args: argparse.Namespace, env: dict[str, str] | None = None, default_mode: str = "client", default_timeout_s: float = 30.0
+) -> BusOptions:
     """Flags win over environment variables; with neither, a client of the loopback default router.
     A router (args.mode == "router") takes its endpoints from flags and FORMATION_LISTEN only: an
-    env file shared with the agents must not make it connect to itself."""
+    env file shared with the agents must not make it connect to itself. Raises ValueError for an
+    unusable value (an endpoint, the fleet name, the timeout, TLS files), naming it."""
     env = dict(os.environ) if env is None else env
     router = args.mode == "router"
     connect = tuple(args.connect or ()) or (() if router else _split(env.get(ENV["connect"])))
@@ -107,7 +138,7 @@ def bus_options(args: argparse.Namespace, env: dict[str, str] | None = None, def
         connect = (DEFAULT_ENDPOINT,)
     timeout = args.connect_timeout
     if timeout is None:
-        raw = env.get(ENV["connect_timeout"]) or "30"
+        raw = env.get(ENV["connect_timeout"]) or str(default_timeout_s)
         try:
             timeout = float(raw)
         except ValueError:
@@ -127,7 +158,9 @@ def bus_options(args: argparse.Namespace, env: dict[str, str] | None = None, def
     plain = [e for e in (*connect, *listen) if tls and not e.startswith("tls/")]
     if plain:
         raise ValueError(f"with TLS certificates given, use tls/ endpoints (not {', '.join(plain)})")
-    fleet = args.fleet or env.get(ENV["fleet"]) or DEFAULT_FLEET
+    for ep in (*connect, *listen):
+        check_endpoint(ep)
+    fleet = check_chunk(args.fleet or env.get(ENV["fleet"]) or DEFAULT_FLEET, "fleet name")
     return BusOptions(connect, listen, mode, cfg, fleet, connect_timeout_s=timeout, tls=tls)
 
 
@@ -143,6 +176,13 @@ def zenoh_config(opts: BusOptions) -> Any:
             raise ValueError(f"zenoh config {opts.config_file}: {e}") from None
     else:
         conf = zenoh.Config()
+    try:
+        return _fill(conf, opts)
+    except Exception as e:  # zenoh's own error type, e.g. an endpoint it cannot parse
+        raise ValueError(f"zenoh refuses the configuration: {zenoh_message(e)}") from None
+
+
+def _fill(conf: Any, opts: BusOptions) -> Any:
     conf.insert_json5("scouting/multicast/enabled", "false")  # whatever a config file says: its target is not loopback
     conf.insert_json5("mode", json.dumps(opts.mode))
     if opts.connect:

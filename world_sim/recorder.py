@@ -27,7 +27,7 @@ from formation.shapes import rms_radius
 from protocol.bus import Bus
 from protocol.convert import predicted_offsets, reference_arrays, to_box
 from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState
-from world_sim.recording import open_recording, shape_color
+from world_sim.recording import VIEWER_PORT, open_recording, shape_color, viewer_listening, viewer_url
 
 log = logging.getLogger("formation.recorder")
 TRAIL_S = 40.0  # simulated seconds of trail the viewer shows behind each robot
@@ -66,12 +66,22 @@ def run_blueprint() -> rrb.Blueprint:
     )
 
 
+VIEWER_WAIT_S = 3.0  # how long the recorder looks for the viewer it was told to stream to
+
+
 class Recorder:
-    def __init__(self, bus: Bus, sc: Scenario, path: Path, recording_id: str, viewer: bool = False) -> None:
+    def __init__(self, bus: Bus, sc: Scenario, path: Path, recording_id: str, viewer: bool = False, viewer_port: int = VIEWER_PORT) -> None:
         self.bus, self.sc, self.path = bus, sc, path
         self.rec = open_recording(path, recording_id, run_blueprint())
-        if viewer:  # the file and a live viewer (started by `formation run --viewer`)
-            self.rec.set_sinks(rr.FileSink(str(path)), rr.GrpcSink(), default_blueprint=run_blueprint())
+        self.viewer = False
+        if viewer:  # the file and a live viewer (started by `formation run --viewer`, or by hand)
+            # Only to a viewer that is there: a gRPC sink without one blocks set_sinks for 5 s (the
+            # run's first states are lost meanwhile) and fails every flush after 6 s.
+            if viewer_listening(viewer_port, VIEWER_WAIT_S):
+                self.rec.set_sinks(rr.FileSink(str(path)), rr.GrpcSink(viewer_url(viewer_port)), default_blueprint=run_blueprint())
+                self.viewer = True
+            else:
+                log.warning("no Rerun viewer on 127.0.0.1:%d: recording to %s only", viewer_port, path)
         self.world = sc.world
         self.tau: np.ndarray | None = None
         self.offsets: np.ndarray | None = None
@@ -289,7 +299,10 @@ class Recorder:
 
     def close(self) -> None:
         with self._lock:
-            self.rec.flush(timeout_sec=5.0)
+            try:
+                self.rec.flush(timeout_sec=5.0)
+            except RuntimeError as e:  # the viewer's sink (a viewer closed or gone); the file's is flushed
+                log.warning("the live viewer missed the end of the run (%s); the file %s is complete", e, self.path)
             self.rec.disconnect()
         log.info("recording %s written: %d states, %d plans, %d events", self.path, self.states, self.plans, self.events)
 

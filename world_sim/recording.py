@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import math
+import os
+import socket
+import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +22,33 @@ from formation.planning.summary import stretches
 from formation.shapes import rms_radius
 
 APP_ID = "formation"
+VIEWER_PORT = 9876  # where a Rerun viewer (`rerun`, rr.spawn) listens for gRPC by default
+
+
+def viewer_url(port: int = VIEWER_PORT) -> str:
+    return f"rerun+http://127.0.0.1:{port}/proxy"
+
+
+def viewer_listening(port: int = VIEWER_PORT, wait_s: float = 0.0, clock: Callable[[], float] = time.monotonic) -> bool:
+    """Does something accept connections on 127.0.0.1:port (a Rerun viewer)? Tried every 0.2 s for
+    up to wait_s seconds."""
+    end = clock() + wait_s
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            return True
+        except OSError:
+            if clock() >= end:
+                return False
+            time.sleep(0.2)
+
+
+def no_display() -> str | None:
+    """Why a viewer window cannot open here (Linux without DISPLAY or WAYLAND_DISPLAY), or None."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        return "no display (neither DISPLAY nor WAYLAND_DISPLAY is set)"
+    return None
+
 
 # one colour per library shape (RGB), shared by the PNG figure
 SHAPE_COLORS: dict[str, tuple[int, int, int]] = {

@@ -148,7 +148,7 @@ def test_ctrl_c_tears_every_child_down_and_the_recording_is_flushed(tmp_path):
         assert len(_processes_with(run.fleet)) >= 7  # launcher + router, world, planner, recorder, leader, 2 followers
         run.proc.send_signal(signal.SIGINT)
         code = run.wait(60)
-        assert code == 1 and "interrupted" in run.output()
+        assert code == 130 and "interrupted" in run.output()
         assert _processes_with(run.fleet) == []
     finally:
         obs.close()

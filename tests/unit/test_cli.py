@@ -155,3 +155,57 @@ def test_the_progress_line_on_a_terminal_is_cut_and_padded_to_its_width(monkeypa
     lines = out.getvalue().split("\r")[1:]
     assert [len(x.rstrip("\n")) for x in lines] == [99, 99]
     assert lines[1].rstrip().endswith("collisions 0") and lines[1].endswith("\n")
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--png", "/proc/no/x.png"], "--png /proc/no/x.png: cannot write there"),
+        (["--rrd", "{tmp}"], "is a folder, not a file"),
+        (["--no-files", "--png", "{tmp}/x.png"], "--no-files does not go with --png or --rrd"),
+    ],
+)
+def test_an_output_path_that_cannot_be_written_is_refused_before_planning(tmp_path, args, message):
+    code, out, err = plan(str(SCENARIOS / "open_field.toml"), *(a.format(tmp=tmp_path) for a in args))
+    assert code == 2 and message in err and out == ""  # no summary: nothing was planned
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--fleet", "a/b"], "fleet name 'a/b' is not usable in a key"),
+        (["--endpoint", "banana"], "endpoint 'banana' is not of the form <protocol>/<address>"),
+        (["--endpoint", "tcp/127.0.0.1"], "the address must be host:port"),
+        (["--rrd", "/proc/no/x.rrd"], "--rrd /proc/no/x.rrd: cannot write there"),
+        (["--replan-period", "-1"], "--replan-period must be >= 0"),
+    ],
+)
+def test_run_refuses_bad_flags_before_it_starts_anything(tmp_path, capsys, args, message):
+    from launcher.cli import main
+
+    assert main(["run", str(SCENARIOS / "open_field.toml"), "--out", str(tmp_path / "runs"), *args]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()  # no run folder, no process
+
+
+def test_a_viewer_already_listening_is_streamed_to_and_without_one_or_a_display_the_file_is_said(tmp_path, monkeypatch):
+    import socket
+
+    from launcher.run_cmd import start_viewer
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen()
+        port = srv.getsockname()[1]
+        assert start_viewer(tmp_path / "r.rrd", port) == (True, f"streaming the run to the Rerun viewer on 127.0.0.1:{port}")
+    ok, note = start_viewer(tmp_path / "r.rrd", port)
+    assert not ok and "no display" in note and f"open it afterwards with `rerun {tmp_path / 'r.rrd'}`" in note
+
+
+def test_zenoh_errors_lose_their_rust_source_locations():
+    from protocol.config import zenoh_message
+
+    raw = "Json5Err(bad) at /root/.cargo/git/checkouts/zenoh-cc237f2570fab813/3a7a2b4/commons/zenoh-config/src/lib.rs:388."
+    assert zenoh_message(RuntimeError(raw)) == "Json5Err(bad)."

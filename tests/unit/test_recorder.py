@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import logging
+import socket
 import threading
 
 import numpy as np
@@ -155,3 +158,61 @@ def test_an_answer_overtaken_by_a_newer_plan_is_not_recorded_over_it(tmp_path):
     assert not _column(rrd, "/plans/002_p-1/leader_path", "LineStrips3D:strips")
     current = _column(rrd, "/plans/current", "LineStrips3D:strips")[-1]
     assert np.allclose(np.array(current[0])[-1][:2], [2.0, 0.0])
+
+
+def _states(rec: Recorder, sc, k: int) -> None:
+    f = sc.library[0]
+    for t in range(k):
+        x = np.array([1.0 + 0.1 * t, 2.0]) + np.asarray(f.offsets)
+        rec._on_state(WorldState(0.1 * t, t, tuple(AgentState(i, (float(p[0]), float(p[1])), (0.0, 0.0)) for i, p in enumerate(x))))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_a_recorder_told_to_stream_to_a_viewer_that_is_not_there_records_the_whole_run_to_its_file(tmp_path, caplog):
+    sc = load("single_file")
+    rrd = tmp_path / "r.rrd"
+    with caplog.at_level(logging.WARNING, logger="formation.recorder"):
+        rec = Recorder(_NoBus(), sc, rrd, "rec-test", viewer=True, viewer_port=_free_port())  # type: ignore[arg-type]
+    assert not rec.viewer and "no Rerun viewer on 127.0.0.1:" in caplog.text
+    _states(rec, sc, 20)
+    rec.close()
+    assert len(_column(rrd, "/world/robots", "Boxes3D:centers")) == 20
+
+
+def test_a_viewer_that_goes_away_during_the_run_costs_the_file_nothing(tmp_path, caplog):
+    """A listener that accepts and closes every connection stands in for a viewer that was there
+    when the run began and is gone: the gRPC sink fails; the file has every state."""
+    sc = load("single_file")
+    rrd = tmp_path / "r.rrd"
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen()
+    srv.settimeout(0.2)
+    done = threading.Event()
+
+    def refuse() -> None:
+        while not done.is_set():
+            with contextlib.suppress(OSError):
+                srv.accept()[0].close()
+
+    th = threading.Thread(target=refuse, daemon=True)
+    th.start()
+    try:
+        rec = Recorder(_NoBus(), sc, rrd, "rec-test", viewer=True, viewer_port=srv.getsockname()[1])  # type: ignore[arg-type]
+        assert rec.viewer
+        _states(rec, sc, 20)
+        done.set()
+        th.join(timeout=5)
+        srv.close()
+        with caplog.at_level(logging.WARNING, logger="formation.recorder"):
+            rec.close()
+    finally:
+        done.set()
+        srv.close()
+    assert "the live viewer missed the end of the run" in caplog.text
+    assert len(_column(rrd, "/world/robots", "Boxes3D:centers")) == 20

@@ -1,0 +1,45 @@
+"""`formation obstacle` against a running world over real Zenoh: what it says and its exit code."""
+
+from __future__ import annotations
+
+import pytest
+
+from launcher.cli import main
+from tests.integration.test_world import Running
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def _cli(router: str, fleet: str, *words: str) -> list[str]:
+    return ["obstacle", *words, "-e", router, "--fleet", fleet, "--wait", "5"]
+
+
+def test_removing_an_obstacle_the_world_does_not_have_is_an_error_that_names_what_it_has(router, fleet, capsys):
+    with Running(router, fleet):
+        assert main(_cli(router, fleet, "remove", "nosuch")) == 1
+        err = capsys.readouterr().err
+        assert "the world has no obstacle 'nosuch' (it has: box-a, box-b)" in err
+        assert main(_cli(router, fleet, "remove", "box-a")) == 0
+        assert "obstacle 'box-a' removed: the world is at revision 1 with 1 obstacles" in capsys.readouterr().out
+
+
+def test_an_obstacle_put_again_is_moved_and_one_put_on_robots_is_warned_of(router, fleet, capsys):
+    with Running(router, fleet) as w:
+        assert main(_cli(router, fleet, "add", "rock", "--center", "30", "30")) == 0
+        assert "obstacle 'rock' added" in capsys.readouterr().out
+        assert main(_cli(router, fleet, "add", "rock", "--center", "31", "30")) == 0
+        assert "obstacle 'rock' moved" in capsys.readouterr().out
+        lead = w.sim.x[0]
+        assert main(_cli(router, fleet, "add", "onteam", "--center", str(lead[0]), str(lead[1]), "--size", "0.5", "0.5")) == 0
+        out = capsys.readouterr()
+        assert "obstacle 'onteam' added" in out.out and "warning: the obstacle overlaps robots [0]" in out.err
+
+
+def test_a_bad_obstacle_id_is_refused_before_anything_is_sent(capsys):
+    assert main(["obstacle", "add", "bad id", "--center", "1", "2", "-e", "tcp/127.0.0.1:1"]) == 2
+    assert "obstacle id 'bad id' is not usable in a key" in capsys.readouterr().err
+
+
+def test_no_world_answering_is_said_without_waiting_for_the_whole_wait(router, fleet, capsys):
+    assert main(_cli(router, fleet, "list")) == 1
+    assert "no world answered on fleet" in capsys.readouterr().err
