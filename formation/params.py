@@ -5,6 +5,17 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+# Sizes beyond which a team or a planning grid is refused with an error instead of exhausting memory
+# (a scenario, a plan request on the wire). The wire format carries at most MAX_AGENTS agents.
+MAX_AGENTS = 1000
+MAX_GRID_CELLS = 4_000_000  # cells of the A* grid (the heuristic's Dijkstra spans the whole world)
+
+
+def grid_cells(bounds: tuple[tuple[float, float], tuple[float, float]], resolution: float) -> float:
+    """Cells of a planning grid at `resolution` over these bounds."""
+    (x0, y0), (x1, y1) = bounds
+    return ((x1 - x0) / resolution) * ((y1 - y0) / resolution)
+
 
 def _require(cond: bool, what: str) -> None:
     if not cond:

@@ -15,7 +15,7 @@ import numpy as np
 
 from formation.control import Model
 from formation.geometry import Box, World
-from formation.params import ControlParams, Robot, Safety, Weights
+from formation.params import MAX_AGENTS, MAX_GRID_CELLS, ControlParams, Robot, Safety, Weights, grid_cells
 from formation.planning.astar import AStarOptions
 from formation.planning.common import Problem
 from formation.planning.rrtstar import RRTStarOptions
@@ -173,7 +173,7 @@ class _Reader:
             raise self.fail(f"{where}{key}", f"must be <= {hi}, got {v}")
         return float(v)
 
-    def integer(self, d: dict[str, Any], key: str, where: str, default: int | None = None, lo: int = 0) -> int:
+    def integer(self, d: dict[str, Any], key: str, where: str, default: int | None = None, lo: int = 0, hi: int | None = None) -> int:
         if key not in d:
             if default is None:
                 raise self.fail(f"{where}{key}", "is required")
@@ -181,6 +181,8 @@ class _Reader:
         v = d[key]
         if isinstance(v, bool) or not isinstance(v, int) or v < lo:
             raise self.fail(f"{where}{key}", f"must be an integer >= {lo}, got {v!r}")
+        if hi is not None and v > hi:
+            raise self.fail(f"{where}{key}", f"must be at most {hi}, got {v}")
         return int(v)
 
     def vec(self, v: Any, n: int, where: str, positive: bool = False) -> tuple[float, ...]:
@@ -248,7 +250,7 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
     description = str(meta.get("description", ""))
 
     team = r.table(doc, "team", "", {"n", "robot_size"})
-    n = r.integer(team, "n", "team.", lo=2)
+    n = r.integer(team, "n", "team.", lo=2, hi=MAX_AGENTS)
     robot = Robot(r.vec(team.get("robot_size", list(Robot().size)), 3, "team.robot_size", positive=True))  # type: ignore[arg-type]
 
     wt = r.table(doc, "world", "", {"bounds", "obstacles", "random_boxes"})
@@ -386,6 +388,12 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
     if algorithm not in ("astar", "rrtstar"):
         raise r.fail("planner.algorithm", f"must be 'astar' or 'rrtstar', got {algorithm!r}")
     resolution = r.num(pt, "resolution", "planner.", 0.5, lo=0, lo_open=True)
+    cells = grid_cells(bounds, resolution)
+    if cells > MAX_GRID_CELLS:
+        raise r.fail(
+            "planner.resolution",
+            f"{resolution} m gives a {cells:,.0f}-cell grid over the world's bounds; the limit is {MAX_GRID_CELLS:,} cells",
+        )
     goal_tolerance = r.num(mt, "goal_tolerance", "mission.", resolution, lo=0, lo_open=True)
     rfields = {f.name for f in fields(RRTStarOptions)}
     rraw = r.table(pt, "rrtstar", "planner.", rfields)

@@ -10,7 +10,7 @@ import numpy as np
 
 from formation.control import Model
 from formation.geometry import Box, World
-from formation.params import ControlParams, Robot, Safety, Weights
+from formation.params import MAX_GRID_CELLS, ControlParams, Robot, Safety, Weights, grid_cells
 from formation.planning.astar import AStarOptions
 from formation.planning.common import PlanResult, Problem
 from formation.planning.rrtstar import RRTStarOptions
@@ -27,10 +27,6 @@ from protocol.messages import (
     Reference,
     RefWaypoint,
 )
-
-# The largest A* grid a request may ask for (cells): beyond it, the answer is invalid_request, not an
-# out-of-memory service.
-MAX_GRID_CELLS = 4_000_000
 
 
 def to_box(o: Obstacle) -> Box:
@@ -130,7 +126,8 @@ def problem_from_request(req: PlanRequest) -> tuple[Problem, AStarOptions | RRTS
     except (TypeError, ValueError) as e:
         raise RequestError("invalid_request", f"parameters: {e}") from None
     (x0, y0), (x1, y1) = req.bounds
-    cells = ((x1 - x0) / req.resolution) * ((y1 - y0) / req.resolution)
+    # the largest A* grid a request may ask for: beyond it, the answer is invalid_request, not an out-of-memory service
+    cells = grid_cells(((x0, y0), (x1, y1)), req.resolution)
     if req.algorithm == "astar" and cells > MAX_GRID_CELLS:
         raise RequestError(
             "invalid_request",

@@ -11,8 +11,9 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+from formation.params import MAX_AGENTS  # the core's limit: every scenario's team fits the wire
+
 VERSION = 1
-MAX_AGENTS = 1000
 MAX_OBSTACLES = 10_000
 MAX_WAYPOINTS = 100_000
 MAX_FORMATIONS = 64

@@ -23,6 +23,7 @@ from formation.planning.common import (
     PlanStats,
     Problem,
     Progress,
+    Stopped,
     TeamShapes,
     formation_fits,
     initial_state,
@@ -39,6 +40,12 @@ _OCTILE_MAX = math.sqrt(4 - 2 * math.sqrt(2))  # max of octile / euclidean
 _START: _Key = (0, 0, -1)  # the key of a start off the lattice or whose followers stand away from their slots
 _SNAP_MOVES = ((0, 0), *_MOVES)  # from a start off the lattice: into its nearest cell as well
 _FORMED_TOL = 0.05  # m: followers this close to their slots stand in formation
+
+
+_STOPPED = {
+    "timeout": "the time limit ran out while the heuristic's grid was built (resolution {res} m; a coarser grid is faster)",
+    "cancelled": "planning was cancelled",
+}
 
 
 @dataclass(frozen=True)
@@ -161,7 +168,11 @@ def _search(
     cache = PredictionCache()
     ends = tuple(f.offsets for f in variants if problem.goal_formation is None or f.name == problem.goal_formation)
     team = TeamShapes(tuple(f.offsets for f in variants), ends, model.control.stall_tol)
-    h2d = leader_cost_to_go(model, goal, goal, res, problem.goal_tolerance, weights, team, home=cell0)
+    try:
+        h2d = leader_cost_to_go(model, goal, goal, res, problem.goal_tolerance, weights, team, home=cell0, deadline=deadline)
+    except Stopped as e:
+        why = _STOPPED[e.status].format(res=res)
+        return PlanResult(e.status, "astar", why, stats=PlanStats(time_s=deadline.elapsed())), None
 
     def h(cell: tuple[int, int], v: int, mean_c: float) -> float:
         """A lower bound of the cost to the goal from the leader at the cell in variant v, for robots

@@ -429,6 +429,21 @@ def _phi(a: Array, lam: float) -> Array:
     return (lam / a) * (1.0 + np.log(a * a / lam))
 
 
+class Stopped(Exception):
+    """A long preparation (the heuristic's grid) ran past the deadline or was cancelled."""
+
+    def __init__(self, status: Status) -> None:
+        super().__init__(status)
+        self.status = status
+
+
+def _go_on(deadline: Deadline | None) -> None:
+    """Raise Stopped when the deadline says stop (between the phases of a long preparation)."""
+    status = deadline.check() if deadline is not None else None
+    if status is not None:
+        raise Stopped(status)
+
+
 def leader_cost_to_go(
     model: Model,
     anchor: Array,
@@ -438,6 +453,7 @@ def leader_cost_to_go(
     weights: Weights,
     team: TeamShapes | None = None,
     home: tuple[int, int] = (0, 0),
+    deadline: Deadline | None = None,
 ) -> CostToGo:
     """Heuristic: leader-only cost-to-go on the grid (backward Dijkstra from every cell within `tol`
     of the goal). A cell is open when the leader's box fits there (clearance >= c_s, inside the
@@ -461,6 +477,9 @@ def leader_cost_to_go(
 
     The grid's points are anchor + res (i, j): A* anchors its lattice at the goal (astar.py),
     RRT*'s guide path at the start.
+
+    With `deadline`, raises Stopped between its phases once the deadline says stop (on a fine grid
+    over a large world the phases take seconds each).
     """
     (x0, y0), (x1, y1) = model.world.bounds
     ix0, ix1 = math.floor((x0 - anchor[0]) / res), math.ceil((x1 - anchor[0]) / res)
@@ -469,8 +488,10 @@ def leader_cost_to_go(
     pts = anchor + res * np.stack([gx.ravel(), gy.ravel()], axis=1).astype(float)
     free = model.world.in_bounds(pts)
     o_s = model.safety.o_s
+    _go_on(deadline)
     if model.world.n_obstacles:
         cl = model.world.clearance(pts)
+        _go_on(deadline)
         free &= cl >= model.clear.c_s
         a_cell = ((o_s - np.minimum(cl, o_s)) / o_s).reshape(gx.shape)
     else:
@@ -490,6 +511,7 @@ def leader_cost_to_go(
             fits[ok] = True
             least = np.minimum(cl, _least_follower_clearance(cl.reshape(nx, ny), offs, res, team.stall_tol).ravel())
             a_team[ok] = np.minimum(a_team[ok], (o_s - np.minimum(least[ok], o_s)) / o_s)
+            _go_on(deadline)
         free &= fits | at_home
         a_cell = np.maximum(a_cell, np.where(np.isfinite(a_team), a_team, 0.0).reshape(nx, ny))
     free_grid = free.reshape(nx, ny)
@@ -499,6 +521,7 @@ def leader_cost_to_go(
     # a in [a_q, 1] its least value is at an end
     base_into = tuple(w_o * np.minimum(a_cell * np.exp(-a_cell * res * f), math.exp(-res * f)) for f in (1.0, math.sqrt(2)))
     dists = [grid_dijkstra(free_grid, near_goal, res, weights.length, base_into)]
+    _go_on(deadline)
     slopes: list[float] = []
     c_goal = o_s
     a_min = float(a_cell[free_grid].min()) if free_grid.any() else 0.0
@@ -513,13 +536,17 @@ def leader_cost_to_go(
                 continue
             dists.append(grid_dijkstra(free_grid, near_goal, res, weights.length, (w_o * psi, w_o * psi)))
             slopes.append(w_o * lam)
+            _go_on(deadline)
     return CostToGo(np.stack(dists, axis=-1).tolist(), (ix0, iy0), tuple(slopes), c_goal, o_s)
 
 
-def leader_guide_path(model: Model, start: Array, goal: Array, tol: float, weights: Weights, res: float) -> list[Array]:
+def leader_guide_path(
+    model: Model, start: Array, goal: Array, tol: float, weights: Weights, res: float, deadline: Deadline | None = None
+) -> list[Array]:
     """The leader-only shortest grid path from start towards the goal (descending the cost-to-go),
-    or [] when there is none. Used to bias RRT* samples through narrow passages."""
-    h = leader_cost_to_go(model, start, goal, res, tol, weights)
+    or [] when there is none. Used to bias RRT* samples through narrow passages. Raises Stopped
+    (see leader_cost_to_go)."""
+    h = leader_cost_to_go(model, start, goal, res, tol, weights, deadline=deadline)
     cell = (0, 0)
     if cell not in h:
         return []

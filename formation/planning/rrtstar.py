@@ -29,6 +29,7 @@ from formation.planning.common import (
     PlanStats,
     Problem,
     Progress,
+    Stopped,
     Waypoint,
     formation_fits,
     initial_state,
@@ -134,7 +135,12 @@ def plan(
     # already there, further ahead no node can reach in one extension
     guide = np.zeros((0, 2))
     if options.guide_bias > 0:
-        guide = np.array(leader_guide_path(model, start, goal, problem.goal_tolerance, weights, options.guide_resolution)).reshape(-1, 2)
+        try:
+            guide_path = leader_guide_path(model, start, goal, problem.goal_tolerance, weights, options.guide_resolution, deadline)
+        except Stopped as e:
+            why = "planning was cancelled" if e.status == "cancelled" else "the time limit ran out while the guide path was made"
+            return PlanResult(e.status, "rrtstar", why, stats=PlanStats(time_s=deadline.elapsed()))
+        guide = np.array(guide_path).reshape(-1, 2)
     frontier = 0
     ahead = max(1, round(options.eta / options.guide_resolution))
     nodes = [_Node(start, vindex[f0.key], x0, assign_slots(x0, f0.offsets), model.world.clearance(x0), 0.0, -1)]

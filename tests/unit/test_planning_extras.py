@@ -13,7 +13,7 @@ from formation.control import Model
 from formation.costs import edge_cost
 from formation.geometry import Box, World
 from formation.params import ControlParams
-from formation.planning import astar, rrtstar
+from formation.planning import Deadline, astar, rrtstar
 from formation.planning.astar import AStarOptions
 from formation.planning.common import (
     _LAMBDAS,
@@ -298,3 +298,18 @@ def test_rrtstar_enters_the_narrow_passage_for_every_seed():
         r = rrtstar.plan(sc.problem(), dataclasses.replace(sc.planner.rrtstar, seed=seed, stop_at_first=True))
         assert r.status == "ok", (seed, r.message)
         assert r.stats.iterations < 150, (seed, r.stats.iterations)
+
+
+def test_a_time_limit_that_runs_out_while_the_heuristics_grid_is_built_ends_the_plan_there():
+    """A fine grid over the paper's world takes seconds to prepare: the deadline is looked at between
+    the preparation's phases, so the plan ends as a timeout instead of running on to its end."""
+    calls = []
+
+    def clock() -> float:
+        calls.append(None)
+        return 0.0 if len(calls) < 3 else 100.0  # the limit runs out after the first looks
+
+    sc = load("narrow_passage")
+    r = astar.plan(sc.problem(), dataclasses.replace(sc.planner.astar, resolution=0.25), Deadline(1.0, clock))
+    assert r.status == "timeout" and "while the heuristic's grid was built" in r.message
+    assert r.stats.nodes_expanded == 0

@@ -1,3 +1,5 @@
+import re
+
 import pytest
 
 from formation.scenario import ScenarioError, loads
@@ -77,3 +79,18 @@ def test_bad_scenarios_name_the_file_the_field_and_the_reason(patch, where, reas
 def test_invalid_toml_is_reported_with_the_file_name():
     with pytest.raises(ScenarioError, match=r"^broken.toml: not valid TOML"):
         loads("[world\nbounds = 3", "broken.toml")
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "field", "message"),
+    [
+        ("n = 6", "n = 100000", "team.n", "must be at most 1000, got 100000"),
+        ("resolution = 1.0", "resolution = 0.0001", "planner.resolution", "the limit is 4,000,000 cells"),
+    ],
+)
+def test_a_team_or_a_grid_too_large_to_plan_is_refused_with_the_limit_not_an_out_of_memory_error(old, new, field, message):
+    text = (SCENARIOS / "narrow_passage.toml").read_text()
+    assert old in text
+    with pytest.raises(ScenarioError, match=re.escape(message)) as e:
+        loads(text.replace(old, new, 1), "np.toml")
+    assert e.value.where == field
