@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from formation.control import Model
 from formation.geometry import Box, World
@@ -81,6 +82,12 @@ class Scenario:
     @property
     def n(self) -> int:
         return self.library[0].n
+
+    def start_positions(self) -> NDArray[np.float64]:
+        """Where the robots stand when the mission begins (N, 2): the start formation's slots around
+        the leader's start."""
+        f = self.library[[g.name for g in self.library].index(self.start_formation)]
+        return np.asarray(self.start, dtype=float)[None] + f.offsets
 
     def for_team(self, m: int) -> Scenario:
         """The same mission for a team of m <= n agents (followers lost): every library formation

@@ -192,7 +192,8 @@ class Run:
         self.failed_dir = out / self.run_id / "failed-requests"  # the planner keeps what it could not plan
         self.children: list[Child] = []
         self.restarted: list[str] = []
-        self.watch = Watch()
+        # the world starts afresh from the scenario's start, before this launcher sees its first state
+        self.watch = Watch(track=[(0.0, sc.start_positions(), sc.start_formation)])
         self.fleet = args.fleet
         self.viewer = False  # whether the recorder streams to a viewer (start_viewer)
         self._world: World = sc.world

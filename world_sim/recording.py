@@ -60,7 +60,7 @@ SHAPE_COLORS: dict[str, tuple[int, int, int]] = {
     "hexagon": (188, 189, 34),
     "line": (23, 190, 207),
     "column": (255, 127, 14),
-    "wedge": (214, 39, 40),
+    "wedge": (230, 180, 0),  # not the red of the leader in the figures
 }
 _FALLBACK = [(127, 127, 127), (174, 199, 232), (255, 187, 120), (152, 223, 138)]
 

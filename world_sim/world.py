@@ -55,14 +55,22 @@ class SnapshotError(ValueError):
     """A state file that cannot be resumed from (names the file and the reason)."""
 
 
+def _looks_like_text(path: Path) -> bool:
+    """Does the file start like text (TOML, JSON, ...) rather than a msgpack snapshot (a binary map)?"""
+    try:
+        head = path.read_bytes()[:256].decode("utf-8", errors="strict")
+    except (OSError, UnicodeDecodeError):
+        return False
+    return bool(head.strip()) and all(c.isprintable() or c in "\t\r\n" for c in head)
+
+
 class WorldSim:
     def __init__(self, bus: Bus, sc: Scenario, opts: WorldOptions) -> None:
         if not (opts.rate_hz > 0 and opts.speed > 0):
             raise ValueError("rate and speed must be > 0")
         self.bus, self.sc, self.opts = bus, sc, opts
         self.dt = 1.0 / opts.rate_hz
-        start = sc.library[[f.name for f in sc.library].index(sc.start_formation)]
-        self.x = np.asarray(sc.start, dtype=float)[None] + start.offsets
+        self.x = sc.start_positions()
         self.vel = np.zeros_like(self.x)
         self.n = self.x.shape[0]
         self.t, self.tick = 0.0, 0
@@ -118,6 +126,10 @@ class WorldSim:
 
     def _resume(self, path: Path) -> None:
         def bad(reason: str) -> SnapshotError:
+            if _looks_like_text(path):  # a scenario or a config file given by mistake: not one to delete
+                return SnapshotError(
+                    f"state file {path}: {reason}; it looks like a text file, not a snapshot: give --state a path the world may write"
+                )
             return SnapshotError(f"state file {path}: {reason}; delete it to start the scenario afresh")
 
         try:

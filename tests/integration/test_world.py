@@ -13,7 +13,7 @@ import pytest
 
 from protocol.codec import encode
 from protocol.messages import Obstacle, ObstacleSet, VelocityCommand, WorldEvent, WorldState
-from tests.conftest import load
+from tests.conftest import SCENARIOS, load
 from tests.integration.conftest import client
 from world_sim.world import WorldOptions, WorldSim
 
@@ -198,3 +198,7 @@ def test_a_state_file_of_another_scenario_or_garbage_is_refused_with_the_reason(
         WorldSim(bus, load("narrow_passage"), WorldOptions(state_file=other)).save_snapshot()
         with pytest.raises(SnapshotError, match=r"scenario 'narrow_passage' with 6 agents, this world runs 'open_field' with 3"):
             WorldSim(bus, sc, WorldOptions(state_file=other))
+        toml = tmp_path / "open_field.toml"  # a scenario given as the state file: not one to delete
+        toml.write_text((SCENARIOS / "open_field.toml").read_text())
+        with pytest.raises(SnapshotError, match=r"looks like a text file, not a snapshot: give --state a path the world may write"):
+            WorldSim(bus, sc, WorldOptions(state_file=toml))

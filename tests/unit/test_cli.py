@@ -2,12 +2,13 @@
 
 import io
 
+import numpy as np
 import pytest
 import rerun.chunk
 
 from launcher import plan_cmd
 from launcher.cli import build_parser
-from tests.conftest import SCENARIOS
+from tests.conftest import SCENARIOS, load
 
 
 def plan(*args):
@@ -209,3 +210,15 @@ def test_zenoh_errors_lose_their_rust_source_locations():
 
     raw = "Json5Err(bad) at /root/.cargo/git/checkouts/zenoh-cc237f2570fab813/3a7a2b4/commons/zenoh-config/src/lib.rs:388."
     assert zenoh_message(RuntimeError(raw)) == "Json5Err(bad)."
+
+
+def test_the_run_figures_track_begins_where_the_world_starts_the_team_not_at_the_first_state_seen(tmp_path):
+    from launcher.cli import build_parser
+    from launcher.run_cmd import Run
+
+    path = str(SCENARIOS / "narrow_passage.toml")
+    sc = load("narrow_passage")
+    run = Run(build_parser().parse_args(["run", path, "--out", str(tmp_path)]), sc, path)
+    t, x, shape = run.watch.track[0]
+    circle = next(f for f in sc.library if f.name == sc.start_formation)
+    assert (t, shape) == (0.0, "circle") and np.allclose(x, np.array([4.0, 20.0]) + circle.offsets)
