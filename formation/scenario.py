@@ -297,8 +297,9 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
 
     st = r.table(doc, "safety", "", {"r_c", "d_s", "d_c", "r_s", "o_s"})
     d = Safety()
+    values = {k: r.num(st, k, "safety.", getattr(d, k), lo=0, lo_open=True) for k in ("r_c", "d_s", "d_c", "r_s", "o_s")}
     try:
-        safety = Safety(**{k: r.num(st, k, "safety.", getattr(d, k), lo=0, lo_open=True) for k in ("r_c", "d_s", "d_c", "r_s", "o_s")})
+        safety = Safety(**values)
     except ValueError as e:
         raise r.fail("safety", str(e)) from None
     wraw = r.table(doc, "weights", "", {"formation", "obstacle", "switch", "length"})

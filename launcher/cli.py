@@ -83,11 +83,16 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--followers", type=int, default=32, metavar="N", help="certificates follower-1..N are known (default 32)")
 
     add_role_parsers(sub)
+    for level in (sub, obs):  # the nested level's defaults are applied after its parent's
+        for q in level.choices.values():
+            q.set_defaults(_parser=q)  # `main` reports unknown arguments with this one's usage
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args, unknown = build_parser().parse_known_args(argv)
+    if unknown:
+        args._parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     if args.command == "plan":
         if args.time_limit is not None and not args.time_limit > 0:
             print("error: --time-limit must be > 0", file=sys.stderr)

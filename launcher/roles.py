@@ -181,7 +181,11 @@ def run_role(args: argparse.Namespace) -> int:
         sc = _scenario(args) if role not in ("router", "planner") else None
         lockstep = role == "world" and (args.lockstep or _env_flag("FORMATION_LOCKSTEP"))
         if role == "follower" and sc is not None and not 1 <= ident < sc.n:
+            if ident == 0:
+                raise ValueError(f"a follower needs its agent id: pass --id K (1..{sc.n - 1} for scenario {sc.name!r}) or set FORMATION_ID")
             raise ValueError(f"--id must be in 1..{sc.n - 1} for scenario {sc.name!r} (N = {sc.n}), got {ident}")
+        if role == "planner" and args.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {args.workers}")
     except (ScenarioError, ValueError) as e:
         print(f"formation {role}: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -232,7 +236,7 @@ def _role_main(args: argparse.Namespace, role: str, ident: int, bus: Bus, sc: Sc
         from planner_service import service
 
         keep = Path(args.keep_failed) if args.keep_failed else None
-        return lambda: service.run(bus, max(1, args.workers), keep)
+        return lambda: service.run(bus, args.workers, keep)
     assert sc is not None
     if role == "world":
         from world_sim import world

@@ -222,3 +222,19 @@ def test_the_run_figures_track_begins_where_the_world_starts_the_team_not_at_the
     t, x, shape = run.watch.track[0]
     circle = next(f for f in sc.library if f.name == sc.start_formation)
     assert (t, shape) == (0.0, "circle") and np.allclose(x, np.array([4.0, 20.0]) + circle.offsets)
+
+
+@pytest.mark.parametrize(
+    ("argv", "usage"),
+    [
+        (["plan", "x.toml", "--bogus"], "usage: formation plan"),
+        (["obstacle", "add", "x", "--center", "1", "2", "--bogus"], "usage: formation obstacle add"),
+    ],
+)
+def test_an_unknown_flag_is_reported_with_the_subcommands_own_usage(capsys, argv, usage):
+    from launcher.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.startswith(usage) and "unrecognized arguments: --bogus" in err
