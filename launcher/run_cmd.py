@@ -94,11 +94,12 @@ def start_viewer(rrd: Path, port: int = VIEWER_PORT) -> tuple[bool, str]:
     return False, f"no Rerun viewer: {why}; {later}, or start `rerun` first (it listens on port {port})"
 
 
-def _join(run: Run, budget_s: float) -> Bus | None:
+def _join(run: Run, budget_s: float, stopping: threading.Event) -> Bus | None:
     """The launcher's own session, once the router takes connections; None after saying why not:
-    a child that exited (the router, say, whose port is taken) is reported as soon as it exits."""
+    a child that exited (the router, say, whose port is taken) is reported as soon as it exits;
+    None at once on Ctrl-C."""
     end = time.monotonic() + budget_s
-    while True:
+    while not stopping.is_set():
         left = end - time.monotonic()
         try:
             return Bus(BusOptions(connect=(run.endpoint,), fleet=run.fleet, connect_timeout_s=max(0.5, min(JOIN_ATTEMPT_S, left))), "tool")
@@ -110,6 +111,7 @@ def _join(run: Run, budget_s: float) -> Bus | None:
             if time.monotonic() >= end:
                 print(f"error: the router at {run.endpoint} took no connection within {budget_s:g} s ({e})", file=sys.stderr)
                 return None
+    return None
 
 
 def _new_run_dir(out: Path, base: str) -> str:
@@ -402,9 +404,9 @@ def main(args: argparse.Namespace) -> int:
     outcome, code = "interrupted", EXIT_FAIL
     try:
         run.start()
-        bus = _join(run, min(ROUTER_WAIT_S, args.timeout))
+        bus = _join(run, min(ROUTER_WAIT_S, args.timeout), stopping)
         if bus is None:
-            return EXIT_FAIL
+            return EXIT_INTERRUPTED if stopping.is_set() else EXIT_FAIL
         with bus:
             run.attach(bus)
             outcome, code = _supervise(run, bus, stopping, t0)

@@ -184,3 +184,22 @@ def test_a_bad_scenario_is_refused_before_anything_starts(tmp_path):
     )
     assert p.returncode == 2 and "team.n" in p.stderr and str(bad) in p.stderr
     assert not any(tmp_path.glob("*/logs"))  # no process was started
+
+
+@pytest.mark.timeout(90)
+def test_a_router_that_cannot_listen_ends_the_run_with_its_reason(tmp_path):
+    import socket
+
+    with socket.socket() as taken:  # another program holds the endpoint's port
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        # the last --endpoint wins over the harness's own free port
+        run = RunProcess("open_field", tmp_path, "-q", "--endpoint", f"tcp/127.0.0.1:{port}", timeout=60)
+        try:
+            assert run.wait(80) == 1
+            out = run.output()
+            assert "router exited with code 1 before the bus was up" in out and "Address already in use" in out, out[-1500:]
+            assert "is another router or program on that port?" in out
+        finally:
+            run.stop()
