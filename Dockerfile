@@ -6,8 +6,8 @@
 #   docker run --rm formation-nav --help
 #   docker run --rm -e FORMATION_CONNECT=tcp/<router-host>:7447 formation-nav planner
 #
-# The role is the command (docker-compose.yml gives it per service); every flag can also come from
-# a FORMATION_* environment variable (see launcher/roles.py). The Zenoh router of a deployment is
+# The role is the command (docker-compose.yml gives it per service); every flag but -v (and the
+# recorder's --viewer) can also come from a FORMATION_* environment variable (see launcher/roles.py). The Zenoh router of a deployment is
 # the official eclipse/zenoh image (see docker-compose.yml); `formation router` exists for local use.
 
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm

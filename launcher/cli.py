@@ -7,6 +7,7 @@ import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from launcher import tool
     from launcher.roles import add_role_parsers
     from protocol.config import add_bus_arguments
 
@@ -62,11 +63,11 @@ def build_parser() -> argparse.ArgumentParser:
     rm.add_argument("id")
     ls = obs.add_parser("list", help="list the obstacles of a running world")
     for q in (add, rm, ls):
-        add_bus_arguments(q)
+        add_bus_arguments(q, tool.CONNECT_TIMEOUT_S)
         q.add_argument("--wait", type=float, default=5.0, metavar="S", help="wait up to S seconds for the world to confirm (default 5)")
 
     he = sub.add_parser("health", help="list the processes of a running system and the messages each refused")
-    add_bus_arguments(he)
+    add_bus_arguments(he, tool.CONNECT_TIMEOUT_S)
     he.add_argument("--wait", type=float, default=2.0, metavar="S", help="collect answers for S seconds (default 2)")
 
     sc = sub.add_parser(

@@ -1,4 +1,4 @@
-"""`formation health`: every process of a running system, how long it has run and what it refused."""
+"""`formation health`: every role process of a running system, how long it has run and what it refused."""
 
 from __future__ import annotations
 
@@ -25,6 +25,18 @@ def collect(bus: Bus, timeout_s: float) -> list[Health]:
     return sorted(out, key=lambda h: (h.role, h.id.zfill(6)))
 
 
+def report(got: list[Health], fleet: str) -> list[str]:
+    """The lines `formation health` prints: one per process, then what it dropped and skipped, per key."""
+    lines = [f"{len(got)} processes of fleet {fleet!r}:"]
+    for h in got:
+        state = "ready" if h.ready else "starting"
+        counts = f"dropped {sum(h.dropped.values()):<5} skipped {sum(h.skipped.values())}"
+        lines.append(f"  {h.role:<9} {h.id:>3}  {state:<8} pid {h.pid:<7} up {h.uptime_s:8.1f} s  {counts}")
+        lines += [f"      dropped {n:>6} on {key}" for key, n in sorted(h.dropped.items())]
+        lines += [f"      skipped {n:>6} on {key}" for key, n in sorted(h.skipped.items())]
+    return lines
+
+
 def main(args: argparse.Namespace) -> int:
     opts = tool.options(args, "health")
     if opts is None:
@@ -40,11 +52,5 @@ def main(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    print(f"{len(got)} processes of fleet {opts.fleet!r}:")
-    for h in got:
-        state = "ready" if h.ready else "starting"
-        counts = f"dropped {sum(h.dropped.values()):<5} skipped {sum(h.skipped.values())}"
-        print(f"  {h.role:<9} {h.id:>3}  {state:<8} pid {h.pid:<7} up {h.uptime_s:8.1f} s  {counts}")
-        for key, n in sorted(h.dropped.items()):
-            print(f"      dropped {n:>6} on {key}")
+    print("\n".join(report(got, opts.fleet)))
     return 0

@@ -226,7 +226,9 @@ def _role_main(args: argparse.Namespace, role: str, ident: int, bus: Bus, sc: Sc
     if role == "router":
 
         def router() -> int:
-            logging.getLogger("formation.router").info("router listening on %s", ", ".join(bus.opts.listen))
+            logging.getLogger("formation.router").info(
+                "router listening on %s", ", ".join(bus.opts.listen) or f"the endpoints of {bus.opts.config_file}"
+            )
             bus.mark_ready()
             bus.stop.wait()
             return EXIT_OK

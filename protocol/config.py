@@ -92,8 +92,9 @@ def _split(v: str | None) -> tuple[str, ...]:
     return tuple(e.strip() for e in (v or "").split(",") if e.strip())
 
 
-def add_bus_arguments(p: argparse.ArgumentParser) -> None:
-    """The flags every role takes (PROTOCOL.md), each readable from an environment variable."""
+def add_bus_arguments(p: argparse.ArgumentParser, default_timeout_s: float = 30.0) -> None:
+    """The flags every role takes (PROTOCOL.md), each readable from an environment variable;
+    default_timeout_s: what `bus_options` is given for --connect-timeout (shown in the help)."""
     g = p.add_argument_group("bus (each flag also from the environment variable shown)")
     g.add_argument(
         "-e",
@@ -113,7 +114,7 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
         "--connect-timeout",
         type=float,
         metavar="S",
-        help=f"give up reaching the router after S seconds (default 30) [{ENV['connect_timeout']}]",
+        help=f"give up reaching the router after S seconds (default {default_timeout_s:g}) [{ENV['connect_timeout']}]",
     )
 
 

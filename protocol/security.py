@@ -50,7 +50,8 @@ def role_access(max_followers: int) -> dict[str, Access]:
             serve=(f"{P}/leader/reference",),
             ask=(f"{P}/world/obstacle_set", f"{P}/planner/plan"),
         ),
-        "recorder": Access(subscribe=(f"{P}/**",)),
+        # it asks for the obstacle set and the reference it joined too late for (Bus.ask)
+        "recorder": Access(subscribe=(f"{P}/**",), ask=(f"{P}/world/obstacle_set", f"{P}/leader/reference")),
         "tool": Access(
             publish=(f"{P}/world/obstacles/*",),
             subscribe=(f"{P}/**",),

@@ -21,7 +21,7 @@ from launcher.health_cmd import collect
 from launcher.run_cmd import free_port
 from protocol.bus import Bus, BusError
 from protocol.config import BusOptions, zenoh_config
-from protocol.messages import AgentState, Obstacle, Reference, RefWaypoint, VelocityCommand, WorldState
+from protocol.messages import AgentState, Obstacle, ObstacleSet, Reference, RefWaypoint, VelocityCommand, WorldState
 from protocol.security import access_control, router_config
 from tests.e2e.harness import ROOT
 from tests.faults.certs import CA
@@ -96,6 +96,11 @@ def test_only_certified_roles_join_and_no_role_can_fake_another(tmp_path: Path) 
             # a barrier: a message the liar may send (its own command) arrives after the ones it may not
             liar.put(k.cmd(2), VelocityCommand(2, 0, (0.0, 0.0), "barrier"))
             obs.wait_for(lambda s: (2, "barrier") in s.cmd_plan_ids, 10, "the liar's own command")
+
+        # the recorder may ask for what it joined too late for: the obstacle set and the reference
+        with _client(fleet, secure.files("recorder"), timeout_s=10.0) as late:
+            assert late.get_one(k.obstacle_set, ObstacleSet, timeout_s=5.0) is not None, "the recorder's get of the obstacle set"
+            assert late.get_one(k.reference, Reference, timeout_s=5.0) is not None, "the recorder's get of the reference"
 
         assert not asked and not served.is_set(), "a follower's queryable was asked for plans"
         assert "fake-plan" not in {r.plan_id for r in obs.seen.references}

@@ -238,3 +238,13 @@ def test_an_unknown_flag_is_reported_with_the_subcommands_own_usage(capsys, argv
         main(argv)
     err = capsys.readouterr().err
     assert e.value.code == 2 and err.startswith(usage) and "unrecognized arguments: --bogus" in err
+
+
+def test_health_reports_what_each_process_dropped_and_skipped_per_key():
+    from launcher.health_cmd import report
+    from protocol.messages import Health
+
+    h = Health("follower", "2", 4242, 12.5, {"k/cmd": 3}, {"k/state": 40, "k/status": 2}, True)
+    lines = report([h], "f")
+    assert lines[0] == "1 processes of fleet 'f':" and "pid 4242" in lines[1] and "dropped 3     skipped 42" in lines[1]
+    assert lines[2:] == ["      dropped      3 on k/cmd", "      skipped     40 on k/state", "      skipped      2 on k/status"]
