@@ -91,9 +91,13 @@ def rebatched(inputs: list[tuple[Any, ...]], size: int, out: list[Any] | None = 
                 out.append(new)
         return time.perf_counter() - t
     model = inputs[0][2]
+    assert all(i[2] is model for i in inputs), "the kept steps are of one model"
     xs = np.concatenate([i[0] for i in inputs])
     taus = np.concatenate([i[1] for i in inputs])
-    fars = None if any(i[3] is None for i in inputs) else np.concatenate([i[3] for i in inputs])
+    # no far mask measures every robot, as an all-False one does
+    fars = None
+    if any(i[3] is not None for i in inputs):
+        fars = np.concatenate([np.zeros(i[0].shape[:-1], dtype=bool) if i[3] is None else i[3] for i in inputs])
     t = time.perf_counter()
     for a in range(0, xs.shape[0], size):
         new = prediction.step_checked(xs[a : a + size], taus[a : a + size], model, None if fars is None else fars[a : a + size])[0]
@@ -107,13 +111,17 @@ def print_floor(problem: Any, opts: Any) -> None:
     inputs: list[tuple[Any, ...]] = []
     with kept_steps(inputs):
         astar.plan(problem, opts, deadline(600))
+    if not inputs:
+        print("steps of one plan: none (every edge was answered without the controller)")
+        return
     edge_steps = sum(i[0].shape[0] for i in inputs)
     as_run = statistics.median(rebatched(inputs, 0) for _ in range(3))
     print(f"steps of one plan: {len(inputs)} calls, {edge_steps} edge-steps ({edge_steps / max(len(inputs), 1):.1f} edges per call)")
     print(f"   as they ran: {as_run:.3f} s ({1e3 * as_run / max(edge_steps, 1):.3f} ms per edge-step)")
     for size in REBATCH:
         t = statistics.median(rebatched(inputs, size) for _ in range(3))
-        print(f"   re-batched by {size}: {t:.3f} s ({1e3 * t / max(edge_steps, 1):.3f} ms per edge-step, {t / as_run:.2f} of as run)")
+        share = t / max(as_run, 1e-12)
+        print(f"   re-batched by {size}: {t:.3f} s ({1e3 * t / max(edge_steps, 1):.3f} ms per edge-step, {share:.2f} of as run)")
 
 
 def main(argv: list[str] | None = None) -> int:

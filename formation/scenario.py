@@ -427,6 +427,14 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
         )
     except ValueError as e:
         raise r.fail("planner", str(e)) from None
+    rr = planner.rrtstar
+    guide_cells = grid_cells(bounds, rr.guide_resolution)
+    if rr.guide_bias > 0 and guide_cells > MAX_GRID_CELLS:
+        raise r.fail(
+            "planner.rrtstar.guide_resolution",
+            f"{rr.guide_resolution} m gives a {guide_cells:,.0f}-cell guide grid over the world's bounds;"
+            f" the limit is {MAX_GRID_CELLS:,} cells",
+        )
     return Scenario(
         name,
         description,

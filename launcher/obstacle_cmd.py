@@ -43,6 +43,7 @@ def main(args: argparse.Namespace) -> int:
         bus.subscribe(bus.keys.obstacle_set, ObstacleSet, lambda _k, m: sets.put(m))
         bus.subscribe(bus.keys.events, WorldEvent, lambda _k, m: events.put(m))
         t0 = time.monotonic()
+        deadline = t0 + args.wait  # for the whole command: the world's answer and its confirmation
         cur = bus.get_one(bus.keys.obstacle_set, ObstacleSet, timeout_s=args.wait)
         if cur is None:
             took = time.monotonic() - t0
@@ -64,18 +65,14 @@ def main(args: argparse.Namespace) -> int:
         else:
             bus.delete(bus.keys.obstacle(args.id))
 
-        def done(s: ObstacleSet) -> bool:
-            present = any(o.id == args.id for o in s.obstacles)
-            return s.revision > cur.revision and (present if args.action == "add" else not present)
-
-        deadline = time.monotonic() + args.wait
         while (left := deadline - time.monotonic()) > 0:
             try:
                 got = sets.get(timeout=left)
             except queue.Empty:
                 break
-            if done(got):
-                verb = "removed" if args.action == "remove" else "moved" if args.id in known else "added"
+            if confirms(cur, got, args.id, args.action):
+                moved = args.id in known and got.epoch == cur.epoch
+                verb = "removed" if args.action == "remove" else "moved" if moved else "added"
                 print(f"obstacle {args.id!r} {verb}: the world is at revision {got.revision} with {len(got.obstacles)} obstacles")
                 if args.action == "add":
                     _warn_overlap(events, args.id, got.revision)
@@ -85,6 +82,15 @@ def main(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
+
+
+def confirms(before: ObstacleSet, s: ObstacleSet, oid: str, action: str) -> bool:
+    """Does the world's set s confirm the change (add: oid is there; remove: it is gone), made after
+    the world sent `before`? A world started afresh meanwhile counts its revisions again (a new
+    epoch), so any set of another epoch is newer."""
+    newer = s.epoch != before.epoch or s.revision > before.revision
+    present = any(o.id == oid for o in s.obstacles)
+    return newer and (present if action == "add" else not present)
 
 
 OVERLAP_WAIT_S = 1.0  # for the world's event of the change, which follows its obstacle set
@@ -99,7 +105,7 @@ def _warn_overlap(events: queue.Queue[WorldEvent], oid: str, revision: int) -> N
             ev = events.get(timeout=left)
         except queue.Empty:
             return
-        if ev.kind == "obstacle_added" and ev.detail.startswith(tag):
+        if ev.kind == "obstacle_added" and (ev.detail == tag or ev.detail.startswith(tag + ";")):
             if ev.agents:
                 print(f"warning: the obstacle overlaps robots {list(ev.agents)}: the world counts them in collision", file=sys.stderr)
             return

@@ -193,8 +193,8 @@ def main(args: object, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> in
         return EXIT_BAD_INPUT
     if not a.no_files:  # type: ignore[attr-defined]
         try:  # before planning: a path that cannot be written must not cost the plan
-            check_writable(png, "--png")
-            check_writable(rrd, "--rrd")
+            check_writable(png, "--png" if a.png else "--out")  # type: ignore[attr-defined]
+            check_writable(rrd, "--rrd" if a.rrd else "--out")  # type: ignore[attr-defined]
         except ValueError as e:
             err.write(f"error: {e}\n")
             return EXIT_BAD_INPUT

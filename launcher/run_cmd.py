@@ -29,16 +29,15 @@ from formation.control import min_pair_distance
 from formation.geometry import World
 from formation.mission import obstacles_on_robots
 from formation.scenario import Scenario, ScenarioError
-from launcher.tool import check_writable
+from launcher.tool import check_folder, check_writable
 from protocol.bus import Bus, BusError
 from protocol.config import DEFAULT_ENDPOINT, BusOptions, check_endpoint
 from protocol.convert import reference_arrays, to_box
 from protocol.keys import check_chunk
 from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState
-from world_sim.recording import APP_ID, VIEWER_PORT, no_display, viewer_listening
 
 EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT = 0, 1, 2
-EXIT_INTERRUPTED = 130  # Ctrl-C (or SIGTERM), as shells report a command ended by SIGINT
+EXIT_SIGNAL_BASE = 128  # Ctrl-C exits 130 and SIGTERM 143, as shells report a command ended by them
 ROUTER_WAIT_S = 30.0  # for the router child to take connections (at most --timeout)
 JOIN_ATTEMPT_S = 2.0  # one connection attempt: between two, the launcher looks whether a child died
 VIEWER_START_S = 8.0  # for a spawned Rerun viewer to listen
@@ -72,9 +71,12 @@ def choose_endpoint(requested: str | None) -> tuple[str, str]:
     return ep, f"port 7447 is taken; using {ep}"
 
 
-def start_viewer(rrd: Path, port: int = VIEWER_PORT) -> tuple[bool, str]:
+def start_viewer(rrd: Path, port: int | None = None) -> tuple[bool, str]:
     """(whether the recorder should stream to a viewer, what to tell the user): a viewer already
-    listening on 127.0.0.1:port is used; else one is spawned where a window can open."""
+    listening on 127.0.0.1:port (default 9876) is used; else one is spawned where a window can open."""
+    from world_sim.recording import APP_ID, VIEWER_PORT, no_display, viewer_listening  # (imports rerun)
+
+    port = VIEWER_PORT if port is None else port
     if viewer_listening(port):
         return True, f"streaming the run to the Rerun viewer on 127.0.0.1:{port}"
     later = f"recording to {rrd} only; open it afterwards with `rerun {rrd}`"
@@ -84,7 +86,10 @@ def start_viewer(rrd: Path, port: int = VIEWER_PORT) -> tuple[bool, str]:
             import rerun as rr
 
             # spawn() needs an enabled recording to act on (without one it does nothing); it waits for the port
-            rr.spawn(port=port, connect=False, recording=rr.RecordingStream(APP_ID))
+            # the viewer next to this interpreter (the venv's), even when the venv is not on PATH
+            here = Path(sys.executable).with_name("rerun")
+            exe = str(here) if here.exists() else None
+            rr.spawn(port=port, connect=False, recording=rr.RecordingStream(APP_ID), executable_path=exe)
         except Exception as e:
             why = f"it did not start: {e}"
         else:
@@ -387,33 +392,40 @@ def main(args: argparse.Namespace) -> int:
         for flag in ("rrd", "png"):  # before anything starts: not after the run
             if getattr(args, flag):
                 check_writable(getattr(args, flag), f"--{flag}")
+        check_folder(args.out, "--out")
     except (ScenarioError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    run = Run(args, sc, args.scenario)
-    if args.viewer:
-        run.viewer, note = start_viewer(run.rrd)
-        print(note, file=sys.stderr)
-    t0 = time.monotonic()
     stopping = threading.Event()
+    caught: list[int] = []  # the signals that came: the exit code is 128 + the first one's number
 
     def on_signal(signum: int, frame: object) -> None:
+        caught.append(signum)
         stopping.set()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     outcome, code = "interrupted", EXIT_FAIL
+    run = Run(args, sc, args.scenario)
+    t0 = time.monotonic()
     try:
-        run.start()
-        bus = _join(run, min(ROUTER_WAIT_S, args.timeout), stopping)
-        if bus is None:
-            return EXIT_INTERRUPTED if stopping.is_set() else EXIT_FAIL
-        with bus:
-            run.attach(bus)
-            outcome, code = _supervise(run, bus, stopping, t0)
+        if args.viewer:  # (up to 14 s where a display is set but no window opens)
+            run.viewer, note = start_viewer(run.rrd)
+            print(note, file=sys.stderr)
+        if not stopping.is_set():
+            run.start()
+            bus = _join(run, min(ROUTER_WAIT_S, args.timeout), stopping)
+            if bus is not None:
+                with bus:
+                    run.attach(bus)
+                    outcome, code = _supervise(run, bus, stopping, t0)
+            elif not stopping.is_set():
+                return EXIT_FAIL
     finally:
         run.teardown()
         for s, h in old.items():
             signal.signal(s, h)
+    if caught:
+        outcome, code = f"interrupted ({signal.Signals(caught[0]).name})", EXIT_SIGNAL_BASE + caught[0]
     print(_summary(run, outcome, time.monotonic() - t0))
     if args.png and run.watch.plans:
         from launcher.figure import run_figure
@@ -456,7 +468,7 @@ def _supervise(run: Run, bus: Bus, stopping: threading.Event, t0: float) -> tupl
             if ref is not None and not any(r.plan_id == ref.plan_id for r in w.plans):
                 w.plans.append(ref)
         if stopping.is_set():
-            return "interrupted (Ctrl-C)", EXIT_INTERRUPTED
+            return "interrupted", EXIT_FAIL  # main says by which signal
         dead = run.dead_child()
         if dead is not None and args.restart and dead.restarts < MAX_RESTARTS:
             print(

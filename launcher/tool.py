@@ -34,14 +34,31 @@ def connect(opts: BusOptions, prog: str) -> Bus | None:
 
 def check_writable(path: str | Path, flag: str) -> Path:
     """A file the command will write at the end of its work, checked before the work starts: not a
-    folder, and its folder exists (made if missing) and takes a new file. Raises ValueError naming
-    the flag and the reason."""
+    folder; if it exists, it opens for writing (without being changed); else its folder exists
+    (made if missing) and takes a new file. Raises ValueError naming the flag and the reason."""
     p = Path(path)
     if p.is_dir():
         raise ValueError(f"{flag} {p}: is a folder, not a file")
     try:
-        p.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=p.parent, prefix=".write-check-"):
+        if p.exists():
+            with open(p, "ab"):  # append mode: opened for writing, nothing changed
+                pass
+        else:
+            p.parent.mkdir(parents=True, exist_ok=True)
+            with tempfile.NamedTemporaryFile(dir=p.parent, prefix=".write-check-"):
+                pass
+    except OSError as e:
+        raise ValueError(f"{flag} {p}: cannot write there ({e.strerror or e})") from None
+    return p
+
+
+def check_folder(path: str | Path, flag: str) -> Path:
+    """A folder the command will write into: made if missing, and it takes a new file. Raises
+    ValueError naming the flag and the reason."""
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=p, prefix=".write-check-"):
             pass
     except OSError as e:
         raise ValueError(f"{flag} {p}: cannot write there ({e.strerror or e})") from None

@@ -179,7 +179,7 @@ def zenoh_config(opts: BusOptions) -> Any:
         conf = zenoh.Config()
     try:
         return _fill(conf, opts)
-    except Exception as e:  # zenoh's own error type, e.g. an endpoint it cannot parse
+    except zenoh.ZError as e:  # e.g. an endpoint it cannot parse
         raise ValueError(f"zenoh refuses the configuration: {zenoh_message(e)}") from None
 
 

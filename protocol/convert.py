@@ -172,6 +172,14 @@ def problem_from_request(req: PlanRequest) -> tuple[Problem, AStarOptions | RRTS
         )
     except (TypeError, ValueError) as e:
         raise RequestError("invalid_request", str(e)) from None
+    if isinstance(opts, RRTStarOptions) and opts.guide_bias > 0:
+        guide = grid_cells(((x0, y0), (x1, y1)), opts.guide_resolution)
+        if guide > MAX_GRID_CELLS:
+            raise RequestError(
+                "invalid_request",
+                f"guide_resolution {opts.guide_resolution} m gives a {guide:,.0f}-cell guide grid over these bounds;"
+                f" the limit is {MAX_GRID_CELLS:,} cells",
+            )
     return problem, opts
 
 

@@ -58,9 +58,16 @@ class SnapshotError(ValueError):
 def _looks_like_text(path: Path) -> bool:
     """Does the file start like text (TOML, JSON, ...) rather than a msgpack snapshot (a binary map)?"""
     try:
-        head = path.read_bytes()[:256].decode("utf-8", errors="strict")
-    except (OSError, UnicodeDecodeError):
+        with open(path, "rb") as f:
+            raw = f.read(256)
+    except OSError:
         return False
+    try:
+        head = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        if e.start < len(raw) - 3:  # not a character cut at the end of what was read: binary
+            return False
+        head = raw[: e.start].decode("utf-8")
     return bool(head.strip()) and all(c.isprintable() or c in "\t\r\n" for c in head)
 
 

@@ -42,4 +42,22 @@ def test_a_bad_obstacle_id_is_refused_before_anything_is_sent(capsys):
 
 def test_no_world_answering_is_said_without_waiting_for_the_whole_wait(router, fleet, capsys):
     assert main(_cli(router, fleet, "list")) == 1
-    assert "no world answered on fleet" in capsys.readouterr().err
+    assert f"no world answered on fleet {fleet!r} (no world is answering)" in capsys.readouterr().err
+
+
+def test_a_change_is_confirmed_by_a_newer_set_or_by_a_world_started_afresh_meanwhile():
+    from launcher.obstacle_cmd import confirms
+    from protocol.messages import Obstacle, ObstacleSet
+
+    rock = Obstacle("rock", (1.0, 1.0, 1.0), (1.0, 1.0, 2.0))
+    b = ((0.0, 0.0), (10.0, 10.0))
+
+    def at(revision: int, obstacles: tuple, epoch: int = 1) -> ObstacleSet:
+        return ObstacleSet(revision, obstacles, b, epoch)
+
+    before = at(5, ())
+    assert not confirms(before, at(5, (rock,)), "rock", "add")  # not newer
+    assert confirms(before, at(6, (rock,)), "rock", "add")
+    assert confirms(before, at(1, (rock,), epoch=2), "rock", "add")  # the world restarted, counting from 0
+    assert not confirms(before, at(7, (rock,)), "rock", "remove")
+    assert confirms(at(5, (rock,)), at(6, ()), "rock", "remove")

@@ -248,3 +248,31 @@ def test_health_reports_what_each_process_dropped_and_skipped_per_key():
     lines = report([h], "f")
     assert lines[0] == "1 processes of fleet 'f':" and "pid 4242" in lines[1] and "dropped 3     skipped 42" in lines[1]
     assert lines[2:] == ["      dropped      3 on k/cmd", "      skipped     40 on k/state", "      skipped      2 on k/status"]
+
+
+def test_an_existing_output_file_is_opened_for_writing_unchanged_and_an_unusable_out_folder_is_refused(tmp_path, capsys):
+    from launcher.cli import main
+    from launcher.tool import check_writable
+
+    old = tmp_path / "old.png"
+    old.write_bytes(b"keep me")
+    assert check_writable(old, "--png") == old and old.read_bytes() == b"keep me"
+    assert not list(tmp_path.glob(".write-check-*"))  # no stray file left
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    assert main(["run", str(SCENARIOS / "open_field.toml"), "--out", str(afile / "runs")]) == 2
+    assert f"--out {afile / 'runs'}: cannot write there" in capsys.readouterr().err
+
+
+def test_a_text_file_is_told_from_a_snapshot_even_when_a_character_is_cut_at_the_end_of_the_look(tmp_path):
+    import msgpack
+
+    from world_sim.world import _looks_like_text
+
+    toml = tmp_path / "s.toml"
+    toml.write_bytes(b"# " + b"x" * 252 + "é = 1\n".encode())  # 'é' spans bytes 254 and 255 (the look ends at 256)
+    cut = tmp_path / "cut.toml"
+    cut.write_bytes(b"# " + b"x" * 253 + "é = 1\n".encode())  # 'é' spans bytes 255 and 256: cut by the look
+    snap = tmp_path / "w.msgpack"
+    snap.write_bytes(msgpack.packb({"state": {"t": 1.5, "x": [0.25, 1.0]}, "scenario": "s"}, use_bin_type=True))
+    assert _looks_like_text(toml) and _looks_like_text(cut) and not _looks_like_text(snap)

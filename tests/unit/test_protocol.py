@@ -280,6 +280,10 @@ def test_unusable_requests_are_refused_with_a_reason():
     raw["resolution"] = 0.001
     with pytest.raises(RequestError, match=f"{MAX_GRID_CELLS:,}"):
         problem_from_request(PlanRequest.from_wire(raw))
+    raw = plan_request(sc, "r", (), sc.start, None, algorithm="rrtstar").to_wire()  # RRT*'s guide grid
+    raw["planner_options"]["guide_resolution"] = 0.001
+    with pytest.raises(RequestError, match=f"guide grid over these bounds; the limit is {MAX_GRID_CELLS:,}"):
+        problem_from_request(PlanRequest.from_wire(raw))
     raw = req.to_wire()
     raw["followers"] = [[0.0, 0.0]]
     with pytest.raises(DecodeError, match="followers"):

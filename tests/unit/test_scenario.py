@@ -86,6 +86,7 @@ def test_invalid_toml_is_reported_with_the_file_name():
     [
         ("n = 6", "n = 100000", "team.n", "must be at most 1000, got 100000"),
         ("resolution = 1.0", "resolution = 0.0001", "planner.resolution", "the limit is 4,000,000 cells"),
+        ("eta = 2.0", "eta = 2.0\nguide_resolution = 0.001", "planner.rrtstar.guide_resolution", "cell guide grid"),
     ],
 )
 def test_a_team_or_a_grid_too_large_to_plan_is_refused_with_the_limit_not_an_out_of_memory_error(old, new, field, message):
