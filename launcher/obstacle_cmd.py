@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import queue
 import sys
 import time
@@ -75,6 +76,7 @@ def main(args: argparse.Namespace) -> int:
                 verb = "removed" if args.action == "remove" else "moved" if moved else "added"
                 print(f"obstacle {args.id!r} {verb}: the world is at revision {got.revision} with {len(got.obstacles)} obstacles")
                 if args.action == "add":
+                    _warn_outside(ob, got)
                     _warn_overlap(events, args.id, got.revision)
                 return 0
         print(
@@ -91,6 +93,18 @@ def confirms(before: ObstacleSet, s: ObstacleSet, oid: str, action: str) -> bool
     newer = s.epoch != before.epoch or s.revision > before.revision
     present = any(o.id == oid for o in s.obstacles)
     return newer and (present if action == "add" else not present)
+
+
+def _warn_outside(ob: Obstacle, s: ObstacleSet) -> None:
+    """Say so when the obstacle's box (its bounding circle, for any yaw) lies wholly outside the world's bounds."""
+    (x0, y0), (x1, y1) = s.bounds
+    r = 0.5 * math.hypot(ob.size[0], ob.size[1])
+    cx, cy = ob.center[0], ob.center[1]
+    if cx + r < x0 or cx - r > x1 or cy + r < y0 or cy - r > y1:
+        print(
+            f"warning: the obstacle lies outside the world's bounds ({x0:g}, {y0:g}) .. ({x1:g}, {y1:g}): no robot can reach it",
+            file=sys.stderr,
+        )
 
 
 OVERLAP_WAIT_S = 1.0  # for the world's event of the change, which follows its obstacle set

@@ -25,10 +25,13 @@ def test_removing_an_obstacle_the_world_does_not_have_is_an_error_that_names_wha
 
 def test_an_obstacle_put_again_is_moved_and_one_put_on_robots_is_warned_of(router, fleet, capsys):
     with Running(router, fleet) as w:
-        assert main(_cli(router, fleet, "add", "rock", "--center", "30", "30")) == 0
+        assert main(_cli(router, fleet, "add", "rock", "--center", "12", "8")) == 0
         assert "obstacle 'rock' added" in capsys.readouterr().out
-        assert main(_cli(router, fleet, "add", "rock", "--center", "31", "30")) == 0
-        assert "obstacle 'rock' moved" in capsys.readouterr().out
+        assert main(_cli(router, fleet, "add", "rock", "--center", "13", "8")) == 0
+        out = capsys.readouterr()
+        assert "obstacle 'rock' moved" in out.out and "outside the world's bounds" not in out.err
+        assert main(_cli(router, fleet, "add", "rock", "--center", "400", "30")) == 0
+        assert "warning: the obstacle lies outside the world's bounds" in capsys.readouterr().err
         lead = w.sim.x[0]
         assert main(_cli(router, fleet, "add", "onteam", "--center", str(lead[0]), str(lead[1]), "--size", "0.5", "0.5")) == 0
         out = capsys.readouterr()
