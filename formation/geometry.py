@@ -39,6 +39,13 @@ class Box:
         local = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
         return local @ np.array([[c, s], [-s, c]]) + np.array(self.center[:2])
 
+    def outside(self, bounds: tuple[tuple[float, float], tuple[float, float]]) -> bool:
+        """Does the footprint lie wholly outside these bounds (beyond one of their sides)?"""
+        xy = self.corners_xy()
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        (x0, y0), (x1, y1) = bounds
+        return bool(hi[0] < x0 or lo[0] > x1 or hi[1] < y0 or lo[1] > y1)
+
 
 def _convex_hull(p: Array) -> Array:
     """Counter-clockwise hull (Andrew's monotone chain)."""

@@ -11,10 +11,12 @@ MAX_AGENTS = 1000
 MAX_GRID_CELLS = 4_000_000  # cells of the A* grid (the heuristic's Dijkstra spans the whole world)
 
 
-def grid_cells(bounds: tuple[tuple[float, float], tuple[float, float]], resolution: float) -> float:
-    """Cells of a planning grid at `resolution` over these bounds."""
+def check_grid(bounds: tuple[tuple[float, float], tuple[float, float]], resolution: float, what: str = "grid") -> None:
+    """ValueError when a planning grid at `resolution` over these bounds has more than MAX_GRID_CELLS cells."""
     (x0, y0), (x1, y1) = bounds
-    return ((x1 - x0) / resolution) * ((y1 - y0) / resolution)
+    cells = ((x1 - x0) / resolution) * ((y1 - y0) / resolution)
+    if cells > MAX_GRID_CELLS:
+        raise ValueError(f"{resolution} m gives a {cells:,.0f}-cell {what} over these bounds; the limit is {MAX_GRID_CELLS:,} cells")
 
 
 def _require(cond: bool, what: str) -> None:

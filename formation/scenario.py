@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from formation.control import Model
 from formation.geometry import Box, World
-from formation.params import MAX_AGENTS, MAX_GRID_CELLS, ControlParams, Robot, Safety, Weights, grid_cells
+from formation.params import MAX_AGENTS, ControlParams, Robot, Safety, Weights, check_grid
 from formation.planning.astar import AStarOptions
 from formation.planning.common import Problem
 from formation.planning.rrtstar import RRTStarOptions
@@ -396,12 +396,10 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
     if algorithm not in ("astar", "rrtstar"):
         raise r.fail("planner.algorithm", f"must be 'astar' or 'rrtstar', got {algorithm!r}")
     resolution = r.num(pt, "resolution", "planner.", 0.5, lo=0, lo_open=True)
-    cells = grid_cells(bounds, resolution)
-    if cells > MAX_GRID_CELLS:
-        raise r.fail(
-            "planner.resolution",
-            f"{resolution} m gives a {cells:,.0f}-cell grid over the world's bounds; the limit is {MAX_GRID_CELLS:,} cells",
-        )
+    try:
+        check_grid(bounds, resolution)
+    except ValueError as e:
+        raise r.fail("planner.resolution", str(e)) from None
     goal_tolerance = r.num(mt, "goal_tolerance", "mission.", resolution, lo=0, lo_open=True)
     rfields = {f.name for f in fields(RRTStarOptions)}
     rraw = r.table(pt, "rrtstar", "planner.", rfields)
@@ -427,14 +425,11 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
         )
     except ValueError as e:
         raise r.fail("planner", str(e)) from None
-    rr = planner.rrtstar
-    guide_cells = grid_cells(bounds, rr.guide_resolution)
-    if rr.guide_bias > 0 and guide_cells > MAX_GRID_CELLS:
-        raise r.fail(
-            "planner.rrtstar.guide_resolution",
-            f"{rr.guide_resolution} m gives a {guide_cells:,.0f}-cell guide grid over the world's bounds;"
-            f" the limit is {MAX_GRID_CELLS:,} cells",
-        )
+    try:
+        if planner.rrtstar.guide_bias > 0:
+            check_grid(bounds, planner.rrtstar.guide_resolution, "guide grid")
+    except ValueError as e:
+        raise r.fail("planner.rrtstar.guide_resolution", str(e)) from None
     return Scenario(
         name,
         description,

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import math
 import queue
 import sys
 import time
 
 from launcher import tool
 from protocol.config import bus_options
+from protocol.convert import to_box
 from protocol.keys import check_chunk
 from protocol.messages import Obstacle, ObstacleSet, WorldEvent
 
@@ -96,11 +96,9 @@ def confirms(before: ObstacleSet, s: ObstacleSet, oid: str, action: str) -> bool
 
 
 def _warn_outside(ob: Obstacle, s: ObstacleSet) -> None:
-    """Say so when the obstacle's box (its bounding circle, for any yaw) lies wholly outside the world's bounds."""
+    """Say so when the obstacle's footprint lies wholly outside the world's bounds."""
     (x0, y0), (x1, y1) = s.bounds
-    r = 0.5 * math.hypot(ob.size[0], ob.size[1])
-    cx, cy = ob.center[0], ob.center[1]
-    if cx + r < x0 or cx - r > x1 or cy + r < y0 or cy - r > y1:
+    if to_box(ob).outside(((x0, y0), (x1, y1))):
         print(
             f"warning: the obstacle lies outside the world's bounds ({x0:g}, {y0:g}) .. ({x1:g}, {y1:g}): no robot can reach it",
             file=sys.stderr,

@@ -40,7 +40,6 @@ EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT = 0, 1, 2
 EXIT_SIGNAL_BASE = 128  # Ctrl-C exits 130 and SIGTERM 143, as shells report a command ended by them
 ROUTER_WAIT_S = 30.0  # for the router child to take connections (at most --timeout)
 JOIN_ATTEMPT_S = 2.0  # one connection attempt: between two, the launcher looks whether a child died
-VIEWER_START_S = 8.0  # for a spawned Rerun viewer to listen
 STARTUP_TIMEOUT_S = 60.0
 MAX_RESTARTS = 3  # per child, with --restart
 
@@ -74,28 +73,15 @@ def choose_endpoint(requested: str | None) -> tuple[str, str]:
 def start_viewer(rrd: Path, port: int | None = None) -> tuple[bool, str]:
     """(whether the recorder should stream to a viewer, what to tell the user): a viewer already
     listening on 127.0.0.1:port (default 9876) is used; else one is spawned where a window can open."""
-    from world_sim.recording import APP_ID, VIEWER_PORT, no_display, viewer_listening  # (imports rerun)
+    from world_sim.recording import VIEWER_PORT, spawn_viewer, viewer_listening  # (imports rerun)
 
     port = VIEWER_PORT if port is None else port
     if viewer_listening(port):
         return True, f"streaming the run to the Rerun viewer on 127.0.0.1:{port}"
-    later = f"recording to {rrd} only; open it afterwards with `rerun {rrd}`"
-    why = no_display()
+    why = spawn_viewer(port)
     if why is None:
-        try:
-            import rerun as rr
-
-            # spawn() needs an enabled recording to act on (without one it does nothing); it waits for the port
-            # the viewer next to this interpreter (the venv's), even when the venv is not on PATH
-            here = Path(sys.executable).with_name("rerun")
-            exe = str(here) if here.exists() else None
-            rr.spawn(port=port, connect=False, recording=rr.RecordingStream(APP_ID), executable_path=exe)
-        except Exception as e:
-            why = f"it did not start: {e}"
-        else:
-            if viewer_listening(port, VIEWER_START_S):
-                return True, f"started a Rerun viewer on 127.0.0.1:{port}"
-            why = f"it did not listen on 127.0.0.1:{port} within {VIEWER_START_S:g} s"
+        return True, f"started a Rerun viewer on 127.0.0.1:{port}"
+    later = f"recording to {rrd} only; open it afterwards with `rerun {rrd}`"
     return False, f"no Rerun viewer: {why}; {later}, or start `rerun` first (it listens on port {port})"
 
 

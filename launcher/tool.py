@@ -39,14 +39,12 @@ def check_writable(path: str | Path, flag: str) -> Path:
     p = Path(path)
     if p.is_dir():
         raise ValueError(f"{flag} {p}: is a folder, not a file")
+    if not p.exists():
+        _takes_files(p.parent, p, flag)
+        return p
     try:
-        if p.exists():
-            with open(p, "ab"):  # append mode: opened for writing, nothing changed
-                pass
-        else:
-            p.parent.mkdir(parents=True, exist_ok=True)
-            with tempfile.NamedTemporaryFile(dir=p.parent, prefix=".write-check-"):
-                pass
+        with open(p, "ab"):  # append mode: opened for writing, nothing changed
+            pass
     except OSError as e:
         raise ValueError(f"{flag} {p}: cannot write there ({e.strerror or e})") from None
     return p
@@ -56,10 +54,15 @@ def check_folder(path: str | Path, flag: str) -> Path:
     """A folder the command will write into: made if missing, and it takes a new file. Raises
     ValueError naming the flag and the reason."""
     p = Path(path)
+    _takes_files(p, p, flag)
+    return p
+
+
+def _takes_files(folder: Path, named: Path, flag: str) -> None:
+    """Make the folder if missing and create (and remove) a file in it; ValueError naming `named`."""
     try:
-        p.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=p, prefix=".write-check-"):
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-check-"):
             pass
     except OSError as e:
-        raise ValueError(f"{flag} {p}: cannot write there ({e.strerror or e})") from None
-    return p
+        raise ValueError(f"{flag} {named}: cannot write there ({e.strerror or e})") from None

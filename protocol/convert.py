@@ -10,7 +10,7 @@ import numpy as np
 
 from formation.control import Model
 from formation.geometry import Box, World
-from formation.params import MAX_GRID_CELLS, ControlParams, Robot, Safety, Weights, grid_cells
+from formation.params import ControlParams, Robot, Safety, Weights, check_grid
 from formation.planning.astar import AStarOptions
 from formation.planning.common import PlanResult, Problem
 from formation.planning.rrtstar import RRTStarOptions
@@ -126,13 +126,12 @@ def problem_from_request(req: PlanRequest) -> tuple[Problem, AStarOptions | RRTS
     except (TypeError, ValueError) as e:
         raise RequestError("invalid_request", f"parameters: {e}") from None
     (x0, y0), (x1, y1) = req.bounds
-    # the largest A* grid a request may ask for: beyond it, the answer is invalid_request, not an out-of-memory service
-    cells = grid_cells(((x0, y0), (x1, y1)), req.resolution)
-    if req.algorithm == "astar" and cells > MAX_GRID_CELLS:
-        raise RequestError(
-            "invalid_request",
-            f"resolution {req.resolution} m gives a {cells:,.0f}-cell grid over these bounds; the limit is {MAX_GRID_CELLS:,} cells",
-        )
+    # the largest grid a request may ask for: beyond it, the answer is invalid_request, not an out-of-memory service
+    try:
+        if req.algorithm == "astar":
+            check_grid(((x0, y0), (x1, y1)), req.resolution)
+    except ValueError as e:
+        raise RequestError("invalid_request", f"resolution {e}") from None
     try:
         world = World(((x0, y0), (x1, y1)), tuple(to_box(o) for o in req.obstacles), robot)
     except ValueError as e:
@@ -172,14 +171,11 @@ def problem_from_request(req: PlanRequest) -> tuple[Problem, AStarOptions | RRTS
         )
     except (TypeError, ValueError) as e:
         raise RequestError("invalid_request", str(e)) from None
-    if isinstance(opts, RRTStarOptions) and opts.guide_bias > 0:
-        guide = grid_cells(((x0, y0), (x1, y1)), opts.guide_resolution)
-        if guide > MAX_GRID_CELLS:
-            raise RequestError(
-                "invalid_request",
-                f"guide_resolution {opts.guide_resolution} m gives a {guide:,.0f}-cell guide grid over these bounds;"
-                f" the limit is {MAX_GRID_CELLS:,} cells",
-            )
+    try:
+        if isinstance(opts, RRTStarOptions) and opts.guide_bias > 0:
+            check_grid(((x0, y0), (x1, y1)), opts.guide_resolution, "guide grid")
+    except ValueError as e:
+        raise RequestError("invalid_request", f"guide_resolution {e}") from None
     return problem, opts
 
 

@@ -50,6 +50,26 @@ def no_display() -> str | None:
     return None
 
 
+VIEWER_START_S = 8.0  # for a spawned Rerun viewer to listen
+
+
+def spawn_viewer(port: int = VIEWER_PORT) -> str | None:
+    """Start a Rerun viewer listening on 127.0.0.1:port; None once it listens, else why not."""
+    why = no_display()
+    if why is not None:
+        return why
+    # the viewer next to this interpreter (the venv's), even when the venv is not on PATH
+    here = Path(sys.executable).with_name("rerun")
+    try:
+        # spawn() needs an enabled recording to act on (without one it does nothing); it waits for the port
+        rr.spawn(port=port, connect=False, recording=rr.RecordingStream(APP_ID), executable_path=str(here) if here.exists() else None)
+    except Exception as e:
+        return f"it did not start: {e}"
+    if viewer_listening(port, VIEWER_START_S):
+        return None
+    return f"it did not listen on 127.0.0.1:{port} within {VIEWER_START_S:g} s"
+
+
 # one colour per library shape (RGB), shared by the PNG figure
 SHAPE_COLORS: dict[str, tuple[int, int, int]] = {
     "circle": (31, 119, 180),

@@ -153,3 +153,11 @@ def test_world_rejects_bad_bounds_and_duplicate_ids():
         World(((0, 0), (5, 5)), (Box("a", (1, 1, 1), (1, 1, 1)), Box("a", (3, 3, 1), (1, 1, 1))))
     with pytest.raises(ValueError, match="size"):
         Box("neg", (0, 0, 0), (1, -1, 1))
+
+
+def test_a_box_is_outside_bounds_only_when_its_whole_footprint_is_beyond_a_side():
+    b = ((0.0, 0.0), (10.0, 10.0))
+    assert Box("a", (12.0, 5.0, 1.0), (2.0, 2.0, 2.0)).outside(b)
+    assert not Box("a", (10.5, 5.0, 1.0), (2.0, 2.0, 2.0)).outside(b)  # overlaps the edge
+    assert not Box("a", (11.1, 5.0, 1.0), (2.0, 2.0, 2.0), yaw=math.pi / 4).outside(b)  # turned, a corner reaches in
+    assert Box("a", (5.0, -2.0, 1.0), (2.0, 2.0, 2.0)).outside(b)

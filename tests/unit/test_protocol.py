@@ -12,11 +12,11 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from formation.params import MAX_GRID_CELLS
 from formation.shapes import from_offsets
 from protocol.codec import MAX_PAYLOAD, decode, decode_as, encode
 from protocol.config import DEFAULT_ENDPOINT, add_bus_arguments, bus_options
 from protocol.convert import (
-    MAX_GRID_CELLS,
     RequestError,
     plan_request,
     predicted_offsets,

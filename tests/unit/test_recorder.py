@@ -10,6 +10,7 @@ import threading
 import numpy as np
 import rerun
 
+from launcher.run_cmd import free_port
 from protocol.bus import Bus
 from protocol.keys import Keys
 from protocol.messages import AgentState, LeaderStatus, Reference, RefWaypoint, WorldState
@@ -167,17 +168,11 @@ def _states(rec: Recorder, sc, k: int) -> None:
         rec._on_state(WorldState(0.1 * t, t, tuple(AgentState(i, (float(p[0]), float(p[1])), (0.0, 0.0)) for i, p in enumerate(x))))
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_a_recorder_told_to_stream_to_a_viewer_that_is_not_there_records_the_whole_run_to_its_file(tmp_path, caplog):
     sc = load("single_file")
     rrd = tmp_path / "r.rrd"
     with caplog.at_level(logging.WARNING, logger="formation.recorder"):
-        rec = Recorder(_NoBus(), sc, rrd, "rec-test", viewer=True, viewer_port=_free_port())  # type: ignore[arg-type]
+        rec = Recorder(_NoBus(), sc, rrd, "rec-test", viewer=True, viewer_port=free_port())  # type: ignore[arg-type]
     assert not rec.viewer and "no Rerun viewer on 127.0.0.1:" in caplog.text
     _states(rec, sc, 20)
     rec.close()
