@@ -56,7 +56,8 @@ def main(args: argparse.Namespace) -> int:
             for o in cur.obstacles:
                 print(f"  {o.id:<16} center {list(o.center)}  size {list(o.size)}  yaw {o.yaw:g}")
             return 0
-        known = {o.id for o in cur.obstacles}
+        old = {o.id: o for o in cur.obstacles}
+        known = set(old)
         if args.action == "remove" and args.id not in known:
             have = ", ".join(sorted(known)[:12]) + (", ..." if len(known) > 12 else "") or "none"
             print(f"formation obstacle: error: the world has no obstacle {args.id!r} (it has: {have})", file=sys.stderr)
@@ -72,8 +73,7 @@ def main(args: argparse.Namespace) -> int:
             except queue.Empty:
                 break
             if confirms(cur, got, args.id, args.action):
-                moved = args.id in known and got.epoch == cur.epoch
-                verb = "removed" if args.action == "remove" else "moved" if moved else "added"
+                verb = "removed" if args.action == "remove" else change(old.get(args.id) if got.epoch == cur.epoch else None, ob)
                 print(f"obstacle {args.id!r} {verb}: the world is at revision {got.revision} with {len(got.obstacles)} obstacles")
                 if args.action == "add":
                     _warn_outside(ob, got)
@@ -93,6 +93,17 @@ def confirms(before: ObstacleSet, s: ObstacleSet, oid: str, action: str) -> bool
     newer = s.epoch != before.epoch or s.revision > before.revision
     present = any(o.id == oid for o in s.obstacles)
     return newer and (present if action == "add" else not present)
+
+
+def change(before: Obstacle | None, after: Obstacle) -> str:
+    """What putting `after` did to the world's obstacle of that id (`before`, None if it had none)."""
+    if before is None:
+        return "added"
+    if before.center == after.center and before.size == after.size and before.yaw == after.yaw:
+        return "put again unchanged"
+    if before.size == after.size and before.yaw == after.yaw:
+        return "moved"
+    return "changed" if before.center == after.center else "moved and changed"
 
 
 def _warn_outside(ob: Obstacle, s: ObstacleSet) -> None:

@@ -23,13 +23,15 @@ def test_removing_an_obstacle_the_world_does_not_have_is_an_error_that_names_wha
         assert "obstacle 'box-a' removed: the world is at revision 1 with 1 obstacles" in capsys.readouterr().out
 
 
-def test_an_obstacle_put_again_is_moved_and_one_put_on_robots_is_warned_of(router, fleet, capsys):
+def test_an_obstacle_put_again_is_moved_or_unchanged_and_one_put_on_robots_is_warned_of(router, fleet, capsys):
     with Running(router, fleet) as w:
         assert main(_cli(router, fleet, "add", "rock", "--center", "12", "8")) == 0
         assert "obstacle 'rock' added" in capsys.readouterr().out
         assert main(_cli(router, fleet, "add", "rock", "--center", "13", "8")) == 0
         out = capsys.readouterr()
         assert "obstacle 'rock' moved" in out.out and "outside the world's bounds" not in out.err
+        assert main(_cli(router, fleet, "add", "rock", "--center", "13", "8")) == 0
+        assert "obstacle 'rock' put again unchanged" in capsys.readouterr().out
         assert main(_cli(router, fleet, "add", "rock", "--center", "400", "30")) == 0
         assert "warning: the obstacle lies outside the world's bounds" in capsys.readouterr().err
         lead = w.sim.x[0]
@@ -64,3 +66,15 @@ def test_a_change_is_confirmed_by_a_newer_set_or_by_a_world_started_afresh_meanw
     assert confirms(before, at(1, (rock,), epoch=2), "rock", "add")  # the world restarted, counting from 0
     assert not confirms(before, at(7, (rock,)), "rock", "remove")
     assert confirms(at(5, (rock,)), at(6, ()), "rock", "remove")
+
+
+def test_what_putting_an_obstacle_did_is_said_from_the_one_it_replaced():
+    from launcher.obstacle_cmd import change
+    from protocol.messages import Obstacle
+
+    rock = Obstacle("rock", (1.0, 1.0, 1.0), (1.0, 1.0, 2.0))
+    assert change(None, rock) == "added"
+    assert change(rock, rock) == "put again unchanged"
+    assert change(rock, Obstacle("rock", (2.0, 1.0, 1.0), (1.0, 1.0, 2.0))) == "moved"
+    assert change(rock, Obstacle("rock", (1.0, 1.0, 1.0), (1.0, 1.0, 2.0), 0.5)) == "changed"
+    assert change(rock, Obstacle("rock", (2.0, 1.0, 1.0), (3.0, 1.0, 2.0))) == "moved and changed"
