@@ -54,7 +54,7 @@ class LeaderOptions:
     algorithm: str | None = None  # default: the scenario's
     retry_s: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0, 8.0)  # backoff after a failed request (wall s)
     removal_radius: float = 3.0  # a removed obstacle this close to the rest of the path triggers a replan
-    status_period_s: float = 0.4
+    status_period_s: float = 0.3  # at most: status goes out on every change and at least every 0.3 s (+ a world tick), >= 2.5 Hz
     join_wait_s: float = 10.0  # wall seconds the first plan waits for missing followers, then plans without them
     give_up_after: int = 3  # consecutive no_path / infeasible answers before the leader reports `failed` (and holds)
     # a request the planner ran out of time on is asked again with twice the time, up to this many

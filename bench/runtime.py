@@ -21,6 +21,12 @@ Every role is its own OS process on loopback, as `formation run` starts them.
    outcome, wall and simulated time, collisions, how far two followers' commands trail the world,
    and per role the peak resident memory and mean CPU, sampled from /proc four times a second.
 
+6. Obstacle bursts: a router and a world process (narrow_passage, real time); a client puts B
+   obstacles at once (B = 1 as the baseline, 100, 300) well away from the team: the time until the
+   world's obstacle set holds them all, and over that time (at least 1 s from the first put) the
+   world's simulated seconds per wall second and the longest gap between two states (50 Hz:
+   0.02 s), medians over the repeats.
+
 --quick: 4 s phases (3 s for K = 19), 2 fan-out repeats, 2 obstacle runs, one live run of each kind
 (about 8-10 minutes on a loaded 2-core VM). The full run (repeats 3) took about 20 minutes on a loaded
 2-core VM; live runs that fail run into their timeouts (150-240 s) and make it longer.
@@ -32,6 +38,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
+import itertools
 import json
 import os
 import platform
@@ -1001,6 +1008,86 @@ def bench_live(quick: bool, repeats: int, tmp: Path) -> dict[str, Any]:
     return {k: [r.__dict__ for r in v] for k, v in (("n6_rt2", lives6), ("n20_lock2", lock20), ("n20_rt2", rt20), ("n20_rt1", rt20_1))}
 
 
+BURSTS = (1, 100, 300)
+BURST_WINDOW_S = 1.0
+
+
+def burst_once(endpoint: str, fleet: str, b: int, tag: str) -> tuple[float, float, float]:
+    """Put b obstacles at once; (seconds until the world's set holds them all, simulated seconds per
+    wall second meanwhile, longest wall gap between states), then delete them and wait for that."""
+    from protocol.messages import Obstacle, ObstacleSet, WorldState
+
+    bus = _bus(endpoint, fleet)
+    try:
+        states: list[tuple[float, float]] = []
+        sets: list[ObstacleSet] = []
+        cond = threading.Condition()
+
+        def on_state(_k: str, st: WorldState) -> None:
+            with cond:
+                states.append((time.monotonic(), st.t))
+
+        def on_set(_k: str, o: ObstacleSet) -> None:
+            with cond:
+                sets.append(o)
+                cond.notify_all()
+
+        bus.subscribe(bus.keys.state, WorldState, on_state)
+        bus.subscribe(bus.keys.obstacle_set, ObstacleSet, on_set)
+
+        def holding(k: int, timeout_s: float) -> float:
+            end = time.monotonic() + timeout_s
+            with cond:
+                while not (sets and sum(o.id.startswith(tag) for o in sets[-1].obstacles) == k):
+                    if not cond.wait(max(0.0, end - time.monotonic())):
+                        raise RuntimeError(f"the world did not hold {k} burst obstacles within {timeout_s:.0f} s")
+                return time.monotonic()
+
+        holding(0, 20.0)
+        t0 = time.monotonic()
+        for i in range(b):
+            bus.put(bus.keys.obstacle(f"{tag}{i}"), Obstacle(f"{tag}{i}", (35.0, 10.0 + 0.01 * i, 0.1), (0.2, 0.2, 0.2)), must_arrive=True)
+        t1 = holding(b, 120.0)
+        t_end = max(t1, t0 + BURST_WINDOW_S)  # the states of at least a second from the burst on
+        with cond:
+            while time.monotonic() < t_end:
+                cond.wait(t_end - time.monotonic())
+            during = [s for s in states if t0 <= s[0] <= t_end]
+        rate = (during[-1][1] - during[0][1]) / (during[-1][0] - during[0][0]) if len(during) > 1 else float("nan")
+        gap = max((q[0] - p[0] for p, q in itertools.pairwise(during)), default=float("nan"))
+        for i in range(b):
+            bus.delete(bus.keys.obstacle(f"{tag}{i}"))
+        holding(0, 120.0)
+        return t1 - t0, rate, gap
+    finally:
+        bus.close()
+
+
+def bench_bursts(repeats: int, tmp: Path) -> dict[str, Any]:
+    port = free_port()
+    endpoint, fleet = f"tcp/127.0.0.1:{port}", f"burst{os.getpid()}"
+    cli = [sys.executable, "-m", "launcher.cli"]
+    procs = [spawn([*cli, "router", "-l", endpoint], tmp / "burst-router.log")]
+    out: dict[str, Any] = {}
+    try:
+        if not wait_port(port, 20.0):
+            raise RuntimeError("the router did not come up")
+        world = [*cli, "world", "-e", endpoint, "--fleet", fleet, "--scenario", "scenarios/narrow_passage.toml"]
+        procs.append(spawn(world, tmp / "burst-world.log"))
+        runs = {b: [burst_once(endpoint, fleet, b, f"burst{r}-") for r in range(repeats)] for b in BURSTS}
+    finally:
+        stop_all(procs)
+    print("\n## 6. obstacle bursts: B puts at once to a running world (router + world processes, real time)")
+    print("     B | until all applied (s) | ratio to B = 1 | sim s per wall s (>= 1 s) | longest gap between states (s)")
+    base = med([r[0] for r in runs[1]])
+    for b, rs in runs.items():
+        t = med([r[0] for r in rs])
+        print(f"   {b:3d} | {t:21.3f} | {ratio(t, base):>14} | {med([r[1] for r in rs]):24.2f} | {med([r[2] for r in rs]):30.3f}")
+        out[str(b)] = rs
+    print(f"   (medians of {repeats}; the world ticks at 50 Hz: a gap of 0.02 s is none)")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["_sub"]:
@@ -1011,12 +1098,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="fan-out repeats and live runs per scenario (default 3)")
     ap.add_argument("--quick", action="store_true", help="short phases, 2 fan-out repeats, 2 obstacle runs, one live run each")
     ap.add_argument("--json", metavar="FILE", help="also write the raw results here")
-    ap.add_argument("--only", choices=["fanout", "obstacle", "live"], action="append", help="run only these sections (repeatable)")
+    ap.add_argument("--only", choices=["fanout", "obstacle", "live", "burst"], action="append", help="run only these sections (repeatable)")
     args = ap.parse_args(argv)
     # SIGTERM (e.g. from `timeout`) unwinds like Ctrl-C, so every finally block tears its processes down
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     r = max(1, args.repeats)
-    only = set(args.only or ["fanout", "obstacle", "live"])
+    only = set(args.only or ["fanout", "obstacle", "live", "burst"])
     print(
         f"# runtime benchmarks\nmachine: {machine()}\ndate: {time.strftime('%Y-%m-%d %H:%M %Z')}, code {revision()}\nbefore: {load_note()}"
     )
@@ -1030,6 +1117,8 @@ def main(argv: list[str] | None = None) -> int:
             results["obstacle"] = bench_obstacles(2 if args.quick else r + 1, tmp)
         if "live" in only:
             results["live"] = bench_live(args.quick, r, tmp)
+        if "burst" in only:
+            results["burst"] = bench_bursts(2 if args.quick else r, tmp)
     print(f"\nafter: {load_note()}; total {time.monotonic() - t_start:.0f} s")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))

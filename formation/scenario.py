@@ -193,6 +193,8 @@ class _Reader:
         return int(v)
 
     def vec(self, v: Any, n: int, where: str, positive: bool = False) -> tuple[float, ...]:
+        if v is None:
+            raise self.fail(where, f"is required (a list of {n} numbers)")
         if not isinstance(v, list) or len(v) != n:
             raise self.fail(where, f"must be a list of {n} numbers, got {v!r}")
         for x in v:
@@ -201,6 +203,12 @@ class _Reader:
             if positive and x <= 0:
                 raise self.fail(where, f"entries must be > 0, got {v!r}")
         return tuple(float(x) for x in v)
+
+    def flag(self, d: dict[str, Any], key: str, where: str, default: bool) -> bool:
+        v = d.get(key, default)
+        if not isinstance(v, bool):
+            raise self.fail(f"{where}{key}", f"must be true or false, got {v!r}")
+        return v
 
     def string(self, d: dict[str, Any], key: str, where: str, default: str | None = None) -> str:
         if key not in d:
@@ -226,7 +234,7 @@ def _random_boxes(r: _Reader, spec: dict[str, Any], bounds: tuple[tuple[float, f
         raise r.fail(w + "region", "must be [[xmin, ymin], [xmax, ymax]]")
     (rx0, ry0), (rx1, ry1) = (r.vec(region_raw[0], 2, w + "region"), r.vec(region_raw[1], 2, w + "region"))
     keep = [r.vec(k, 3, w + "keep_clear") for k in spec.get("keep_clear", [])]
-    rotate = bool(spec.get("yaw", True))
+    rotate = r.flag(spec, "yaw", w, True)
     rng = np.random.default_rng(seed)
     out: list[Box] = []
     tries = 0
@@ -383,6 +391,14 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
     mt = r.table(doc, "mission", "", {"start", "start_formation", "goal", "goal_formation", "goal_tolerance"})
     start = r.vec(mt.get("start"), 2, "mission.start")
     goal = r.vec(mt.get("goal"), 2, "mission.goal")
+    (cx0, cy0), (cx1, cy1) = world.centre_box()
+    for key, p in (("start", start), ("goal", goal)):
+        if not world.in_bounds(np.asarray(p)):
+            raise r.fail(
+                f"mission.{key}",
+                f"the leader at {list(p)} would not stand inside the world bounds {[list(b) for b in bounds]}"
+                f" (its centre must be within [{cx0:g}, {cx1:g}] x [{cy0:g}, {cy1:g}] for the robot's footprint)",
+            )
     names = [f.name for f in library]
     start_formation = r.string(mt, "start_formation", "mission.", names[0])
     if start_formation not in names:
@@ -401,7 +417,10 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
     except ValueError as e:
         raise r.fail("planner.resolution", str(e)) from None
     goal_tolerance = r.num(mt, "goal_tolerance", "mission.", resolution, lo=0, lo_open=True)
-    rfields = {f.name for f in fields(RRTStarOptions)}
+    rfields = {f.name for f in fields(RRTStarOptions)} - {"seed"}
+    rraw = pt.get("rrtstar", {})
+    if isinstance(rraw, dict) and "seed" in rraw:
+        raise r.fail("planner.rrtstar.seed", "the seed is set as planner.seed (it seeds RRT*; `formation plan --seed` overrides it)")
     rraw = r.table(pt, "rrtstar", "planner.", rfields)
     rdef = RRTStarOptions()
     rkw: dict[str, Any] = {}
@@ -411,17 +430,17 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
             if isinstance(getattr(rdef, k), int) and not isinstance(getattr(rdef, k), bool | float)
             else r.num(rraw, k, "planner.rrtstar.")
         )
+    time_limit_s = r.num(pt, "time_limit_s", "planner.", 10.0, lo=0, lo_open=True)
+    seed = r.integer(pt, "seed", "planner.", 0)
+    scales = r.integer(pt, "scales", "planner.", 1, lo=1)
+    heuristic_weight = r.num(pt, "heuristic_weight", "planner.", 1.0, lo=1.0)
     try:
         planner = PlannerSettings(
             algorithm,
-            r.num(pt, "time_limit_s", "planner.", 10.0, lo=0, lo_open=True),
-            r.integer(pt, "seed", "planner.", 0),
-            AStarOptions(
-                resolution=resolution,
-                scales=r.integer(pt, "scales", "planner.", 1, lo=1),
-                heuristic_weight=r.num(pt, "heuristic_weight", "planner.", 1.0, lo=1.0),
-            ),
-            RRTStarOptions(**rkw),
+            time_limit_s,
+            seed,
+            AStarOptions(resolution=resolution, scales=scales, heuristic_weight=heuristic_weight),
+            RRTStarOptions(**rkw, seed=seed),  # the scenario's one seed (planner.seed) is RRT*'s
         )
     except ValueError as e:
         raise r.fail("planner", str(e)) from None

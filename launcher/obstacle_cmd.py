@@ -63,6 +63,9 @@ def main(args: argparse.Namespace) -> int:
             print(f"formation obstacle: error: the world has no obstacle {args.id!r} (it has: {have})", file=sys.stderr)
             return 1
         if args.action == "add":
+            if change(old.get(args.id), ob) == "unchanged":
+                print(f"obstacle {args.id!r} is already there as given: nothing changed (the world is at revision {cur.revision})")
+                return 0
             bus.put(bus.keys.obstacle(ob.id), ob, must_arrive=True)
         else:
             bus.delete(bus.keys.obstacle(args.id))
@@ -77,7 +80,7 @@ def main(args: argparse.Namespace) -> int:
                 print(f"obstacle {args.id!r} {verb}: the world is at revision {got.revision} with {len(got.obstacles)} obstacles")
                 if args.action == "add":
                     _warn_outside(ob, got)
-                    _warn_overlap(events, args.id, got.revision)
+                    _warn_overlap(events, args.id, (cur.revision if got.epoch == cur.epoch else 0, got.revision))
                 return 0
         print(
             f"formation obstacle: the world did not confirm within {args.wait:g} s (is a world running on fleet {opts.fleet!r}?)",
@@ -100,7 +103,7 @@ def change(before: Obstacle | None, after: Obstacle) -> str:
     if before is None:
         return "added"
     if before.center == after.center and before.size == after.size and before.yaw == after.yaw:
-        return "put again unchanged"
+        return "unchanged"
     if before.size == after.size and before.yaw == after.yaw:
         return "moved"
     return "changed" if before.center == after.center else "moved and changed"
@@ -119,16 +122,24 @@ def _warn_outside(ob: Obstacle, s: ObstacleSet) -> None:
 OVERLAP_WAIT_S = 1.0  # for the world's event of the change, which follows its obstacle set
 
 
-def _warn_overlap(events: queue.Queue[WorldEvent], oid: str, revision: int) -> None:
-    """Say so when the world reports that the obstacle landed on robots (they are in collision now)."""
-    tag = f"obstacle {oid!r}, revision {revision}"
+def _warn_overlap(events: queue.Queue[WorldEvent], oid: str, revisions: tuple[int, int]) -> None:
+    """Say so when the world reports that the obstacle landed on robots (they are in collision now):
+    its event of the change, whose revision is in (revisions[0], revisions[1]] (the world applies
+    the changes of one tick together, so the set that confirmed it may be newer)."""
+    tag = f"obstacle {oid!r}, revision "
     end = time.monotonic() + OVERLAP_WAIT_S
     while (left := end - time.monotonic()) > 0:
         try:
             ev = events.get(timeout=left)
         except queue.Empty:
             return
-        if ev.kind == "obstacle_added" and (ev.detail == tag or ev.detail.startswith(tag + ";")):
+        if ev.kind == "obstacle_added" and ev.detail.startswith(tag) and revisions[0] < _revision(ev.detail, tag) <= revisions[1]:
             if ev.agents:
                 print(f"warning: the obstacle overlaps robots {list(ev.agents)}: the world counts them in collision", file=sys.stderr)
             return
+
+
+def _revision(detail: str, tag: str) -> int:
+    """The revision in a world event's detail 'obstacle 'ID', revision R[; ...]' (-1 if none)."""
+    word = detail[len(tag) :].split(";", 1)[0].strip()
+    return int(word) if word.isdigit() else -1

@@ -60,6 +60,9 @@ def check_folder(path: str | Path, flag: str) -> Path:
 
 def _takes_files(folder: Path, named: Path, flag: str) -> None:
     """Make the folder if missing and create (and remove) a file in it; ValueError naming `named`."""
+    blocker = next((q for q in (folder, *folder.parents) if q.exists() and not q.is_dir()), None)
+    if blocker is not None:
+        raise ValueError(f"{flag} {named}: cannot write there ({blocker} is a file, not a folder)")
     try:
         folder.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-check-"):

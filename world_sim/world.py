@@ -3,8 +3,12 @@
 Single-integrator robots with the speed limit, integrated at a fixed rate (50 Hz default) in real
 time, `speed` times faster, or in lock step (a tick only when every live agent has answered the
 last state, for deterministic tests). A robot whose command is stale is stopped. Obstacles arrive by
-put/delete on `world/obstacles/<id>`; every change republishes `world/obstacle_set` with a new
-revision (and again every second, for late joiners). Collisions (FCL: robot boxes vs obstacle
+put/delete on `world/obstacles/<id>`; every change counts one revision, and the changes that came
+in since the last tick are applied together before the next one: one rebuild of the collision
+model, one snapshot and one `world/obstacle_set` with the newest revision, and an event per change
+(so a burst of hundreds of puts costs a few ticks, not a stall of the simulation; a put of an
+obstacle exactly as the world has it is no change). The set is also republished every second, for
+late joiners. Collisions (FCL: robot boxes vs obstacle
 boxes and vs each other) and the goal are published as events.
 
 Restarts: every start is a new `epoch` (its start time in ms, carried by WorldState and
@@ -93,6 +97,7 @@ class WorldSim:
         self.epoch = int(time.time() * 1000)
         self.resumed = False
         self._snapshot_warned = -1e9
+        self._pending: list[tuple[str, str, int]] = []  # (event kind, obstacle id, revision) not yet applied
         if opts.state_file is not None and opts.state_file.exists():
             self._resume(opts.state_file)
         self._rebuild()
@@ -161,16 +166,34 @@ class WorldSim:
         log.info("resumed from %s: t = %.2f s, tick %d, %d obstacles", path, self.t, self.tick, len(self.obstacles))
 
     def _changed(self, kind: str, oid: str) -> None:
+        """Count a change (under the lock); `_apply_changes` publishes it before the next tick."""
         self.revision += 1
+        self._pending.append((kind, oid, self.revision))
+        self._wake.set()
+
+    def _apply_changes(self) -> None:
+        """Apply the obstacle changes counted since the last call (under the lock): rebuild the
+        collision model, save a snapshot, publish the set, and one event per change, naming the
+        agents an added obstacle overlaps (FCL, that obstacle alone)."""
+        if not self._pending:
+            return
+        pending, self._pending = self._pending, []
         self._rebuild()
         self.save_snapshot()
         self.bus.put(self.bus.keys.obstacle_set, self.obstacle_set(), must_arrive=True)
-        under = [i for i in range(self.n) if self.fcl.collides(self.x[i])]
-        detail = f"obstacle {oid!r}, revision {self.revision}"
-        if under and kind == "obstacle_added":
-            detail += f"; it overlaps agents {under}"
-        self.event(kind, tuple(under), detail)
-        log.info("%s %s (revision %d)", kind, oid, self.revision)
+        for kind, oid, revision in pending:
+            box = self.obstacles.get(oid)
+            under: list[int] = []
+            if kind == "obstacle_added" and box is not None:
+                alone = FclWorld(World(self.sc.world.bounds, (box,), self.sc.world.robot))
+                under = [i for i in range(self.n) if alone.collides(self.x[i])]
+            detail = f"obstacle {oid!r}, revision {revision}"
+            if under:
+                detail += f"; it overlaps agents {under}"
+            self.event(kind, tuple(under), detail)
+            log.info("%s %s (revision %d)", kind, oid, revision)
+        if len(pending) > 1:
+            log.info("applied %d obstacle changes together (revision %d)", len(pending), self.revision)
 
     def _on_obstacle(self, key: str, o: Obstacle) -> None:
         oid = self.bus.keys.parse_obstacle(key)
@@ -181,6 +204,9 @@ class WorldSim:
         except ValueError as e:
             return self.bus.drop(key, str(e))
         with self._lock:
+            if self.obstacles.get(o.id) == box:
+                log.debug("obstacle %s put again unchanged", o.id)
+                return
             self.obstacles[o.id] = box
             self._changed("obstacle_added", o.id)
 
@@ -243,6 +269,7 @@ class WorldSim:
     def step(self) -> None:
         stale_ticks = max(1, math.ceil(self.opts.stale_s / self.dt))
         with self._lock:
+            self._apply_changes()
             u = np.zeros_like(self.x)
             for i, (tick, v) in self.cmds.items():
                 if self.tick - tick < stale_ticks:  # applied for stale_s at most
@@ -284,6 +311,7 @@ class WorldSim:
                 give_up = time.monotonic() + self.opts.lockstep_wait_s
                 while not self.bus.stop.is_set():
                     with self._lock:
+                        self._apply_changes()
                         if self._answered():
                             break
                     self._wake.clear()

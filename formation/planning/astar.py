@@ -92,6 +92,13 @@ class AStarOptions:
             raise ValueError("scales, max_nodes, batch and expand_batch must be >= 1")
 
 
+TEAM_BLOCKED = (
+    "The leader alone can reach it, so no allowed formation (at the scales allowed) fits some passage on the way."
+    " Shapes keep the world's axes: 'column' is single file along x and 'line' along y;"
+    " for a passage along another direction define a turned copy ([formations] define, yaw in radians)"
+)
+
+
 @dataclass
 class _Node:
     cell: tuple[int, int]
@@ -385,7 +392,9 @@ def _search(
         if status is None:
             status = "no_path"
         msg = {
-            "no_path": f"A* exhausted {expanded} states at resolution {res} m without reaching the goal",
+            "no_path": f"A* expanded its budget of {options.max_nodes} states (max_nodes) without reaching the goal"
+            if expanded >= options.max_nodes
+            else f"A* exhausted {expanded} states at resolution {res} m without reaching the goal. {TEAM_BLOCKED}",
             "timeout": f"no path found within the time limit ({expanded} states expanded)",
             "cancelled": "planning was cancelled",
         }[status]

@@ -181,12 +181,17 @@ def static_problem(x: Array, model: Model) -> str | None:
     w = model.world
     out = ~w.in_bounds(x)
     if out.any():
-        return f"agent {int(np.argmax(out))} is outside the world bounds"
+        i = int(np.argmax(out))
+        (x0, y0), (x1, y1) = w.bounds
+        return (
+            f"agent {i} at ({x[i, 0]:.2f}, {x[i, 1]:.2f}) is outside the world bounds ({x0:g}, {y0:g}) .. ({x1:g}, {y1:g})"
+            " (its whole footprint must be inside)"
+        )
     if w.n_obstacles:
-        cl = w.clearance(x)
-        if float(cl.min()) <= 0.0:
-            i = int(np.argmin(cl))
-            return f"agent {i} at ({x[i, 0]:.2f}, {x[i, 1]:.2f}) is inside an obstacle"
+        d, _ = w.clearances(x, grad=False)
+        if float(d.min()) <= 0.0:
+            i, k = (int(a) for a in np.unravel_index(int(np.argmin(d)), d.shape))
+            return f"agent {i} at ({x[i, 0]:.2f}, {x[i, 1]:.2f}) is inside obstacle {w.obstacles[k].id!r}"
     n = x.shape[0]
     if n > 1:
         d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(n) * 1e9

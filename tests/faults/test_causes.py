@@ -70,7 +70,7 @@ def test_a_start_inside_an_obstacle_fails_at_once_naming_the_agent(tmp_path: Pat
     try:
         assert run.wait(110) == 1
         out = run.output()
-        assert "the leader gave up: infeasible_start" in out and "agent 0 at (2.50, 5.00) is inside an obstacle" in out, out[-3000:]
+        assert "the leader gave up: infeasible_start" in out and "agent 0 at (2.50, 5.00) is inside obstacle 'on-start'" in out, out[-3000:]
     finally:
         run.stop()
 

@@ -31,7 +31,7 @@ def test_an_obstacle_put_again_is_moved_or_unchanged_and_one_put_on_robots_is_wa
         out = capsys.readouterr()
         assert "obstacle 'rock' moved" in out.out and "outside the world's bounds" not in out.err
         assert main(_cli(router, fleet, "add", "rock", "--center", "13", "8")) == 0
-        assert "obstacle 'rock' put again unchanged" in capsys.readouterr().out
+        assert "obstacle 'rock' is already there as given: nothing changed" in capsys.readouterr().out
         assert main(_cli(router, fleet, "add", "rock", "--center", "400", "30")) == 0
         assert "warning: the obstacle lies outside the world's bounds" in capsys.readouterr().err
         lead = w.sim.x[0]
@@ -74,7 +74,7 @@ def test_what_putting_an_obstacle_did_is_said_from_the_one_it_replaced():
 
     rock = Obstacle("rock", (1.0, 1.0, 1.0), (1.0, 1.0, 2.0))
     assert change(None, rock) == "added"
-    assert change(rock, rock) == "put again unchanged"
+    assert change(rock, rock) == "unchanged"
     assert change(rock, Obstacle("rock", (2.0, 1.0, 1.0), (1.0, 1.0, 2.0))) == "moved"
     assert change(rock, Obstacle("rock", (1.0, 1.0, 1.0), (1.0, 1.0, 2.0), 0.5)) == "changed"
     assert change(rock, Obstacle("rock", (2.0, 1.0, 1.0), (3.0, 1.0, 2.0))) == "moved and changed"

@@ -90,6 +90,32 @@ def test_obstacles_are_added_replaced_removed_and_served(router, fleet):
         assert s.revision == first.revision + 3
 
 
+def test_a_burst_of_changes_counts_a_revision_and_an_event_each_and_an_unchanged_put_is_no_change(router, fleet):
+    with Running(router, fleet) as w, client(router, fleet) as c:
+        sets = collect(c, c.keys.obstacle_set, ObstacleSet)
+        events = collect(c, c.keys.events, WorldEvent)
+        first = c.get_one(c.keys.obstacle_set, ObstacleSet)
+        assert first is not None
+        k = 60
+        for i in range(k):
+            c.put(c.keys.obstacle(f"burst-{i}"), Obstacle(f"burst-{i}", (19.0, 1.0 + 0.1 * i, 1.0), (0.05, 0.05, 2.0)), must_arrive=True)
+        s = until(sets, lambda s: sum(o.id.startswith("burst-") for o in s.obstacles) == k)
+        assert s.revision == first.revision + k
+        revisions = []
+        while len(revisions) < k:
+            e = until(events, lambda e: e.kind == "obstacle_added")
+            revisions.append(int(e.detail.rsplit("revision ", 1)[1].split(";")[0]))
+        assert sorted(revisions) == list(range(first.revision + 1, first.revision + k + 1))
+        # the same obstacle put again is no change: no revision, no event; a real change after it is the next one
+        c.put(c.keys.obstacle("burst-0"), Obstacle("burst-0", (19.0, 1.0, 1.0), (0.05, 0.05, 2.0)), must_arrive=True)
+        c.put(c.keys.obstacle("burst-1"), Obstacle("burst-1", (19.0, 1.5, 1.0), (0.05, 0.05, 2.0)), must_arrive=True)
+        s = until(sets, lambda s: any(o.id == "burst-1" and o.center[1] == 1.5 for o in s.obstacles))
+        assert s.revision == first.revision + k + 1
+        e = until(events, lambda e: e.kind == "obstacle_added")
+        assert e.detail == f"obstacle 'burst-1', revision {first.revision + k + 1}"
+        assert w.sim.revision == first.revision + k + 1
+
+
 def test_a_command_moves_its_robot_for_its_time_to_live_then_the_robot_stops(router, fleet):
     with Running(router, fleet) as w, client(router, fleet) as c:
         states = collect(c, c.keys.state, WorldState)

@@ -163,6 +163,7 @@ def test_the_progress_line_on_a_terminal_is_cut_and_padded_to_its_width(monkeypa
     [
         (["--png", "/proc/no/x.png"], "--png /proc/no/x.png: cannot write there"),
         (["--rrd", "{tmp}"], "is a folder, not a file"),
+        (["--png", str(SCENARIOS / "open_field.toml") + "/sub/x.png"], "open_field.toml is a file, not a folder"),
         (["--no-files", "--png", "{tmp}/x.png"], "--no-files does not go with --png or --rrd"),
     ],
 )

@@ -128,14 +128,21 @@ def test_a_no_path_world_returns_no_path_before_searching(algorithm):
 @pytest.mark.parametrize("algorithm", PLANNERS)
 def test_an_infeasible_start_is_reported(algorithm, single_file):
     r = run(algorithm, single_file.problem(start=(17.0, 12.0)))  # inside the upper block
-    assert r.status == "infeasible_start" and "inside an obstacle" in r.message
+    assert r.status == "infeasible_start" and "inside obstacle 'upper'" in r.message
+
+
+@pytest.mark.parametrize("algorithm", PLANNERS)
+def test_a_start_off_the_world_says_where_the_agent_is_and_what_the_bounds_are(algorithm, single_file):
+    r = run(algorithm, single_file.problem(start=(-3.0, 8.0)))
+    assert r.status == "infeasible_start"
+    assert "agent 0 at (-3.00, 8.00) is outside the world bounds (0, 0) .. (" in r.message, r.message
 
 
 @pytest.mark.parametrize("algorithm", PLANNERS)
 def test_a_goal_inside_an_obstacle_is_reported(algorithm, single_file):
     problem = dataclasses.replace(single_file.problem(), goal=(17.0, 4.0))
     r = run(algorithm, problem)
-    assert r.status == "infeasible_goal" and "goal" in r.message
+    assert r.status == "infeasible_goal" and "goal" in r.message and "inside obstacle 'lower'" in r.message, r.message
 
 
 def test_the_final_pass_asks_fcl_and_rejects_what_it_rejects(single_file, monkeypatch):

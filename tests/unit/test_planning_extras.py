@@ -3,6 +3,7 @@
 import dataclasses
 import itertools
 import math
+import time
 
 import numpy as np
 import pytest
@@ -28,7 +29,8 @@ from formation.planning.common import (
     segment_safe,
 )
 from formation.planning.prediction import simulate_edge
-from tests.conftest import load
+from formation.scenario import loads
+from tests.conftest import SCENARIOS, load
 
 
 def test_weighted_astar_stays_within_its_bound():
@@ -313,3 +315,24 @@ def test_a_time_limit_that_runs_out_while_the_heuristics_grid_is_built_ends_the_
     r = astar.plan(sc.problem(), dataclasses.replace(sc.planner.astar, resolution=0.25), Deadline(1.0, clock))
     assert r.status == "timeout" and "while the heuristic's grid was built" in r.message
     assert r.stats.nodes_expanded == 0
+
+
+def test_a_team_that_no_shape_lets_through_is_told_why_and_a_turned_single_file_passes():
+    """single_file turned by 90 degrees: the corridor runs along y, so 'column' (single file along x)
+    cannot pass and A* says why; 'line' (single file along y) passes."""
+    t = (SCENARIOS / "single_file.toml").read_text()
+    for old, new in (
+        ("[[0.0, 0.0], [34.0, 16.0]]", "[[0.0, 0.0], [16.0, 34.0]]"),
+        ("center = [17.0, 12.3, 1.0], size = [10.0, 7.4, 2.0]", "center = [12.3, 17.0, 1.0], size = [7.4, 10.0, 2.0]"),
+        ("center = [17.0, 3.7, 1.0], size = [10.0, 7.4, 2.0]", "center = [3.7, 17.0, 1.0], size = [7.4, 10.0, 2.0]"),
+        ("start = [4.0, 8.0]", "start = [8.0, 4.0]"),
+        ("goal = [30.0, 8.0]", "goal = [8.0, 30.0]"),
+    ):
+        assert old in t
+        t = t.replace(old, new)
+    blocked = loads(t, "north.toml")
+    r = astar.plan(blocked.problem(), blocked.planner.astar, Deadline(60.0, time.monotonic))
+    assert r.status == "no_path" and "'column' is single file along x and 'line' along y" in r.message, r.message
+    turned = loads(t.replace('"circle", "rectangle", "column"', '"circle", "rectangle", "line"'), "north.toml")
+    r = astar.plan(turned.problem(), turned.planner.astar, Deadline(60.0, time.monotonic))
+    assert r.ok and "line" in {w.formation for w in r.waypoints}

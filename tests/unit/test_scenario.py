@@ -48,7 +48,13 @@ def test_defaults_fill_a_minimal_scenario():
     ("patch", "where", "reason"),
     [
         (("start = [2, 5]", "start = [2]"), "mission.start", "list of 2 numbers"),
-        (("start = [2, 5]", ""), "mission.start", "list of 2 numbers"),
+        (("start = [2, 5]", ""), "mission.start", "is required (a list of 2 numbers)"),
+        (("goal = [18, 5]", "goal = [30, 5]"), "mission.goal", "would not stand inside the world bounds [[0.0, 0.0], [20.0, 10.0]]"),
+        (("start = [2, 5]", "start = [0.1, 5]"), "mission.start", "its centre must be within [0.2175, 19.7825]"),
+        (("[team]", "[world.random_boxes]\ncount = 3\nyaw = 'false'\n[team]"), "world.random_boxes.yaw", "must be true or false"),
+        (("[mission]", "[planner]\nseed = -5\n[mission]"), "planner.seed", "integer >= 0, got -5"),
+        (("[mission]", "[planner.rrtstar]\nseed = 11\n[mission]"), "planner.rrtstar.seed", "the seed is set as planner.seed"),
+        (("n = 4", "n = 4\nrobot_size = [1.2, 1.2, 0.3]"), "formations.allowed (circle)", "the robot footprint's diagonal"),
         (("n = 4", "n = 1"), "team.n", "integer >= 2"),
         (("[team]", "[team]\nrobot_size = [0.4, -1, 0.3]"), "team.robot_size", "> 0"),
         (("[mission]", "[formations]\nallowed = ['blob']\n[mission]"), "formations.allowed", "unknown formation 'blob'"),
@@ -74,6 +80,12 @@ def test_bad_scenarios_name_the_file_the_field_and_the_reason(patch, where, reas
         loads(text, "bad.toml")
     msg = str(e.value)
     assert msg.startswith("bad.toml: ") and where in msg and reason in msg, msg
+    assert msg.count("bad.toml") == 1, msg  # named once, not again by a wrapped error
+
+
+def test_the_scenarios_seed_is_rrt_stars():
+    sc = loads(MINIMAL.replace("[mission]", "[planner]\nseed = 7\n[mission]"), "s.toml")
+    assert sc.planner.seed == 7 and sc.planner.rrtstar.seed == 7
 
 
 def test_invalid_toml_is_reported_with_the_file_name():
