@@ -198,6 +198,7 @@ def run_role(args: argparse.Namespace) -> int:
     exit_watchdog(bus.stop, STOP_DEADLINE_S.get(role, STOP_DEADLINE_DEFAULT_S), log)
     t0 = time.monotonic()
     try:
+        bus.refuse_duplicate()
         main = _role_main(args, role, ident, bus, sc, lockstep)
         freeze_startup_heap()
         return main()

@@ -20,7 +20,7 @@ from typing import Any
 from formation.planning import Deadline, astar, rrtstar
 from formation.planning.astar import AStarOptions
 from protocol.bus import Bus
-from protocol.codec import decode_as, encode
+from protocol.codec import decode_as, encode, peek_id
 from protocol.convert import RequestError, problem_from_request, reply_from_result
 from protocol.messages import DecodeError, PlanError, PlanReply, PlanRequest
 
@@ -48,11 +48,12 @@ class PlannerService:
         if payload is None:
             self.bus.drop(self.bus.keys.plan, "a plan query without a payload")
             return self._error(query, PlanError("", "invalid_request", "the query carries no payload: send a msgpack PlanRequest"))
+        data = payload.to_bytes()
         try:
-            req = decode_as(payload.to_bytes(), PlanRequest)
+            req = decode_as(data, PlanRequest)
         except DecodeError as e:
             self.bus.drop(self.bus.keys.plan, str(e))
-            return self._error(query, PlanError("", e.code, f"refused the request: {e}"))
+            return self._error(query, PlanError(peek_id(data), e.code, f"refused the request: {e}"))
         with self._lock:
             if self.in_flight >= self.max_in_flight:
                 busy = PlanError(

@@ -32,6 +32,9 @@ LOG_BURST = 5  # log lines a second per key for dropped messages
 CLOSE_TIMEOUT_S = 3.0  # for the Zenoh session's close
 JOIN_BUDGET_S = 3.0  # for the bus's own threads (latest-only workers, the dispatcher) together
 ASK_JOIN_S = 1.0  # for the threads of gets still out when the session has closed, together
+SINGLE_ROLES = ("world", "leader", "follower")  # one per fleet (a follower: one per id)
+DUPLICATE_WAIT_S = 5.0  # for the token of a process of the same role that has just died to go
+DUPLICATE_ASK_S = 1.0  # for one liveliness get
 MAX_BACKLOG = 10_000  # received messages waiting for this process's handlers; beyond, new ones are dropped
 
 
@@ -161,6 +164,25 @@ class Bus:
         if self._token is None and self.role in ROLES:
             self._token = self.session.liveliness().declare_token(self.keys.alive(self.role, self.ident))
         self._ready = True
+
+    def refuse_duplicate(self) -> None:
+        """There is one world, one leader and one follower of each id in a fleet: ValueError if this
+        role's token is alive already (another process of the same role, perhaps started twice by
+        mistake) and does not go within DUPLICATE_WAIT_S (a process that has just died leaves its
+        token until the router notices). Call it first, before declaring anything: a liveliness
+        get from a session that has just declared a liveliness subscriber can miss live tokens
+        (seen with zenoh 1.x)."""
+        if self.role not in SINGLE_ROLES:
+            return
+        key = self.keys.alive(self.role, self.ident)
+        end = time.monotonic() + DUPLICATE_WAIT_S
+        while any(r.ok is not None for r in self.session.liveliness().get(key, timeout=DUPLICATE_ASK_S)):
+            if time.monotonic() >= end or self.stop.wait(0.5):
+                who = f"{self.role} {self.ident}" if self.role == "follower" else f"a {self.role}"
+                raise ValueError(
+                    f"{who} is already running on fleet {self.keys.fleet!r} (its liveliness token {key} is alive):"
+                    " stop it first, or start this one with another --fleet"
+                )
 
     def health(self) -> Health:
         up = time.monotonic() - self._started

@@ -23,6 +23,10 @@ def _unpack(data: bytes | bytearray | memoryview) -> dict[str, Any]:
         raise DecodeError("empty payload")
     try:
         obj = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
+    except ValueError as e:
+        if "map key" in str(e):  # valid MessagePack, but v1's maps have string keys only
+            raise DecodeError(f"a map key is not a string ({e}); protocol v1's maps have string keys") from None
+        raise DecodeError(f"not a MessagePack message ({type(e).__name__}: {e})") from None
     except Exception as e:  # msgpack raises ValueError, ExtraData, FormatError, StackError and others
         raise DecodeError(f"not a MessagePack message ({type(e).__name__}: {e})") from None
     if not isinstance(obj, dict):
@@ -41,6 +45,17 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
     if cls is None:
         raise DecodeError(f"unknown message type {t!r}")
     return cls.from_wire(obj)
+
+
+def peek_id(data: bytes | bytearray | memoryview, key: str = "request_id") -> str:
+    """The string at the top-level `key` of a message that may not decode (for an error reply that
+    names the request); "" when there is none. Never raises."""
+    try:
+        obj = msgpack.unpackb(bytes(data), raw=False) if 0 < len(data) <= MAX_PAYLOAD else None
+    except Exception:
+        return ""
+    v = obj.get(key) if isinstance(obj, dict) else None
+    return v if isinstance(v, str) and len(v) <= 128 else ""
 
 
 def decode_as(data: bytes | bytearray | memoryview, cls: type[M]) -> M:

@@ -202,8 +202,8 @@ def reply_from_result(request_id: str, result: PlanResult) -> PlanReply | PlanEr
         for w in result.waypoints
     )
     c, s = result.cost, result.stats
-    cost = {"total": c.total, "length": c.length, "formation": c.formation, "obstacle": c.obstacle, "switches": float(c.switches)}
-    stats = {"time_s": s.time_s, "nodes_expanded": float(s.nodes_expanded), "edges_evaluated": float(s.edges_evaluated)}
+    cost = {"total": c.total, "length": c.length, "formation": c.formation, "obstacle": c.obstacle, "switches": c.switches}
+    stats = {"time_s": s.time_s, "nodes_expanded": s.nodes_expanded, "edges_evaluated": s.edges_evaluated}
     return PlanReply(request_id, result.algorithm, wps, {k: v for k, v in cost.items() if math.isfinite(v)}, stats)
 
 

@@ -171,6 +171,9 @@ class Obstacle(Message):
         oid = _str(_get(d, "id", where), f"{where}id", max_len=128)
         if not oid:
             raise DecodeError(f"{where}id: must not be empty")
+        shape = d.get("shape", "box")
+        if shape != "box":
+            raise DecodeError(f"{where}shape: {shape!r} is not a shape this build knows (protocol v1 has 'box' only)")
         size = _vec(_get(d, "size", where), f"{where}size", 3, positive=True)
         if max(size) > 1e4:
             raise DecodeError(f"{where}size: {list(size)} is larger than 10 km")
@@ -518,11 +521,11 @@ class PlanRequest(Message):
         for i, f in enumerate(_list(_get(d, "formations", ""), "formations", MAX_FORMATIONS)):
             f = _map(f, f"formations[{i}]")
             w = f"formations[{i}]."
-            forms.append(
-                FormationSpec(
-                    _str(_get(f, "name", w), f"{w}name", max_len=128), _vecs(_get(f, "offsets", w), f"{w}offsets", 2, MAX_AGENTS, exact=n)
-                )
-            )
+            offsets = _vecs(_get(f, "offsets", w), f"{w}offsets", 2, MAX_AGENTS, exact=n)
+            if offsets and max(abs(offsets[0][0]), abs(offsets[0][1])) > 1e-9:
+                got = list(offsets[0])
+                raise DecodeError(f"{w}offsets[0]: the leader's slot must be [0, 0] (offsets are relative to the leader), got {got}")
+            forms.append(FormationSpec(_str(_get(f, "name", w), f"{w}name", max_len=128), offsets))
         if not forms:
             raise DecodeError("formations: must not be empty")
         followers = None

@@ -10,7 +10,8 @@ import time
 import pytest
 
 from launcher.health_cmd import collect
-from protocol.bus import ASK_JOIN_S, CLOSE_TIMEOUT_S, JOIN_BUDGET_S, LOG_BURST
+from protocol.bus import ASK_JOIN_S, CLOSE_TIMEOUT_S, JOIN_BUDGET_S, LOG_BURST, Bus
+from protocol.config import BusOptions
 from protocol.messages import AgentState, WorldEvent, WorldState
 from tests.integration.conftest import client
 
@@ -200,6 +201,27 @@ def test_liveliness_tokens_are_seen_and_their_loss_too(router, fleet):
         f.close()
         with changed:
             assert changed.wait_for(lambda: ("follower", "3", False) in events, timeout=10)
+
+
+def test_a_second_world_leader_or_follower_of_the_same_id_in_a_fleet_is_refused_and_one_after_the_first_is_not(router, fleet, monkeypatch):
+    import protocol.bus as bus_module
+
+    monkeypatch.setattr(bus_module, "DUPLICATE_WAIT_S", 0.5)
+
+    def second(role: str, ident: int = 0) -> None:
+        with Bus(BusOptions(connect=(router,), fleet=fleet, connect_timeout_s=10.0), role, ident) as b:
+            b.refuse_duplicate()
+
+    with client(router, fleet, "leader"):
+        already = f"a leader is already running on fleet '{fleet}'.*stop it first, or start this one with another --fleet"
+        with pytest.raises(ValueError, match=already):
+            second("leader")
+        with client(router, fleet, "follower", 2), pytest.raises(ValueError, match="follower 2 is already running"):
+            second("follower", 2)
+        second("follower", 3)  # another id is another robot
+        with client(router, fleet, "planner"):
+            second("planner")  # more than one planner or recorder may serve a fleet
+    second("leader")  # the first one has gone, its token with it
 
 
 def test_every_dropped_message_is_counted_and_logged_up_to_a_burst_then_accounted_for(router, fleet, caplog):

@@ -54,6 +54,9 @@ def test_a_valid_request_gets_a_plan_from_start_to_goal(router, fleet, service):
     assert ((last[0] - req.goal[0]) ** 2 + (last[1] - req.goal[1]) ** 2) ** 0.5 <= req.resolution
     assert all(len(w.offsets) == req.n_agents and len(w.followers) == req.n_agents - 1 for w in out.waypoints)
     assert out.cost["total"] > 0 and out.stats["nodes_expanded"] > 0
+    with client(router, fleet) as bus:
+        raw = msgpack.unpackb(next(iter(bus.session.get(bus.keys.plan, payload=encode(req), timeout=60.0))).ok.payload.to_bytes())
+    assert all(type(raw["stats"][k]) is int for k in ("nodes_expanded", "edges_evaluated")) and type(raw["cost"]["switches"]) is int
 
 
 def test_no_path_and_infeasible_requests_get_their_codes(router, fleet, service):
@@ -72,6 +75,7 @@ def test_no_path_and_infeasible_requests_get_their_codes(router, fleet, service)
     [
         (b"\xc1garbage", "invalid_request", "MessagePack"),
         (msgpack.packb({"v": 9, "type": "PlanRequest"}), "unsupported_version", "version"),
+        (msgpack.packb({"v": 1, "type": "PlanRequest", 3: 4}), "invalid_request", "a map key is not a string"),
         (msgpack.packb({"v": 1, "type": "PlanReply"}), "invalid_request", "expected a PlanRequest"),
         (None, "invalid_request", "no payload"),
     ],
@@ -90,6 +94,23 @@ def test_schema_lies_in_a_request_are_refused_naming_the_field(router, fleet, se
     with client(router, fleet) as bus:
         out = ask(bus, msgpack.packb(raw))
     assert isinstance(out, PlanError) and out.code == "invalid_request" and "formations[0]" in out.message
+    assert out.request_id == "lie-1"  # named even when the request does not decode
+
+
+@pytest.mark.parametrize(
+    ("patch", "says"),
+    [
+        (lambda raw: raw["formations"][0]["offsets"][0].__setitem__(0, 1.0), "formations[0].offsets[0]: the leader's slot must be [0, 0]"),
+        (lambda raw: raw["obstacles"][0].__setitem__("shape", "sphere"), "obstacles[0].shape: 'sphere' is not a shape this build knows"),
+        (lambda raw: raw.__setitem__("v", 2), "unsupported protocol version 2"),
+    ],
+)
+def test_what_v1_cannot_mean_is_refused_not_guessed_and_the_error_names_the_request(router, fleet, service, patch, says):
+    raw = request_for("open_field", "odd-1").to_wire()
+    patch(raw)
+    with client(router, fleet) as bus:
+        out = ask(bus, msgpack.packb(raw))
+    assert isinstance(out, PlanError) and says in out.message and out.request_id == "odd-1", out
 
 
 def test_requests_are_served_concurrently_and_a_quick_one_is_not_stuck_behind_a_slow_one(router, fleet, service):
