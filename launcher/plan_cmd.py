@@ -89,7 +89,7 @@ class Job:
     def of_scenario(sc: Scenario, algorithm: str, seed: int | None = None, time_limit_s: float | None = None) -> Job:
         opts: AStarOptions | RRTStarOptions = sc.planner.astar
         if algorithm == "rrtstar":
-            opts = dataclasses.replace(sc.planner.rrtstar, seed=sc.planner.seed if seed is None else seed)
+            opts = sc.planner.rrtstar if seed is None else dataclasses.replace(sc.planner.rrtstar, seed=seed)  # it carries planner.seed
         return Job(sc.name, sc.description, sc.problem(), opts, time_limit_s or sc.planner.time_limit_s)
 
     @staticmethod

@@ -1,0 +1,48 @@
+"""The Python examples of docs/scenarios.md run as written (from the repository root)."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+
+import pytest
+
+from formation.scenario import loads
+from tests.conftest import ROOT
+
+pytestmark = pytest.mark.timeout(120)
+
+PAGE = ROOT / "docs" / "scenarios.md"
+
+
+def blocks(lang: str) -> list[str]:
+    return re.findall(rf"```{lang}\n(.*?)```", PAGE.read_text(), flags=re.S)
+
+
+def test_the_library_example_runs_and_plans(tmp_path):
+    code = blocks("python")[0]
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=100, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[0].startswith("ok ") and any(line.startswith("rectangle ") for line in lines), out.stdout
+    assert lines[-1].startswith("ok ") and "first solution after" in lines[-1], out.stdout
+
+
+def test_the_recording_example_reads_a_plans_recording(tmp_path):
+    from launcher.cli import main
+
+    rrd = tmp_path / "p.rrd"
+    assert main(["plan", str(ROOT / "scenarios" / "open_field.toml"), "--rrd", str(rrd), "--png", str(tmp_path / "p.png")]) == 0
+    code = blocks("python")[1].replace("runs/narrow_passage-astar.rrd", str(rrd))
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=100)
+    assert out.returncode == 0 and "/plan/" in out.stdout, out.stderr
+
+
+def test_the_define_example_is_a_valid_library():
+    text = "[world]\nbounds = [[0, 0], [30, 30]]\n[team]\nn = 4\n" + blocks("toml")[0] + "[mission]\nstart = [5, 5]\ngoal = [25, 25]\n"
+    sc = loads(text, "define.toml")
+    assert [f.name for f in sc.library] == ["circle", "column", "column_ns", "file_diag"]
+    ns = sc.library[2].offsets
+    assert abs(ns[:, 0]).max() < 1e-4 and abs(ns[:, 1]).max() > 2.0  # single file along y
