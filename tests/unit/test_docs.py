@@ -23,7 +23,8 @@ def blocks(lang: str) -> list[str]:
 
 def test_the_library_example_runs_and_plans(tmp_path):
     code = blocks("python")[0]
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=100, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=100, env=env)
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
     assert lines[0].startswith("ok ") and any(line.startswith("rectangle ") for line in lines), out.stdout
@@ -36,7 +37,8 @@ def test_the_recording_example_reads_a_plans_recording(tmp_path):
     rrd = tmp_path / "p.rrd"
     assert main(["plan", str(ROOT / "scenarios" / "open_field.toml"), "--rrd", str(rrd), "--png", str(tmp_path / "p.png")]) == 0
     code = blocks("python")[1].replace("runs/narrow_passage-astar.rrd", str(rrd))
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=100)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=100, env=env)
     assert out.returncode == 0 and "/plan/" in out.stdout, out.stderr
 
 
