@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
 import shutil
 import signal
@@ -341,6 +342,14 @@ def _failed_lines(folder: Path) -> list[str]:
     return [f"  {len(kept)} plan request(s) failed, kept in {folder}; replay one: formation plan --request {kept[0]}"]
 
 
+def distances(w: Watch, pair_min: float) -> str:
+    """The summary's line of least distances, in words when there was nothing to measure."""
+    if not math.isfinite(w.min_pair):  # a team has at least two robots: finite once a state is seen
+        return "  no world state was seen: no distances to report"
+    clear = f"{w.min_clear:.3f} m" if math.isfinite(w.min_clear) else "none (no obstacles)"
+    return f"  min pair distance {w.min_pair:.3f} m (safety {pair_min:.3f} m); min obstacle clearance {clear}"
+
+
 def _summary(run: Run, outcome: str, wall_s: float) -> str:
     w = run.watch
     switches = []
@@ -353,7 +362,7 @@ def _summary(run: Run, outcome: str, wall_s: float) -> str:
     lines = [
         f"run {run.run_id}: {outcome}",
         f"  simulated {w.t:.1f} s in {wall_s:.1f} s wall; {len(w.plans)} plan(s); collisions (world ground truth): {w.collisions}",
-        f"  min pair distance {w.min_pair:.3f} m (safety {run.sc.model.pair_min:.3f} m); min obstacle clearance {w.min_clear:.3f} m",
+        distances(w, run.sc.model.pair_min),
         "  formation switches in the last plan: " + ("; ".join(switches) if switches else "none"),
         *([f"  restarted: {', '.join(run.restarted)}"] if run.restarted else []),
         *_failed_lines(run.failed_dir),

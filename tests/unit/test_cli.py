@@ -277,3 +277,14 @@ def test_a_text_file_is_told_from_a_snapshot_even_when_a_character_is_cut_at_the
     snap = tmp_path / "w.msgpack"
     snap.write_bytes(msgpack.packb({"state": {"t": 1.5, "x": [0.25, 1.0]}, "scenario": "s"}, use_bin_type=True))
     assert _looks_like_text(toml) and _looks_like_text(cut) and not _looks_like_text(snap)
+
+
+def test_the_run_summary_says_when_there_was_nothing_to_measure():
+    from launcher.run_cmd import Watch, distances
+
+    w = Watch()
+    assert distances(w, 0.63) == "  no world state was seen: no distances to report"
+    w.min_pair = 0.9
+    assert distances(w, 0.63) == "  min pair distance 0.900 m (safety 0.630 m); min obstacle clearance none (no obstacles)"
+    w.min_clear = 0.25
+    assert distances(w, 0.63).endswith("min obstacle clearance 0.250 m")

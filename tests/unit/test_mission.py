@@ -198,10 +198,11 @@ def test_a_new_obstacle_on_the_path_conflicts_and_one_far_away_does_not(narrow_p
     offs = np.array([w.offsets for w in res.waypoints])
     x0 = res.waypoints[0].positions()
     robot = sc.world.robot
-    on_path = World(sc.world.bounds, (Box("new", (12.0, 20.0, 1.0), (1.0, 1.0, 2.0)),), robot)
+    aside, new = Box("aside", (12.0, 28.0, 1.0), (1.0, 1.0, 2.0)), Box("new", (12.0, 20.0, 1.0), (1.0, 1.0, 2.0))
+    on_path = World(sc.world.bounds, (aside, new), robot)
     far = World(sc.world.bounds, (Box("new", (5.0, 12.0, 1.0), (1.0, 1.0, 2.0)),), robot)
     why = plan_conflict(lead, offs, 1, x0, on_path, sc.model)
-    assert why is not None and "overlaps a new obstacle" in why
+    assert why is not None and "overlaps obstacle 'new' at (12.00, 20.00) by" in why, why
     assert plan_conflict(lead, offs, 1, x0, far, sc.model) is None
     # behind the team it no longer matters
     assert plan_conflict(lead, offs, len(lead) - 1, lead[-1] + offs[-1], on_path, sc.model) is None
