@@ -3,6 +3,7 @@ at the start, at every switch and at the goal."""
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import matplotlib
@@ -12,6 +13,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon, Rectangle
 
 from formation.control import Model
@@ -39,13 +41,24 @@ def _axes(world: World) -> tuple[Figure, Axes]:
     return fig, ax
 
 
-def _finish(fig: Figure, ax: Axes, path: Path, title: str, goal: tuple[float, float], legend: bool) -> None:
+LEADER = "#d62728"
+LABEL_BOX = {"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.75}
+
+
+def _finish(fig: Figure, ax: Axes, path: Path, title: str, goal: tuple[float, float], extra: list[Line2D]) -> None:
+    """Goal star, title, and one legend: the formations' path lines drawn with labels, then the
+    markers' meanings (`extra`, plus goal and leader)."""
     ax.plot(*goal, marker="*", ms=14, color="gold", mec="k", zorder=8)
     ax.set_title(title, fontsize=10)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    if legend:
-        ax.legend(loc="upper left", fontsize=8, title="formation", title_fontsize=8)
+    handles, _ = ax.get_legend_handles_labels()
+    keys = [
+        *extra,
+        Line2D([], [], ls="none", marker="s", ms=6, mfc=LEADER, mec="k", mew=0.5, label="leader (agent 0)"),
+        Line2D([], [], ls="none", marker="*", ms=11, mfc="gold", mec="k", label="goal"),
+    ]
+    ax.legend(handles=[*handles, *keys], loc="upper left", fontsize=7, framealpha=0.85)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
@@ -53,34 +66,42 @@ def _finish(fig: Figure, ax: Axes, path: Path, title: str, goal: tuple[float, fl
 
 
 def plan_figure(result: PlanResult, model: Model, path: Path, title: str, start: tuple[float, float], goal: tuple[float, float]) -> None:
+    """The plan like the paper's Fig. 3: the leader path coloured by formation, the team at the
+    start, where each switch has settled and at the goal, each switch point marked and labelled,
+    and the search tree faintly, coloured by the formation of each edge's end."""
     fig, ax = _axes(model.world)
     for box in model.world.obstacles:
         ax.add_patch(Polygon(box.corners_xy(), closed=True, fc="0.55", ec="0.3", lw=0.8, zorder=2))
+    tree_forms: list[str] = []
     for a, b, name in result.tree:
         ax.plot([a[0], b[0]], [a[1], b[1]], color=(*_rgb(name), 0.18), lw=0.5, zorder=1)
+        if name not in tree_forms:
+            tree_forms.append(name)
     wps = result.waypoints
     sx, sy = model.world.robot.size[:2]
-    shown: set[str] = set()
+    shown: list[str] = []
 
-    def draw_team(k: int, _label: bool) -> None:
+    def draw_team(k: int) -> None:
         w = wps[k]
         x = w.positions()
         col = _rgb(w.formation)
         for i, p in enumerate(x):
-            ax.add_patch(Rectangle((p[0] - sx / 2, p[1] - sy / 2), sx, sy, fc="#d62728" if i == 0 else col, ec="k", lw=0.5, zorder=5))
-        hull = np.asarray(w.leader) + w.offsets
-        ax.scatter(hull[:, 0], hull[:, 1], s=6, color=col, zorder=6)
+            ax.add_patch(Rectangle((p[0] - sx / 2, p[1] - sy / 2), sx, sy, fc=LEADER if i == 0 else col, ec="k", lw=0.5, zorder=5))
+        slots = np.asarray(w.leader) + w.offsets
+        ax.scatter(slots[:, 0], slots[:, 1], s=6, color=col, zorder=6)
 
+    extra = [Line2D([], [], ls="none", marker="o", ms=7, color="k", label="start")]
     if wps:
         segs = stretches(wps)
         for st in segs:
             pts = np.array([wps[k].leader for k in range(max(st.first - 1, 0), st.last + 1)])
             lab = st.formation if st.formation not in shown else None
-            shown.add(st.formation)
+            if lab:
+                shown.append(st.formation)
             ax.plot(pts[:, 0], pts[:, 1], color=_rgb(st.formation), lw=2.4, zorder=4, label=lab)
-        draw_team(0, True)
+        draw_team(0)
         for st in segs[1:]:
-            # draw the team once the switch has settled (slot error small), where the paper draws it
+            # the team where the switch has settled (slot error small), where the paper draws it
             settled = next(
                 (
                     k
@@ -89,19 +110,27 @@ def plan_figure(result: PlanResult, model: Model, path: Path, title: str, start:
                 ),
                 st.first,
             )
-            draw_team(settled, True)
+            draw_team(settled)
+            at = wps[st.first].leader
+            ax.plot(*at, marker="D", ms=6, mfc="white", mec=_rgb(st.formation), mew=1.6, zorder=7)
             ax.annotate(
-                f"{st.formation} x{st.scale:.2f}",
-                wps[st.first].leader,
+                f"→ {st.formation} x{st.scale:.2f}",
+                at,
                 textcoords="offset points",
-                xytext=(6, 10),
+                xytext=(6, 8),
                 fontsize=8,
                 color=_rgb(st.formation),
-                zorder=7,
+                zorder=9,
+                bbox=LABEL_BOX,
             )
-        draw_team(len(wps) - 1, True)
+        draw_team(len(wps) - 1)
+        if len(segs) > 1:
+            extra.append(Line2D([], [], ls="none", marker="D", ms=6, mfc="white", mec="k", mew=1.4, label="switch point"))
     ax.plot(*start, marker="o", ms=8, color="k", zorder=8)
-    _finish(fig, ax, path, title, goal, legend=bool(shown))
+    if result.tree:
+        extra.append(Line2D([], [], color="0.6", lw=0.8, alpha=0.6, label="search tree (faint, coloured by formation)"))
+        extra += [Line2D([], [], color=_rgb(f), lw=1.0, alpha=0.6, label=f"{f} (search tree only)") for f in tree_forms if f not in shown]
+    _finish(fig, ax, path, title, goal, extra)
 
 
 def run_figure(
@@ -112,17 +141,33 @@ def run_figure(
     path: Path,
     title: str,
     goal: tuple[float, float],
+    added_at: dict[str, float] | None = None,
 ) -> None:
-    """A live run drawn after the fact: obstacles (ones added during the run outlined in red), every
-    plan's leader path (earlier ones dashed), the robots' tracks, and the team at the start, at every
-    formation change and at the end, coloured by the active formation."""
+    """A live run drawn after the fact: obstacles (ones added during the run outlined in red and
+    labelled with the simulated time they came), every plan's leader path (earlier ones dashed),
+    the robots' tracks, and the team at the start, at every formation change (in the colour of the
+    shape it still stands in, labelled with the one it switches to), in the middle of each
+    formation's stretch (in its colour) and at the end."""
     fig, ax = _axes(world)
     first = {b.id: b for b in initial.obstacles}
+    added_any = False
     for box in world.obstacles:
         added = first.get(box.id) != box
-        ax.add_patch(
-            Polygon(box.corners_xy(), closed=True, fc="0.55", ec="#d62728" if added else "0.3", lw=2.0 if added else 0.8, zorder=2)
-        )
+        added_any |= added
+        ax.add_patch(Polygon(box.corners_xy(), closed=True, fc="0.55", ec=LEADER if added else "0.3", lw=2.0 if added else 0.8, zorder=2))
+        if added and added_at and box.id in added_at:
+            ax.annotate(
+                f"{box.id}, t = {added_at[box.id]:.0f} s",
+                box.center[:2],
+                textcoords="offset points",
+                xytext=(0, -12),
+                ha="center",
+                fontsize=7,
+                color=LEADER,
+                zorder=9,
+                bbox=LABEL_BOX,
+            )
+    extra = [Line2D([], [], ls="none", marker="s", ms=6, mfc="0.45", mec="0.25", label="team at start, change, mid-stretch, end")]
     for k, (lead, forms) in enumerate(plans):
         last = k == len(plans) - 1
         if not last:
@@ -136,15 +181,37 @@ def run_figure(
     if track:
         xs = np.array([x for _, x, _ in track])  # (T, N, 2)
         for i in range(xs.shape[1]):
-            ax.plot(xs[:, i, 0], xs[:, i, 1], color="#d62728" if i == 0 else "0.25", lw=0.6, alpha=0.7, zorder=3)
+            ax.plot(xs[:, i, 0], xs[:, i, 1], color=LEADER if i == 0 else "0.25", lw=0.6, alpha=0.7, zorder=3)
+        extra.append(Line2D([], [], color="0.25", lw=0.8, label="robot tracks"))
         sx, sy = world.robot.size[:2]
-        picks = [0] + [k for k in range(1, len(track)) if track[k][2] != track[k - 1][2]] + [len(track) - 1]
-        for k in sorted(set(picks)):
-            _, x, f = track[k]
+
+        def team(k: int, f: str) -> None:
             col = _rgb(f) if f else (0.6, 0.6, 0.6)
-            for i, p in enumerate(x):
-                ax.add_patch(Rectangle((p[0] - sx / 2, p[1] - sy / 2), sx, sy, fc="#d62728" if i == 0 else col, ec="k", lw=0.5, zorder=5))
-    _finish(fig, ax, path, title, goal, legend=True)
+            for i, p in enumerate(track[k][1]):
+                ax.add_patch(Rectangle((p[0] - sx / 2, p[1] - sy / 2), sx, sy, fc=LEADER if i == 0 else col, ec="k", lw=0.5, zorder=5))
+
+        changes = [k for k in range(1, len(track)) if track[k][2] != track[k - 1][2]]
+        bounds = [0, *changes, len(track)]
+        team(0, track[0][2])
+        for a, b in itertools.pairwise(bounds):
+            if a in changes and track[a - 1][2]:
+                team(a, track[a - 1][2])  # the robots still stand in the shape they leave
+                ax.annotate(
+                    f"→ {track[a][2]}",
+                    track[a][1][0],
+                    textcoords="offset points",
+                    xytext=(6, 8),
+                    fontsize=8,
+                    color=_rgb(track[a][2]),
+                    zorder=9,
+                    bbox=LABEL_BOX,
+                )
+            if b - a >= 8 and track[a][2]:  # a stretch of at least 2 s: the shape held, in its middle
+                team((a + b) // 2, track[a][2])
+        team(len(track) - 1, track[-1][2])
+    if added_any:
+        extra.append(Line2D([], [], color=LEADER, lw=2.0, label="obstacle added during the run"))
+    _finish(fig, ax, path, title, goal, extra)
 
 
 def close_in_figure(

@@ -13,6 +13,7 @@ import argparse
 import contextlib
 import math
 import os
+import re
 import shutil
 import signal
 import socket
@@ -427,7 +428,11 @@ def main(args: argparse.Namespace) -> int:
 
         plans = [(reference_arrays(r)[0], [wp.formation for wp in r.waypoints]) for r in run.watch.plans]
         title = f"{sc.name}: live run, {len(plans)} plan(s), {run.watch.collisions} collision(s), {run.watch.t:.0f} s simulated"
-        run_figure(run._world, sc.world, plans, run.watch.track, Path(args.png), title, sc.goal)
+        added_at = {}
+        for ev in run.watch.events:
+            if ev.kind == "obstacle_added" and (m := re.match(r"obstacle '(.+?)', revision", ev.detail)):
+                added_at[m.group(1)] = ev.t  # the last time it was put
+        run_figure(run._world, sc.world, plans, run.watch.track, Path(args.png), title, sc.goal, added_at)
         print(f"  figure: {args.png}")
     return code
 

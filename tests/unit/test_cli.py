@@ -288,3 +288,28 @@ def test_the_run_summary_says_when_there_was_nothing_to_measure():
     assert distances(w, 0.63) == "  min pair distance 0.900 m (safety 0.630 m); min obstacle clearance none (no obstacles)"
     w.min_clear = 0.25
     assert distances(w, 0.63).endswith("min obstacle clearance 0.250 m")
+
+
+def test_the_run_figure_draws_a_changing_team_in_the_shape_it_stands_in_and_says_when_an_obstacle_came(tmp_path, monkeypatch):
+    import launcher.figure as figure
+    from formation.geometry import Box, World
+
+    figs = []
+    monkeypatch.setattr(figure.plt, "close", figs.append)
+    base = World(((0.0, 0.0), (40.0, 10.0)), (), load("open_field").world.robot)
+    rock = Box("rock", (20.0, 8.0, 1.0), (1.0, 1.0, 2.0))
+    now = World(base.bounds, (rock,), base.robot)
+    offs = np.array([[0.0, 0.0], [-1.0, 0.0]])
+    track = [(0.25 * k, np.array([1.0 + 0.25 * k, 5.0]) + offs, "wide" if k < 40 else "narrow") for k in range(80)]
+    plans = [(np.array([[1.0, 5.0], [30.0, 5.0]]), ["wide", "narrow"])]
+    figure.run_figure(now, base, plans, track, tmp_path / "run.png", "t", (30.0, 5.0), {"rock": 12.0})
+    assert (tmp_path / "run.png").stat().st_size > 0
+    ax = figs[0].axes[0]
+    at_change = track[40][1][1]  # the follower when the formation changes
+    faces = [
+        p.get_facecolor()[:3] for p in ax.patches if np.allclose(np.asarray(p.get_xy()) + np.asarray(base.robot.size[:2]) / 2, at_change)
+    ]
+    assert faces and np.allclose(faces[0], figure._rgb("wide"))  # still standing in the shape it leaves
+    texts = [t.get_text() for t in ax.texts]
+    assert "rock, t = 12 s" in texts and "→ narrow" in texts
+    assert "obstacle added during the run" in [t.get_text() for t in ax.get_legend().get_texts()]
