@@ -54,7 +54,7 @@ def test_an_obstacle_put_on_the_goal_makes_the_run_fail_with_infeasible_goal(tmp
         obs.bus.put(obs.bus.keys.obstacle("on-goal"), Obstacle("on-goal", (13.5, 5.0, 1.0), (1.0, 1.0, 2.0)))
         assert run.wait(120) == 1
         out = run.output()
-        assert "the leader gave up: infeasible_goal" in out and "inside an obstacle" in out, out[-3000:]
+        assert "the leader gave up: infeasible_goal" in out and "is inside obstacle 'on-goal'" in out, out[-3000:]
         assert "collisions (world ground truth): 0" in out
     finally:
         run.stop()
