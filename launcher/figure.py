@@ -156,12 +156,14 @@ def run_figure(
         added_any |= added
         ax.add_patch(Polygon(box.corners_xy(), closed=True, fc="0.55", ec=LEADER if added else "0.3", lw=2.0 if added else 0.8, zorder=2))
         if added and added_at and box.id in added_at:
+            low = box.corners_xy()[:, 1].min()
             ax.annotate(
                 f"{box.id}, t = {added_at[box.id]:.0f} s",
-                box.center[:2],
+                (box.center[0], low),
                 textcoords="offset points",
-                xytext=(0, -12),
+                xytext=(0, -4),
                 ha="center",
+                va="top",
                 fontsize=7,
                 color=LEADER,
                 zorder=9,
@@ -179,6 +181,11 @@ def run_figure(
             ax.plot(lead[i - 1 : i + 1, 0], lead[i - 1 : i + 1, 1], color=_rgb(f), lw=2.4, zorder=4, label=f if f not in shown else None)
             shown.add(f)
     if track:
+        # the formation the team is in: the status's, carried over while it names none (holding)
+        held: list[str] = []
+        for _, _, f in track:
+            held.append(f or (held[-1] if held else ""))
+        track = [(t, x, f) for (t, x, _), f in zip(track, held, strict=True)]
         xs = np.array([x for _, x, _ in track])  # (T, N, 2)
         for i in range(xs.shape[1]):
             ax.plot(xs[:, i, 0], xs[:, i, 1], color=LEADER if i == 0 else "0.25", lw=0.6, alpha=0.7, zorder=3)
