@@ -73,7 +73,7 @@ def plan_request(
             forms.append(FormationSpec(start_name, formation_spec(start_formation).offsets))
     algo = algorithm or sc.planner.algorithm
     opts: Any = sc.planner.astar if algo == "astar" else sc.planner.rrtstar
-    planner_options = {k: v for k, v in dataclasses.asdict(opts).items() if isinstance(v, int | float) and not isinstance(v, bool)}
+    planner_options = {k: float(v) if isinstance(v, bool) else v for k, v in dataclasses.asdict(opts).items() if isinstance(v, int | float)}
     m = sc.model
     return PlanRequest(
         request_id=request_id,
@@ -153,7 +153,7 @@ def problem_from_request(req: PlanRequest) -> tuple[Problem, AStarOptions | RRTS
         if k not in fields:
             continue  # options of the other planner, or of a newer version: ignored
         cur = getattr(base, k)
-        kw[k] = int(v) if isinstance(cur, int) and not isinstance(cur, bool) else float(v)
+        kw[k] = bool(v) if isinstance(cur, bool) else int(v) if isinstance(cur, int) else float(v)  # booleans travel as 0 / 1
     kw["resolution" if req.algorithm == "astar" else "seed"] = req.resolution if req.algorithm == "astar" else req.seed
     try:
         opts = dataclasses.replace(base, **kw)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import math
 
 import msgpack
@@ -93,6 +94,17 @@ def test_a_plan_request_round_trips_and_becomes_the_same_problem():
     assert all(np.allclose(a.offsets, b.offsets) for a, b in zip(problem.library, sc.library, strict=True))
     assert problem.model.world.n_obstacles == sc.world.n_obstacles
     assert opts.resolution == sc.planner.astar.resolution  # type: ignore[union-attr]
+
+
+def test_rrt_star_options_travel_whole_booleans_included():
+    sc = load("narrow_passage")
+    sc = dataclasses.replace(
+        sc, planner=dataclasses.replace(sc.planner, rrtstar=dataclasses.replace(sc.planner.rrtstar, stop_at_first=True, informed=False))
+    )
+    req = plan_request(sc, "r", (), sc.start, None, algorithm="rrtstar")
+    assert req.planner_options["stop_at_first"] == 1.0 and req.planner_options["informed"] == 0.0
+    _, opts = problem_from_request(decode_as(encode(req), PlanRequest))
+    assert opts == sc.planner.rrtstar  # the seed, the booleans and every number as the scenario has them
 
 
 def test_a_start_formation_goes_by_its_library_name_unless_it_is_a_new_shape():
