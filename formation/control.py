@@ -25,6 +25,16 @@ class Model:
     safety: Safety = field(default_factory=Safety)
     control: ControlParams = field(default_factory=ControlParams)
 
+    def __post_init__(self) -> None:
+        pm = self.safety.pair_min(self.world.robot)
+        if not self.safety.d_c > pm:
+            raise ValueError(
+                f"safety needs d_c > the pair safety distance {pm:.3f} m (the larger of d_s = {self.safety.d_s:g} m and the"
+                f" {self.world.robot.size[0]:g} x {self.world.robot.size[1]:g} m robot footprint's diagonal"
+                f" {self.world.robot.diagonal:.3f} m), got d_c = {self.safety.d_c:g} m: the collision barrier acts between"
+                " the two, so it would never act; raise safety.d_c (formations' spacing follows it by default)"
+            )
+
     @cached_property
     def pair_min(self) -> float:
         return self.safety.pair_min(self.world.robot)

@@ -63,7 +63,7 @@ class Safety:
         """Effective minimum centre distance between two robots.
 
         Decision (METHOD gap): the paper's d_s = 0.5 m is smaller than the diagonal of its own robot
-        boxes (0.631 m), so two robots 0.5 m apart diagonally would overlap. We use
+        boxes (0.630 m), so two robots 0.5 m apart diagonally would overlap. We use
         max(d_s, footprint diagonal), which makes "pair >= d_s" imply "boxes disjoint".
         """
         return max(self.d_s, robot.diagonal)

@@ -328,7 +328,10 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
         control = ControlParams(**ckw)
     except ValueError as e:
         raise r.fail("control", str(e)) from None
-    model = Model(world, safety, control)
+    try:
+        model = Model(world, safety, control)
+    except ValueError as e:
+        raise r.fail("safety.d_c", str(e)) from None
 
     ft = r.table(doc, "formations", "", {"spacing", "allowed", "min_scale", "define"})
     spacing = r.num(ft, "spacing", "formations.", safety.d_c, lo=0, lo_open=True)

@@ -82,8 +82,8 @@ def validate(f: Formation, safety: Safety, robot: Robot | None = None) -> None:
     """Raise ValueError naming the failing pair and condition unless f is a valid formation.
 
     Conditions (paper, Sec. II-A, with METHOD.md's tightening):
-      1. every pair distinct, and ||tau_ij|| >= d_c at scale 1 (barriers inactive at equilibrium) and
-         above the pair safety distance (with a robot: the larger of d_s and its footprint's diagonal);
+      1. every pair distinct, and ||tau_ij|| >= d_c at scale 1 (barriers inactive at equilibrium;
+         Model requires d_c above the pair safety distance, so such pairs are also safe);
          a scaled copy (scale < 1) only needs ||tau_ij|| > the pair safety distance;
       2. every edge inside the proximity graph: ||tau_ij|| < r_s (E_f is the complete graph);
       3. r_s - ||tau_ij|| > d_s + ||tau_ij||.
@@ -102,11 +102,6 @@ def validate(f: Formation, safety: Safety, robot: Robot | None = None) -> None:
                         f"formation {f.name!r} at scale {f.scale:.3g}: agents {i} and {j} are {dij:.3f} m apart,"
                         f" not more than the safety distance {pair_min:.3f} m (condition 1 for scaled copies)"
                     )
-            elif dij <= pair_min:
-                raise ValueError(
-                    f"formation {f.name!r}: agents {i} and {j} are {dij:.3f} m apart, not more than the pair safety"
-                    f" distance {pair_min:.3f} m (the larger of d_s and the robot footprint's diagonal; condition 1)"
-                )
             elif dij < safety.d_c - 1e-9:
                 raise ValueError(
                     f"formation {f.name!r}: agents {i} and {j} are {dij:.3f} m apart, closer than d_c ="

@@ -199,6 +199,8 @@ def run_role(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     try:
         bus.refuse_duplicate()
+        if bus.stop.is_set():  # told to stop while it waited for a duplicate to go
+            return EXIT_OK
         main = _role_main(args, role, ident, bus, sc, lockstep)
         freeze_startup_heap()
         return main()

@@ -177,7 +177,9 @@ class Bus:
         key = self.keys.alive(self.role, self.ident)
         end = time.monotonic() + DUPLICATE_WAIT_S
         while any(r.ok is not None for r in self.session.liveliness().get(key, timeout=DUPLICATE_ASK_S)):
-            if time.monotonic() >= end or self.stop.wait(0.5):
+            if self.stop.wait(0.5):
+                return  # told to stop while waiting (the caller sees bus.stop set)
+            if time.monotonic() >= end:
                 who = f"{self.role} {self.ident}" if self.role == "follower" else f"a {self.role}"
                 raise ValueError(
                     f"{who} is already running on fleet {self.keys.fleet!r} (its liveliness token {key} is alive):"

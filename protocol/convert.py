@@ -136,6 +136,10 @@ def problem_from_request(req: PlanRequest) -> tuple[Problem, AStarOptions | RRTS
         world = World(((x0, y0), (x1, y1)), tuple(to_box(o) for o in req.obstacles), robot)
     except ValueError as e:
         raise RequestError("invalid_request", f"obstacles: {e}") from None
+    try:
+        model = Model(world, safety, control)
+    except ValueError as e:
+        raise RequestError("invalid_request", f"parameters: {e}") from None
     library = []
     for i, f in enumerate(req.formations):
         try:
@@ -144,7 +148,6 @@ def problem_from_request(req: PlanRequest) -> tuple[Problem, AStarOptions | RRTS
         except ValueError as e:
             raise RequestError("invalid_request", f"formations[{i}] ({f.name!r}): {e}") from None
         library.append(form)
-    model = Model(world, safety, control)
     opts_in = dict(req.planner_options)
     base: AStarOptions | RRTStarOptions = AStarOptions() if req.algorithm == "astar" else RRTStarOptions()
     fields = {f.name: f.type for f in dataclasses.fields(base)}

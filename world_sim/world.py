@@ -220,11 +220,13 @@ class WorldSim:
 
     def _on_get_obstacles(self, query: Any) -> None:
         with query, self._lock:
+            self._apply_changes()  # what is served has been applied: saved, published, its events sent
             for o in self.obstacles.values():
                 query.reply(self.bus.keys.obstacle(o.id), encode(to_obstacle(o)))
 
     def _on_get_set(self, query: Any) -> None:
         with query, self._lock:
+            self._apply_changes()
             query.reply(self.bus.keys.obstacle_set, encode(self.obstacle_set()))
 
     # --- agents ---------------------------------------------------------------------------------
@@ -332,6 +334,7 @@ class WorldSim:
             if time.monotonic() - set_at >= self.opts.obstacle_set_period_s:
                 set_at = time.monotonic()
                 with self._lock:
+                    self._apply_changes()
                     s = self.obstacle_set()
                 self.bus.put(self.bus.keys.obstacle_set, s, must_arrive=True)
         return 0

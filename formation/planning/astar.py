@@ -93,9 +93,10 @@ class AStarOptions:
 
 
 TEAM_BLOCKED = (
-    "The leader alone can reach it, so no allowed formation (at the scales allowed) fits some passage on the way."
-    " Shapes keep the world's axes: 'column' is single file along x and 'line' along y;"
-    " for a passage along another direction define a turned copy ([formations] define, yaw in radians)"
+    "Either no allowed formation (at the scales allowed) fits some passage on the way, or the passage lies off"
+    " or is narrower than this grid lets A* use (try a finer planner.resolution). Shapes keep the world's axes:"
+    " 'column' is single file along x and 'line' along y; for a passage along another direction define a turned"
+    " copy ([formations] define, yaw in radians)"
 )
 
 

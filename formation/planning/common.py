@@ -188,9 +188,10 @@ def static_problem(x: Array, model: Model) -> str | None:
             " (its whole footprint must be inside)"
         )
     if w.n_obstacles:
-        d, _ = w.clearances(x, grad=False)
-        if float(d.min()) <= 0.0:
-            i, k = (int(a) for a in np.unravel_index(int(np.argmin(d)), d.shape))
+        cl = w.clearance(x)
+        if float(cl.min()) <= 0.0:
+            i = int(np.argmin(cl))
+            k = int(np.argmin(w.clearances(x[i : i + 1], grad=False)[0][0]))  # which obstacle: for that agent alone
             return f"agent {i} at ({x[i, 0]:.2f}, {x[i, 1]:.2f}) is inside obstacle {w.obstacles[k].id!r}"
     n = x.shape[0]
     if n > 1:

@@ -224,6 +224,13 @@ def test_a_second_world_leader_or_follower_of_the_same_id_in_a_fleet_is_refused_
     second("leader")  # the first one has gone, its token with it
 
 
+def test_a_role_told_to_stop_while_it_waits_for_a_duplicate_to_go_stops_without_an_error(router, fleet):
+    with client(router, fleet, "world"), Bus(BusOptions(connect=(router,), fleet=fleet, connect_timeout_s=10.0), "world") as b:
+        threading.Timer(0.3, b.stop.set).start()  # SIGTERM's effect, during the wait (DUPLICATE_WAIT_S is 5 s)
+        b.refuse_duplicate()  # returns: no "already running" error for a process that was told to stop
+        assert b.stop.is_set()
+
+
 def test_every_dropped_message_is_counted_and_logged_up_to_a_burst_then_accounted_for(router, fleet, caplog):
     with client(router, fleet, "follower", 4) as bus, caplog.at_level(logging.WARNING, logger="formation.bus"):
         for i in range(LOG_BURST + 3):

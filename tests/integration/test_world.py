@@ -90,30 +90,41 @@ def test_obstacles_are_added_replaced_removed_and_served(router, fleet):
         assert s.revision == first.revision + 3
 
 
-def test_a_burst_of_changes_counts_a_revision_and_an_event_each_and_an_unchanged_put_is_no_change(router, fleet):
+def test_the_changes_of_a_tick_are_applied_together_each_with_its_revision_and_event_and_an_unchanged_put_is_none(router, fleet):
+    w = Running(router, fleet)  # not ticking: the changes wait for the next tick
+    try:
+        puts: list[tuple[str, object]] = []
+        real_put = w.bus.put
+        w.bus.put = lambda key, msg, **kw: (puts.append((key, msg)), real_put(key, msg, **kw))[1]  # type: ignore[method-assign]
+        k, first = 60, w.sim.revision
+        for i in range(k):
+            w.sim._on_obstacle(w.bus.keys.obstacle(f"burst-{i}"), Obstacle(f"burst-{i}", (15.0, 0.5 + 0.1 * i, 1.0), (0.05, 0.05, 2.0)))
+        assert puts == [] and w.sim.revision == first + k  # counted, not yet published
+        with w.sim._lock:
+            w.sim._apply_changes()
+        sets = [m for key, m in puts if key == w.bus.keys.obstacle_set]
+        events = [m for key, m in puts if key == w.bus.keys.events]
+        assert len(sets) == 1 and sets[0].revision == first + k and len(sets[0].obstacles) == k + 2
+        assert [e.detail for e in events] == [f"obstacle 'burst-{i}', revision {first + 1 + i}" for i in range(k)]
+        puts.clear()
+        w.sim._on_obstacle(w.bus.keys.obstacle("burst-0"), Obstacle("burst-0", (15.0, 0.5, 1.0), (0.05, 0.05, 2.0)))  # as it is
+        with w.sim._lock:
+            w.sim._apply_changes()
+        assert puts == [] and w.sim.revision == first + k  # no change: no revision, no set, no event
+    finally:
+        w.bus.close()
+
+
+def test_an_obstacle_put_again_unchanged_over_the_bus_is_no_change(router, fleet):
     with Running(router, fleet) as w, client(router, fleet) as c:
         sets = collect(c, c.keys.obstacle_set, ObstacleSet)
-        events = collect(c, c.keys.events, WorldEvent)
-        first = c.get_one(c.keys.obstacle_set, ObstacleSet)
-        assert first is not None
-        k = 60
-        for i in range(k):
-            c.put(c.keys.obstacle(f"burst-{i}"), Obstacle(f"burst-{i}", (19.0, 1.0 + 0.1 * i, 1.0), (0.05, 0.05, 2.0)), must_arrive=True)
-        s = until(sets, lambda s: sum(o.id.startswith("burst-") for o in s.obstacles) == k)
-        assert s.revision == first.revision + k
-        revisions = []
-        while len(revisions) < k:
-            e = until(events, lambda e: e.kind == "obstacle_added")
-            revisions.append(int(e.detail.rsplit("revision ", 1)[1].split(";")[0]))
-        assert sorted(revisions) == list(range(first.revision + 1, first.revision + k + 1))
-        # the same obstacle put again is no change: no revision, no event; a real change after it is the next one
-        c.put(c.keys.obstacle("burst-0"), Obstacle("burst-0", (19.0, 1.0, 1.0), (0.05, 0.05, 2.0)), must_arrive=True)
-        c.put(c.keys.obstacle("burst-1"), Obstacle("burst-1", (19.0, 1.5, 1.0), (0.05, 0.05, 2.0)), must_arrive=True)
-        s = until(sets, lambda s: any(o.id == "burst-1" and o.center[1] == 1.5 for o in s.obstacles))
-        assert s.revision == first.revision + k + 1
-        e = until(events, lambda e: e.kind == "obstacle_added")
-        assert e.detail == f"obstacle 'burst-1', revision {first.revision + k + 1}"
-        assert w.sim.revision == first.revision + k + 1
+        rock = Obstacle("rock", (8.0, 8.0, 1.0), (1.0, 1.0, 2.0))
+        c.put(c.keys.obstacle("rock"), rock, must_arrive=True)
+        s = until(sets, lambda s: any(o.id == "rock" for o in s.obstacles))
+        c.put(c.keys.obstacle("rock"), rock, must_arrive=True)  # the same again: no change
+        c.put(c.keys.obstacle("rock"), Obstacle("rock", (8.0, 8.5, 1.0), (1.0, 1.0, 2.0)), must_arrive=True)  # a change
+        moved = until(sets, lambda s: any(o.id == "rock" and o.center[1] == 8.5 for o in s.obstacles))
+        assert moved.revision == s.revision + 1 and w.sim.revision == s.revision + 1
 
 
 def test_a_command_moves_its_robot_for_its_time_to_live_then_the_robot_stops(router, fleet):

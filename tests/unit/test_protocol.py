@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import dataclasses
 import math
+import re
 
 import msgpack
 import numpy as np
@@ -295,6 +296,10 @@ def test_unusable_requests_are_refused_with_a_reason():
     raw = plan_request(sc, "r", (), sc.start, None, algorithm="rrtstar").to_wire()  # RRT*'s guide grid
     raw["planner_options"]["guide_resolution"] = 0.001
     with pytest.raises(RequestError, match=f"guide grid over these bounds; the limit is {MAX_GRID_CELLS:,}"):
+        problem_from_request(PlanRequest.from_wire(raw))
+    raw = req.to_wire()
+    raw["robot_size"] = [0.8, 0.8, 0.3]  # diagonal 1.13 m > d_c = 1: the collision barrier would never act
+    with pytest.raises(RequestError, match=re.escape("parameters: safety needs d_c > the pair safety distance 1.131 m")):
         problem_from_request(PlanRequest.from_wire(raw))
     raw = req.to_wire()
     raw["followers"] = [[0.0, 0.0]]
