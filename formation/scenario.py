@@ -233,7 +233,12 @@ def _random_boxes(r: _Reader, spec: dict[str, Any], bounds: tuple[tuple[float, f
     if not isinstance(region_raw, list) or len(region_raw) != 2:
         raise r.fail(w + "region", "must be [[xmin, ymin], [xmax, ymax]]")
     (rx0, ry0), (rx1, ry1) = (r.vec(region_raw[0], 2, w + "region"), r.vec(region_raw[1], 2, w + "region"))
-    keep = [r.vec(k, 3, w + "keep_clear") for k in spec.get("keep_clear", [])]
+    if not (rx1 >= rx0 and ry1 >= ry0):
+        raise r.fail(w + "region", f"must be [[xmin, ymin], [xmax, ymax]] with max >= min, got {region_raw}")
+    keep_raw = spec.get("keep_clear", [])
+    if not isinstance(keep_raw, list):
+        raise r.fail(w + "keep_clear", f"must be a list of [x, y, r] discs, got {keep_raw!r}")
+    keep = [r.vec(k, 3, w + "keep_clear") for k in keep_raw]
     rotate = r.flag(spec, "yaw", w, True)
     rng = np.random.default_rng(seed)
     out: list[Box] = []
@@ -262,7 +267,9 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
         raise r.fail(extra[0], f"unknown section (known: {', '.join(sorted(_TOP))})")
     meta = r.table(doc, "scenario", "", {"name", "description"})
     name = r.string(meta, "name", "scenario.", source.rsplit("/", 1)[-1].removesuffix(".toml"))
-    description = str(meta.get("description", ""))
+    description = meta.get("description", "")
+    if not isinstance(description, str):
+        raise r.fail("scenario.description", f"must be a string, got {description!r}")
 
     team = r.table(doc, "team", "", {"n", "robot_size"})
     n = r.integer(team, "n", "team.", lo=2, hi=MAX_AGENTS)
@@ -312,7 +319,11 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
         raise r.fail("safety", str(e)) from None
     wraw = r.table(doc, "weights", "", {"formation", "obstacle", "switch", "length"})
     dw = Weights()
-    weights = Weights(**{k: r.num(wraw, k, "weights.", getattr(dw, k), lo=0) for k in ("formation", "obstacle", "switch", "length")})
+    wkw = {k: r.num(wraw, k, "weights.", getattr(dw, k), lo=0) for k in ("formation", "obstacle", "switch", "length")}
+    try:
+        weights = Weights(**wkw)
+    except ValueError as e:
+        raise r.fail("weights", str(e)) from None
     cfields = {f.name for f in fields(ControlParams)}
     craw = r.table(doc, "control", "", cfields)
     dc = ControlParams()
@@ -428,11 +439,13 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
     rdef = RRTStarOptions()
     rkw: dict[str, Any] = {}
     for k in rraw:
-        rkw[k] = (
-            r.integer(rraw, k, "planner.rrtstar.")
-            if isinstance(getattr(rdef, k), int) and not isinstance(getattr(rdef, k), bool | float)
-            else r.num(rraw, k, "planner.rrtstar.")
-        )
+        cur = getattr(rdef, k)
+        if isinstance(cur, bool):
+            rkw[k] = r.flag(rraw, k, "planner.rrtstar.", cur)
+        elif isinstance(cur, int):
+            rkw[k] = r.integer(rraw, k, "planner.rrtstar.")
+        else:
+            rkw[k] = r.num(rraw, k, "planner.rrtstar.")
     time_limit_s = r.num(pt, "time_limit_s", "planner.", 10.0, lo=0, lo_open=True)
     seed = r.integer(pt, "seed", "planner.", 0)
     scales = r.integer(pt, "scales", "planner.", 1, lo=1)

@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         args._parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     if args.command == "plan":
         if args.time_limit is not None and not args.time_limit > 0:
-            print("error: --time-limit must be > 0", file=sys.stderr)
+            print("formation plan: error: --time-limit must be > 0", file=sys.stderr)
             return 2
         from launcher import plan_cmd
 

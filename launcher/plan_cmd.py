@@ -169,10 +169,10 @@ def main(args: object, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> in
     a = args  # argparse.Namespace
     scenario, request = a.scenario, a.request  # type: ignore[attr-defined]
     if (scenario is None) == (request is None):
-        err.write("error: give a scenario file or --request FILE (one of the two)\n")
+        err.write("formation plan: error: give a scenario file or --request FILE (one of the two)\n")
         return EXIT_BAD_INPUT
     if request is not None and a.algorithm:  # type: ignore[attr-defined]
-        err.write("error: --algorithm does not go with --request: the request names its planner\n")
+        err.write("formation plan: error: --algorithm does not go with --request: the request names its planner\n")
         return EXIT_BAD_INPUT
     try:
         if request is not None:
@@ -181,7 +181,7 @@ def main(args: object, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> in
             sc = load_scenario(scenario)
             job = Job.of_scenario(sc, a.algorithm or sc.planner.algorithm, a.seed, a.time_limit)  # type: ignore[attr-defined]
     except ScenarioError as e:
-        err.write(f"error: {e}\n")
+        err.write(f"formation plan: error: {e}\n")
         return EXIT_BAD_INPUT
     algorithm = job.algorithm
     stem = f"{job.name}-{algorithm}"
@@ -189,14 +189,14 @@ def main(args: object, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> in
     png = Path(a.png) if a.png else outdir / f"{stem}.png"  # type: ignore[attr-defined]
     rrd = Path(a.rrd) if a.rrd else outdir / f"{stem}.rrd"  # type: ignore[attr-defined]
     if a.no_files and (a.png or a.rrd):  # type: ignore[attr-defined]
-        err.write("error: --no-files does not go with --png or --rrd\n")
+        err.write("formation plan: error: --no-files does not go with --png or --rrd\n")
         return EXIT_BAD_INPUT
     if not a.no_files:  # type: ignore[attr-defined]
         try:  # before planning: a path that cannot be written must not cost the plan
             check_writable(png, "--png" if a.png else "--out")  # type: ignore[attr-defined]
             check_writable(rrd, "--rrd" if a.rrd else "--out")  # type: ignore[attr-defined]
         except ValueError as e:
-            err.write(f"error: {e}\n")
+            err.write(f"formation plan: error: {e}\n")
             return EXIT_BAD_INPUT
     progress = ProgressLine(err)
     result = run_planner(job, progress)
@@ -217,6 +217,7 @@ def main(args: object, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> in
         log_world(rec, model.world)
         log_plan(rec, result, model, summary="```\n" + text + "\n```")
         rec.flush()
+        rec.disconnect()  # the file's footer is written now, not whenever the stream is collected
         written.append(str(rrd))
         out.write(f"wrote       {', '.join(written)}\n")
     if not result.ok:

@@ -99,10 +99,13 @@ def _join(run: Run, budget_s: float, stopping: threading.Event) -> Bus | None:
         except BusError as e:
             d = run.dead_child()
             if d is not None:
-                print(f"error: {d.name} exited with code {d.proc.returncode} before the bus was up:\n{d.tail()}", file=sys.stderr)
+                print(
+                    f"formation run: error: {d.name} exited with code {d.proc.returncode} before the bus was up:\n{d.tail()}",
+                    file=sys.stderr,
+                )
                 return None
             if time.monotonic() >= end:
-                print(f"error: the router at {run.endpoint} took no connection within {budget_s:g} s ({e})", file=sys.stderr)
+                print(f"formation run: error: the router at {run.endpoint} took no connection within {budget_s:g} s ({e})", file=sys.stderr)
                 return None
     return None
 
@@ -390,7 +393,7 @@ def main(args: argparse.Namespace) -> int:
                 check_writable(getattr(args, flag), f"--{flag}")
         check_folder(args.out, "--out")
     except (ScenarioError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"formation run: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     stopping = threading.Event()
     caught: list[int] = []  # the signals that came: the exit code is 128 + the first one's number

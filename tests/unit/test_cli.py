@@ -49,7 +49,7 @@ def test_a_bad_scenario_is_a_clear_error_and_exit_2(tmp_path, content, message):
         path.write_text(content)
     code, out, err = plan(str(path), "--no-files")
     assert code == 2 and out == ""
-    assert err.startswith(f"error: {path}") and message in err
+    assert err.startswith(f"formation plan: error: {path}") and message in err
 
 
 def _kept_request(tmp_path, name: str, rid: str):
@@ -91,7 +91,7 @@ def test_a_bad_request_file_or_a_mixed_command_line_is_a_clear_error_and_exit_2(
     if content is not None:
         path.write_bytes(content)
     code, out, err = plan("--request", str(path), "--no-files", *args)
-    assert code == 2 and out == "" and err.startswith("error: ") and message in err, err
+    assert code == 2 and out == "" and err.startswith("formation plan: error: ") and message in err, err
 
 
 def test_a_role_that_does_not_exit_after_being_told_to_stop_says_where_it_hangs_and_exits(capfd):

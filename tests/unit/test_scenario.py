@@ -54,6 +54,11 @@ def test_defaults_fill_a_minimal_scenario():
         (("[team]", "[world.random_boxes]\ncount = 3\nyaw = 'false'\n[team]"), "world.random_boxes.yaw", "must be true or false"),
         (("[mission]", "[planner]\nseed = -5\n[mission]"), "planner.seed", "integer >= 0, got -5"),
         (("[mission]", "[planner.rrtstar]\nseed = 11\n[mission]"), "planner.rrtstar.seed", "the seed is set as planner.seed"),
+        (("[mission]", "[planner.rrtstar]\nstop_at_first = 1\n[mission]"), "planner.rrtstar.stop_at_first", "must be true or false"),
+        (("[mission]", "[weights]\nlength = 0\n[mission]"), "weights", "weights.length must be > 0"),
+        (("[team]", "[world.random_boxes]\ncount = 3\nkeep_clear = 5\n[team]"), "world.random_boxes.keep_clear", "list of [x, y, r]"),
+        (("[team]", "[world.random_boxes]\ncount = 3\nregion = [[5, 20], [12, 0]]\n[team]"), "world.random_boxes.region", "max >= min"),
+        (("[world]", "[scenario]\ndescription = 5\n[world]"), "scenario.description", "must be a string"),
         (("n = 4", "n = 4\nrobot_size = [1.2, 1.2, 0.3]"), "safety.d_c", "d_c > the pair safety distance 1.697 m"),
         (("n = 4", "n = 4\nrobot_size = [0.8, 0.8, 0.3]"), "safety.d_c", "raise safety.d_c"),
         (("n = 4", "n = 1"), "team.n", "integer >= 2"),
@@ -82,6 +87,11 @@ def test_bad_scenarios_name_the_file_the_field_and_the_reason(patch, where, reas
     msg = str(e.value)
     assert msg.startswith("bad.toml: ") and where in msg and reason in msg, msg
     assert msg.count("bad.toml") == 1, msg  # named once, not again by a wrapped error
+
+
+def test_rrt_stars_boolean_options_are_toml_booleans():
+    sc = loads(MINIMAL.replace("[mission]", "[planner.rrtstar]\nstop_at_first = true\ninformed = false\n[mission]"), "s.toml")
+    assert sc.planner.rrtstar.stop_at_first is True and sc.planner.rrtstar.informed is False
 
 
 def test_the_scenarios_seed_is_rrt_stars():
