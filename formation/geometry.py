@@ -205,6 +205,11 @@ class World:
                 g[mi, ci] = gg
         return d, g
 
+    def nearest_obstacle(self, p: Array) -> Box:
+        """The obstacle nearest to (or deepest into) a robot at p (2,); the world has obstacles."""
+        d, _ = self.clearances(np.asarray(p, dtype=float).reshape(1, 2), grad=False)
+        return self.obstacles[int(np.argmin(d[0]))]
+
     def near(self, p: Array, cap: float, grad: bool = False) -> tuple[NDArray[np.intp], Array, Array]:
         """The (point, obstacle) pairs whose bounding boxes are closer than cap, for points p (M, 2):
         point indices (ascending), clearances and gradients (zeros when grad=False). Every clearance

@@ -251,8 +251,7 @@ def plan_conflict(
     if float(cl.min()) < c_c:
         q = allp[int(np.argmin(cl))]
         d = float(cl.min())
-        k = int(np.argmin(world.clearances(q[None], grad=False)[0][0]))
-        ob = world.obstacles[k]
+        ob = world.nearest_obstacle(q)
         what = f"obstacle {ob.id!r} at ({ob.center[0]:.2f}, {ob.center[1]:.2f})"
         near = f"overlaps {what} by {-d:.2f} m" if d < 0 else f"passes within {d:.2f} m of {what}"
         return f"the plan {near} (a robot's slot at ({q[0]:.2f}, {q[1]:.2f}))"

@@ -431,11 +431,9 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
     except ValueError as e:
         raise r.fail("planner.resolution", str(e)) from None
     goal_tolerance = r.num(mt, "goal_tolerance", "mission.", resolution, lo=0, lo_open=True)
-    rfields = {f.name for f in fields(RRTStarOptions)} - {"seed"}
-    rraw = pt.get("rrtstar", {})
-    if isinstance(rraw, dict) and "seed" in rraw:
+    rraw = r.table(pt, "rrtstar", "planner.", {f.name for f in fields(RRTStarOptions)})
+    if "seed" in rraw:
         raise r.fail("planner.rrtstar.seed", "the seed is set as planner.seed (it seeds RRT*; `formation plan --seed` overrides it)")
-    rraw = r.table(pt, "rrtstar", "planner.", rfields)
     rdef = RRTStarOptions()
     rkw: dict[str, Any] = {}
     for k in rraw:

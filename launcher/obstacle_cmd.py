@@ -11,7 +11,7 @@ from launcher import tool
 from protocol.config import bus_options
 from protocol.convert import to_box
 from protocol.keys import check_chunk
-from protocol.messages import Obstacle, ObstacleSet, WorldEvent
+from protocol.messages import Obstacle, ObstacleSet, WorldEvent, parse_obstacle_detail
 
 
 def main(args: argparse.Namespace) -> int:
@@ -57,9 +57,8 @@ def main(args: argparse.Namespace) -> int:
                 print(f"  {o.id:<16} center {list(o.center)}  size {list(o.size)}  yaw {o.yaw:g}")
             return 0
         old = {o.id: o for o in cur.obstacles}
-        known = set(old)
-        if args.action == "remove" and args.id not in known:
-            have = ", ".join(sorted(known)[:12]) + (", ..." if len(known) > 12 else "") or "none"
+        if args.action == "remove" and args.id not in old:
+            have = ", ".join(sorted(old)[:12]) + (", ..." if len(old) > 12 else "") or "none"
             print(f"formation obstacle: error: the world has no obstacle {args.id!r} (it has: {have})", file=sys.stderr)
             return 1
         if args.action == "add":
@@ -126,20 +125,14 @@ def _warn_overlap(events: queue.Queue[WorldEvent], oid: str, revisions: tuple[in
     """Say so when the world reports that the obstacle landed on robots (they are in collision now):
     its event of the change, whose revision is in (revisions[0], revisions[1]] (the world applies
     the changes of one tick together, so the set that confirmed it may be newer)."""
-    tag = f"obstacle {oid!r}, revision "
     end = time.monotonic() + OVERLAP_WAIT_S
     while (left := end - time.monotonic()) > 0:
         try:
             ev = events.get(timeout=left)
         except queue.Empty:
             return
-        if ev.kind == "obstacle_added" and ev.detail.startswith(tag) and revisions[0] < _revision(ev.detail, tag) <= revisions[1]:
+        parsed = parse_obstacle_detail(ev.detail) if ev.kind == "obstacle_added" else None
+        if parsed is not None and parsed[0] == oid and revisions[0] < parsed[1] <= revisions[1]:
             if ev.agents:
                 print(f"warning: the obstacle overlaps robots {list(ev.agents)}: the world counts them in collision", file=sys.stderr)
             return
-
-
-def _revision(detail: str, tag: str) -> int:
-    """The revision in a world event's detail 'obstacle 'ID', revision R[; ...]' (-1 if none)."""
-    word = detail[len(tag) :].split(";", 1)[0].strip()
-    return int(word) if word.isdigit() else -1

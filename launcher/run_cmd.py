@@ -13,7 +13,6 @@ import argparse
 import contextlib
 import math
 import os
-import re
 import shutil
 import signal
 import socket
@@ -36,7 +35,7 @@ from protocol.bus import Bus, BusError
 from protocol.config import DEFAULT_ENDPOINT, BusOptions, check_endpoint
 from protocol.convert import reference_arrays, to_box
 from protocol.keys import check_chunk
-from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState
+from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState, parse_obstacle_detail
 
 EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT = 0, 1, 2
 EXIT_SIGNAL_BASE = 128  # Ctrl-C exits 130 and SIGTERM 143, as shells report a command ended by them
@@ -433,8 +432,8 @@ def main(args: argparse.Namespace) -> int:
         title = f"{sc.name}: live run, {len(plans)} plan(s), {run.watch.collisions} collision(s), {run.watch.t:.0f} s simulated"
         added_at = {}
         for ev in run.watch.events:
-            if ev.kind == "obstacle_added" and (m := re.match(r"obstacle '(.+?)', revision", ev.detail)):
-                added_at[m.group(1)] = ev.t  # the last time it was put
+            if ev.kind == "obstacle_added" and (parsed := parse_obstacle_detail(ev.detail)):
+                added_at[parsed[0]] = ev.t  # the last time it was put
         run_figure(run._world, sc.world, plans, run.watch.track, Path(args.png), title, sc.goal, added_at)
         print(f"  figure: {args.png}")
     return code

@@ -23,11 +23,9 @@ def _unpack(data: bytes | bytearray | memoryview) -> dict[str, Any]:
         raise DecodeError("empty payload")
     try:
         obj = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
-    except ValueError as e:
-        if "map key" in str(e):  # valid MessagePack, but v1's maps have string keys only
-            raise DecodeError(f"a map key is not a string ({e}); protocol v1's maps have string keys") from None
-        raise DecodeError(f"not a MessagePack message ({type(e).__name__}: {e})") from None
     except Exception as e:  # msgpack raises ValueError, ExtraData, FormatError, StackError and others
+        if isinstance(e, ValueError) and "map key" in str(e):  # valid MessagePack, but v1's maps have string keys only
+            raise DecodeError(f"a map key is not a string ({e}); protocol v1's maps have string keys") from None
         raise DecodeError(f"not a MessagePack message ({type(e).__name__}: {e})") from None
     if not isinstance(obj, dict):
         raise DecodeError(f"expected a map at the top level, got {type(obj).__name__}")

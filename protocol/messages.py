@@ -8,6 +8,8 @@ ignored (receivers must accept additions). Fields marked *added* extend PROTOCOL
 from __future__ import annotations
 
 import math
+import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -297,6 +299,22 @@ class WorldEvent(Message):
         return cls(
             _num(_get(d, "t", ""), "t", 0.0), _str(_get(d, "kind", ""), "kind", max_len=64), agents, _str(d.get("detail", ""), "detail")
         )
+
+
+def obstacle_detail(oid: str, revision: int, under: Sequence[int] = ()) -> str:
+    """The detail of the world's obstacle_added / obstacle_removed event: "obstacle 'ID', revision R"
+    and, for an obstacle put onto robots, "; it overlaps agents [..]"."""
+    detail = f"obstacle {oid!r}, revision {revision}"
+    return detail + f"; it overlaps agents {list(under)}" if under else detail
+
+
+_OBSTACLE_DETAIL = re.compile(r"""obstacle (['"])(.+?)\1, revision (\d+)(?:;|$)""")  # repr quotes the id
+
+
+def parse_obstacle_detail(detail: str) -> tuple[str, int] | None:
+    """(obstacle id, revision) of an obstacle event's detail (`obstacle_detail`), or None."""
+    m = _OBSTACLE_DETAIL.match(detail)
+    return (m.group(2), int(m.group(3))) if m else None
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,7 @@ from formation.scenario import Scenario
 from protocol.bus import Bus
 from protocol.codec import encode
 from protocol.convert import to_box, to_obstacle
-from protocol.messages import AgentState, DecodeError, Obstacle, ObstacleSet, VelocityCommand, WorldEvent, WorldState
+from protocol.messages import AgentState, DecodeError, Obstacle, ObstacleSet, VelocityCommand, WorldEvent, WorldState, obstacle_detail
 
 log = logging.getLogger("formation.world")
 
@@ -187,10 +187,7 @@ class WorldSim:
             if kind == "obstacle_added" and box is not None:
                 alone = FclWorld(World(self.sc.world.bounds, (box,), self.sc.world.robot))
                 under = [i for i in range(self.n) if alone.collides(self.x[i])]
-            detail = f"obstacle {oid!r}, revision {revision}"
-            if under:
-                detail += f"; it overlaps agents {under}"
-            self.event(kind, tuple(under), detail)
+            self.event(kind, tuple(under), obstacle_detail(oid, revision, under))
             log.info("%s %s (revision %d)", kind, oid, revision)
         if len(pending) > 1:
             log.info("applied %d obstacle changes together (revision %d)", len(pending), self.revision)

@@ -191,8 +191,7 @@ def static_problem(x: Array, model: Model) -> str | None:
         cl = w.clearance(x)
         if float(cl.min()) <= 0.0:
             i = int(np.argmin(cl))
-            k = int(np.argmin(w.clearances(x[i : i + 1], grad=False)[0][0]))  # which obstacle: for that agent alone
-            return f"agent {i} at ({x[i, 0]:.2f}, {x[i, 1]:.2f}) is inside obstacle {w.obstacles[k].id!r}"
+            return f"agent {i} at ({x[i, 0]:.2f}, {x[i, 1]:.2f}) is inside obstacle {w.nearest_obstacle(x[i]).id!r}"
     n = x.shape[0]
     if n > 1:
         d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(n) * 1e9

@@ -314,3 +314,14 @@ def test_plan_results_become_replies_or_errors():
     assert isinstance(err, PlanError) and err.code == "no_path" and "walls" in err.message
     err = reply_from_result("r", PlanResult("cancelled", "rrtstar"))
     assert isinstance(err, PlanError) and err.code == "timeout"
+
+
+def test_an_obstacle_events_detail_is_read_back_as_the_world_writes_it():
+    from protocol.messages import obstacle_detail, parse_obstacle_detail
+
+    assert obstacle_detail("rock", 7) == "obstacle 'rock', revision 7"
+    assert obstacle_detail("rock", 7, [0, 3]) == "obstacle 'rock', revision 7; it overlaps agents [0, 3]"
+    for oid, rev, under in (("rock", 7, ()), ("it's", 12, [1]), ("a-b_c", 0, [])):
+        assert parse_obstacle_detail(obstacle_detail(oid, rev, under)) == (oid, rev)
+    assert parse_obstacle_detail("leader at (1.00, 2.00)") is None
+    assert parse_obstacle_detail("obstacle 'rock', revision 71x") is None
