@@ -16,6 +16,7 @@ import signal
 import sys
 import threading
 import time
+import weakref
 from collections import Counter
 from collections.abc import Callable
 from types import FrameType
@@ -40,6 +41,33 @@ MAX_BACKLOG = 10_000  # received messages waiting for this process's handlers; b
 
 class BusError(RuntimeError):
     """The bus cannot be used (router unreachable, bad config): says which endpoint and why."""
+
+
+_OPEN: weakref.WeakSet[Bus] = weakref.WeakSet()  # buses not closed yet, for the exit hook
+_exit_hook_lock = threading.Lock()
+_exit_hook: list[bool] = []  # [True] once registered
+
+
+def _close_open_buses() -> None:
+    for bus in list(_OPEN):
+        with contextlib.suppress(Exception):
+            bus.close()
+
+
+def _register_exit_hook() -> None:
+    """A script that returns without closing its Bus must still exit. zenoh-python runs each
+    callback of a subscriber, queryable or liveliness subscriber through a non-daemon Python thread
+    that ends only when the entity is undeclared; the interpreter joins non-daemon threads before
+    `atexit` runs, so the process waited for good (zenoh-python issue 434). threading's own exit
+    hook (the one concurrent.futures uses) runs before that join: close the buses still open there."""
+    with _exit_hook_lock:
+        if _exit_hook:
+            return
+        register = getattr(threading, "_register_atexit", None)
+        if register is not None:
+            with contextlib.suppress(RuntimeError):  # the interpreter is already shutting down
+                register(_close_open_buses)
+        _exit_hook.append(True)
 
 
 class Bus:
@@ -81,6 +109,8 @@ class Bus:
                 raise BusError(f"cannot listen on {where} ({why}){hint}") from None
             raise BusError(f"cannot join the bus at {where} within {opts.connect_timeout_s:g} s ({why}); is the router running?") from None
         self._dispatcher.start()
+        _register_exit_hook()
+        _OPEN.add(self)
         self._token: Any = None  # declared by mark_ready: a live token means the process listens
         self._started = time.monotonic()
         self._ready = False
@@ -103,6 +133,7 @@ class Bus:
         the session CLOSE_TIMEOUT_S. Before, each thread had 2 s of its own, so a process with a
         few busy handlers could take longer to stop than its supervisor waits."""
         self.stop.set()
+        _OPEN.discard(self)
         end = time.monotonic() + JOIN_BUDGET_S
 
         def left() -> float:

@@ -276,3 +276,31 @@ def test_rust_log_turns_on_zenohs_own_log_uncoloured_and_it_is_off_without_it():
     assert "WARN" in runs["warn"] and "zenoh::net::runtime" in runs["warn"], runs["warn"]
     assert "\x1b[" not in runs["warn"]
     assert "zenoh::" not in runs[None], runs[None]
+
+
+def test_a_script_that_returns_without_closing_its_bus_still_exits(router, fleet):
+    """zenoh-python runs callbacks through non-daemon threads that end only when their entity is
+    undeclared, and the interpreter joins such threads before `atexit` runs: a script that forgot
+    `Bus.close` (or `with Bus(...)`) used to wait at exit for good. The bus closes itself there."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    script = (
+        "from protocol.bus import Bus\n"
+        "from protocol.config import BusOptions\n"
+        "from protocol.messages import WorldState\n"
+        f"bus = Bus(BusOptions(connect=({router!r},), fleet={fleet!r}, connect_timeout_s=10.0), 'leader')\n"
+        "bus.subscribe_latest(bus.keys.state, WorldState, lambda k, m: None)\n"
+        "bus.subscribe(bus.keys.events, WorldState, lambda k, m: None)\n"
+        "bus.watch_alive(lambda *a: None)\n"
+        "bus.mark_ready()\n"
+        "print('returning', flush=True)\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(root))
+    try:
+        out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=30, cwd=root, env=env)
+    except subprocess.TimeoutExpired:
+        pytest.fail("a script that did not close its Bus was still running 30 s after returning")
+    assert out.returncode == 0 and "returning" in out.stdout, out.stderr
