@@ -97,6 +97,7 @@ class Recorder:
         self.states = 0
         self.plans = 0
         self.events = 0
+        self._goal_reached = False  # after the goal, processes that stop are the run's end, not a fault
         self._plan_ids: set[str] = set()  # the plans recorded
         self._obstacles_at: tuple[int, int] | None = None  # (epoch, revision) of the obstacle set recorded
         self.rec.set_time("sim_time", duration=0.0)
@@ -165,6 +166,7 @@ class Recorder:
     def _on_state(self, ws: WorldState) -> None:
         self.states += 1
         self.t = ws.t
+        self._goal_reached |= bool(ws.goal_reached)
         self.rec.set_time("sim_time", duration=ws.t)
         n = self.sc.n
         x = np.zeros((n, 2))
@@ -294,8 +296,17 @@ class Recorder:
     def _on_event(self, ev: WorldEvent) -> None:
         self.events += 1
         self._at(ev.t)
-        level = "ERROR" if ev.kind == "collision" else "WARN" if ev.kind == "agent_lost" else "INFO"
-        self.rec.log("log", rr.TextLog(f"world {ev.kind} {list(ev.agents)}: {ev.detail}", level=level))
+        self._goal_reached |= ev.kind == "goal_reached"
+        detail = ev.detail
+        if ev.kind == "collision":
+            level = "ERROR"
+        elif ev.kind == "agent_lost" and not self._goal_reached:
+            level = "WARN"
+        else:
+            level = "INFO"
+            if ev.kind == "agent_lost":
+                detail += " (after the goal was reached: its process stopped)"
+        self.rec.log("log", rr.TextLog(f"world {ev.kind} {list(ev.agents)}: {detail}", level=level))
 
     def close(self) -> None:
         with self._lock:

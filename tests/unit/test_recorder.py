@@ -13,7 +13,7 @@ import rerun
 from launcher.run_cmd import free_port
 from protocol.bus import Bus
 from protocol.keys import Keys
-from protocol.messages import AgentState, LeaderStatus, Reference, RefWaypoint, WorldState
+from protocol.messages import AgentState, LeaderStatus, Reference, RefWaypoint, WorldEvent, WorldState
 from tests.conftest import load
 from world_sim.recorder import Recorder
 
@@ -211,3 +211,20 @@ def test_a_viewer_that_goes_away_during_the_run_costs_the_file_nothing(tmp_path,
         srv.close()
     assert "the live viewer missed the end of the run" in caplog.text
     assert len(_column(rrd, "/world/robots", "Boxes3D:centers")) == 20
+
+
+def test_processes_that_stop_after_the_goal_are_logged_as_the_runs_end_and_before_it_as_a_warning(tmp_path):
+    sc = load("single_file")
+    rrd = tmp_path / "r.rrd"
+    rec = Recorder(_NoBus(), sc, rrd, "rec-test")  # type: ignore[arg-type]
+    rec._on_event(WorldEvent(1.0, "agent_lost", (2,), "follower 2"))
+    rec._on_event(WorldEvent(9.0, "goal_reached", (), ""))
+    rec._on_event(WorldEvent(9.5, "agent_lost", (1,), "follower 1"))
+    rec.close()
+    texts = [t for v in _column(rrd, "/log", "TextLog:text") for t in v]
+    levels = [lv for v in _column(rrd, "/log", "TextLog:level") for lv in v]
+    lost = [(t, lv) for t, lv in zip(texts, levels, strict=True) if "agent_lost" in t]
+    assert lost == [
+        ("world agent_lost [2]: follower 2", "WARN"),
+        ("world agent_lost [1]: follower 1 (after the goal was reached: its process stopped)", "INFO"),
+    ]
