@@ -2,7 +2,8 @@
 
 1. narrow_passage: A* plan time and RRT* time to first solution (medians), each beside the
    leader-only planner on the same world measured in the same run.
-2. Formation-aware A* against leader-only A* on the same grid for N = 6, 10, 20, 50.
+2. Formation-aware A* against leader-only A* on the same grid for N = 6, 10, 20, 50
+   (`--png FILE`: also as a chart of both times and their ratio against N).
 3. RRT* (leader only) against OMPL's RRT* on the leader-only version of narrow_passage: time to first
    solution and path length after a fixed budget (needs the optional `ompl` package: pip install '.[bench]').
 """
@@ -136,12 +137,18 @@ def scaling_problem(n: int) -> Problem:
     return Problem(model, load("narrow_passage").weights, (make("grid", n, 1.5),), (12.0, 15.0), "grid", (55.0, 15.0), None, 1.0)
 
 
-def bench_scaling(ns: list[int], repeats: int) -> None:
+ScalingRow = tuple[int, float, float]  # N, formation-aware A* (s), leader-only A* (s)
+PAPER_RATIO, GOAL_RATIO = 5.0, 3.0
+
+
+def bench_scaling(ns: list[int], repeats: int) -> list[ScalingRow]:
     """The paper's claim is about the neighbour-generating step, so both searches use one shape and
-    the same grid (`scaling_problem`); the per-node ratio is the cost of predicting the followers."""
+    the same grid (`scaling_problem`); the per-node ratio is the cost of predicting the followers.
+    Returns the medians, a row per N."""
     print("\n## formation-aware A* vs leader-only A* on the same grid (resolution 1 m, one shape: grid at 1.5 m)")
     print("   N | formation A* (s) | leader-only A* (s) | ratio | nodes (formation / leader) | per-node ratio | status")
     opts = SCALING_OPTIONS
+    rows: list[ScalingRow] = []
     for n in ns:
         problem = scaling_problem(n)
         alone = leader_only(problem)
@@ -150,7 +157,38 @@ def bench_scaling(ns: list[int], repeats: int) -> None:
         nodes = f"{r_f.stats.nodes_expanded:>10} / {r_l.stats.nodes_expanded:<10}"
         per_node = (t_f / max(r_f.stats.nodes_expanded, 1)) / (t_l / max(r_l.stats.nodes_expanded, 1))
         print(f"{n:4d} | {t_f:16.3f} | {t_l:18.3f} | {t_f / t_l:5.1f}x | {nodes}     | {per_node:13.1f}x | {r_f.status}")
-    print("   (paper: about 5x up to 50 agents; our goal: at most 3x at N = 50)")
+        rows.append((n, t_f, t_l))
+    print(f"   (paper: about {PAPER_RATIO:g}x up to 50 agents; our goal: at most {GOAL_RATIO:g}x at N = 50)")
+    return rows
+
+
+def scaling_chart(rows: list[ScalingRow], path: Path, host: str) -> None:
+    """Both plan times against N (left) and their ratio against the paper's 5x and the 3x goal (right)."""
+    from launcher.figure import plt  # the project's matplotlib, set up without a display
+
+    ns = [r[0] for r in rows]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
+    left.plot(ns, [r[1] for r in rows], "o-", color="tab:blue", label="formation-aware A*")
+    left.plot(ns, [r[2] for r in rows], "s--", color="0.4", label="leader-only A* (same grid)")
+    left.set_xlabel("robots N")
+    left.set_ylabel("plan time, median (s)")
+    left.set_ylim(bottom=0)
+    left.legend(fontsize=8)
+    right.plot(ns, [r[1] / r[2] for r in rows], "o-", color="tab:red", label="measured ratio")
+    right.axhline(PAPER_RATIO, color="0.5", ls=":", label=f"paper: about {PAPER_RATIO:g}x")
+    right.axhline(GOAL_RATIO, color="tab:green", ls="--", label=f"goal: at most {GOAL_RATIO:g}x at N = 50")
+    right.set_xlabel("robots N")
+    right.set_ylabel("formation-aware / leader-only")
+    right.set_ylim(bottom=0)
+    right.legend(fontsize=8)
+    for ax in (left, right):
+        ax.set_xticks(ns)
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"formation-aware A* against leader-only A* (scaling world, one shape)\n{host}", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
 
 
 def bench_ompl(repeats: int, budget_s: float) -> None:
@@ -197,12 +235,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=5, help="runs (or seeds) per measurement (default 5)")
     ap.add_argument("--quick", action="store_true", help="fewer repeats and N = 6, 20 only")
     ap.add_argument("--budget", type=float, default=2.0, help="RRT* budget for the OMPL comparison (s)")
+    ap.add_argument("--png", type=Path, metavar="FILE", help="also draw the scaling comparison (section 2) to FILE")
     args = ap.parse_args(argv)
+    if args.repeats < 1:
+        ap.error(f"--repeats {args.repeats}: must be at least 1")
+    if args.png is not None:
+        from launcher.tool import check_writable
+
+        try:
+            check_writable(args.png, "--png")
+        except ValueError as e:
+            ap.error(str(e))
     repeats = 2 if args.quick else args.repeats
-    print(f"# planner benchmarks\nmachine: {machine()}")
+    host = machine()
+    print(f"# planner benchmarks\nmachine: {host}")
     bench_narrow_passage(repeats)
-    bench_scaling([6, 20] if args.quick else [6, 10, 20, 50], max(1, repeats // 2))
+    rows = bench_scaling([6, 20] if args.quick else [6, 10, 20, 50], max(1, repeats // 2))
     bench_ompl(repeats, args.budget)
+    if args.png is not None:
+        scaling_chart(rows, args.png, host)
+        print(f"\nchart: {args.png}")
     return 0
 
 

@@ -69,3 +69,30 @@ def test_the_close_in_figure_shows_the_routed_follower_reaching_the_team_and_the
     assert path.stat().st_size > 10_000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert float(np.min(np.linalg.norm(x[list(team)] - routed[-1], axis=1))) <= REJOIN_DISTANCE_M
     assert float(np.max(held[:, 0])) < 9.5  # held at the pocket's back wall (x 9.5..10.5)
+
+
+def test_the_scaling_chart_is_drawn_from_the_measured_rows(tmp_path):
+    from bench.run import scaling_chart
+
+    path = tmp_path / "charts" / "scaling.png"
+    scaling_chart([(6, 0.35, 0.10), (20, 0.49, 0.10), (50, 1.10, 0.10)], path, "test host")
+    assert path.stat().st_size > 10_000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_benchmark_refuses_a_chart_it_could_not_write_before_measuring_anything(tmp_path, capsys):
+    import pytest
+
+    from bench.run import main
+
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    for argv, why in (
+        (["--png", str(tmp_path)], "is a folder"),
+        (["--png", str(blocker / "x.png")], "is a file"),
+        (["--repeats", "0"], "at least 1"),
+    ):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 2
+        err = capsys.readouterr()
+        assert why in err.err and "planner benchmarks" not in err.out, (argv, err)
