@@ -127,7 +127,7 @@ def add_role_parsers(sub: argparse._SubParsersAction) -> None:
                 help="replan from where the team stands every S simulated seconds (0 = only on changes) [FORMATION_REPLAN_PERIOD]",
             )
         if role == "follower":
-            p.add_argument("--id", type=_num(int, "FORMATION_ID"), default=_env("FORMATION_ID", "0"), help="agent id K >= 1 [FORMATION_ID]")
+            p.add_argument("--id", type=_num(int, "FORMATION_ID"), default=_env("FORMATION_ID"), help="agent id K >= 1 [FORMATION_ID]")
         if role == "recorder":
             p.add_argument(
                 "--rrd", default=_env("FORMATION_RRD"), help="recording file (default OUT/<time>-<scenario>.rrd) [FORMATION_RRD]"
@@ -171,7 +171,8 @@ def exit_watchdog(
 
 def run_role(args: argparse.Namespace) -> int:
     role = args.command
-    ident = getattr(args, "id", 0) if role == "follower" else 0
+    given_id = getattr(args, "id", None) if role == "follower" else 0
+    ident = given_id if given_id is not None else 0
     setup_logging(role, ident if role == "follower" else "", args.verbose)
     log = logging.getLogger(f"formation.{role}")
     if role == "router":
@@ -180,8 +181,8 @@ def run_role(args: argparse.Namespace) -> int:
         opts = bus_options(args)
         sc = _scenario(args) if role not in ("router", "planner") else None
         lockstep = role == "world" and (args.lockstep or _env_flag("FORMATION_LOCKSTEP"))
-        if role == "follower" and sc is not None and not 1 <= ident < sc.n:
-            if ident == 0:
+        if role == "follower" and sc is not None and (given_id is None or not 1 <= ident < sc.n):
+            if given_id is None:
                 raise ValueError(f"a follower needs its agent id: pass --id K (1..{sc.n - 1} for scenario {sc.name!r}) or set FORMATION_ID")
             raise ValueError(f"--id must be in 1..{sc.n - 1} for scenario {sc.name!r} (N = {sc.n}), got {ident}")
         if role == "planner" and args.workers < 1:

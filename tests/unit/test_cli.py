@@ -313,3 +313,20 @@ def test_the_run_figure_draws_a_changing_team_in_the_shape_it_stands_in_and_says
     texts = [t.get_text() for t in ax.texts]
     assert "rock, t = 12 s" in texts and "→ narrow" in texts
     assert "obstacle added during the run" in [t.get_text() for t in ax.get_legend().get_texts()]
+
+
+@pytest.mark.parametrize(
+    ("ident", "message"),
+    [
+        (None, "a follower needs its agent id: pass --id K (1..5"),
+        ("0", "--id must be in 1..5 for scenario 'narrow_passage' (N = 6), got 0"),
+        ("6", "--id must be in 1..5 for scenario 'narrow_passage' (N = 6), got 6"),
+    ],
+)
+def test_a_follower_without_an_id_or_with_one_outside_the_team_is_told_which(capsys, monkeypatch, ident, message):
+    from launcher.cli import main
+
+    monkeypatch.delenv("FORMATION_ID", raising=False)
+    argv = ["follower", "--scenario", str(SCENARIOS / "narrow_passage.toml"), *(["--id", ident] if ident else [])]
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
