@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import math
 import os
 import shutil
@@ -51,21 +52,36 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _port_free(host: str, port: int) -> bool:
-    with socket.socket() as s:
+def _port_in_use(host: str, port: int) -> bool:
+    """Whether something on this machine listens on host:port already (a host that is not this
+    machine's is not "in use": the router says why it cannot listen there)."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a just-closed router leaves TIME_WAIT sockets
         try:
             s.bind((host, port))
-            return True
-        except OSError:
-            return False
+        except OSError as e:
+            return e.errno == errno.EADDRINUSE
+        return False
+
+
+def check_endpoint_free(ep: str) -> None:
+    """ValueError when the router of `formation run` could not listen on `ep` because another
+    program (another run's router, say) has its port: the run's processes would join that program's
+    bus and the summary would report another system. Only tcp-like endpoints are looked at."""
+    proto, _, addr = ep.partition("/")
+    host, _, port = addr.rpartition(":")
+    if proto in ("tcp", "tls", "ws") and port.isdigit() and int(port) > 0 and _port_in_use(host.strip("[]"), int(port)):
+        raise ValueError(
+            f"--endpoint {ep}: port {port} is in use (another router, perhaps of another run, or another program):"
+            " pick another port, or leave --endpoint out to use 7447 or a free port"
+        )
 
 
 def choose_endpoint(requested: str | None) -> tuple[str, str]:
     """(endpoint, note): the requested one, or the default, or a free loopback port if 7447 is taken."""
     if requested:
         return requested, ""
-    if _port_free("127.0.0.1", 7447):
+    if not _port_in_use("127.0.0.1", 7447):
         return DEFAULT_ENDPOINT, ""
     ep = f"tcp/127.0.0.1:{free_port()}"
     return ep, f"port 7447 is taken; using {ep}"
@@ -387,6 +403,7 @@ def main(args: argparse.Namespace) -> int:
         check_chunk(args.fleet, "fleet name")
         if args.endpoint:
             check_endpoint(args.endpoint)
+            check_endpoint_free(args.endpoint)
         for flag in ("rrd", "png"):  # before anything starts: not after the run
             if getattr(args, flag):
                 check_writable(getattr(args, flag), f"--{flag}")

@@ -330,3 +330,20 @@ def test_a_follower_without_an_id_or_with_one_outside_the_team_is_told_which(cap
     argv = ["follower", "--scenario", str(SCENARIOS / "narrow_passage.toml"), *(["--id", ident] if ident else [])]
     assert main(argv) == 2
     assert message in capsys.readouterr().err
+
+
+def test_run_refuses_an_endpoint_whose_port_another_program_listens_on_before_it_starts_anything(tmp_path, capsys):
+    """Before, the run's router failed on it, but its other processes had joined whatever listened
+    there (another run's router): the summary then reported that other system's plan."""
+    import socket
+
+    from launcher.cli import main
+
+    with socket.socket() as other:
+        other.bind(("127.0.0.1", 0))
+        other.listen()
+        port = other.getsockname()[1]
+        code = main(["run", str(SCENARIOS / "open_field.toml"), "--out", str(tmp_path / "runs"), "--endpoint", f"tcp/127.0.0.1:{port}"])
+    assert code == 2
+    assert f"--endpoint tcp/127.0.0.1:{port}: port {port} is in use" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
