@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 import threading
+import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -11,10 +14,14 @@ from formation.control import Model
 from formation.geometry import Box, World
 from formation.scenario import Scenario
 from formation.team import robot_boxes
+from protocol.bus import Bus
 from protocol.convert import to_box
 from protocol.messages import ObstacleSet, Reference, WorldState
 
 STRAY_MOVE_M = 0.02  # a robot outside the team that moved this far is re-placed in the controller's world
+NO_WORLD_S = 5.0  # wall seconds without a world state before an agent says so in its log
+REMIND_S = 30.0  # ... and again this often while it lasts
+EXIT_BAD_INPUT = 2
 
 
 class View:
@@ -45,6 +52,8 @@ class View:
         self.horizon = 0.1  # how long a command may act (the world's command time-to-live): safety is checked over it
         self.lock = threading.Lock()
         self._strays_at: np.ndarray | None = None
+        self.state_at: float | None = None  # wall clock (monotonic) of the last usable world state
+        self.mismatch: str | None = None  # why the world's robots are not this scenario's
 
     @property
     def strays(self) -> tuple[int, ...]:
@@ -55,9 +64,15 @@ class View:
         """Take a world state; False when it is not usable (an older tick of the same world run, or
         agents missing). A new world epoch (the world restarted) starts the tick count afresh."""
         n = self.n
+        if len(st.agents) != n:
+            self.mismatch = (
+                f"the world simulates {len(st.agents)} robots, but this process's scenario {self.sc.name!r} has {n}:"
+                " start every process of a fleet with the same scenario"
+            )
+            return False
         if st.epoch != self.epoch:
             self.epoch, self.tick = st.epoch, -1
-        if st.tick <= self.tick or len(st.agents) < n:
+        if st.tick <= self.tick:
             return False
         x = np.zeros((n, 2))
         seen = 0
@@ -70,6 +85,7 @@ class View:
         if self.tick >= 0 and st.tick > self.tick and st.t > self.t:
             self.dt = (st.t - self.t) / (st.tick - self.tick)
         self.x_all, self.t, self.tick = x, st.t, st.tick
+        self.state_at = time.monotonic()
         self.x = x[list(self.team)]
         self.horizon = max(self.dt, st.cmd_ttl_s)
         strays = list(self.strays)
@@ -119,3 +135,32 @@ def check_reference(ref: Reference, n: int) -> str | None:
     if not ref.agents or ref.agents[0] != 0 or max(ref.agents) >= n:
         return f"reference {ref.plan_id} is for agents {list(ref.agents)[:8]}, this team has ids 0..{n - 1}"
     return None
+
+
+def supervise(bus: Bus, view: View, log: logging.Logger, doing: Callable[[], str]) -> int:
+    """An agent process's main thread until it is told to stop: says in the log what the process
+    is doing or waits for (`doing()`, looked at every second, logged when it has changed and held
+    for two looks, so a moment's hold is not logged), warns when no world state comes (a world
+    that is not running, or runs on another fleet or router) and again every REMIND_S while it
+    lasts, and ends the process (exit 2) when the world's robots are not its scenario's."""
+    started = time.monotonic()
+    said, seen, warned_at = "", "", -1e9
+    where = f"fleet {bus.keys.fleet!r} on {', '.join(bus.opts.connect) or 'the configured router'}"
+    while not bus.stop.wait(1.0):
+        if view.mismatch:
+            log.error("%s", view.mismatch)
+            return EXIT_BAD_INPUT
+        now = time.monotonic()
+        quiet = now - (view.state_at if view.state_at is not None else started)
+        if quiet >= NO_WORLD_S and now - warned_at >= REMIND_S:
+            warned_at = now
+            since = "yet" if view.state_at is None else "since the last one"
+            log.warning("no world state for %.0f s (%s) on %s: is the world running there?", quiet, since, where)
+        elif quiet < NO_WORLD_S:
+            warned_at = -1e9
+        now_doing = doing()
+        if now_doing != said and now_doing == seen:
+            log.info("%s", now_doing)
+            said = now_doing
+        seen = now_doing
+    return 0

@@ -20,7 +20,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from agents.common import View, check_reference
+from agents.common import View, check_reference, supervise
 from formation.mission import CloseIn, follower_command
 from formation.scenario import Scenario
 from protocol.bus import Bus
@@ -43,6 +43,7 @@ class Follower:
         self.status_at = -1e9
         self.leader_alive = False
         self.holding_reason = "waiting for the leader"
+        self.doing = ""  # what it did at the last world state, for the log (`agents.common.supervise`)
         self.outside: tuple[int, ...] | None = None  # the plan's team, while this follower is not in it
         self.closing = CloseIn(agent)
         self._lock = threading.Lock()
@@ -132,8 +133,12 @@ class Follower:
                 x = self.view.x  # the team's positions: the team may have changed with the plan
                 assert x is not None
                 u = follower_command(self.view.team.index(self.id), x, tau, self.view.model, self.view.horizon)
+                self.doing = f"following plan {self.ref.plan_id if self.ref else '?'}"
             elif self.outside is not None and self.view.x_all is not None:
                 u = self.closing.command(self.view.x_all, self.outside, self.view.bare, self.view.horizon)
+                self.doing = f"closing in on the team {list(self.outside)} ({self.holding_reason})"
+            else:
+                self.doing = f"holding: {self.holding_reason}"
             tick = self.view.tick
             plan_id = self.ref.plan_id if tau is not None and self.ref is not None else ""
         self.bus.put(self.cmd_key, VelocityCommand(self.id, tick, (float(u[0]), float(u[1])), plan_id))
@@ -141,8 +146,7 @@ class Follower:
 
 
 def run(bus: Bus, sc: Scenario, agent: int) -> int:
-    Follower(bus, sc, agent)
+    f = Follower(bus, sc, agent)
     bus.mark_ready()
     log.info("follower %d of %r ready", agent, sc.name)
-    bus.stop.wait()
-    return 0
+    return supervise(bus, f.view, log, lambda: f.doing)

@@ -1,8 +1,9 @@
 """The leader process (agent 0): asks the planner, broadcasts the reference, tracks the path.
 
-It waits for the world and every follower, fetches the obstacle set, asks the planner (off the
-Zenoh threads) and publishes the Reference; on every world state it steps the core's Tracker (which
-paces the leader by the followers' slot error) and answers with its own velocity. It replans when
+It waits for the world, the planner and a follower (then up to 10 s for the others), fetches the
+obstacle set, asks the planner (off the Zenoh threads) and publishes the Reference; on every world
+state it steps the core's Tracker (which paces the leader by the followers' slot error) and
+answers with its own velocity. It replans when
 the obstacle set changes in a way that affects the plan (holding still while the plan conflicts),
 when the formation is stuck, and every `replan_period_s` from where the team stands, retrying with
 backoff when the planner fails or is away. It publishes its status on every change and at >= 2 Hz.
@@ -19,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.common import View
+from agents.common import View, supervise
 from formation.geometry import Box, World
 from formation.mission import Pacing, Tracker, TrackStep, near_path, plan_conflict, resume_index, safe_command
 from formation.scenario import Scenario
@@ -90,7 +91,8 @@ class Leader:
         self._status_at = 0.0
         self._last_plan_t = 0.0
         self._retry_now = threading.Event()  # a planner came back: stop backing off
-        self._ready_since: float | None = None  # when world, planner and obstacle set were first all there
+        self._ready_since: float | None = None  # when world, planner, obstacle set and a follower were first all there
+        self._waiting_for: str | None = None  # what the first plan waits for (said in the log by `run`)
         self._req_team: tuple[int, ...] = ()
         self._req_x: np.ndarray | None = None  # the request team's positions when the plan was asked for
         # followers outside the team closing in on it: id -> (least distance to the team so far, world
@@ -123,6 +125,8 @@ class Leader:
         with self._lock:
             if role == "follower" and ident.isdigit():
                 (self.followers_alive.add if alive else self.followers_alive.discard)(int(ident))
+                if alive:
+                    self._retry_now.set()  # a request that failed for the team as it was: ask again now
                 self._closing.pop(int(ident), None)
                 self._given_up.discard(int(ident))
                 self._check_team(f"follower {ident} {'joined' if alive else 'lost'}")
@@ -312,23 +316,39 @@ class Leader:
         self.bus.put(self.bus.keys.cmd(0), VelocityCommand(0, tick, (float(u[0]), float(u[1])), plan_id))
 
     def _team_ready(self) -> bool:
+        """Whether the first plan can be asked for: the planner, the obstacle set and the world's
+        state are there, and at least one follower (a leader does not set off alone because it was
+        started before its followers); the others are waited for up to `join_wait_s` from then."""
+        self._waiting_for = None
         if not self.planner_alive:
-            self.detail = "waiting for the planner"
+            self.detail = self._waiting_for = "waiting for the planner"
             return False
         if self.view.revision < 0:
-            self.detail = "waiting for the world's obstacle set"
+            self.detail = self._waiting_for = "waiting for the world's obstacle set"
             return False
         if self.view.x is None:
             return False
+        missing = set(range(1, self.sc.n)) - self.followers_alive
+        if missing and len(missing) == self.sc.n - 1:
+            self._ready_since = None
+            self.detail = self._waiting_for = (
+                f"waiting for followers {sorted(missing)}: none is running yet"
+                f" (the first plan is asked for when one is, after up to {self.opts.join_wait_s:g} s for the others)"
+            )
+            return False
         now = time.monotonic()
         self._ready_since = self._ready_since or now
-        missing = set(range(1, self.sc.n)) - self.followers_alive
         if missing and now - self._ready_since < self.opts.join_wait_s:
+            self._waiting_for = f"waiting up to {self.opts.join_wait_s:g} s for followers {sorted(missing)}"
             self.detail = f"waiting for followers {sorted(missing)} ({self.opts.join_wait_s - (now - self._ready_since):.0f} s more)"
             return False
         if missing:
             log.warning("followers %s did not come within %.0f s: planning without them", sorted(missing), self.opts.join_wait_s)
         return True
+
+    def waiting(self) -> str:
+        """What the first plan waits for ("" once there is no first plan to wait for)."""
+        return (self._waiting_for or "") if self.state == "idle" else ""
 
     def _set(self, state: str, detail: str) -> None:
         if state != self.state:
@@ -524,6 +544,7 @@ def run(bus: Bus, sc: Scenario, opts: LeaderOptions) -> int:
     th.start()
     bus.mark_ready()
     log.info("leader of %r ready (N = %d)", sc.name, sc.n)
-    bus.stop.wait()
+    code = supervise(bus, leader.view, log, leader.waiting)
+    bus.stop.set()
     th.join(timeout=2.0)
-    return 0
+    return code

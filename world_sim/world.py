@@ -247,9 +247,12 @@ class WorldSim:
         with self._lock:
             if alive and i not in self.alive:
                 self.alive.add(i)
+                log.info("%s %d joined (%d of %d agents alive)", role, i, len(self.alive), self.n)
                 self.event("agent_joined", (i,), f"{role} {i}")
             elif not alive and i in self.alive:
                 self.alive.discard(i)
+                alive_now = len(self.alive)
+                log.info("%s %d lost (%d of %d agents alive): its robot stops when its last command goes stale", role, i, alive_now, self.n)
                 self.event("agent_lost", (i,), f"{role} {i}")
         self._wake.set()
 
@@ -286,7 +289,9 @@ class WorldSim:
             self._touching = now
             if not self.goal_reached and float(np.linalg.norm(self.x[0] - np.asarray(self.sc.goal))) <= self.sc.goal_tolerance:
                 self.goal_reached = True
-                self.event("goal_reached", (0,), f"leader at ({self.x[0, 0]:.2f}, {self.x[0, 1]:.2f}), t = {self.t:.2f} s")
+                detail = f"leader at ({self.x[0, 0]:.2f}, {self.x[0, 1]:.2f}), t = {self.t:.2f} s"
+                log.info("goal reached: %s", detail)
+                self.event("goal_reached", (0,), detail)
             state = self.state()
             if self.tick % self._snapshot_ticks == 0:
                 self.save_snapshot(state)

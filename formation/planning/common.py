@@ -68,6 +68,8 @@ class Problem:
                 raise ValueError(f"{name} must be two finite numbers, got {p}")
         if self.start_followers is not None:
             sf = np.asarray(self.start_followers, dtype=float)
+            if sf.size == 0:  # no follower: [] reads as shape (0,)
+                sf = sf.reshape(0, 2)
             if sf.shape != (self.n - 1, 2) or not np.all(np.isfinite(sf)):
                 raise ValueError(f"start_followers must be {self.n - 1} finite [x, y] pairs, got shape {sf.shape}")
 
@@ -252,7 +254,7 @@ def initial_state(problem: Problem) -> tuple[Array, Formation, PlanResult | None
     if problem.start_followers is None:
         x0 = start[None] + f0.offsets
     else:
-        x0 = np.vstack([start[None], np.asarray(problem.start_followers, dtype=float)])
+        x0 = np.vstack([start[None], np.asarray(problem.start_followers, dtype=float).reshape(-1, 2)])
     why = static_problem(x0, problem.model)
     if why is not None:
         return x0, f0, PlanResult("infeasible_start", "", f"the start is infeasible: {why}")

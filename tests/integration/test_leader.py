@@ -350,3 +350,27 @@ def test_the_team_waits_for_a_follower_closing_in_only_while_it_comes_nearer(rou
         assert not [m for m in later if "waiting for follower" in m.detail]  # and does not wait again
     asked = drained(s.requests)
     assert asked and all(len(r.followers or ()) == 1 for r in asked), [len(r.followers or ()) for r in asked]
+
+
+def test_a_leader_started_before_its_followers_waits_for_one_says_so_and_plans_when_one_comes(router, fleet):
+    """Started before every follower (the README's table lists the leader first), the leader used
+    to give up waiting after join_wait_s and plan for itself alone, in a request the planner
+    refused, again and again. It waits for a follower now, saying so in its status, and asks for
+    the first plan once one is there (after join_wait_s for the others)."""
+    requests: queue.Queue[PlanRequest] = queue.Queue()
+    with Running(router, fleet) as w, _planner(router, fleet, requests), client(router, fleet) as c:
+        statuses = collect(c, c.keys.status, LeaderStatus)
+        lb = client(router, fleet, "leader")
+        try:
+            leader = Leader(lb, w.sc, LeaderOptions(join_wait_s=0.5))
+            threading.Thread(target=leader.planning_loop, daemon=True).start()
+            waiting = [until(statuses, lambda m: "none is running yet" in m.detail, timeout=30)]
+            while len(waiting) < 8:  # 8 statuses (>= 2 s at most 0.3 s apart, 4 join waits) still waiting
+                waiting.append(until(statuses, lambda m: True, timeout=10))
+            assert all(m.state == "idle" and "none is running yet" in m.detail for m in waiting), waiting[-1]
+            assert drained(requests) == []
+            with client(router, fleet, "follower", 2):
+                req = requests.get(timeout=30)
+                assert req.n_agents == 2 and len(req.followers or ()) == 1
+        finally:
+            lb.close()

@@ -97,6 +97,19 @@ def test_a_plan_request_round_trips_and_becomes_the_same_problem():
     assert opts.resolution == sc.planner.astar.resolution  # type: ignore[union-attr]
 
 
+def test_a_leader_left_alone_is_planned_for_its_request_has_no_followers():
+    """The leader of a team whose followers are all lost sends `followers: []`; msgpack gives that
+    back as a list of no pairs, which the planner refused ("must be 0 pairs, got shape (0,)")."""
+    from planner_service.service import answer
+
+    sc = load("narrow_passage").for_team(1)
+    req = plan_request(sc, "r-solo", tuple(to_obstacle(b) for b in sc.world.obstacles), sc.start, np.zeros((0, 2)))
+    back = decode_as(encode(req), PlanRequest)
+    reply = answer(back)
+    assert isinstance(reply, PlanReply), reply
+    assert np.allclose(reply.waypoints[-1].leader, sc.goal, atol=sc.goal_tolerance)
+
+
 def test_rrt_star_options_travel_whole_booleans_included():
     sc = load("narrow_passage")
     sc = dataclasses.replace(

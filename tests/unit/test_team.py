@@ -152,3 +152,55 @@ def test_a_reference_for_part_of_the_team_is_usable_but_not_one_for_strangers() 
     wp = RefWaypoint((0.0, 0.0), "f", ((0.0, 0.0), (1.0, 0.0)))
     assert check_reference(Reference("p", 0, (0, 4), (wp,)), 6) is None
     assert "ids 0..5" in (check_reference(Reference("p", 0, (0, 6), (wp,)), 6) or "")
+
+
+class _Bus:
+    """What `supervise` uses of a Bus: the stop event, the fleet's keys and the endpoints."""
+
+    def __init__(self) -> None:
+        import threading
+        import types
+
+        from protocol.keys import Keys
+
+        self.stop = threading.Event()
+        self.keys = Keys("sup-test")
+        self.opts = types.SimpleNamespace(connect=("tcp/127.0.0.1:1",))
+
+
+def test_an_agent_whose_scenario_has_another_number_of_robots_than_the_world_says_so_and_exits_2(caplog) -> None:
+    import logging
+
+    from agents.common import supervise
+
+    v = View(load("open_field"))  # 3 robots
+    assert not v.on_state(_state(np.zeros((6, 2)) + np.arange(6)[:, None], 1))  # the world has 6
+    log = logging.getLogger("formation.test-supervise")
+    with caplog.at_level(logging.INFO, logger=log.name):
+        assert supervise(_Bus(), v, log, lambda: "") == 2  # type: ignore[arg-type]
+    assert "the world simulates 6 robots, but this process's scenario 'open_field' has 3" in caplog.text
+
+
+def test_an_agent_says_when_no_world_state_comes_and_what_it_does_once_that_has_held(caplog, monkeypatch) -> None:
+    import logging
+
+    import agents.common
+    from agents.common import supervise
+
+    monkeypatch.setattr(agents.common, "NO_WORLD_S", 0.0)
+    bus, looks = _Bus(), []
+
+    def doing() -> str:
+        looks.append(1)
+        if len(looks) == 3:
+            bus.stop.set()
+        return "holding: no leader" if len(looks) >= 2 else "holding: leader idle"
+
+    log = logging.getLogger("formation.test-supervise")
+    with caplog.at_level(logging.INFO, logger=log.name):
+        assert supervise(bus, View(load("open_field")), log, doing) == 0  # type: ignore[arg-type]
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines[0].startswith("no world state for") and "(yet) on fleet 'sup-test' on tcp/127.0.0.1:1" in lines[0]
+    assert sum("no world state" in m for m in lines) == 1  # not again within REMIND_S
+    assert "holding: leader idle" not in lines  # held for one look only
+    assert "holding: no leader" in lines
