@@ -105,6 +105,12 @@ class View:
         """Adopt a newer obstacle set (rebuilding the controller's world); False if not newer."""
         if s.revision <= self.revision and self.revision >= 0 and s.epoch == self.obstacle_epoch:
             return False
+        mine = self.sc.world.bounds
+        if not np.allclose(np.asarray(s.bounds, dtype=float), np.asarray(mine, dtype=float), atol=1e-6):
+            self.mismatch = (
+                f"the world's bounds are {[list(b) for b in s.bounds]}, but this process's scenario {self.sc.name!r} has"
+                f" {[list(b) for b in mine]}: start every process of a fleet with the same scenario"
+            )
         self.obstacle_epoch = s.epoch  # a restarted world counts revisions afresh
         boxes = tuple(to_box(o) for o in s.obstacles)
         self.obstacles = {b.id: b for b in boxes}

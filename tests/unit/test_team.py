@@ -204,3 +204,12 @@ def test_an_agent_says_when_no_world_state_comes_and_what_it_does_once_that_has_
     assert sum("no world state" in m for m in lines) == 1  # not again within REMIND_S
     assert "holding: leader idle" not in lines  # held for one look only
     assert "holding: no leader" in lines
+
+
+def test_an_agent_whose_scenario_has_other_bounds_than_the_worlds_obstacle_set_is_told_it_is_another_scenario() -> None:
+    sc = load("open_field")
+    v = View(sc)
+    assert v.on_obstacle_set(ObstacleSet(0, (), sc.world.bounds)) and v.mismatch is None
+    v.on_obstacle_set(ObstacleSet(1, (), ((0.0, 9.5), (36.0, 29.5))))  # narrow_passage's world
+    assert v.mismatch is not None and "the world's bounds are [[0.0, 9.5], [36.0, 29.5]], but" in v.mismatch
+    assert "scenario 'open_field' has [[0.0, 0.0], [16.0, 10.0]]" in v.mismatch
