@@ -10,7 +10,7 @@ from formation.mission import plan_conflict
 from protocol.convert import reference_arrays
 from protocol.messages import Obstacle
 from tests.conftest import load
-from tests.e2e.harness import Observer, RunProcess
+from tests.e2e.harness import ROOT, Observer, RunProcess
 
 
 def _switches(ref):
@@ -187,8 +187,14 @@ def test_a_bad_scenario_is_refused_before_anything_starts(tmp_path):
 
 
 @pytest.mark.timeout(90)
-def test_a_router_that_cannot_listen_ends_the_run_with_its_reason(tmp_path):
+def test_a_port_another_program_listens_on_is_refused_by_the_run_and_by_a_router(tmp_path):
+    """`formation run --endpoint` on a taken port stops before anything starts (before, its router
+    failed while the other processes joined whatever listened there); a router started by hand on
+    it exits 1 with the reason."""
+    import os
     import socket
+    import subprocess
+    import sys
 
     with socket.socket() as taken:  # another program holds the endpoint's port
         taken.bind(("127.0.0.1", 0))
@@ -197,9 +203,12 @@ def test_a_router_that_cannot_listen_ends_the_run_with_its_reason(tmp_path):
         # the last --endpoint wins over the harness's own free port
         run = RunProcess("open_field", tmp_path, "-q", "--endpoint", f"tcp/127.0.0.1:{port}", timeout=60)
         try:
-            assert run.wait(80) == 1
+            assert run.wait(30) == 2
             out = run.output()
-            assert "router exited with code 1 before the bus was up" in out and "Address already in use" in out, out[-1500:]
-            assert "is another router or program on that port?" in out
+            assert f"port {port} is in use" in out and "pick another port" in out, out[-1500:]
         finally:
             run.stop()
+        cmd = [sys.executable, "-m", "launcher.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"]
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=30, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+        assert r.returncode == 1, r.stderr
+        assert "cannot listen on" in r.stderr and "is another router or program on that port?" in r.stderr, r.stderr
