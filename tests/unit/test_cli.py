@@ -1,5 +1,6 @@
 """`formation plan` end to end (in-process): summary, files, exit codes, and the recording read back."""
 
+import dataclasses
 import io
 
 import numpy as np
@@ -249,6 +250,34 @@ def test_health_reports_what_each_process_dropped_and_skipped_per_key():
     lines = report([h], "f")
     assert lines[0] == "1 processes of fleet 'f':" and "pid 4242" in lines[1] and "dropped 3     skipped 42" in lines[1]
     assert lines[2:] == ["      dropped      3 on k/cmd", "      skipped     40 on k/state", "      skipped      2 on k/status"]
+
+
+def test_health_says_which_roles_are_missing_what_the_leader_does_and_when_it_has_given_up():
+    from launcher.health_cmd import Seen, diagnose
+    from protocol.messages import AgentState, Health, LeaderStatus, WorldState
+
+    def h(role: str, ident: str = "0") -> Health:
+        return Health(role, ident, 1, 1.0, {}, {}, True)
+
+    robots = tuple(AgentState(i, (float(i), 0.0), (0.0, 0.0)) for i in range(4))
+    world = WorldState(12.0, 600, robots, collisions=0)
+    everyone = [h("world"), h("planner"), h("leader"), h("recorder"), *(h("follower", str(k)) for k in (1, 2, 3))]
+    say, wrong = diagnose(everyone, Seen(world, LeaderStatus(12.0, "executing", "p-1", 5, "circle")))
+    assert wrong == []
+    assert say == ["world: t = 12.0 s, 4 robots, 0 collisions, goal not reached yet", "leader: executing on plan p-1, waypoint 5 in circle"]
+
+    failed = LeaderStatus(12.0, "failed", "", 0, "", "no_path: the wall")
+    some = [h("world"), h("leader"), h("follower", "2")]
+    say, wrong = diagnose(some, Seen(dataclasses.replace(world, collisions=2), failed))
+    assert wrong == [
+        "no planner is running: the leader cannot plan or replan (it retries with backoff)",
+        "follower(s) [1, 3] not running (the world has 4 robots: followers 1..3)",
+        "the world has counted 2 collision(s) since the start",
+        "the leader has given up: no_path: the wall",
+    ]
+    assert say[-1] == "no recorder is running: this run is not being recorded"
+    _, wrong = diagnose([h("follower", "1")], Seen())
+    assert wrong[:2] == ["no world is running: nothing moves, and no agent gets a world state", "no leader is running: the followers hold"]
 
 
 def test_an_existing_output_file_is_opened_for_writing_unchanged_and_an_unusable_out_folder_is_refused(tmp_path, capsys):
