@@ -344,11 +344,14 @@ def progress_line(w: Watch, expected: set[tuple[str, str]]) -> str:
     if st is None:
         return f"t = {w.t:6.1f} s  starting: {len(w.alive & expected)}/{len(expected)} processes up"
     n_wp = len(w.plans[-1].waypoints) if w.plans else 0
+    gone = ("leader", "0") not in w.alive  # its last status is stale: say so, not its old state
     msg = (
-        f"t = {w.t:6.1f} s  leader {st.state:<9} waypoint {st.waypoint:>3}/{max(n_wp - 1, 0):<3} {st.formation:<10} "
+        f"t = {w.t:6.1f} s  leader {'lost' if gone else st.state:<9} waypoint {st.waypoint:>3}/{max(n_wp - 1, 0):<3} {st.formation:<10} "
         f"slot error {st.error:4.2f} m  plans {len(w.plans)}  collisions {w.collisions}"
     )
-    if st.state in ("holding", "planning", "failed") and st.detail:
+    if gone:
+        msg += f"  (no leader process: its last status was {st.state}; the followers hold)"
+    elif st.state in ("holding", "planning", "failed") and st.detail:
         why = st.detail if len(st.detail) <= DETAIL_CHARS else st.detail[: DETAIL_CHARS - 1] + "…"
         msg += f"  ({why})"
     return msg

@@ -122,6 +122,7 @@ def test_the_progress_line_says_why_the_leader_holds_and_nothing_more_while_it_e
     up = {("world", "0"), ("leader", "0")}
     w = Watch(alive={("world", "0")}, t=3.0)
     assert progress_line(w, up).endswith("starting: 1/2 processes up")
+    w.alive.add(("leader", "0"))
     w.status = LeaderStatus(12.5, "holding", "p1", 7, "circle", "waiting for follower 3 to close in (7.2 m from the team)", 0.4)
     line = progress_line(w, up)
     assert "leader holding" in line and line.endswith("(waiting for follower 3 to close in (7.2 m from the team))")
@@ -130,6 +131,11 @@ def test_the_progress_line_says_why_the_leader_holds_and_nothing_more_while_it_e
     w.status = LeaderStatus(14.0, "holding", "p1", 8, "circle", "replan: " + "x" * 200, 0.3)
     why = progress_line(w, up).split("  (", 1)[1]
     assert len(why) == DETAIL_CHARS + 1 and why.endswith("…)")
+    w.status = LeaderStatus(15.0, "executing", "p1", 14, "circle", "plan p1", 0.3)
+    w.alive.discard(("leader", "0"))  # killed: its last status says executing
+    line = progress_line(w, up)
+    assert "leader lost" in line and "executing" not in line.split("  (")[0]
+    assert line.endswith("(no leader process: its last status was executing; the followers hold)")
 
 
 def test_the_progress_line_on_a_terminal_is_cut_and_padded_to_its_width(monkeypatch):
