@@ -21,6 +21,7 @@ from protocol.messages import ObstacleSet, Reference, WorldState
 STRAY_MOVE_M = 0.02  # a robot outside the team that moved this far is re-placed in the controller's world
 NO_WORLD_S = 5.0  # wall seconds without a world state before an agent says so in its log
 REMIND_S = 30.0  # ... and again this often while it lasts
+MISMATCH_S = 3.0  # wall seconds the world must look like another scenario's (no message saying otherwise) before an agent exits
 EXIT_BAD_INPUT = 2
 
 
@@ -53,7 +54,20 @@ class View:
         self.lock = threading.Lock()
         self._strays_at: np.ndarray | None = None
         self.state_at: float | None = None  # wall clock (monotonic) of the last usable world state
-        self.mismatch: str | None = None  # why the world's robots are not this scenario's
+        # why the world is not this scenario's ("robots" / "bounds" -> (since, why)); a message that
+        # matches clears it, so a lie now and then among the world's own messages ends nothing
+        self._mismatch: dict[str, tuple[float, str]] = {}
+
+    def _mismatched(self, what: str, why: str) -> None:
+        self._mismatch.setdefault(what, (time.monotonic(), why))
+
+    def _matched(self, what: str) -> None:
+        self._mismatch.pop(what, None)
+
+    def mismatch(self, held_s: float = 0.0) -> str | None:
+        """Why the world is not this process's scenario, once no message has said otherwise for held_s."""
+        now = time.monotonic()
+        return next((why for since, why in self._mismatch.values() if now - since >= held_s), None)
 
     @property
     def strays(self) -> tuple[int, ...]:
@@ -65,9 +79,10 @@ class View:
         agents missing). A new world epoch (the world restarted) starts the tick count afresh."""
         n = self.n
         if len(st.agents) != n:
-            self.mismatch = (
+            self._mismatched(
+                "robots",
                 f"the world simulates {len(st.agents)} robots, but this process's scenario {self.sc.name!r} has {n}:"
-                " start every process of a fleet with the same scenario"
+                " start every process of a fleet with the same scenario",
             )
             return False
         if st.epoch != self.epoch:
@@ -86,6 +101,7 @@ class View:
             self.dt = (st.t - self.t) / (st.tick - self.tick)
         self.x_all, self.t, self.tick = x, st.t, st.tick
         self.state_at = time.monotonic()
+        self._matched("robots")
         self.x = x[list(self.team)]
         self.horizon = max(self.dt, st.cmd_ttl_s)
         strays = list(self.strays)
@@ -103,14 +119,17 @@ class View:
 
     def on_obstacle_set(self, s: ObstacleSet) -> bool:
         """Adopt a newer obstacle set (rebuilding the controller's world); False if not newer."""
+        mine = self.sc.world.bounds
+        if np.allclose(np.asarray(s.bounds, dtype=float), np.asarray(mine, dtype=float), atol=1e-6):
+            self._matched("bounds")
+        else:
+            self._mismatched(
+                "bounds",
+                f"the world's bounds are {[list(b) for b in s.bounds]}, but this process's scenario {self.sc.name!r} has"
+                f" {[list(b) for b in mine]}: start every process of a fleet with the same scenario",
+            )
         if s.revision <= self.revision and self.revision >= 0 and s.epoch == self.obstacle_epoch:
             return False
-        mine = self.sc.world.bounds
-        if not np.allclose(np.asarray(s.bounds, dtype=float), np.asarray(mine, dtype=float), atol=1e-6):
-            self.mismatch = (
-                f"the world's bounds are {[list(b) for b in s.bounds]}, but this process's scenario {self.sc.name!r} has"
-                f" {[list(b) for b in mine]}: start every process of a fleet with the same scenario"
-            )
         self.obstacle_epoch = s.epoch  # a restarted world counts revisions afresh
         boxes = tuple(to_box(o) for o in s.obstacles)
         self.obstacles = {b.id: b for b in boxes}
@@ -148,13 +167,14 @@ def supervise(bus: Bus, view: View, log: logging.Logger, doing: Callable[[], str
     is doing or waits for (`doing()`, looked at every second, logged when it has changed and held
     for two looks, so a moment's hold is not logged), warns when no world state comes (a world
     that is not running, or runs on another fleet or router) and again every REMIND_S while it
-    lasts, and ends the process (exit 2) when the world's robots are not its scenario's."""
+    lasts, and ends the process (exit 2) when the world has looked like another scenario's (its
+    robot count or bounds) for MISMATCH_S with no message saying otherwise."""
     started = time.monotonic()
     said, seen, warned_at = "", "", -1e9
     where = f"fleet {bus.keys.fleet!r} on {', '.join(bus.opts.connect) or 'the configured router'}"
     while not bus.stop.wait(1.0):
-        if view.mismatch:
-            log.error("%s", view.mismatch)
+        if (why := view.mismatch(MISMATCH_S)) is not None:
+            log.error("%s", why)
             return EXIT_BAD_INPUT
         now = time.monotonic()
         quiet = now - (view.state_at if view.state_at is not None else started)

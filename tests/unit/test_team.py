@@ -168,13 +168,15 @@ class _Bus:
         self.opts = types.SimpleNamespace(connect=("tcp/127.0.0.1:1",))
 
 
-def test_an_agent_whose_scenario_has_another_number_of_robots_than_the_world_says_so_and_exits_2(caplog) -> None:
+def test_an_agent_whose_scenario_has_another_number_of_robots_than_the_world_says_so_and_exits_2(caplog, monkeypatch) -> None:
     import logging
 
+    import agents.common
     from agents.common import supervise
 
     v = View(load("open_field"))  # 3 robots
     assert not v.on_state(_state(np.zeros((6, 2)) + np.arange(6)[:, None], 1))  # the world has 6
+    monkeypatch.setattr(agents.common, "MISMATCH_S", 0.0)
     log = logging.getLogger("formation.test-supervise")
     with caplog.at_level(logging.INFO, logger=log.name):
         assert supervise(_Bus(), v, log, lambda: "") == 2  # type: ignore[arg-type]
@@ -209,7 +211,20 @@ def test_an_agent_says_when_no_world_state_comes_and_what_it_does_once_that_has_
 def test_an_agent_whose_scenario_has_other_bounds_than_the_worlds_obstacle_set_is_told_it_is_another_scenario() -> None:
     sc = load("open_field")
     v = View(sc)
-    assert v.on_obstacle_set(ObstacleSet(0, (), sc.world.bounds)) and v.mismatch is None
+    assert v.on_obstacle_set(ObstacleSet(0, (), sc.world.bounds)) and v.mismatch() is None
     v.on_obstacle_set(ObstacleSet(1, (), ((0.0, 9.5), (36.0, 29.5))))  # narrow_passage's world
-    assert v.mismatch is not None and "the world's bounds are [[0.0, 9.5], [36.0, 29.5]], but" in v.mismatch
-    assert "scenario 'open_field' has [[0.0, 0.0], [16.0, 10.0]]" in v.mismatch
+    why = v.mismatch()
+    assert why is not None and "the world's bounds are [[0.0, 9.5], [36.0, 29.5]], but" in why
+    assert "scenario 'open_field' has [[0.0, 0.0], [16.0, 10.0]]" in why
+    assert v.mismatch(held_s=60.0) is None  # not for long yet
+    v.on_obstacle_set(ObstacleSet(1, (), sc.world.bounds))  # the world's own set, even of an older revision, says otherwise
+    assert v.mismatch() is None
+
+
+def test_a_world_state_of_another_robot_count_among_the_worlds_own_ends_nothing() -> None:
+    v = View(load("open_field"))  # 3 robots
+    x = np.zeros((3, 2)) + np.arange(3)[:, None]
+    assert v.on_state(_state(x, 1))
+    assert not v.on_state(_state(np.zeros((6, 2)), 2))  # a lie, or another world on the fleet
+    assert v.mismatch() is not None
+    assert v.on_state(_state(x, 3)) and v.mismatch() is None
