@@ -67,7 +67,8 @@ class View:
     def mismatch(self, held_s: float = 0.0) -> str | None:
         """Why the world is not this process's scenario, once no message has said otherwise for held_s."""
         now = time.monotonic()
-        return next((why for since, why in self._mismatch.values() if now - since >= held_s), None)
+        kept = list(self._mismatch.values())  # (the bus's threads change it meanwhile)
+        return next((why for since, why in kept if now - since >= held_s), None)
 
     @property
     def strays(self) -> tuple[int, ...]:
