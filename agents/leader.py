@@ -3,10 +3,10 @@
 It waits for the world, the planner and a follower (then up to 10 s for the others), fetches the
 obstacle set, asks the planner (off the Zenoh threads) and publishes the Reference; on every world
 state it steps the core's Tracker (which paces the leader by the followers' slot error) and
-answers with its own velocity. It replans when
-the obstacle set changes in a way that affects the plan (holding still while the plan conflicts),
-when the formation is stuck, and every `replan_period_s` from where the team stands, retrying with
-backoff when the planner fails or is away. It publishes its status on every change and at >= 2 Hz.
+answers with its own velocity. It replans when the obstacle set changes in a way that affects the
+plan (holding still while the plan conflicts), when the formation is stuck, and every
+`replan_period_s` from where the team stands, retrying with backoff when the planner fails or is
+away. It publishes its status on every change and at >= 2 Hz.
 """
 
 from __future__ import annotations
