@@ -33,7 +33,7 @@ from formation.mission import obstacles_on_robots
 from formation.scenario import Scenario, ScenarioError
 from launcher.tool import check_folder, check_writable
 from protocol.bus import Bus, BusError
-from protocol.config import DEFAULT_ENDPOINT, BusOptions, check_endpoint
+from protocol.config import DEFAULT_ENDPOINT, BusOptions, check_endpoint, ip_address
 from protocol.convert import reference_arrays, to_box
 from protocol.keys import check_chunk
 from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState, parse_obstacle_detail
@@ -68,9 +68,11 @@ def check_endpoint_free(ep: str) -> None:
     """ValueError when the router of `formation run` could not listen on `ep` because another
     program (another run's router, say) has its port: the run's processes would join that program's
     bus and the summary would report another system. Only tcp-like endpoints are looked at."""
-    proto, _, addr = ep.partition("/")
-    host, _, port = addr.rpartition(":")
-    if proto in ("tcp", "tls", "ws") and port.isdigit() and int(port) > 0 and _port_in_use(host.strip("[]"), int(port)):
+    parts = ip_address(ep)
+    if parts is None:
+        return
+    proto, host, port = parts
+    if proto in ("tcp", "tls", "ws") and port > 0 and _port_in_use(host, port):
         raise ValueError(
             f"--endpoint {ep}: port {port} is in use (another router, perhaps of another run, or another program):"
             " pick another port, or leave --endpoint out to use 7447 or a free port"

@@ -43,31 +43,20 @@ class BusError(RuntimeError):
     """The bus cannot be used (router unreachable, bad config): says which endpoint and why."""
 
 
-_OPEN: weakref.WeakSet[Bus] = weakref.WeakSet()  # buses not closed yet, for the exit hook
-_exit_hook_lock = threading.Lock()
-_exit_hook: list[bool] = []  # [True] once registered
-
-
 def _close_open_buses() -> None:
+    """A script that returns without closing its Bus must still exit. zenoh-python runs each
+    callback of a subscriber, queryable or liveliness subscriber through a non-daemon Python thread
+    that ends only when the entity is undeclared; the interpreter joins non-daemon threads before
+    `atexit` runs, so the process waited for good (zenoh-python issue 434). threading's own exit
+    hook (the one concurrent.futures uses) runs before that join: the buses still open close there."""
     for bus in list(_OPEN):
         with contextlib.suppress(Exception):
             bus.close()
 
 
-def _register_exit_hook() -> None:
-    """A script that returns without closing its Bus must still exit. zenoh-python runs each
-    callback of a subscriber, queryable or liveliness subscriber through a non-daemon Python thread
-    that ends only when the entity is undeclared; the interpreter joins non-daemon threads before
-    `atexit` runs, so the process waited for good (zenoh-python issue 434). threading's own exit
-    hook (the one concurrent.futures uses) runs before that join: close the buses still open there."""
-    with _exit_hook_lock:
-        if _exit_hook:
-            return
-        register = getattr(threading, "_register_atexit", None)
-        if register is not None:
-            with contextlib.suppress(RuntimeError):  # the interpreter is already shutting down
-                register(_close_open_buses)
-        _exit_hook.append(True)
+_OPEN: weakref.WeakSet[Bus] = weakref.WeakSet()  # buses not closed yet
+if (_register_atexit := getattr(threading, "_register_atexit", None)) is not None:
+    _register_atexit(_close_open_buses)
 
 
 class Bus:
@@ -109,7 +98,6 @@ class Bus:
                 raise BusError(f"cannot listen on {where} ({why}){hint}") from None
             raise BusError(f"cannot join the bus at {where} within {opts.connect_timeout_s:g} s ({why}); is the router running?") from None
         self._dispatcher.start()
-        _register_exit_hook()
         _OPEN.add(self)
         self._token: Any = None  # declared by mark_ready: a live token means the process listens
         self._started = time.monotonic()

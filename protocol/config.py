@@ -70,6 +70,16 @@ def check_endpoint(ep: str) -> str:
     return ep
 
 
+def ip_address(ep: str) -> tuple[str, str, int] | None:
+    """(protocol, host, port) of an IP endpoint that `check_endpoint` accepts (the host without
+    IPv6 brackets, the port without #/? options); None for the other protocols."""
+    proto, _, rest = check_endpoint(ep).partition("/")
+    if proto not in _IP_PROTOCOLS:
+        return None
+    host, _, port = re.split(r"[#?]", rest, maxsplit=1)[0].rpartition(":")
+    return proto, host.strip("[]"), int(port)
+
+
 KEEP_ALIVE = 4  # keep-alive messages per lease
 BLOCK_WAIT_KEY = "transport/link/tx/queue/congestion_control/block/wait_before_close"
 

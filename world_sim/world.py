@@ -251,8 +251,8 @@ class WorldSim:
                 self.event("agent_joined", (i,), f"{role} {i}")
             elif not alive and i in self.alive:
                 self.alive.discard(i)
-                alive_now = len(self.alive)
-                log.info("%s %d lost (%d of %d agents alive): its robot stops when its last command goes stale", role, i, alive_now, self.n)
+                why = "its robot stops when its last command goes stale"
+                log.info("%s %d lost (%d of %d agents alive): %s", role, i, len(self.alive), self.n, why)
                 self.event("agent_lost", (i,), f"{role} {i}")
         self._wake.set()
 

@@ -72,6 +72,7 @@ class Problem:
                 sf = sf.reshape(0, 2)
             if sf.shape != (self.n - 1, 2) or not np.all(np.isfinite(sf)):
                 raise ValueError(f"start_followers must be {self.n - 1} finite [x, y] pairs, got shape {sf.shape}")
+            object.__setattr__(self, "start_followers", sf)  # (N-1, 2) floats from here on
 
     @property
     def n(self) -> int:
@@ -251,10 +252,8 @@ def initial_state(problem: Problem) -> tuple[Array, Formation, PlanResult | None
     """(x0 (N, 2), start formation, None) or a result explaining why start/goal are infeasible."""
     f0 = problem.formation(problem.start_formation)
     start = np.asarray(problem.start, dtype=float)
-    if problem.start_followers is None:
-        x0 = start[None] + f0.offsets
-    else:
-        x0 = np.vstack([start[None], np.asarray(problem.start_followers, dtype=float).reshape(-1, 2)])
+    sf = problem.start_followers
+    x0 = start[None] + f0.offsets if sf is None else np.vstack([start[None], sf])
     why = static_problem(x0, problem.model)
     if why is not None:
         return x0, f0, PlanResult("infeasible_start", "", f"the start is infeasible: {why}")

@@ -338,3 +338,13 @@ def test_an_obstacle_events_detail_is_read_back_as_the_world_writes_it():
         assert parse_obstacle_detail(obstacle_detail(oid, rev, under)) == (oid, rev)
     assert parse_obstacle_detail("leader at (1.00, 2.00)") is None
     assert parse_obstacle_detail("obstacle 'rock', revision 71x") is None
+
+
+def test_an_ip_endpoints_protocol_host_and_port_are_read_once_for_everyone():
+    from protocol.config import ip_address
+
+    assert ip_address("tcp/127.0.0.1:7447") == ("tcp", "127.0.0.1", 7447)
+    assert ip_address("tls/[::1]:7448#iface=lo") == ("tls", "::1", 7448)
+    assert ip_address("unixsock-stream//tmp/sock") is None
+    with pytest.raises(ValueError, match="host:port"):
+        ip_address("tcp/127.0.0.1")
