@@ -12,6 +12,7 @@ import contextlib
 import logging
 import os
 import queue
+import secrets
 import signal
 import sys
 import threading
@@ -35,7 +36,8 @@ JOIN_BUDGET_S = 3.0  # for the bus's own threads (latest-only workers, the dispa
 ASK_JOIN_S = 1.0  # for the threads of gets still out when the session has closed, together
 SINGLE_ROLES = ("world", "leader", "follower")  # one per fleet (a follower: one per id)
 DUPLICATE_WAIT_S = 5.0  # for the token of a process of the same role that has just died to go
-DUPLICATE_ASK_S = 1.0  # for one liveliness get
+DUPLICATE_ASK_S = 1.0  # for one liveliness or health get
+CLAIM_POLL_S = 0.2  # between looks while another process of the same role, started at the same moment, gives way
 MAX_BACKLOG = 10_000  # received messages waiting for this process's handlers; beyond, new ones are dropped
 
 
@@ -102,6 +104,8 @@ class Bus:
         self._token: Any = None  # declared by mark_ready: a live token means the process listens
         self._started = time.monotonic()
         self._ready = False
+        self.nonce = secrets.token_hex(8)
+        self._claim = "pending" if role in SINGLE_ROLES else ""
         if role in ROLES:
             self.queryable(self.keys.health(role, self.ident), self._on_health)
 
@@ -183,31 +187,87 @@ class Bus:
         if self._token is None and self.role in ROLES:
             self._token = self.session.liveliness().declare_token(self.keys.alive(self.role, self.ident))
         self._ready = True
+        if self._claim:
+            self._claim = "held"
 
     def refuse_duplicate(self) -> None:
-        """There is one world, one leader and one follower of each id in a fleet: ValueError if this
-        role's token is alive already (another process of the same role, perhaps started twice by
-        mistake) and does not go within DUPLICATE_WAIT_S (a process that has just died leaves its
-        token until the router notices). Call it first, before declaring anything: a liveliness
-        get from a session that has just declared a liveliness subscriber can miss live tokens
-        (seen with zenoh 1.x)."""
+        """There is one world, one leader and one follower of each id in a fleet: ValueError if
+        another process of this role holds it already (started twice by mistake), or started at
+        the same moment and wins the tie-break. Call it first, before declaring anything.
+
+        Two checks. (1) This role's liveliness token: if alive and it does not go within
+        DUPLICATE_WAIT_S (a process that has just died leaves its token until the router notices),
+        the role is taken. This get comes first: one from a session that has just declared a
+        liveliness subscriber can miss live tokens (seen with zenoh 1.x). (2) The claim, for two
+        processes started within a second, before either has a token: each serves its Health from
+        the moment its bus opens, with claim "pending" and a random nonce, and asks everyone on its
+        own health key. A rival whose claim is "held" (or that is ready, or predates claims) has the
+        role. Of two pending ones the higher nonce gives way at once (its claim says "yielded") and
+        the lower waits for it to yield or go, or to hold (then the lower gives way: the higher had
+        missed the lower's Health). One of the
+        two always sees the other (each declared its queryable before asking, through one
+        router), so exactly one keeps the role."""
         if self.role not in SINGLE_ROLES:
             return
+        try:
+            self._claim_role()
+        except ValueError:
+            self._claim = "yielded"  # a rival waiting for this one to give way need not wait for its exit
+            raise
+
+    def _claim_role(self) -> None:
+        who = f"{self.role} {self.ident}" if self.role == "follower" else f"a {self.role}"
+        where = f"on fleet {self.keys.fleet!r}"
+        fix = "stop it first, or start this one with another --fleet"
+
+        def rivals() -> list[Health]:
+            """The other processes answering on this role's health key; ValueError if one holds the role."""
+            them = [h for h in self._healths(self.keys.health(self.role, self.ident)) if h.nonce != self.nonce and h.claim != "yielded"]
+            holder = next((h for h in them if h.claim != "pending" or h.ready), None)
+            if holder is not None:
+                raise ValueError(f"{who} is already running {where} (pid {holder.pid}, up {holder.uptime_s:.1f} s): {fix}")
+            return them
+
         key = self.keys.alive(self.role, self.ident)
         end = time.monotonic() + DUPLICATE_WAIT_S
         while any(r.ok is not None for r in self.session.liveliness().get(key, timeout=DUPLICATE_ASK_S)):
+            rivals()  # a live holder: refused at once; none answering: the token of a process just gone
             if self.stop.wait(0.5):
                 return  # told to stop while waiting (the caller sees bus.stop set)
             if time.monotonic() >= end:
-                who = f"{self.role} {self.ident}" if self.role == "follower" else f"a {self.role}"
-                raise ValueError(
-                    f"{who} is already running on fleet {self.keys.fleet!r} (its liveliness token {key} is alive):"
-                    " stop it first, or start this one with another --fleet"
-                )
+                raise ValueError(f"{who} is already running {where} (its liveliness token {key} is alive): {fix}")
+        end = time.monotonic() + DUPLICATE_WAIT_S
+        while True:
+            them = rivals()
+            first = next((h for h in them if h.nonce < self.nonce), None)
+            if first is not None:
+                same = f"{who} was started {where} at the same moment as this one (pid {first.pid})"
+                raise ValueError(f"{same}; that one keeps the role: {fix}")
+            if not them:
+                self._claim = "held"
+                return
+            if self.stop.wait(CLAIM_POLL_S):
+                return
+            if time.monotonic() >= end:
+                pids = ", ".join(str(h.pid) for h in them)
+                raise ValueError(f"{who} started {where} at the same moment (pid {pids}) has neither gone nor taken the role: {fix}")
+
+    def _healths(self, key: str) -> list[Health]:
+        """Every valid Health reply to a get on key (this process's own included; unconsolidated:
+        by default Zenoh keeps one reply per key)."""
+        out = []
+        for r in self.session.get(key, timeout=DUPLICATE_ASK_S, consolidation=self.zenoh.ConsolidationMode.NONE):
+            if r.ok is None:
+                continue
+            try:
+                out.append(decode_as(r.ok.payload.to_bytes(), Health))
+            except DecodeError as e:
+                self.drop(key, str(e))
+        return out
 
     def health(self) -> Health:
         up = time.monotonic() - self._started
-        return Health(self.role, self.ident, os.getpid(), up, dict(self.dropped), dict(self.skipped), self._ready)
+        return Health(self.role, self.ident, os.getpid(), up, dict(self.dropped), dict(self.skipped), self._ready, self._claim, self.nonce)
 
     def _on_health(self, query: Any) -> None:
         with query:

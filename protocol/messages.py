@@ -688,6 +688,9 @@ def _counts(v: Any, where: str) -> dict[str, int]:
     return {_str(k, f"{where} key"): _int(n, f"{where}[{k}]") for k, n in d.items()}
 
 
+CLAIMS = ("", "pending", "held", "yielded")  # Health.claim
+
+
 @dataclass(frozen=True)
 class Health(Message):
     """A process's own account (reply to a get on its health key): who it is, how long it has
@@ -701,6 +704,11 @@ class Health(Message):
     dropped: dict[str, int] = field(default_factory=dict)
     skipped: dict[str, int] = field(default_factory=dict)
     ready: bool = False  # set up: everything it listens to is declared
+    # one world, leader, follower per id (Bus.refuse_duplicate): "pending" while the process checks
+    # for another of its role, "held" once it keeps the role, "yielded" once it has given way (it
+    # is exiting), "" for roles several may run
+    claim: str = ""
+    nonce: str = ""  # random, per process: decides between two started at the same moment
 
     def to_wire(self) -> dict[str, Any]:
         return {
@@ -712,6 +720,8 @@ class Health(Message):
             "dropped": dict(self.dropped),
             "skipped": dict(self.skipped),
             "ready": self.ready,
+            "claim": self.claim,
+            "nonce": self.nonce,
         }
 
     @classmethod
@@ -724,6 +734,8 @@ class Health(Message):
             _counts(d.get("dropped", {}), "dropped"),
             _counts(d.get("skipped", {}), "skipped"),
             _bool(d.get("ready", False), "ready"),
+            _str(d.get("claim", ""), "claim", CLAIMS),
+            _str(d.get("nonce", ""), "nonce", max_len=64),
         )
 
 

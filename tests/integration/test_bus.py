@@ -224,11 +224,63 @@ def test_a_second_world_leader_or_follower_of_the_same_id_in_a_fleet_is_refused_
     second("leader")  # the first one has gone, its token with it
 
 
-def test_a_role_told_to_stop_while_it_waits_for_a_duplicate_to_go_stops_without_an_error(router, fleet):
-    with client(router, fleet, "world"), Bus(BusOptions(connect=(router,), fleet=fleet, connect_timeout_s=10.0), "world") as b:
-        threading.Timer(0.3, b.stop.set).start()  # SIGTERM's effect, during the wait (DUPLICATE_WAIT_S is 5 s)
-        b.refuse_duplicate()  # returns: no "already running" error for a process that was told to stop
-        assert b.stop.is_set()
+@pytest.mark.parametrize("trial", range(4))
+def test_of_two_leaders_started_at_the_same_moment_exactly_one_keeps_the_role(router, fleet, trial):
+    # both open their bus, then check at once (a barrier): neither has a liveliness token yet, so
+    # only the claims in their Health decide
+    opts = BusOptions(connect=(router,), fleet=fleet, connect_timeout_s=10.0)
+    buses = [Bus(opts, "leader"), Bus(opts, "leader")]
+    at_once = threading.Barrier(2, timeout=10)
+    outcome: dict[int, str] = {}
+
+    def check(i: int) -> None:
+        at_once.wait()
+        try:
+            buses[i].refuse_duplicate()
+            outcome[i] = "kept"
+        except ValueError as e:
+            outcome[i] = str(e)
+
+    threads = [threading.Thread(target=check, args=(i,)) for i in range(2)]
+    try:
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join(timeout=20)
+        assert len(outcome) == 2, "a check did not end"
+        kept = [i for i, o in outcome.items() if o == "kept"]
+        assert len(kept) == 1, outcome
+        refused = outcome[1 - kept[0]]
+        assert f"on fleet '{fleet}'" in refused and "stop it first" in refused
+        assert buses[kept[0]].health().claim == "held" and buses[1 - kept[0]].health().claim == "yielded"
+    finally:
+        for b in buses:
+            b.close()
+
+
+def test_a_leader_started_beside_one_that_checked_already_is_refused_before_either_has_a_token(router, fleet):
+    opts = BusOptions(connect=(router,), fleet=fleet, connect_timeout_s=10.0)
+    with Bus(opts, "leader") as first:
+        first.refuse_duplicate()  # holds the role, not ready yet (no token)
+        with Bus(opts, "leader") as second, pytest.raises(ValueError, match=r"a leader is already running on fleet .*\(pid \d+, up"):
+            second.refuse_duplicate()
+
+
+def test_a_token_nobody_answers_for_is_waited_for_and_a_role_told_to_stop_meanwhile_stops_without_an_error(router, fleet, monkeypatch):
+    import protocol.bus as bus_module
+
+    # the token of a world that has just died, still alive in the router: a token with no Health behind it
+    with client(router, fleet) as ghost:
+        token = ghost.session.liveliness().declare_token(ghost.keys.alive("world", "0"))
+        opts = BusOptions(connect=(router,), fleet=fleet, connect_timeout_s=10.0)
+        with Bus(opts, "world") as b:
+            threading.Timer(0.3, b.stop.set).start()  # SIGTERM's effect, during the wait (DUPLICATE_WAIT_S is 5 s)
+            b.refuse_duplicate()  # returns: no "already running" error for a process that was told to stop
+            assert b.stop.is_set()
+        monkeypatch.setattr(bus_module, "DUPLICATE_WAIT_S", 0.5)
+        with Bus(opts, "world") as b, pytest.raises(ValueError, match=r"a world is already running .*its liveliness token .* is alive"):
+            b.refuse_duplicate()
+        token.undeclare()
 
 
 def test_every_dropped_message_is_counted_and_logged_up_to_a_burst_then_accounted_for(router, fleet, caplog):

@@ -31,6 +31,7 @@ from protocol.keys import Keys
 from protocol.messages import (
     AgentState,
     DecodeError,
+    Health,
     LeaderStatus,
     Obstacle,
     ObstacleSet,
@@ -72,6 +73,7 @@ SAMPLES = [
             RefWaypoint((1.0, 0.0), "line", ((0.0, 0.0), (0.0, 1.0)), 1.0, ((0.9, 1.1),)),
         ),
     ),
+    Health("leader", "0", 4242, 3.5, {"k/cmd": 1}, {}, True, "held", "9f3a0c1d2e4b5a67"),
 ]
 
 
@@ -138,6 +140,16 @@ def test_unknown_fields_are_ignored():
     raw = msgpack.unpackb(encode(SAMPLES[4]))
     raw["future_field"] = [1, 2, 3]
     assert decode(msgpack.packb(raw)) == SAMPLES[4]
+
+
+def test_a_health_reply_from_before_claims_decodes_with_no_claim():
+    raw = msgpack.unpackb(encode(SAMPLES[-1]))
+    del raw["claim"], raw["nonce"]
+    h = decode(msgpack.packb(raw))
+    assert isinstance(h, Health) and (h.claim, h.nonce, h.pid) == ("", "", 4242)
+    raw["claim"] = "mine"
+    with pytest.raises(DecodeError, match="claim: 'mine' is not one of"):
+        decode(msgpack.packb(raw))
 
 
 def _mutated(msg, path, value):
