@@ -54,7 +54,7 @@ class View:
         self.lock = threading.Lock()
         self._strays_at: np.ndarray | None = None
         self.state_at: float | None = None  # wall clock (monotonic) of the last usable world state
-        # why the world is not this scenario's ("robots" / "bounds" -> (since, why)); a message that
+        # why the world is not this scenario's ("robots" / "bounds" / "content" -> (since, why)); a message that
         # matches clears it, so a lie now and then among the world's own messages ends nothing
         self._mismatch: dict[str, tuple[float, str]] = {}
 
@@ -129,6 +129,15 @@ class View:
                 f"the world's bounds are {[list(b) for b in s.bounds]}, but this process's scenario {self.sc.name!r} has"
                 f" {[list(b) for b in mine]}: start every process of a fleet with the same scenario",
             )
+        if s.scenario_digest and self.sc.digest and s.scenario_digest != self.sc.digest:
+            self._mismatched(
+                "content",
+                f"the world runs scenario {s.scenario!r} from a file whose content differs from this process's scenario"
+                f" {self.sc.name!r} (digest {s.scenario_digest} against {self.sc.digest}): start every process of a fleet"
+                " with the same scenario file",
+            )
+        else:
+            self._matched("content")
         if s.revision <= self.revision and self.revision >= 0 and s.epoch == self.obstacle_epoch:
             return False
         self.obstacle_epoch = s.epoch  # a restarted world counts revisions afresh
@@ -169,7 +178,7 @@ def supervise(bus: Bus, view: View, log: logging.Logger, doing: Callable[[], str
     for two looks, so a moment's hold is not logged), warns when no world state comes (a world
     that is not running, or runs on another fleet or router) and again every REMIND_S while it
     lasts, and ends the process (exit 2) when the world has looked like another scenario's (its
-    robot count or bounds) for MISMATCH_S with no message saying otherwise."""
+    robot count, bounds or file content) for MISMATCH_S with no message saying otherwise."""
     started = time.monotonic()
     said, seen, warned_at = "", "", -1e9
     where = f"fleet {bus.keys.fleet!r} on {', '.join(bus.opts.connect) or 'the configured router'}"

@@ -6,6 +6,8 @@ Pure: `loads(text, source)` parses text; reading the file is the caller's job.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
 import tomllib
 from dataclasses import dataclass, field, fields
@@ -74,6 +76,7 @@ class Scenario:
     min_scale: float
     planner: PlannerSettings
     recipes: tuple[Recipe, ...] = ()  # one per library formation, in library order
+    digest: str = ""  # of the file's content (`digest`): "" for a scenario built in code
 
     @property
     def world(self) -> World:
@@ -253,6 +256,14 @@ def _random_boxes(r: _Reader, spec: dict[str, Any], bounds: tuple[tuple[float, f
             continue
         out.append(Box(f"rand-{len(out)}", (float(cx), float(cy), height / 2), (float(sx), float(sy), height), yaw))
     return out
+
+
+def digest(doc: dict[str, Any]) -> str:
+    """A scenario document's fingerprint: the same for the same content however it is written
+    (comments, spacing, key order), different when a value differs. Processes of one fleet compare
+    it to catch a copy edited in one place only."""
+    canon = json.dumps(doc, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(canon.encode()).hexdigest()[:16]
 
 
 def loads(text: str, source: str = "<scenario>") -> Scenario:
@@ -477,4 +488,5 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
         min_scale,
         planner,
         tuple(recipe[f.name] for f in library),
+        digest(doc),
     )

@@ -197,6 +197,8 @@ class ObstacleSet(Message):
     obstacles: tuple[Obstacle, ...]
     bounds: tuple[Vec, Vec]
     epoch: int = 0  # added: the world run this revision counts in (WorldState.epoch)
+    scenario: str = ""  # added: the world's scenario, its name and its content's digest ("" unknown)
+    scenario_digest: str = ""
 
     def to_wire(self) -> dict[str, Any]:
         return {
@@ -205,6 +207,8 @@ class ObstacleSet(Message):
             "obstacles": [o.to_wire() for o in self.obstacles],
             "bounds": _l(self.bounds),
             "epoch": self.epoch,
+            "scenario": self.scenario,
+            "scenario_digest": self.scenario_digest,
         }
 
     @classmethod
@@ -214,6 +218,8 @@ class ObstacleSet(Message):
             _obstacles(_get(d, "obstacles", ""), "obstacles"),
             _bounds(_get(d, "bounds", ""), "bounds"),
             _int(d.get("epoch", 0), "epoch"),
+            _str(d.get("scenario", ""), "scenario", max_len=128),
+            _str(d.get("scenario_digest", ""), "scenario_digest", max_len=64),
         )
 
 

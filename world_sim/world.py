@@ -116,7 +116,8 @@ class WorldSim:
     def obstacle_set(self) -> ObstacleSet:
         b = self.sc.world.bounds
         obstacles = tuple(to_obstacle(o) for o in self.obstacles.values())
-        return ObstacleSet(self.revision, obstacles, ((b[0][0], b[0][1]), (b[1][0], b[1][1])), self.epoch)
+        bounds = ((b[0][0], b[0][1]), (b[1][0], b[1][1]))
+        return ObstacleSet(self.revision, obstacles, bounds, self.epoch, self.sc.name, self.sc.digest)
 
     # --- snapshots ------------------------------------------------------------------------------
     def save_snapshot(self, state: WorldState | None = None) -> None:

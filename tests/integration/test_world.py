@@ -75,6 +75,7 @@ def test_obstacles_are_added_replaced_removed_and_served(router, fleet):
         events = collect(c, c.keys.events, WorldEvent)
         first = c.get_one(c.keys.obstacle_set, ObstacleSet)
         assert first is not None and {o.id for o in first.obstacles} == {"box-a", "box-b"}
+        assert (first.scenario, first.scenario_digest) == ("open_field", load("open_field").digest)  # who may join it
         rock = Obstacle("rock", (8.0, 8.0, 1.0), (1.0, 1.0, 2.0))
         c.put(c.keys.obstacle("rock"), rock)
         s = until(sets, lambda s: any(o.id == "rock" for o in s.obstacles))

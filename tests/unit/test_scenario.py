@@ -118,3 +118,13 @@ def test_a_team_or_a_grid_too_large_to_plan_is_refused_with_the_limit_not_an_out
     with pytest.raises(ScenarioError, match=re.escape(message)) as e:
         loads(text.replace(old, new, 1), "np.toml")
     assert e.value.where == field
+
+
+def test_a_scenarios_digest_follows_its_content_not_its_layout():
+    text = (SCENARIOS / "open_field.toml").read_text()
+    sc = loads(text)
+    assert re.fullmatch(r"[0-9a-f]{16}", sc.digest)
+    relaid = "# a comment added in one copy\n" + text.replace(" = ", "   =   ")
+    assert loads(relaid).digest == sc.digest
+    edited = text.replace("time_limit_s = 20.0", "time_limit_s = 20.5")
+    assert edited != text and loads(edited).digest != sc.digest

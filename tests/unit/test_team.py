@@ -221,6 +221,19 @@ def test_an_agent_whose_scenario_has_other_bounds_than_the_worlds_obstacle_set_i
     assert v.mismatch() is None
 
 
+def test_an_agent_whose_scenario_file_differs_from_the_worlds_in_content_is_told_so() -> None:
+    sc = load("open_field")
+    v = View(sc)
+    b = sc.world.bounds
+    assert v.on_obstacle_set(ObstacleSet(0, (), b, 1, "open_field", sc.digest)) and v.mismatch() is None
+    v.on_obstacle_set(ObstacleSet(1, (), b, 1, "open_field", "0123456789abcdef"))  # same bounds and robots, another d_s say
+    why = v.mismatch()
+    assert why is not None and "the world runs scenario 'open_field' from a file whose content differs" in why
+    assert f"(digest 0123456789abcdef against {sc.digest}): start every process of a fleet with the same scenario file" in why
+    v.on_obstacle_set(ObstacleSet(2, (), b, 1))  # a world that does not say (older, or a scenario built in code)
+    assert v.mismatch() is None
+
+
 def test_a_world_state_of_another_robot_count_among_the_worlds_own_ends_nothing() -> None:
     v = View(load("open_field"))  # 3 robots
     x = np.zeros((3, 2)) + np.arange(3)[:, None]
