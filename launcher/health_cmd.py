@@ -6,12 +6,13 @@ from __future__ import annotations
 import argparse
 import sys
 import threading
+from collections import Counter
 from dataclasses import dataclass
 
 from launcher import tool
-from protocol.bus import Bus
+from protocol.bus import SINGLE_ROLES, Bus
 from protocol.codec import decode_as
-from protocol.messages import DecodeError, Health, LeaderStatus, WorldState
+from protocol.messages import DecodeError, Health, LeaderStatus, ObstacleSet, WorldState
 
 
 def collect(bus: Bus, timeout_s: float) -> list[Health]:
@@ -42,10 +43,12 @@ def report(got: list[Health], fleet: str) -> list[str]:
 
 @dataclass
 class Seen:
-    """The newest world state and leader status heard while the health answers came in."""
+    """The newest world state and leader status heard while the health answers came in, and the
+    world's obstacle set (asked for)."""
 
     world: WorldState | None = None
     leader: LeaderStatus | None = None
+    obstacles: ObstacleSet | None = None
 
 
 def listen(bus: Bus) -> tuple[Seen, threading.Event]:
@@ -74,6 +77,10 @@ def diagnose(got: list[Health], seen: Seen) -> tuple[list[str], list[str]]:
     wrong: list[str] = []
     roles = {(h.role, h.id) for h in got}
     ws, st = seen.world, seen.leader
+    if seen.obstacles is not None and seen.obstacles.scenario:
+        o = seen.obstacles
+        digest = o.scenario_digest or "?"
+        say.append(f"world: scenario {o.scenario!r} (digest {digest}), {len(o.obstacles)} obstacles (revision {o.revision})")
     if ws is not None:
         goal = "goal reached" if ws.goal_reached else "goal not reached yet"
         say.append(f"world: t = {ws.t:.1f} s, {len(ws.agents)} robots, {ws.collisions} collisions, {goal}")
@@ -82,6 +89,12 @@ def diagnose(got: list[Health], seen: Seen) -> tuple[list[str], list[str]]:
         shape = f" in {st.formation}" if st.formation else ""
         detail = f" ({st.detail})" if st.detail and st.detail != f"plan {st.plan_id}" else ""
         say.append(f"leader: {st.state}{where}{shape}{detail}")
+    twice = Counter((h.role, h.id) for h in got if h.role in SINGLE_ROLES)
+    for (role, ident), k in sorted(twice.items()):
+        if k > 1:
+            pids = ", ".join(str(h.pid) for h in got if (h.role, h.id) == (role, ident))
+            who = f"follower {ident}" if role == "follower" else role
+            wrong.append(f"{k} processes run as {who} (pids {pids}): one is allowed; stop the others")
     if ("world", "0") not in roles:
         wrong.append("no world is running: nothing moves, and no agent gets a world state")
     elif ws is None:
@@ -115,6 +128,8 @@ def main(args: argparse.Namespace) -> int:
         got = collect(bus, args.wait)
         if got:
             both.wait(min(args.wait, 1.0))  # world state comes at 50 Hz, leader status at >= 2.5 Hz
+        if any(h.role == "world" for h in got):
+            seen.obstacles = bus.get_one(bus.keys.obstacle_set, ObstacleSet, timeout_s=min(args.wait, 1.0))
     if not got:
         print(
             f"formation health: no process of fleet {opts.fleet!r} answered (is the system running, on this endpoint and fleet?)",

@@ -131,6 +131,7 @@ def test_bad_messages_on_every_subscribed_key_are_refused_counted_and_logged_and
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert out.returncode == 0, out.stderr
     assert f"{len(fleet.procs) - 1} processes of fleet" in out.stdout, out.stdout  # all but the router
+    assert f"world: scenario {fleet.sc.name!r} (digest {fleet.sc.digest})" in out.stdout, out.stdout
     assert f"dropped {sent[k.cmd(2)]:>6} on {k.cmd(2)}" in out.stdout, out.stdout
     obs.wait_for(lambda s: any(e.kind == "goal_reached" for e in s.events), 150, "the goal")
     assert not [e for e in obs.seen.events if e.kind == "collision" and e.detail != "fake"]

@@ -286,6 +286,24 @@ def test_health_says_which_roles_are_missing_what_the_leader_does_and_when_it_ha
     assert wrong[:2] == ["no world is running: nothing moves, and no agent gets a world state", "no leader is running: the followers hold"]
 
 
+def test_health_names_two_processes_of_one_role_and_the_worlds_scenario():
+    from launcher.health_cmd import Seen, diagnose
+    from protocol.messages import Health, ObstacleSet
+
+    def h(role: str, ident: str = "0", pid: int = 1) -> Health:
+        return Health(role, ident, pid, 1.0, {}, {}, True)
+
+    got = [h("world"), h("leader", pid=7), h("leader", pid=8), h("follower", "1", 9), h("follower", "1", 10)]
+    got += [h("planner", pid=3), h("planner", pid=4)]
+    oset = ObstacleSet(3, (), ((0.0, 0.0), (16.0, 10.0)), 1, "open_field", "a105257ae0ef14eb")
+    say, wrong = diagnose(got, Seen(obstacles=oset))
+    assert wrong[:2] == [
+        "2 processes run as follower 1 (pids 9, 10): one is allowed; stop the others",
+        "2 processes run as leader (pids 7, 8): one is allowed; stop the others",
+    ]  # several planners may serve a fleet
+    assert say[0] == "world: scenario 'open_field' (digest a105257ae0ef14eb), 0 obstacles (revision 3)"
+
+
 def test_an_existing_output_file_is_opened_for_writing_unchanged_and_an_unusable_out_folder_is_refused(tmp_path, capsys):
     from launcher.cli import main
     from launcher.tool import check_writable
