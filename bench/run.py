@@ -187,7 +187,7 @@ def scaling_chart(rows: list[ScalingRow], path: Path, host: str) -> None:
     fig.suptitle(f"formation-aware A* against leader-only A* (scaling world, one shape)\n{host}", fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    fig.savefig(path, format="png")  # exactly at path, whatever its suffix (without one, matplotlib would add ".png")
     plt.close(fig)
 
 

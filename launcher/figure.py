@@ -16,9 +16,8 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon, Rectangle
 
-from formation.control import Model
 from formation.geometry import World
-from formation.planning.common import PlanResult
+from formation.planning.common import PlanResult, Problem, initial_state
 from formation.planning.summary import stretches
 from world_sim.recording import shape_color
 
@@ -61,14 +60,17 @@ def _finish(fig: Figure, ax: Axes, path: Path, title: str, goal: tuple[float, fl
     ax.legend(handles=[*handles, *keys], loc="upper left", fontsize=7, framealpha=0.85)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    fig.savefig(path, format="png")  # exactly at path, whatever its suffix (without one, matplotlib would add ".png")
     plt.close(fig)
 
 
-def plan_figure(result: PlanResult, model: Model, path: Path, title: str, start: tuple[float, float], goal: tuple[float, float]) -> None:
+def plan_figure(result: PlanResult, problem: Problem, path: Path, title: str) -> None:
     """The plan like the paper's Fig. 3: the leader path coloured by formation, the team at the
     start, where each switch has settled and at the goal, each switch point marked and labelled,
-    and the search tree faintly, coloured by the formation of each edge's end."""
+    and the search tree faintly, coloured by the formation of each edge's end. A plan that failed
+    (no waypoints) shows the team where the problem has it at the start, in its start formation's
+    colour, with the slots it should stand in."""
+    model, start, goal = problem.model, problem.start, problem.goal
     fig, ax = _axes(model.world)
     for box in model.world.obstacles:
         ax.add_patch(Polygon(box.corners_xy(), closed=True, fc="0.55", ec="0.3", lw=0.8, zorder=2))
@@ -81,14 +83,15 @@ def plan_figure(result: PlanResult, model: Model, path: Path, title: str, start:
     sx, sy = model.world.robot.size[:2]
     shown: list[str] = []
 
-    def draw_team(k: int) -> None:
-        w = wps[k]
-        x = w.positions()
-        col = _rgb(w.formation)
+    def draw_robots(x: np.ndarray, slots: np.ndarray, formation: str) -> None:
+        col = _rgb(formation)
         for i, p in enumerate(x):
             ax.add_patch(Rectangle((p[0] - sx / 2, p[1] - sy / 2), sx, sy, fc=LEADER if i == 0 else col, ec="k", lw=0.5, zorder=5))
-        slots = np.asarray(w.leader) + w.offsets
         ax.scatter(slots[:, 0], slots[:, 1], s=6, color=col, zorder=6)
+
+    def draw_team(k: int) -> None:
+        w = wps[k]
+        draw_robots(w.positions(), np.asarray(w.leader) + w.offsets, w.formation)
 
     extra = [Line2D([], [], ls="none", marker="o", ms=7, color="k", label="start")]
     if wps:
@@ -111,7 +114,7 @@ def plan_figure(result: PlanResult, model: Model, path: Path, title: str, start:
                 st.first,
             )
             draw_team(settled)
-            at = wps[st.first].leader
+            at = st.start  # the switch point: where the summary puts it (the last waypoint in the old shape)
             ax.plot(*at, marker="D", ms=6, mfc="white", mec=_rgb(st.formation), mew=1.6, zorder=7)
             ax.annotate(
                 f"→ {st.formation} x{st.scale:.2f}",
@@ -126,6 +129,11 @@ def plan_figure(result: PlanResult, model: Model, path: Path, title: str, start:
         draw_team(len(wps) - 1)
         if len(segs) > 1:
             extra.append(Line2D([], [], ls="none", marker="D", ms=6, mfc="white", mec="k", mew=1.4, label="switch point"))
+    else:
+        x0, f0, _ = initial_state(problem)
+        draw_robots(x0, np.asarray(start, dtype=float) + f0.offsets, f0.name)
+        shown.append(f0.name)
+        extra.append(Line2D([], [], lw=6, color=_rgb(f0.name), label=f"{f0.name} (start formation; dots: its slots)"))
     ax.plot(*start, marker="o", ms=8, color="k", zorder=8)
     if result.tree:
         extra.append(Line2D([], [], color="0.6", lw=0.8, alpha=0.6, label="search tree (faint, coloured by formation)"))
@@ -253,5 +261,5 @@ def close_in_figure(
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    fig.savefig(path, format="png")  # exactly at path, whatever its suffix (without one, matplotlib would add ".png")
     plt.close(fig)

@@ -211,7 +211,7 @@ def main(args: object, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> in
         status = "ok" if result.ok else result.status
         title = f"{job.name} - {algorithm} - {status}" + (f" - cost {result.cost.total:.2f}" if result.ok else "")
         model = job.problem.model
-        plan_figure(result, model, png, title, job.problem.start, job.problem.goal)
+        plan_figure(result, job.problem, png, title)
         written.append(str(png))
         rec = open_recording(rrd, blueprint=plan_blueprint())
         log_world(rec, model.world)

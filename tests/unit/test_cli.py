@@ -66,6 +66,28 @@ def _kept_request(tmp_path, name: str, rid: str):
     return path
 
 
+def test_the_figure_of_a_failed_plan_shows_the_team_at_its_start_and_is_written_at_the_path_given(tmp_path, monkeypatch):
+    from matplotlib.patches import Rectangle
+
+    from formation.planning.common import PlanResult
+    from launcher import figure
+    from tests.conftest import load
+
+    problem = load("narrow_passage").problem(followers=[[1.0 + k, 12.0] for k in range(5)])  # out of formation
+    drawn: list[tuple[float, float]] = []
+    finish = figure._finish
+
+    def keep(fig, ax, *a):
+        robots = [r for r in ax.patches if isinstance(r, Rectangle) and r.get_width() == problem.model.world.robot.size[0]]
+        drawn.extend((r.get_x() + r.get_width() / 2, r.get_y() + r.get_height() / 2) for r in robots)
+        finish(fig, ax, *a)
+
+    monkeypatch.setattr(figure, "_finish", keep)
+    figure.plan_figure(PlanResult("no_path", "", "walled in"), problem, tmp_path / "failed", "t")
+    assert np.allclose(drawn, [problem.start, *problem.start_followers])  # the leader and its five followers
+    assert (tmp_path / "failed").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not (tmp_path / "failed.png").exists()
+
+
 def test_a_kept_plan_request_is_replayed_offline_with_its_summary_and_files(tmp_path):
     path = _kept_request(tmp_path, "single_file", "fleet-7-3")
     code, out, _ = plan("--request", str(path), "--out", str(tmp_path))
