@@ -149,6 +149,16 @@ class _Reader:
     def fail(self, where: str, reason: str) -> ScenarioError:
         return ScenarioError(self.source, where, reason)
 
+    def fail_in(self, section: str, e: ValueError) -> ScenarioError:
+        """A section's check failed (the core's message names the field as `section.field ...` or
+        says `section needs a op b`): the error names that field, not the section twice."""
+        head, _, rest = str(e).partition(" ")
+        if head.startswith(section + ".") and rest:
+            return self.fail(head, rest)
+        if head == section and rest.startswith("needs "):
+            return self.fail(f"{section}.{rest.removeprefix('needs ').split(' ', 1)[0]}", rest)
+        return self.fail(section, str(e))
+
     def table(self, d: dict[str, Any], key: str, where: str, allowed: set[str] | None = None) -> dict[str, Any]:
         v = d.get(key, {})
         if not isinstance(v, dict):
@@ -327,14 +337,14 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
     try:
         safety = Safety(**values)
     except ValueError as e:
-        raise r.fail("safety", str(e)) from None
+        raise r.fail_in("safety", e) from None
     wraw = r.table(doc, "weights", "", {"formation", "obstacle", "switch", "length"})
     dw = Weights()
     wkw = {k: r.num(wraw, k, "weights.", getattr(dw, k), lo=0) for k in ("formation", "obstacle", "switch", "length")}
     try:
         weights = Weights(**wkw)
     except ValueError as e:
-        raise r.fail("weights", str(e)) from None
+        raise r.fail_in("weights", e) from None
     cfields = {f.name for f in fields(ControlParams)}
     craw = r.table(doc, "control", "", cfields)
     dc = ControlParams()
@@ -349,7 +359,7 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
     try:
         control = ControlParams(**ckw)
     except ValueError as e:
-        raise r.fail("control", str(e)) from None
+        raise r.fail_in("control", e) from None
     try:
         model = Model(world, safety, control)
     except ValueError as e:
@@ -371,6 +381,22 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
         if extra:
             raise r.fail(f"{where}.{extra[0]}", "unknown field (known: name, offsets, shape, spacing, yaw)")
         fname = r.string(fd, "name", where + ".")
+        if fname in defined:
+            raise r.fail(f"{where}.name", f"{fname!r} is defined twice (names must differ)")
+        if "offsets" in fd and ({"shape", "spacing", "yaw"} & set(fd)):
+            both = sorted({"shape", "spacing", "yaw"} & set(fd))
+            raise r.fail(where, f"give either offsets or shape (with spacing, yaw), not both: it has offsets and {', '.join(both)}")
+        if fname in SHAPES and fd.get("shape") != fname:
+            made = "explicit offsets" if "offsets" in fd else f"shape {fd.get('shape')!r}"
+            raise r.fail(
+                f"{where}.name",
+                f"{fname!r} is the name of a library shape, and this one has {made}: give it a name of its own"
+                f" (a library name may be defined only as that shape, to change its spacing or yaw)",
+            )
+        if isinstance(fd.get("yaw"), int | float) and abs(fd["yaw"]) > 2 * math.pi:
+            raise r.fail(
+                f"{where}.yaw", f"{fd['yaw']!r} is more than 2π: yaw is in radians ({fd['yaw']!r}° would be {math.radians(fd['yaw']):.4f})"
+            )
         try:
             if "offsets" in fd:
                 offs = fd["offsets"]

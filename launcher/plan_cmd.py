@@ -184,6 +184,8 @@ def main(args: object, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> in
         err.write(f"formation plan: error: {e}\n")
         return EXIT_BAD_INPUT
     algorithm = job.algorithm
+    if a.seed is not None and algorithm == "astar":  # type: ignore[attr-defined]
+        err.write("formation plan: note: --seed has no effect on A* (it is deterministic); it seeds RRT* (--algorithm rrtstar)\n")
     stem = f"{job.name}-{algorithm}"
     outdir = Path(a.out)  # type: ignore[attr-defined]
     png = Path(a.png) if a.png else outdir / f"{stem}.png"  # type: ignore[attr-defined]

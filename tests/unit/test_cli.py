@@ -18,6 +18,13 @@ def plan(*args):
     return code, out.getvalue(), err.getvalue()
 
 
+def test_a_seed_given_to_a_star_is_said_to_have_no_effect():
+    code, _, err = plan(str(SCENARIOS / "open_field.toml"), "--seed", "5", "--no-files")
+    assert code == 0 and "--seed has no effect on A* (it is deterministic)" in err
+    code, _, err = plan(str(SCENARIOS / "open_field.toml"), "--seed", "5", "--no-files", "--algorithm", "rrtstar")
+    assert code == 0 and "--seed" not in err
+
+
 def test_plan_prints_a_summary_and_writes_the_figure_and_the_recording(tmp_path):
     code, out, _ = plan(str(SCENARIOS / "single_file.toml"), "--out", str(tmp_path))
     assert code == 0
