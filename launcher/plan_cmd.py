@@ -148,6 +148,7 @@ def summary_text(job: Job, r: PlanResult) -> str:
         f"cost        total {c.total:.2f} = length {c.length:.2f} + {w.formation}*g_f {c.formation:.3f}"
         f" + {w.obstacle}*g_o {c.obstacle:.2f} + {w.switch}*{c.switches} switch(es)"
     )
+    lines.append("            (g_f and g_o add up per edge: compare totals of one planner at one resolution, not A* with RRT*)")
     lines.append("stretches")
     for s in segs:
         lines.append(
