@@ -104,6 +104,7 @@ services:
       <<: *formation-env
       FORMATION_ALGORITHM: ${FORMATION_ALGORITHM:-} # empty: the scenario's planner
       FORMATION_REPLAN_PERIOD: ${FORMATION_REPLAN_PERIOD:-0}
+      FORMATION_REFINE: ${FORMATION_REFINE:-2} # wall seconds RRT* refines its first solution while the team holds
 
   recorder:
     <<: *formation

@@ -11,6 +11,7 @@ away. It publishes its status on every change and at >= 2 Hz.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -65,6 +66,25 @@ class LeaderOptions:
     # world seconds the team waits for a follower closing in on it without coming nearer, then goes on
     # (and still takes it in if it arrives later)
     rejoin_patience_s: float = 10.0
+    # wall seconds RRT* refines its first solution while the team holds (the scenario's
+    # planner.rrtstar.refine_s when smaller); inf: until the time limit, as offline
+    refine_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not self.replan_period_s >= 0:
+            raise ValueError(f"--replan-period must be >= 0 seconds (0: only on changes), got {self.replan_period_s:g}")
+        if not self.refine_s >= 0:
+            raise ValueError(f"--refine must be >= 0 seconds (inf: until the time limit), got {self.refine_s:g}")
+
+
+def live_request(req: PlanRequest, refine_s: float) -> PlanRequest:
+    """A request of a running team, which holds while it is answered: RRT* refines its first
+    solution for at most refine_s (or the scenario's planner.rrtstar.refine_s, which the request
+    carries, when that is smaller), not until the time limit."""
+    refine = min(req.planner_options.get("refine_s", math.inf), refine_s)
+    if req.algorithm != "rrtstar" or not math.isfinite(refine):
+        return req
+    return dataclasses.replace(req, planner_options={**req.planner_options, "refine_s": refine})
 
 
 class Leader:
@@ -470,7 +490,7 @@ class Leader:
         strays = [i for i in range(self.sc.n) if i not in team]
         boxes = (*self.view.obstacles.values(), *robot_boxes(strays, x_all, self.sc.world.robot))
         self._req_team, self._req_x = team, x.copy()
-        return plan_request(
+        req = plan_request(
             sc,
             f"{self.bus.keys.fleet}-{self._incarnation}-{self._seq}",
             tuple(to_obstacle(b) for b in boxes),
@@ -480,6 +500,7 @@ class Leader:
             self.opts.algorithm,
             self._time_limit(),
         )
+        return live_request(req, self.opts.refine_s)
 
     def _time_limit(self) -> float:
         return self.sc.planner.time_limit_s * self._time_factor

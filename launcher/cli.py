@@ -42,6 +42,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--replan-period", type=float, default=0.0, metavar="S", help="leader replans every S simulated seconds (0 = on changes only)"
     )
+    run.add_argument(
+        "--refine",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="RRT* refines its first solution for at most S wall seconds while the team holds (inf: until the time limit; default 2)",
+    )
     run.add_argument("--fleet", default="default", metavar="NAME", help="fleet name (key prefix), to run several systems on one router")
     run.add_argument("--png", metavar="FILE", help="also draw the run (paths, robots' tracks) to this PNG")
     run.add_argument("-q", "--quiet", action="store_true", help="no live progress line")

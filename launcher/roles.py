@@ -126,6 +126,14 @@ def add_role_parsers(sub: argparse._SubParsersAction) -> None:
                 metavar="S",
                 help="replan from where the team stands every S simulated seconds (0 = only on changes) [FORMATION_REPLAN_PERIOD]",
             )
+            p.add_argument(
+                "--refine",
+                type=_num(float, "FORMATION_REFINE"),
+                default=_env("FORMATION_REFINE", "2.0"),
+                metavar="S",
+                help="RRT* refines its first solution for at most S wall seconds while the team holds (inf: until the"
+                " scenario's time limit; default 2) [FORMATION_REFINE]",
+            )
         if role == "follower":
             p.add_argument("--id", type=_num(int, "FORMATION_ID"), default=_env("FORMATION_ID"), help="agent id K >= 1 [FORMATION_ID]")
         if role == "recorder":
@@ -253,7 +261,7 @@ def _role_main(args: argparse.Namespace, role: str, ident: int, bus: Bus, sc: Sc
     if role == "leader":
         from agents import leader
 
-        lopts = leader.LeaderOptions(replan_period_s=args.replan_period, algorithm=args.algorithm)
+        lopts = leader.LeaderOptions(replan_period_s=args.replan_period, algorithm=args.algorithm, refine_s=args.refine)
         return lambda: leader.run(bus, sc, lopts)
     if role == "follower":
         from agents import follower

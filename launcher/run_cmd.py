@@ -244,7 +244,8 @@ class Run:
         self.spawn("recorder", "recorder", *sc, "--rrd", str(self.rrd), "--run-id", self.run_id, *(["--viewer"] if self.viewer else []))
         for k in range(1, self.sc.n):
             self.spawn(f"follower-{k}", "follower", *sc, "--id", str(k))
-        leader = [*sc, "--replan-period", str(a.replan_period)] + (["--algorithm", a.algorithm] if a.algorithm else [])
+        leader = [*sc, "--replan-period", str(a.replan_period), "--refine", str(a.refine)]
+        leader += ["--algorithm", a.algorithm] if a.algorithm else []
         self.spawn("leader", "leader", *leader)
 
     def expected(self) -> set[tuple[str, str]]:
@@ -403,6 +404,8 @@ def main(args: argparse.Namespace) -> int:
         sc = load_scenario(args.scenario)
         if not (args.speed > 0 and args.timeout > 0):
             raise ValueError("--speed and --timeout must be > 0")
+        if not args.refine >= 0:
+            raise ValueError(f"--refine must be >= 0 seconds (inf: until the time limit), got {args.refine:g}")
         if not args.replan_period >= 0:
             raise ValueError(f"--replan-period must be >= 0 seconds (0: never), got {args.replan_period:g}")
         check_chunk(args.fleet, "fleet name")

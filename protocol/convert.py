@@ -73,7 +73,11 @@ def plan_request(
             forms.append(FormationSpec(start_name, formation_spec(start_formation).offsets))
     algo = algorithm or sc.planner.algorithm
     opts: Any = sc.planner.astar if algo == "astar" else sc.planner.rrtstar
-    planner_options = {k: float(v) if isinstance(v, bool) else v for k, v in dataclasses.asdict(opts).items() if isinstance(v, int | float)}
+    planner_options = {
+        k: float(v) if isinstance(v, bool) else v
+        for k, v in dataclasses.asdict(opts).items()
+        if isinstance(v, int | float) and math.isfinite(v)  # an unlimited one (refine_s = inf) travels as absent: the default
+    }
     m = sc.model
     return PlanRequest(
         request_id=request_id,

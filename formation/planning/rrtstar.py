@@ -51,7 +51,8 @@ class RRTStarOptions:
     levels per shape in [min_scale, 1]; keep_shape: probability a sample keeps its nearest node's
     formation (a random other shape is tried only where some robot is within switch_clearance of an
     obstacle, as in A*; the clutter bias re-tries shapes anywhere); max_iterations: sample budget;
-    stop_at_first: return the first solution; retire_after: failed extensions after which a node
+    stop_at_first: return the first solution; refine_s: seconds of refinement after the first
+    solution (inf: until the deadline or max_iterations); retire_after: failed extensions after which a node
     is no longer extended (it stays in the tree); retract: half-width (m) of the segment across the
     steering direction on which a sample whose formation does not fit is moved to where one fits
     (0: re-try the shapes at the sample only; this turns off the retraction alone, not the
@@ -69,6 +70,7 @@ class RRTStarOptions:
     max_parent_candidates: int = 6
     retire_after: int = 5
     stop_at_first: bool = False
+    refine_s: float = math.inf
     informed: bool = True
     progress_every: int = 10
     retract: float = 0.6
@@ -85,6 +87,8 @@ class RRTStarOptions:
             raise ValueError(f"guide_bias must be in [0, 1], got {self.guide_bias}")
         if self.goal_bias + self.clutter_bias + self.guide_bias > 1:
             raise ValueError("goal_bias + clutter_bias + guide_bias must not exceed 1")
+        if not self.refine_s >= 0:
+            raise ValueError(f"refine_s must be >= 0 seconds (inf: until the time limit), got {self.refine_s}")
         if not (math.isfinite(self.retract) and self.retract >= 0):
             raise ValueError(f"retract must be finite and >= 0, got {self.retract}")
         if self.scales < 1 or self.max_iterations < 1 or self.max_parent_candidates < 1:
@@ -271,6 +275,8 @@ def plan(
         status = deadline.check()
         if status is not None:
             break
+        if first_s is not None and deadline.elapsed() - first_s >= options.refine_s:
+            break  # refined for long enough: the caller (a team waiting to move) wants the plan now
         it += 1
         p, v_s = sample()
         n = len(nodes)

@@ -302,6 +302,29 @@ def test_rrtstar_enters_the_narrow_passage_for_every_seed():
         assert r.stats.iterations < 150, (seed, r.stats.iterations)
 
 
+def test_rrtstar_refines_its_first_solution_for_refine_s_then_answers():
+    sc = load("narrow_passage")
+    ticks = [0.0]
+
+    def clock() -> float:  # 1 ms a look: the plan's time is its number of looks, not the machine's speed
+        ticks[0] += 0.001
+        return ticks[0]
+
+    def plan(**kw):
+        return rrtstar.plan(sc.problem(), dataclasses.replace(sc.planner.rrtstar, seed=1, **kw), Deadline(1e6, clock))
+
+    first = plan(stop_at_first=True)
+    at_once = plan(refine_s=0.0)
+    assert at_once.status == first.status == "ok" and at_once.stats.iterations == first.stats.iterations
+    assert at_once.cost.total == first.cost.total
+    some = plan(refine_s=0.5)
+    assert first.stats.iterations < some.stats.iterations < sc.planner.rrtstar.max_iterations
+    assert some.stats.first_solution_s is not None and some.stats.time_s >= some.stats.first_solution_s + 0.5
+    assert some.cost.total <= first.cost.total
+    with pytest.raises(ValueError, match="refine_s must be >= 0 seconds"):
+        rrtstar.RRTStarOptions(refine_s=-1.0)
+
+
 def test_a_time_limit_that_runs_out_while_the_heuristics_grid_is_built_ends_the_plan_there():
     """A fine grid over the paper's world takes seconds to prepare: the deadline is looked at between
     the preparation's phases, so the plan ends as a timeout instead of running on to its end."""

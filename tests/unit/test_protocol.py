@@ -123,6 +123,23 @@ def test_rrt_star_options_travel_whole_booleans_included():
     assert opts == sc.planner.rrtstar  # the seed, the booleans and every number as the scenario has them
 
 
+def test_a_running_teams_rrt_star_request_refines_for_a_bounded_time():
+    from agents.leader import live_request
+
+    sc = load("narrow_passage")
+    req = plan_request(sc, "r", (), sc.start, None, algorithm="rrtstar")
+    assert "refine_s" not in req.planner_options  # unlimited (the default) travels as absent
+    live = live_request(req, 2.0)
+    assert live.planner_options["refine_s"] == 2.0
+    _, opts = problem_from_request(decode_as(encode(live), PlanRequest))
+    assert opts.refine_s == 2.0  # type: ignore[union-attr]
+    own = dataclasses.replace(req, planner_options={**req.planner_options, "refine_s": 0.5})  # the scenario's, smaller
+    assert live_request(own, 2.0).planner_options["refine_s"] == 0.5
+    assert live_request(req, math.inf) == req
+    astar_req = plan_request(sc, "r", (), sc.start, None, algorithm="astar")
+    assert live_request(astar_req, 2.0) == astar_req
+
+
 def test_a_start_formation_goes_by_its_library_name_unless_it_is_a_new_shape():
     sc = load("narrow_passage")
     rect = next(f for f in sc.library if f.name == "rectangle")
