@@ -259,13 +259,16 @@ class Run:
         return None
 
     def teardown(self) -> None:
-        order = {"leader": 0, "follower": 0, "world": 1, "planner": 1, "recorder": 2, "router": 3}
-        for stage in range(4):
+        """Stop the children in stages: the leader first (followers going before it would be lost
+        followers to replan for: a request sent while the run ends, and a failed one when the leader
+        had given up), then the followers, world and planner, recorder, router."""
+        order = {"leader": 0, "follower": 1, "world": 2, "planner": 2, "recorder": 3, "router": 4}
+        for stage in range(5):
             group = [c for c in self.children if order[c.role] == stage and c.proc.poll() is None]
             for c in group:
                 with contextlib.suppress(ProcessLookupError):
                     c.proc.send_signal(signal.SIGTERM)
-            deadline = time.monotonic() + (8.0 if stage == 2 else 4.0)
+            deadline = time.monotonic() + (8.0 if stage == 3 else 4.0)
             for c in group:
                 try:
                     c.proc.wait(timeout=max(0.1, deadline - time.monotonic()))

@@ -39,6 +39,8 @@ def test_an_obstacle_dropped_onto_robots_is_reported_the_team_holds_and_the_run_
         out = run.output()
         assert "the leader gave up: infeasible_start" in out, out[-3000:]
         assert "obstacle 'onto-1' is on robots [1" in out, out[-3000:]
+        # the three answers it gave up after, and no request for followers lost while the run ended
+        assert "  3 plan request(s) failed, kept in" in out, out[-3000:]
         # holding: in the last states before the end nobody moved more than a few centimetres
         assert _moved_in_last(obs) < 0.1
     finally:
