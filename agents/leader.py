@@ -101,8 +101,12 @@ class Leader:
         self._lock = threading.RLock()
         self._time_factor = 1.0  # the scenario's time limit times this, for the next request
         self._plan_wanted = threading.Event()
+        # the request to send (or out now, once `_taken`): its reason, and whether the team keeps
+        # executing while it is computed; `_next`, one asked for while that one is out
         self._plan_reason = "initial plan"
-        self._background = False  # keep executing while the requested plan is computed
+        self._background = False
+        self._taken = False
+        self._next: tuple[str, bool] | None = None
         self._conflict: str | None = None
         self._seq = 0
         self._blocked_s = 0.0
@@ -276,10 +280,17 @@ class Leader:
         return plan_conflict(tr.leader, tr.offsets, tr.index, self.view.x, w, self.view.model)
 
     def request_plan(self, reason: str, background: bool) -> None:
+        """Ask for a plan. One asked for while a request is out is the next request, with its own
+        reason and mode (before, it took the place of the one out: a removal replan asked for while
+        the team held for a conflict then went out as a hold naming the obstacle that was gone). A
+        request that holds the team is not made a background one by a later background request."""
         with self._lock:
-            if not self._plan_wanted.is_set() or not background:
-                self._plan_reason = reason
-                self._background = background and self.tracker is not None
+            bg = background and self.tracker is not None
+            if self._plan_wanted.is_set() and self._taken:
+                if self._next is None or not bg:
+                    self._next = (reason, bg)
+            elif not self._plan_wanted.is_set() or not background:
+                self._plan_reason, self._background, self._taken = reason, bg, False
             self._want_gen += 1
             self._plan_wanted.set()
         log.info("replan: %s", reason)
@@ -301,7 +312,8 @@ class Leader:
                 self.request_plan("initial plan", background=False)
                 self._set("planning", "initial plan")
             waiting = self._stray_wait()  # (may ask for a plan: a follower closed in)
-            replanning = self._plan_wanted.is_set() and not self._background
+            # the team holds for the request out (or to send) when it holds, and for a next one that will
+            replanning = self._plan_wanted.is_set() and (not self._background or (self._next is not None and not self._next[1]))
             holding = self.tracker is None or self._conflict is not None or replanning or waiting is not None
             step: TrackStep | None = None
             if self.tracker is not None and self.state not in ("reached", "failed"):
@@ -388,13 +400,33 @@ class Leader:
         self.bus.put(self.bus.keys.status, status, must_arrive=True)
 
     # --- planning (its own thread) ---------------------------------------------------------------
+    def _promote(self) -> bool:
+        """The request out is settled (under the lock): the one asked for meanwhile, if any, becomes
+        the request to send. Whether there was one."""
+        self._taken = False
+        if self._next is None:
+            return False
+        (self._plan_reason, self._background), self._next = self._next, None
+        return True
+
+    def _take(self) -> tuple[str, bool]:
+        """The request to send now (under the lock): the next one asked for meanwhile, if any. After
+        a failed request (still `_taken`) the retry stays a hold if that one was."""
+        if self._next is not None:
+            reason, bg = self._next
+            if self._taken and not self._background:
+                bg = False
+            self._plan_reason, self._background, self._next = reason, bg, None
+        self._taken = True
+        return self._plan_reason, self._background
+
     def planning_loop(self) -> None:
         failures = hard = 0
         while not self.bus.stop.is_set():
             if not self._plan_wanted.wait(0.2):
                 continue
             with self._lock:
-                reason, background = self._plan_reason, self._background
+                reason, background = self._take()
                 if not background and self.state not in ("idle",):
                     self._set("planning" if self.tracker is None else "holding", reason)
                 req = self._make_request()
@@ -416,6 +448,7 @@ class Leader:
                 if isinstance(out, PlanReply):
                     failures = hard = 0
                     self._time_factor = 1.0
+                    self._promote()  # answered: what was asked for meanwhile goes out as asked
                     if not self._adopt(out, time.monotonic() - t0, revision, team):
                         continue  # stale: asked again from where the team stands
                     self._goal_take_in = []
@@ -438,7 +471,8 @@ class Leader:
                     self._goal_refused.update(came)
                     log.warning("no plan takes follower(s) %s in at the goal: the team stays as it is", came)
                     self._set("reached", f"goal reached; follower(s) {came} not taken in ({msg})")
-                    self._plan_wanted.clear()
+                    if not self._promote():
+                        self._plan_wanted.clear()
                     continue
                 if not background:
                     self._set("holding", f"no plan ({msg})")
@@ -450,11 +484,13 @@ class Leader:
                     # the planner says there is no way from here: say so and hold (an obstacle
                     # change or a team change makes the leader try again)
                     self._set("failed", f"{out.code}: {out.message}" if isinstance(out, PlanError) else msg)
-                    self._plan_wanted.clear()
+                    if not self._promote():  # (a request asked for meanwhile still goes out)
+                        self._plan_wanted.clear()
                     hard = 0
                     continue
                 if background:
-                    self._plan_wanted.clear()  # keep the current plan; try again at the next period
+                    if not self._promote():
+                        self._plan_wanted.clear()  # keep the current plan; try again at the next period
                     continue
             delay = self.opts.retry_s[min(failures, len(self.opts.retry_s) - 1)]
             failures += 1

@@ -104,6 +104,52 @@ def test_an_obstacle_added_while_planning_is_checked_when_the_plan_arrives(route
             seen_hold.set()
 
 
+def test_a_replan_asked_for_while_a_hold_is_planned_goes_out_as_its_own_request(router, fleet):
+    # the rock lands on the path (the team holds, request 2), is removed while request 2 is out (a
+    # background replan, request 3): once plan 2 is adopted the team executes it while request 3 is
+    # computed, and no status names the rock that is gone (it used to go out as request 2's hold)
+    requests: queue.Queue[PlanRequest] = queue.Queue()
+    gate = threading.Event()
+    asked = [0]
+    with Running(router, fleet) as w, client(router, fleet, "planner") as pb, client(router, fleet) as c:
+
+        def on_query(query):
+            req = decode_as(query.payload.to_bytes(), PlanRequest)
+            n = asked[0]
+            asked[0] += 1
+            requests.put(req)
+
+            def respond():
+                if n == 1:
+                    gate.wait(30)
+                reply(query, pb, answer(req))
+
+            threading.Thread(target=respond, daemon=True).start()
+
+        pb.queryable(pb.keys.plan, on_query)
+        statuses = collect(c, c.keys.status, LeaderStatus)
+        every: list[LeaderStatus] = []
+        c.subscribe(c.keys.status, LeaderStatus, lambda _k, m: every.append(m))
+        try:
+            with leading(router, fleet, w.sc, LeaderOptions()) as leader:
+                requests.get(timeout=30)
+                until(statuses, lambda s: s.state == "executing", timeout=30)
+                c.put(c.keys.obstacle("rock"), Obstacle("rock", (8.0, 5.0, 1.0), (1.0, 1.0, 2.0)))  # on the path y = 5
+                second = requests.get(timeout=30)
+                assert "rock" in {o.id for o in second.obstacles}
+                until(statuses, lambda s: s.state == "holding" and "rock" in s.detail, timeout=30)
+                c.delete(c.keys.obstacle("rock"))
+                until(statuses, lambda _s: "rock" not in leader.view.obstacles, timeout=30)
+                gate.set()
+                third = requests.get(timeout=30)
+                assert "rock" not in {o.id for o in third.obstacles}
+                until(statuses, lambda s: s.plan_id == third.request_id, timeout=30)
+                on_two = [s for s in list(every) if s.plan_id == second.request_id]
+                assert on_two and all(s.state == "executing" for s in on_two), [(s.state, s.detail) for s in on_two]
+        finally:
+            gate.set()
+
+
 def test_the_leader_replans_periodically_from_where_the_team_stands_and_keeps_executing(router, fleet):
     requests: list[PlanRequest] = []
     got = threading.Condition()
