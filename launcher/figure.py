@@ -16,7 +16,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon, Rectangle
 
-from formation.geometry import World
+from formation.geometry import Box, World
 from formation.planning.common import PlanResult, Problem, initial_state
 from formation.planning.summary import stretches
 from world_sim.recording import shape_color
@@ -150,9 +150,11 @@ def run_figure(
     title: str,
     goal: tuple[float, float],
     added_at: dict[str, float] | None = None,
+    removed: dict[str, tuple[Box, float | None]] | None = None,
 ) -> None:
     """A live run drawn after the fact: obstacles (ones added during the run outlined in red and
-    labelled with the simulated time they came), every plan's leader path (earlier ones dashed),
+    labelled with the simulated time they came; ones removed during it dashed, with the time they
+    went), every plan's leader path (earlier ones dashed),
     the robots' tracks, and the team at the start, at every formation change (in the colour of the
     shape it still stands in, labelled with the one it switches to), in the middle of each
     formation's stretch (in its colour) and at the end."""
@@ -178,6 +180,15 @@ def run_figure(
                 bbox=LABEL_BOX,
             )
     extra = [Line2D([], [], ls="none", marker="s", ms=6, mfc="0.45", mec="0.25", label="team at start, change, mid-stretch, end")]
+    for oid, (box, t) in sorted((removed or {}).items()):
+        ax.add_patch(Polygon(box.corners_xy(), closed=True, fill=False, ec="0.35", ls="--", lw=1.0, zorder=2))
+        put = f", put t = {added_at[oid]:.0f} s" if added_at and oid in added_at else ""
+        when = f" t = {t:.0f} s" if t is not None else ""
+        top = box.corners_xy()[:, 1].max()
+        ax.annotate(f"{oid}{put}, removed{when}", (box.center[0], top), textcoords="offset points", xytext=(0, 4), ha="center", va="bottom",
+                    fontsize=7, color="0.3", zorder=9, bbox=LABEL_BOX)  # fmt: skip
+    if removed:
+        extra.append(Line2D([], [], ls="--", color="0.35", lw=1.0, label="obstacle removed during the run"))
     for k, (lead, forms) in enumerate(plans):
         last = k == len(plans) - 1
         if not last:

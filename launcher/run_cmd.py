@@ -28,7 +28,7 @@ from typing import IO
 import numpy as np
 
 from formation.control import min_pair_distance
-from formation.geometry import World
+from formation.geometry import Box, World
 from formation.mission import obstacles_on_robots
 from formation.scenario import Scenario, ScenarioError
 from launcher.tool import check_folder, check_writable
@@ -184,6 +184,7 @@ class Watch:
     world_collisions: int = 0  # the world's running total, from its states
     track: list[tuple[float, np.ndarray, str]] = field(default_factory=list)
     obstacles: ObstacleSet | None = None
+    ever: dict[str, Box] = field(default_factory=dict)  # every obstacle seen in the run, as last seen
     changed: threading.Event = field(default_factory=threading.Event)
 
     @property
@@ -315,6 +316,7 @@ class Run:
         def obstacles(_k: str, s: ObstacleSet) -> None:
             w.obstacles = s
             self._world = World(self.sc.world.bounds, tuple(to_box(o) for o in s.obstacles), self.sc.world.robot)
+            w.ever.update({b.id: b for b in self._world.obstacles})
 
         def reference(_k: str, ref: Reference) -> None:
             if not any(r.plan_id == ref.plan_id for r in w.plans):
@@ -458,11 +460,15 @@ def main(args: argparse.Namespace) -> int:
 
         plans = [(reference_arrays(r)[0], [wp.formation for wp in r.waypoints]) for r in run.watch.plans]
         title = f"{sc.name}: live run, {len(plans)} plan(s), {run.watch.collisions} collision(s), {run.watch.t:.0f} s simulated"
-        added_at = {}
+        added_at: dict[str, float] = {}
+        removed_at: dict[str, float] = {}
         for ev in run.watch.events:
-            if ev.kind == "obstacle_added" and (parsed := parse_obstacle_detail(ev.detail)):
-                added_at[parsed[0]] = ev.t  # the last time it was put
-        run_figure(run._world, sc.world, plans, run.watch.track, Path(args.png), title, sc.goal, added_at)
+            if ev.kind in ("obstacle_added", "obstacle_removed") and (parsed := parse_obstacle_detail(ev.detail)):
+                (added_at if ev.kind == "obstacle_added" else removed_at)[parsed[0]] = ev.t  # the last time
+        now = {b.id for b in run._world.obstacles}
+        gone = {oid: (b, removed_at.get(oid)) for oid, b in run.watch.ever.items() if oid not in now}
+        gone.update({b.id: (b, removed_at.get(b.id)) for b in sc.world.obstacles if b.id not in now and b.id not in gone})
+        run_figure(run._world, sc.world, plans, run.watch.track, Path(args.png), title, sc.goal, added_at, gone)
         print(f"  figure: {args.png}")
     return code
 

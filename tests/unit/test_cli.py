@@ -384,7 +384,10 @@ def test_the_run_figure_draws_a_changing_team_in_the_shape_it_stands_in_and_says
     offs = np.array([[0.0, 0.0], [-1.0, 0.0]])
     track = [(0.25 * k, np.array([1.0 + 0.25 * k, 5.0]) + offs, "wide" if k < 40 else "narrow") for k in range(80)]
     plans = [(np.array([[1.0, 5.0], [30.0, 5.0]]), ["wide", "narrow"])]
-    figure.run_figure(now, base, plans, track, tmp_path / "run.png", "t", (30.0, 5.0), {"rock": 12.0})
+    stone = Box("stone", (12.0, 2.0, 1.0), (1.0, 1.0, 2.0))  # put and taken away again
+    figure.run_figure(
+        now, base, plans, track, tmp_path / "run.png", "t", (30.0, 5.0), {"rock": 12.0, "stone": 15.0}, {"stone": (stone, 20.4)}
+    )
     assert (tmp_path / "run.png").stat().st_size > 0
     ax = figs[0].axes[0]
     at_change = track[40][1][1]  # the follower when the formation changes
@@ -393,8 +396,11 @@ def test_the_run_figure_draws_a_changing_team_in_the_shape_it_stands_in_and_says
     ]
     assert faces and np.allclose(faces[0], figure._rgb("wide"))  # still standing in the shape it leaves
     texts = [t.get_text() for t in ax.texts]
-    assert "rock, t = 12 s" in texts and "→ narrow" in texts
-    assert "obstacle added during the run" in [t.get_text() for t in ax.get_legend().get_texts()]
+    assert "rock, t = 12 s" in texts and "→ narrow" in texts and "stone, put t = 15 s, removed t = 20 s" in texts
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert "obstacle added during the run" in legend and "obstacle removed during the run" in legend
+    dashed = [p for p in ax.patches if p.get_linestyle() == "--"]
+    assert len(dashed) == 1 and np.allclose(dashed[0].get_xy()[:4], stone.corners_xy())
 
 
 @pytest.mark.parametrize(
