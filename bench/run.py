@@ -86,11 +86,11 @@ def bench_narrow_passage(repeats: int) -> None:
     t_w, r_w = median_time(lambda: astar.plan(sc.problem(), weighted, deadline()), repeats)
     print(
         f"A*  formation-aware: median {t_f:.3f} s over {repeats} runs"
-        f" ({r_f.status}, {r_f.stats.nodes_expanded} nodes, {r_f.stats.edges_evaluated} edges)"
+        f" ({r_f.status}, {r_f.stats.nodes_expanded} nodes, {r_f.stats.edges_evaluated} edges)   (target: <= 1 s)"
     )
     print(f"A*  leader-only:     median {t_l:.3f} s ({r_l.status}, {r_l.stats.nodes_expanded} nodes)   ratio {t_f / t_l:.1f}x")
     same = "the same plan" if abs(r_w.cost.total - r_f.cost.total) < 1e-6 else f"cost {r_w.cost.total:.2f} vs {r_f.cost.total:.2f}"
-    print(f"A*  weighted (epsilon 1.2): median {t_w:.3f} s ({r_w.stats.nodes_expanded} nodes; {same})   (target: A* <= 1 s)")
+    print(f"A*  weighted (epsilon 1.2): median {t_w:.3f} s ({r_w.stats.nodes_expanded} nodes; {same})")
     firsts, fails = [], 0
     lead_firsts: list[float] = []
     samples: list[int] = []
@@ -158,7 +158,8 @@ def bench_scaling(ns: list[int], repeats: int) -> list[ScalingRow]:
         per_node = (t_f / max(r_f.stats.nodes_expanded, 1)) / (t_l / max(r_l.stats.nodes_expanded, 1))
         print(f"{n:4d} | {t_f:16.3f} | {t_l:18.3f} | {t_f / t_l:5.1f}x | {nodes}     | {per_node:13.1f}x | {r_f.status}")
         rows.append((n, t_f, t_l))
-    print(f"   (paper: about {PAPER_RATIO:g}x up to 50 agents; our goal: at most {GOAL_RATIO:g}x at N = 50)")
+    ran = "" if 50 in ns else f" (not measured here: this run had N = {', '.join(map(str, ns))} only)"
+    print(f"   (paper: about {PAPER_RATIO:g}x up to 50 agents; our goal: at most {GOAL_RATIO:g}x at N = 50{ran})")
     return rows
 
 
