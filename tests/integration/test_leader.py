@@ -34,6 +34,28 @@ def reply(query, pb, out: PlanReply | PlanError) -> None:
     query.drop()
 
 
+def gated_planner(pb, hold: Callable[[int], object]) -> queue.Queue[PlanRequest]:
+    """Serve plan queries on pb with the real planning (planner_service.answer), each answered in a
+    thread of its own once hold(n) returns (n: 0 for the first request); the requests, in order."""
+    requests: queue.Queue[PlanRequest] = queue.Queue()
+    asked = [0]
+
+    def on_query(query):
+        req = decode_as(query.payload.to_bytes(), PlanRequest)
+        n = asked[0]
+        asked[0] += 1
+        requests.put(req)
+
+        def respond():
+            hold(n)
+            reply(query, pb, answer(req))
+
+        threading.Thread(target=respond, daemon=True).start()
+
+    pb.queryable(pb.keys.plan, on_query)
+    return requests
+
+
 @contextlib.contextmanager
 def leading(router: str, fleet: str, sc: Scenario, opts: LeaderOptions, moving: bool = False) -> Iterator[Leader]:
     """Stand-ins for the followers (their tokens; their robots stand, or, when moving, the real
@@ -54,30 +76,17 @@ def leading(router: str, fleet: str, sc: Scenario, opts: LeaderOptions, moving: 
 
 
 def test_an_obstacle_added_while_planning_is_checked_when_the_plan_arrives(router, fleet):
-    requests: queue.Queue[PlanRequest] = queue.Queue()
     release, seen_hold = threading.Event(), threading.Event()
-    asked = [0]
     with Running(router, fleet) as w, client(router, fleet, "planner") as pb, client(router, fleet) as c:
-        # the real planning (planner_service.answer), but answered only when the test says so: the
-        # first plan once the rock is down, the second once the leader was seen holding for it
+        # the real planning, but answered only when the test says so: the first plan once the rock
+        # is down, the second once the leader was seen holding for it
 
-        def on_query(query):
-            req = decode_as(query.payload.to_bytes(), PlanRequest)
-            n = asked[0]
-            asked[0] += 1
-            requests.put(req)
+        def hold(n: int) -> None:
+            release.wait(30)
+            if n == 1:
+                seen_hold.wait(30)
 
-            def respond():
-                release.wait(30)
-                if n == 1:
-                    seen_hold.wait(30)
-                out = answer(req)
-                query.reply(pb.keys.plan, encode(out))
-                query.drop()
-
-            threading.Thread(target=respond, daemon=True).start()
-
-        pb.queryable(pb.keys.plan, on_query)
+        requests = gated_planner(pb, hold)
         refs = collect(c, c.keys.reference, Reference)
         statuses = collect(c, c.keys.status, LeaderStatus)
         states = collect(c, c.keys.state, WorldState)
@@ -108,25 +117,9 @@ def test_a_replan_asked_for_while_a_hold_is_planned_goes_out_as_its_own_request(
     # the rock lands on the path (the team holds, request 2), is removed while request 2 is out (a
     # background replan, request 3): once plan 2 is adopted the team executes it while request 3 is
     # computed, and no status names the rock that is gone (it used to go out as request 2's hold)
-    requests: queue.Queue[PlanRequest] = queue.Queue()
     gate = threading.Event()
-    asked = [0]
     with Running(router, fleet) as w, client(router, fleet, "planner") as pb, client(router, fleet) as c:
-
-        def on_query(query):
-            req = decode_as(query.payload.to_bytes(), PlanRequest)
-            n = asked[0]
-            asked[0] += 1
-            requests.put(req)
-
-            def respond():
-                if n == 1:
-                    gate.wait(30)
-                reply(query, pb, answer(req))
-
-            threading.Thread(target=respond, daemon=True).start()
-
-        pb.queryable(pb.keys.plan, on_query)
+        requests = gated_planner(pb, lambda n: gate.wait(30) if n == 1 else None)
         statuses = collect(c, c.keys.status, LeaderStatus)
         every: list[LeaderStatus] = []
         c.subscribe(c.keys.status, LeaderStatus, lambda _k, m: every.append(m))
