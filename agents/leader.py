@@ -318,7 +318,8 @@ class Leader:
             step: TrackStep | None = None
             if self.tracker is not None and self.state not in ("reached", "failed"):
                 if holding:
-                    detail = self._conflict or (self._plan_reason if replanning else waiting) or self._plan_reason
+                    why = self._next[0] if self._next is not None and not self._next[1] else self._plan_reason  # what holds the team
+                    detail = self._conflict or (why if replanning else waiting) or why
                     if self.state == "executing" or (self.state == "holding" and waiting is not None and detail != self.detail):
                         self._set("holding", detail)
                     step = TrackStep(np.zeros(2), self.tracker.index, self.tracker.track_error(x), "waiting")
