@@ -21,7 +21,7 @@ def plan(*args):
 def test_a_seed_given_to_a_star_is_said_to_have_no_effect():
     code, _, err = plan(str(SCENARIOS / "open_field.toml"), "--seed", "5", "--no-files")
     assert code == 0 and "--seed has no effect on A* (it is deterministic)" in err
-    code, _, err = plan(str(SCENARIOS / "open_field.toml"), "--seed", "5", "--no-files", "--algorithm", "rrtstar")
+    code, _, err = plan(str(SCENARIOS / "open_field.toml"), "--seed", "5", "--no-files", "--algorithm", "rrtstar", "--time-limit", "1")
     assert code == 0 and "--seed" not in err
 
 
