@@ -268,11 +268,26 @@ def _random_boxes(r: _Reader, spec: dict[str, Any], bounds: tuple[tuple[float, f
     return out
 
 
+MAX_NAME = 128  # characters of a scenario's name (ObstacleSet.scenario carries it; its decoder's limit)
+
+
+def _canon(v: Any) -> Any:
+    """A TOML value with every number as a float (20 and 20.0 are the same value)."""
+    if isinstance(v, dict):
+        return {k: _canon(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_canon(x) for x in v]
+    if isinstance(v, int) and not isinstance(v, bool):
+        return float(v)
+    return v
+
+
 def digest(doc: dict[str, Any]) -> str:
-    """A scenario document's fingerprint: the same for the same content however it is written
-    (comments, spacing, key order), different when a value differs. Processes of one fleet compare
-    it to catch a copy edited in one place only."""
-    canon = json.dumps(doc, sort_keys=True, separators=(",", ":"), default=str)
+    """A scenario document's fingerprint: the same for the same values however they are written
+    (comments, spacing, key order, 20 or 20.0), different when a value differs or a default is
+    written out in one copy only. Processes of one fleet compare it to catch a copy edited in one
+    place only."""
+    canon = json.dumps(_canon(doc), sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(canon.encode()).hexdigest()[:16]
 
 
@@ -288,6 +303,9 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
         raise r.fail(extra[0], f"unknown section (known: {', '.join(sorted(_TOP))})")
     meta = r.table(doc, "scenario", "", {"name", "description"})
     name = r.string(meta, "name", "scenario.", source.rsplit("/", 1)[-1].removesuffix(".toml"))
+    if len(name) > MAX_NAME:
+        where = "scenario.name" if "name" in meta else "scenario.name (the file's name, as none is given)"
+        raise r.fail(where, f"{len(name)} characters, more than {MAX_NAME}: every process sends it with the obstacle set")
     description = meta.get("description", "")
     if not isinstance(description, str):
         raise r.fail("scenario.description", f"must be a string, got {description!r}")

@@ -141,11 +141,18 @@ def test_a_team_or_a_grid_too_large_to_plan_is_refused_with_the_limit_not_an_out
     assert e.value.where == field
 
 
+def test_a_scenario_name_too_long_for_the_obstacle_set_is_refused():
+    with pytest.raises(ScenarioError, match=r"scenario.name: 129 characters, more than 128"):
+        loads(MINIMAL.replace("[world]", "[scenario]\nname = '" + "x" * 129 + "'\n[world]"), "s.toml")
+    with pytest.raises(ScenarioError, match=r"scenario.name \(the file's name, as none is given\): 130 characters"):
+        loads(MINIMAL, "y" * 130 + ".toml")
+
+
 def test_a_scenarios_digest_follows_its_content_not_its_layout():
     text = (SCENARIOS / "open_field.toml").read_text()
     sc = loads(text)
     assert re.fullmatch(r"[0-9a-f]{16}", sc.digest)
-    relaid = "# a comment added in one copy\n" + text.replace(" = ", "   =   ")
-    assert loads(relaid).digest == sc.digest
+    relaid = "# a comment added in one copy\n" + text.replace("time_limit_s = 20.0", "time_limit_s = 20").replace(" = ", "   =   ")
+    assert "time_limit_s   =   20\n" in relaid and loads(relaid).digest == sc.digest
     edited = text.replace("time_limit_s = 20.0", "time_limit_s = 20.5")
     assert edited != text and loads(edited).digest != sc.digest
