@@ -412,10 +412,14 @@ class Leader:
 
     def _take(self) -> tuple[str, bool]:
         """The request to send now (under the lock): the next one asked for meanwhile, if any. After
-        a failed request (still `_taken`) the retry stays a hold if that one was."""
+        a failed request (still `_taken`) that held the team, the retry stays that hold, under its
+        own reason unless the next one is a hold too (a background one it covers: it plans from the
+        obstacles as they are now)."""
         if self._next is not None:
             reason, bg = self._next
             if self._taken and not self._background:
+                if bg:
+                    reason = self._plan_reason
                 bg = False
             self._plan_reason, self._background, self._next = reason, bg, None
         self._taken = True

@@ -105,7 +105,7 @@ class Bus:
         self._started = time.monotonic()
         self._ready = False
         self.nonce = secrets.token_hex(8)
-        self._claim = "pending" if role in SINGLE_ROLES else ""
+        self._claim = "checking" if role in SINGLE_ROLES else ""
         if role in ROLES:
             self.queryable(self.keys.health(role, self.ident), self._on_health)
 
@@ -221,8 +221,10 @@ class Bus:
         fix = "stop it first, or start this one with another --fleet"
 
         def rivals() -> list[Health]:
-            """The other processes answering on this role's health key; ValueError if one holds the role."""
-            them = [h for h in self._healths(self.keys.health(self.role, self.ident)) if h.nonce != self.nonce and h.claim != "yielded"]
+            """The other processes contending on this role's health key (not yet past their token
+            check, or given way: not contending); ValueError if one holds the role."""
+            skip = ("yielded", "checking")
+            them = [h for h in self._healths(self.keys.health(self.role, self.ident)) if h.nonce != self.nonce and h.claim not in skip]
             holder = next((h for h in them if h.claim != "pending" or h.ready), None)
             if holder is not None:
                 raise ValueError(f"{who} is already running {where} (pid {holder.pid}, up {holder.uptime_s:.1f} s): {fix}")
@@ -232,10 +234,11 @@ class Bus:
         end = time.monotonic() + DUPLICATE_WAIT_S
         while any(r.ok is not None for r in self.session.liveliness().get(key, timeout=DUPLICATE_ASK_S)):
             rivals()  # a live holder: refused at once; none answering: the token of a process just gone
+            if time.monotonic() >= end:  # (the token was looked at just now)
+                raise ValueError(f"{who} is already running {where} (its liveliness token {key} is alive): {fix}")
             if self.stop.wait(0.5):
                 return  # told to stop while waiting (the caller sees bus.stop set)
-            if time.monotonic() >= end:
-                raise ValueError(f"{who} is already running {where} (its liveliness token {key} is alive): {fix}")
+        self._claim = "pending"  # contending from here: before, a process waiting on a stale token made others give way
         end = time.monotonic() + DUPLICATE_WAIT_S
         while True:
             them = rivals()

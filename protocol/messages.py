@@ -694,7 +694,14 @@ def _counts(v: Any, where: str) -> dict[str, int]:
     return {_str(k, f"{where} key"): _int(n, f"{where}[{k}]") for k, n in d.items()}
 
 
-CLAIMS = ("", "pending", "held", "yielded")  # Health.claim
+CLAIMS = ("", "checking", "pending", "held", "yielded")  # Health.claim
+
+
+def _claim(v: Any) -> str:
+    """Health.claim: one this version does not know (a newer one's) counts as holding the role, so
+    the asker gives way rather than dropping the reply and taking the role beside it."""
+    s = _str(v, "claim", max_len=32)
+    return s if s in CLAIMS else "held"
 
 
 @dataclass(frozen=True)
@@ -710,9 +717,10 @@ class Health(Message):
     dropped: dict[str, int] = field(default_factory=dict)
     skipped: dict[str, int] = field(default_factory=dict)
     ready: bool = False  # set up: everything it listens to is declared
-    # one world, leader, follower per id (Bus.refuse_duplicate): "pending" while the process checks
-    # for another of its role, "held" once it keeps the role, "yielded" once it has given way (it
-    # is exiting), "" for roles several may run
+    # one world, leader, follower per id (Bus.refuse_duplicate): "checking" while the process waits
+    # for a token of its role to go, "pending" while it contends for the role, "held" once it keeps
+    # it, "yielded" once it has given way (it is exiting), "" for roles several may run; a value
+    # this version does not know is read as "held"
     claim: str = ""
     nonce: str = ""  # random, per process: decides between two started at the same moment
 
@@ -740,7 +748,7 @@ class Health(Message):
             _counts(d.get("dropped", {}), "dropped"),
             _counts(d.get("skipped", {}), "skipped"),
             _bool(d.get("ready", False), "ready"),
-            _str(d.get("claim", ""), "claim", CLAIMS),
+            _claim(d.get("claim", "")),
             _str(d.get("nonce", ""), "nonce", max_len=64),
         )
 

@@ -258,6 +258,25 @@ def test_of_two_leaders_started_at_the_same_moment_exactly_one_keeps_the_role(ro
             b.close()
 
 
+def test_a_process_still_waiting_for_a_stale_token_does_not_make_a_later_one_give_way(router, fleet):
+    # a world waiting for the token of one just killed is not contending yet ("checking"); one that
+    # contends ("pending") with a lower nonce is given way to (a reviewer's case: the waiting one then
+    # hit its deadline too, and neither kept the role)
+    opts = BusOptions(connect=(router,), fleet=fleet, connect_timeout_s=10.0)
+    with Bus(opts, "world") as waiting:
+        waiting.nonce = "0" * 16  # lower than any other: it would win a contest
+        assert waiting.health().claim == "checking"
+        with Bus(opts, "world") as later:
+            later.nonce = "f" * 16
+            later.refuse_duplicate()
+            assert later.health().claim == "held"
+    with Bus(opts, "world") as contending:
+        contending.nonce, contending._claim = "0" * 16, "pending"
+        with Bus(opts, "world") as later, pytest.raises(ValueError, match="at the same moment as this one"):
+            later.nonce = "f" * 16
+            later.refuse_duplicate()
+
+
 def test_a_leader_started_beside_one_that_checked_already_is_refused_before_either_has_a_token(router, fleet):
     opts = BusOptions(connect=(router,), fleet=fleet, connect_timeout_s=10.0)
     with Bus(opts, "leader") as first:

@@ -164,8 +164,10 @@ def test_a_health_reply_from_before_claims_decodes_with_no_claim():
     del raw["claim"], raw["nonce"]
     h = decode(msgpack.packb(raw))
     assert isinstance(h, Health) and (h.claim, h.nonce, h.pid) == ("", "", 4242)
-    raw["claim"] = "mine"
-    with pytest.raises(DecodeError, match="claim: 'mine' is not one of"):
+    raw["claim"] = "leased"  # a newer version's: counts as holding the role
+    assert decode(msgpack.packb(raw)).claim == "held"  # type: ignore[union-attr]
+    raw["claim"] = 3
+    with pytest.raises(DecodeError, match="claim: expected a string"):
         decode(msgpack.packb(raw))
 
 
