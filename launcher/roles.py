@@ -212,7 +212,8 @@ def run_role(args: argparse.Namespace) -> int:
             return EXIT_OK
         main = _role_main(args, role, ident, bus, sc, lockstep)
         freeze_startup_heap()
-        return main()
+        code = main()
+        return EXIT_BAD_INPUT if bus.duplicate is not None else code  # (said in the log already)
     except ValueError as e:
         log.error("%s", e)
         return EXIT_BAD_INPUT

@@ -38,6 +38,8 @@ SINGLE_ROLES = ("world", "leader", "follower")  # one per fleet (a follower: one
 DUPLICATE_WAIT_S = 5.0  # for the token of a process of the same role that has just died to go
 DUPLICATE_ASK_S = 1.0  # for one liveliness or health get
 CLAIM_POLL_S = 0.2  # between looks while another process of the same role, started at the same moment, gives way
+DUPLICATE_WATCH_S = 5.0  # between looks, once running, for another process holding the same role
+UPTIME_MARGIN_S = 1.0  # uptimes closer than this do not say which of two is older: the nonces decide
 MAX_BACKLOG = 10_000  # received messages waiting for this process's handlers; beyond, new ones are dropped
 
 
@@ -104,6 +106,7 @@ class Bus:
         self._token: Any = None  # declared by mark_ready: a live token means the process listens
         self._started = time.monotonic()
         self._ready = False
+        self.duplicate: str | None = None  # why this process stops: another holds its role (_watch_duplicates)
         self.nonce = secrets.token_hex(8)
         self._claim = "checking" if role in SINGLE_ROLES else ""
         if role in ROLES:
@@ -189,6 +192,39 @@ class Bus:
         self._ready = True
         if self._claim:
             self._claim = "held"
+            th = threading.Thread(target=self._watch_duplicates, name="duplicate-watch", daemon=True)
+            th.start()
+            self._threads.append(th)
+
+    def _watch_duplicates(self) -> None:
+        """Every DUPLICATE_WATCH_S, look for another process holding this role, which the start-up
+        check cannot always prevent (peers that did not see each other yet, several routers, two
+        systems joined): the younger of two (by uptime; the nonce when they are within
+        UPTIME_MARGIN_S) sets `duplicate` and stops the process, which exits 2."""
+        key = self.keys.health(self.role, self.ident)
+        while not self.stop.wait(DUPLICATE_WATCH_S):
+            try:
+                others = [h for h in self._healths(key) if h.nonce != self.nonce and (h.claim in ("held", "") or h.ready)]
+            except Exception:  # the session closing under the get
+                continue
+            mine = time.monotonic() - self._started
+            older = next(
+                (
+                    h
+                    for h in others
+                    if h.uptime_s > mine + UPTIME_MARGIN_S or (abs(h.uptime_s - mine) <= UPTIME_MARGIN_S and h.nonce < self.nonce)
+                ),
+                None,
+            )
+            if older is not None:
+                who = f"follower {self.ident}" if self.role == "follower" else f"a {self.role}"
+                self.duplicate = (
+                    f"{who} is also running on fleet {self.keys.fleet!r} (pid {older.pid}, up {older.uptime_s:.0f} s, this one"
+                    f" {mine:.0f} s): this one, the younger, stops; start one process of each role per fleet"
+                )
+                log.error("%s", self.duplicate)
+                self.stop.set()
+                return
 
     def refuse_duplicate(self) -> None:
         """There is one world, one leader and one follower of each id in a fleet: ValueError if

@@ -277,6 +277,21 @@ def test_a_process_still_waiting_for_a_stale_token_does_not_make_a_later_one_giv
             later.refuse_duplicate()
 
 
+def test_of_two_processes_holding_one_role_the_younger_stops_once_they_see_each_other(router, fleet, monkeypatch):
+    # what the start-up check cannot always prevent (peers not linked yet, several routers): two
+    # running leaders; the one up for longer keeps the role whatever the nonces say
+    import protocol.bus as bus_module
+
+    monkeypatch.setattr(bus_module, "DUPLICATE_WATCH_S", 0.2)
+    with client(router, fleet, "leader") as old, client(router, fleet, "leader") as young:
+        old.nonce, young.nonce = "f" * 16, "0" * 16  # the nonces alone would keep the young one
+        old._started -= 30.0  # up for 30 s more
+        assert young.stop.wait(10), "the younger leader did not stop"
+        assert not old.stop.is_set() and old.duplicate is None
+        assert young.duplicate is not None and f"a leader is also running on fleet '{fleet}' (pid {os.getpid()}, up 30 s" in young.duplicate
+        assert "this one, the younger, stops" in young.duplicate
+
+
 def test_a_leader_started_beside_one_that_checked_already_is_refused_before_either_has_a_token(router, fleet):
     opts = BusOptions(connect=(router,), fleet=fleet, connect_timeout_s=10.0)
     with Bus(opts, "leader") as first:
