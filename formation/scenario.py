@@ -411,10 +411,9 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
                 f"{fname!r} is the name of a library shape, and this one has {made}: give it a name of its own"
                 f" (a library name may be defined only as that shape, to change its spacing or yaw)",
             )
-        if isinstance(fd.get("yaw"), int | float) and abs(fd["yaw"]) > 2 * math.pi:
-            raise r.fail(
-                f"{where}.yaw", f"{fd['yaw']!r} is more than 2π: yaw is in radians ({fd['yaw']!r}° would be {math.radians(fd['yaw']):.4f})"
-            )
+        deg = fd.get("yaw")
+        if isinstance(deg, int | float) and abs(deg) > 2 * math.pi:
+            raise r.fail(f"{where}.yaw", f"{deg!r} is more than 2π: yaw is in radians ({deg!r}° would be {math.radians(deg):.4f})")
         try:
             if "offsets" in fd:
                 offs = fd["offsets"]

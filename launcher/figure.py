@@ -185,8 +185,19 @@ def run_figure(
         put = f", put t = {added_at[oid]:.0f} s" if added_at and oid in added_at else ""
         when = f" t = {t:.0f} s" if t is not None else ""
         top = box.corners_xy()[:, 1].max()
-        ax.annotate(f"{oid}{put}, removed{when}", (box.center[0], top), textcoords="offset points", xytext=(0, 4), ha="center", va="bottom",
-                    fontsize=7, color="0.3", zorder=9, bbox=LABEL_BOX)  # fmt: skip
+        label = f"{oid}{put}, removed{when}"
+        ax.annotate(
+            label,
+            (box.center[0], top),
+            textcoords="offset points",
+            xytext=(0, 4),
+            ha="center",
+            va="bottom",
+            fontsize=7,
+            color="0.3",
+            zorder=9,
+            bbox=LABEL_BOX,
+        )
     if removed:
         extra.append(Line2D([], [], ls="--", color="0.35", lw=1.0, label="obstacle removed during the run"))
     for k, (lead, forms) in enumerate(plans):

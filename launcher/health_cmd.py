@@ -11,22 +11,12 @@ from dataclasses import dataclass
 
 from launcher import tool
 from protocol.bus import SINGLE_ROLES, Bus
-from protocol.codec import decode_as
-from protocol.messages import DecodeError, Health, LeaderStatus, ObstacleSet, WorldState
+from protocol.messages import Health, LeaderStatus, ObstacleSet, WorldState
 
 
 def collect(bus: Bus, timeout_s: float) -> list[Health]:
-    """Every process's Health reply (all repliers, not consolidated), sorted by role and id."""
-    out = []
-    replies = bus.session.get(bus.keys.health_all, timeout=timeout_s, consolidation=bus.zenoh.ConsolidationMode.NONE)
-    for r in replies:
-        if r.ok is None:
-            continue
-        try:
-            out.append(decode_as(r.ok.payload.to_bytes(), Health))
-        except DecodeError as e:
-            bus.drop(bus.keys.health_all, str(e))
-    return sorted(out, key=lambda h: (h.role, h.id.zfill(6)))
+    """Every process's Health reply (all repliers), sorted by role and id."""
+    return sorted(bus.healths(bus.keys.health_all, timeout_s), key=lambda h: (h.role, h.id.zfill(6)))
 
 
 def report(got: list[Health], fleet: str) -> list[str]:
@@ -89,10 +79,10 @@ def diagnose(got: list[Health], seen: Seen) -> tuple[list[str], list[str]]:
         shape = f" in {st.formation}" if st.formation else ""
         detail = f" ({st.detail})" if st.detail and st.detail != f"plan {st.plan_id}" else ""
         say.append(f"leader: {st.state}{where}{shape}{detail}")
-    twice = Counter((h.role, h.id) for h in got if h.role in SINGLE_ROLES)
+    twice = Counter((h.role, h.id) for h in got if h.role in SINGLE_ROLES and h.claim != "yielded")  # (one giving way exits)
     for (role, ident), k in sorted(twice.items()):
         if k > 1:
-            pids = ", ".join(str(h.pid) for h in got if (h.role, h.id) == (role, ident))
+            pids = ", ".join(str(h.pid) for h in got if (h.role, h.id) == (role, ident) and h.claim != "yielded")
             who = f"follower {ident}" if role == "follower" else role
             wrong.append(f"{k} processes run as {who} (pids {pids}): one is allowed; stop the others")
     if ("world", "0") not in roles:

@@ -409,10 +409,9 @@ def main(args: argparse.Namespace) -> int:
         sc = load_scenario(args.scenario)
         if not (args.speed > 0 and args.timeout > 0):
             raise ValueError("--speed and --timeout must be > 0")
-        if not args.refine >= 0:
-            raise ValueError(f"--refine must be >= 0 seconds (inf: until the time limit), got {args.refine:g}")
-        if not args.replan_period >= 0:
-            raise ValueError(f"--replan-period must be >= 0 seconds (0: never), got {args.replan_period:g}")
+        from agents.leader import LeaderOptions
+
+        LeaderOptions(replan_period_s=args.replan_period, refine_s=args.refine)  # the leader's own checks, before it starts
         check_chunk(args.fleet, "fleet name")
         if args.endpoint:
             check_endpoint(args.endpoint)
@@ -466,8 +465,8 @@ def main(args: argparse.Namespace) -> int:
             if ev.kind in ("obstacle_added", "obstacle_removed") and (parsed := parse_obstacle_detail(ev.detail)):
                 (added_at if ev.kind == "obstacle_added" else removed_at)[parsed[0]] = ev.t  # the last time
         now = {b.id for b in run._world.obstacles}
-        gone = {oid: (b, removed_at.get(oid)) for oid, b in run.watch.ever.items() if oid not in now}
-        gone.update({b.id: (b, removed_at.get(b.id)) for b in sc.world.obstacles if b.id not in now and b.id not in gone})
+        ever = {**{b.id: b for b in sc.world.obstacles}, **run.watch.ever}
+        gone = {oid: (b, removed_at.get(oid)) for oid, b in ever.items() if oid not in now}
         run_figure(run._world, sc.world, plans, run.watch.track, Path(args.png), title, sc.goal, added_at, gone)
         print(f"  figure: {args.png}")
     return code

@@ -43,6 +43,12 @@ UPTIME_MARGIN_S = 1.0  # uptimes closer than this do not say which of two is old
 MAX_BACKLOG = 10_000  # received messages waiting for this process's handlers; beyond, new ones are dropped
 
 
+def holds_role(h: Health) -> bool:
+    """Does this Health's process hold its role: it says so, is set up, or predates claims ("")?
+    (An unknown claim reads as "held" when decoded.)"""
+    return h.claim in ("held", "") or h.ready
+
+
 class BusError(RuntimeError):
     """The bus cannot be used (router unreachable, bad config): says which endpoint and why."""
 
@@ -204,7 +210,7 @@ class Bus:
         key = self.keys.health(self.role, self.ident)
         while not self.stop.wait(DUPLICATE_WATCH_S):
             try:
-                others = [h for h in self._healths(key) if h.nonce != self.nonce and (h.claim in ("held", "") or h.ready)]
+                others = [h for h in self.healths(key) if h.nonce != self.nonce and holds_role(h)]
             except Exception:  # the session closing under the get
                 continue
             mine = time.monotonic() - self._started
@@ -217,9 +223,8 @@ class Bus:
                 None,
             )
             if older is not None:
-                who = f"follower {self.ident}" if self.role == "follower" else f"a {self.role}"
                 self.duplicate = (
-                    f"{who} is also running on fleet {self.keys.fleet!r} (pid {older.pid}, up {older.uptime_s:.0f} s, this one"
+                    f"{self._who} is also running on fleet {self.keys.fleet!r} (pid {older.pid}, up {older.uptime_s:.0f} s, this one"
                     f" {mine:.0f} s): this one, the younger, stops; start one process of each role per fleet"
                 )
                 log.error("%s", self.duplicate)
@@ -231,18 +236,18 @@ class Bus:
         another process of this role holds it already (started twice by mistake), or started at
         the same moment and wins the tie-break. Call it first, before declaring anything.
 
-        Two checks. (1) This role's liveliness token: if alive and it does not go within
-        DUPLICATE_WAIT_S (a process that has just died leaves its token until the router notices),
-        the role is taken. This get comes first: one from a session that has just declared a
-        liveliness subscriber can miss live tokens (seen with zenoh 1.x). (2) The claim, for two
-        processes started within a second, before either has a token: each serves its Health from
-        the moment its bus opens, with claim "pending" and a random nonce, and asks everyone on its
-        own health key. A rival whose claim is "held" (or that is ready, or predates claims) has the
-        role. Of two pending ones the higher nonce gives way at once (its claim says "yielded") and
-        the lower waits for it to yield or go, or to hold (then the lower gives way: the higher had
-        missed the lower's Health). One of the
-        two always sees the other (each declared its queryable before asking, through one
-        router), so exactly one keeps the role."""
+        (1) This role's liveliness token: alive and its owner answers, refused at once; alive and
+        nobody answers (a process just killed: its token stays until the router notices), waited
+        for up to DUPLICATE_WAIT_S, with claim "checking" (not contending). This get comes first:
+        one from a session that has just declared a liveliness subscriber can miss live tokens
+        (zenoh 1.x). (2) The claim, for processes started within a second, before any has a token:
+        each serves its Health from the moment its bus opens, with a random nonce, says "pending"
+        and asks everyone on its own health key. A rival that holds the role wins. Of two pending
+        ones the higher nonce gives way at once ("yielded") and the lower waits for it to yield or
+        go, or to hold (then the lower gives way: the other had asked before the lower's Health was
+        there). Clients of one router always have one of the two see the other, so exactly one
+        keeps the role; peers not linked yet may both pass, which `_watch_duplicates` mends once
+        they run."""
         if self.role not in SINGLE_ROLES:
             return
         try:
@@ -251,8 +256,12 @@ class Bus:
             self._claim = "yielded"  # a rival waiting for this one to give way need not wait for its exit
             raise
 
+    @property
+    def _who(self) -> str:
+        return f"follower {self.ident}" if self.role == "follower" else f"a {self.role}"
+
     def _claim_role(self) -> None:
-        who = f"{self.role} {self.ident}" if self.role == "follower" else f"a {self.role}"
+        who = self._who
         where = f"on fleet {self.keys.fleet!r}"
         fix = "stop it first, or start this one with another --fleet"
 
@@ -260,8 +269,8 @@ class Bus:
             """The other processes contending on this role's health key (not yet past their token
             check, or given way: not contending); ValueError if one holds the role."""
             skip = ("yielded", "checking")
-            them = [h for h in self._healths(self.keys.health(self.role, self.ident)) if h.nonce != self.nonce and h.claim not in skip]
-            holder = next((h for h in them if h.claim != "pending" or h.ready), None)
+            them = [h for h in self.healths(self.keys.health(self.role, self.ident)) if h.nonce != self.nonce and h.claim not in skip]
+            holder = next((h for h in them if holds_role(h)), None)
             if holder is not None:
                 raise ValueError(f"{who} is already running {where} (pid {holder.pid}, up {holder.uptime_s:.1f} s): {fix}")
             return them
@@ -291,11 +300,11 @@ class Bus:
                 pids = ", ".join(str(h.pid) for h in them)
                 raise ValueError(f"{who} started {where} at the same moment (pid {pids}) has neither gone nor taken the role: {fix}")
 
-    def _healths(self, key: str) -> list[Health]:
+    def healths(self, key: str, timeout_s: float = DUPLICATE_ASK_S) -> list[Health]:
         """Every valid Health reply to a get on key (this process's own included; unconsolidated:
-        by default Zenoh keeps one reply per key)."""
+        by default Zenoh keeps one reply per key); invalid ones are dropped and counted."""
         out = []
-        for r in self.session.get(key, timeout=DUPLICATE_ASK_S, consolidation=self.zenoh.ConsolidationMode.NONE):
+        for r in self.session.get(key, timeout=timeout_s, consolidation=self.zenoh.ConsolidationMode.NONE):
             if r.ok is None:
                 continue
             try:
