@@ -16,13 +16,13 @@ from formation.scenario import Scenario
 from formation.team import robot_boxes
 from protocol.bus import Bus
 from protocol.convert import to_box
+from protocol.exits import EXIT_BAD_INPUT
 from protocol.messages import ObstacleSet, Reference, WorldState
 
 STRAY_MOVE_M = 0.02  # a robot outside the team that moved this far is re-placed in the controller's world
 NO_WORLD_S = 5.0  # wall seconds without a world state before an agent says so in its log
 REMIND_S = 30.0  # ... and again this often while it lasts
 MISMATCH_S = 3.0  # wall seconds the world must look like another scenario's (no message saying otherwise) before an agent exits
-EXIT_BAD_INPUT = 2
 
 
 class View:

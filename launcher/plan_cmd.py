@@ -18,8 +18,9 @@ from formation.planning.rrtstar import RRTStarOptions
 from formation.planning.summary import margins, path_length, stretches
 from formation.scenario import Scenario, ScenarioError, loads
 from launcher.tool import check_writable
+from protocol.exits import EXIT_BAD_INPUT, EXIT_FAIL, EXIT_OK
 
-EXIT_OK, EXIT_NO_PATH, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_NO_PATH = EXIT_FAIL  # a plan's own word for it
 
 
 def read_input(path: str) -> bytes:

@@ -20,8 +20,8 @@ from pathlib import Path
 from formation.scenario import Scenario, ScenarioError
 from protocol.bus import Bus, BusError, setup_logging
 from protocol.config import add_bus_arguments, bus_options
+from protocol.exits import EXIT_BAD_INPUT, EXIT_FAIL, EXIT_OK
 
-EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT = 0, 1, 2
 # seconds a role has to exit once told to stop (SIGTERM/SIGINT, or its main loop ending); the
 # recorder flushes its recording on the way out (docker-compose.yml gives it 30 s, others 10 s)
 STOP_DEADLINE_S = {"recorder": 25.0}

@@ -35,11 +35,10 @@ from launcher.tool import check_folder, check_writable
 from protocol.bus import Bus, BusError
 from protocol.config import DEFAULT_ENDPOINT, BusOptions, check_endpoint, ip_address
 from protocol.convert import reference_arrays, to_box
+from protocol.exits import EXIT_BAD_INPUT, EXIT_FAIL, EXIT_OK, EXIT_SIGNAL_BASE
 from protocol.keys import check_chunk
 from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState, parse_obstacle_detail
 
-EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT = 0, 1, 2
-EXIT_SIGNAL_BASE = 128  # Ctrl-C exits 130 and SIGTERM 143, as shells report a command ended by them
 ROUTER_WAIT_S = 30.0  # for the router child to take connections (at most --timeout)
 JOIN_ATTEMPT_S = 2.0  # one connection attempt: between two, the launcher looks whether a child died
 STARTUP_TIMEOUT_S = 60.0

@@ -128,7 +128,8 @@ def test_a_role_that_does_not_exit_after_being_told_to_stop_says_where_it_hangs_
     import logging
     import threading
 
-    from launcher.roles import EXIT_FAIL, exit_watchdog
+    from launcher.roles import exit_watchdog
+    from protocol.exits import EXIT_FAIL
 
     stop, exits = threading.Event(), []
     hung = threading.Event()
