@@ -243,11 +243,12 @@ class Bus:
         (zenoh 1.x). (2) The claim, for processes started within a second, before any has a token:
         each serves its Health from the moment its bus opens, with a random nonce, says "pending"
         and asks everyone on its own health key. A rival that holds the role wins. Of two pending
-        ones the higher nonce gives way at once ("yielded") and the lower waits for it to yield or
-        go, or to hold (then the lower gives way: the other had asked before the lower's Health was
-        there). Clients of one router always have one of the two see the other, so exactly one
-        keeps the role; peers not linked yet may both pass, which `_watch_duplicates` mends once
-        they run."""
+        ones the higher nonce gives way ("yielded") and the lower waits for it to yield or go, or to
+        hold (then the lower gives way: the other had asked before the lower's Health was there).
+        One that gave way stays until a rival holds (then it is refused) or every rival it gave way
+        to has gone without holding (killed in the contest: then it contends again). Clients of one
+        router always have one of the two see the other, so exactly one keeps the role; peers not
+        linked yet may both pass, which `_watch_duplicates` mends once they run."""
         if self.role not in SINGLE_ROLES:
             return
         try:
@@ -265,33 +266,44 @@ class Bus:
         where = f"on fleet {self.keys.fleet!r}"
         fix = "stop it first, or start this one with another --fleet"
 
-        def rivals() -> list[Health]:
+        def rivals() -> tuple[list[Health], Health | None]:
             """The other processes contending on this role's health key (not yet past their token
-            check, or given way: not contending); ValueError if one holds the role."""
+            check, or given way: not contending), and one that holds the role, if any."""
             skip = ("yielded", "checking")
             them = [h for h in self.healths(self.keys.health(self.role, self.ident)) if h.nonce != self.nonce and h.claim not in skip]
-            holder = next((h for h in them if holds_role(h)), None)
-            if holder is not None:
-                raise ValueError(f"{who} is already running {where} (pid {holder.pid}, up {holder.uptime_s:.1f} s): {fix}")
-            return them
+            return them, next((h for h in them if holds_role(h)), None)
+
+        def running(holder: Health) -> ValueError:
+            return ValueError(f"{who} is already running {where} (pid {holder.pid}, up {holder.uptime_s:.1f} s): {fix}")
 
         key = self.keys.alive(self.role, self.ident)
         end = time.monotonic() + DUPLICATE_WAIT_S
         while any(r.ok is not None for r in self.session.liveliness().get(key, timeout=DUPLICATE_ASK_S)):
-            rivals()  # a live holder: refused at once; none answering: the token of a process just gone
+            holder = rivals()[1]  # a live holder: refused at once; none answering: the token of a process just gone
+            if holder is not None:
+                raise running(holder)
             if time.monotonic() >= end:  # (the token was looked at just now)
                 raise ValueError(f"{who} is already running {where} (its liveliness token {key} is alive): {fix}")
             if self.stop.wait(0.5):
                 return  # told to stop while waiting (the caller sees bus.stop set)
         self._claim = "pending"  # contending from here: before, a process waiting on a stale token made others give way
         end = time.monotonic() + DUPLICATE_WAIT_S
+        gave_way = False  # to a rival of lower nonce: this one waits, "yielded", until one holds
         while True:
-            them = rivals()
-            first = next((h for h in them if h.nonce < self.nonce), None)
-            if first is not None:
-                same = f"{who} was started {where} at the same moment as this one (pid {first.pid})"
-                raise ValueError(f"{same}; that one keeps the role: {fix}")
-            if not them:
+            them, holder = rivals()
+            if holder is not None:
+                if gave_way:
+                    same = f"{who} was started {where} at the same moment as this one (pid {holder.pid})"
+                    raise ValueError(f"{same}; that one keeps the role: {fix}")
+                raise running(holder)
+            if any(h.nonce < self.nonce for h in them):
+                gave_way, self._claim = True, "yielded"
+            elif gave_way:
+                # those it gave way to went (killed in their contest) without taking the role, which
+                # nobody would hold if this one gave up: it contends again, asking afresh
+                gave_way, self._claim = False, "pending"
+                continue
+            elif not them:
                 self._claim = "held"
                 return
             if self.stop.wait(CLAIM_POLL_S):

@@ -6,6 +6,7 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Callable
 
 import pytest
 
@@ -270,11 +271,54 @@ def test_a_process_still_waiting_for_a_stale_token_does_not_make_a_later_one_giv
             later.nonce = "f" * 16
             later.refuse_duplicate()
             assert later.health().claim == "held"
-    with Bus(opts, "world") as contending:
+    with Bus(opts, "world") as contending, Bus(opts, "world") as later:
         contending.nonce, contending._claim = "0" * 16, "pending"
-        with Bus(opts, "world") as later, pytest.raises(ValueError, match="at the same moment as this one"):
-            later.nonce = "f" * 16
-            later.refuse_duplicate()
+        later.nonce = "f" * 16
+        outcome = claim_until_given_way(later)
+        contending._claim = "held"  # the lower nonce takes the role once the higher has given way
+        refused = outcome()
+        assert "at the same moment as this one" in refused and "that one keeps the role" in refused
+
+
+def claim_until_given_way(bus: Bus) -> Callable[[], str]:
+    """Start bus.refuse_duplicate in a thread and return once the bus has given way ("yielded"), with
+    a function that waits (bounded) for the check's end: "held", or the refusal's text."""
+    done: list[str] = []
+
+    def run() -> None:
+        try:
+            bus.refuse_duplicate()
+            done.append(bus.health().claim)
+        except ValueError as e:
+            done.append(str(e))
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    end, tick = time.monotonic() + 10, threading.Event()
+    while bus.health().claim != "yielded" and th.is_alive() and time.monotonic() < end:
+        tick.wait(0.02)
+    assert bus.health().claim == "yielded", f"it did not give way: {done or bus.health().claim}"
+
+    def outcome() -> str:
+        th.join(timeout=15)
+        assert done, "the check did not end"
+        return done[0]
+
+    return outcome
+
+
+def test_one_that_gave_way_contends_again_when_the_rival_goes_without_taking_the_role(router, fleet):
+    # a lower nonce killed in the milliseconds of its contest left the role to nobody before
+    opts = BusOptions(connect=(router,), fleet=fleet, connect_timeout_s=10.0)
+    with Bus(opts, "leader") as later:
+        later.nonce = "f" * 16
+        contending = Bus(opts, "leader")
+        contending.nonce, contending._claim = "0" * 16, "pending"
+        try:
+            outcome = claim_until_given_way(later)
+        finally:
+            contending.close()  # gone without holding
+        assert outcome() == "held"
 
 
 def test_of_two_processes_holding_one_role_the_younger_stops_once_they_see_each_other(router, fleet, monkeypatch):
