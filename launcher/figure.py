@@ -41,6 +41,7 @@ def _axes(world: World) -> tuple[Figure, Axes]:
 
 
 LEADER = "#d62728"
+TRACK_GAP_S = 1.0  # simulated seconds between the track's samples (every 0.25 s) drawn as a gap
 LABEL_BOX = {"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.75}
 
 
@@ -217,9 +218,18 @@ def run_figure(
             held.append(f or (held[-1] if held else ""))
         track = [(t, x, f) for (t, x, _), f in zip(track, held, strict=True)]
         xs = np.array([x for _, x, _ in track])  # (T, N, 2)
+        # where no state came for a while (the launcher's first one late, a link down) the robots'
+        # way is not known: a dotted line across the gap, not a track
+        gap = np.diff([t for t, _, _ in track]) > TRACK_GAP_S
         for i in range(xs.shape[1]):
-            ax.plot(xs[:, i, 0], xs[:, i, 1], color=LEADER if i == 0 else "0.25", lw=0.6, alpha=0.7, zorder=3)
+            color = LEADER if i == 0 else "0.25"
+            seen = np.insert(xs[:, i], np.flatnonzero(gap) + 1, np.nan, axis=0)  # the track breaks at a gap ...
+            ax.plot(seen[:, 0], seen[:, 1], color=color, lw=0.6, alpha=0.7, zorder=3)
+            for k in np.flatnonzero(gap).tolist():  # ... and a dotted line spans it
+                ax.plot(xs[k : k + 2, i, 0], xs[k : k + 2, i, 1], color=color, lw=0.6, ls=":", alpha=0.6, zorder=3)
         extra.append(Line2D([], [], color="0.25", lw=0.8, label="robot tracks"))
+        if gap.any():
+            extra.append(Line2D([], [], color="0.25", lw=0.8, ls=":", label=f"no state for > {TRACK_GAP_S:.0f} s"))
         sx, sy = world.robot.size[:2]
 
         def team(k: int, f: str) -> None:

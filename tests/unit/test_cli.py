@@ -404,6 +404,29 @@ def test_the_run_figure_draws_a_changing_team_in_the_shape_it_stands_in_and_says
     assert len(dashed) == 1 and np.allclose(dashed[0].get_xy()[:4], stone.corners_xy())
 
 
+def test_the_run_figure_draws_a_time_without_states_dotted_not_as_a_track(tmp_path, monkeypatch):
+    import launcher.figure as figure
+    from formation.geometry import World
+
+    figs = []
+    monkeypatch.setattr(figure.plt, "close", figs.append)
+    world = World(((0.0, 0.0), (40.0, 10.0)), (), load("open_field").world.robot)
+    offs = np.array([[0.0, 0.0], [-1.0, 0.0]])
+    # the start, then nothing until t = 5 s (the first state seen late), then every 0.25 s
+    times = [0.0, *(5.0 + 0.25 * k for k in range(20))]
+    track = [(t, np.array([1.0 + t, 5.0]) + offs, "wide") for t in times]
+    figure.run_figure(world, world, [], track, tmp_path / "run.png", "t", (30.0, 5.0))
+    ax = figs[0].axes[0]
+    dotted = [ln for ln in ax.lines if ln.get_linestyle() == ":"]
+    assert len(dotted) == 2  # one per robot, across the gap only
+    assert np.allclose(dotted[0].get_xydata(), [track[0][1][0], track[1][1][0]])
+    solid = [ln.get_xydata() for ln in ax.lines if ln.get_linestyle() == "-" and len(ln.get_xydata()) == len(track) + 1]
+    assert len(solid) == 2  # the start, a break, then every state seen
+    assert all(np.isnan(xy[1]).all() and not np.isnan(np.delete(xy, 1, axis=0)).any() for xy in solid)
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert "no state for > 1 s" in legend
+
+
 @pytest.mark.parametrize(
     ("ident", "message"),
     [
