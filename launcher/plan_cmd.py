@@ -15,7 +15,7 @@ from typing import TextIO
 from formation.planning import Deadline, PlanResult, Problem, Progress, astar, rrtstar
 from formation.planning.astar import AStarOptions
 from formation.planning.rrtstar import RRTStarOptions
-from formation.planning.summary import margins, path_length, stretches
+from formation.planning.summary import margins, path_length, stretches, switch_text
 from formation.scenario import Scenario, ScenarioError, loads
 from launcher.tool import check_writable
 from protocol.exits import EXIT_BAD_INPUT, EXIT_FAIL, EXIT_OK
@@ -157,7 +157,7 @@ def summary_text(job: Job, r: PlanResult) -> str:
             f" -> ({s.end[0]:6.2f}, {s.end[1]:6.2f})  {s.length:6.2f} m"
         )
     for a, b in itertools.pairwise(segs):
-        lines.append(f"switch      {a.formation} x{a.scale:.2f} -> {b.formation} x{b.scale:.2f} at ({b.start[0]:.2f}, {b.start[1]:.2f})")
+        lines.append(f"switch      {switch_text(a, b)}")
     model = job.problem.model
     m = margins(r.waypoints, model)
     lines.append(

@@ -30,6 +30,7 @@ import numpy as np
 from formation.control import min_pair_distance
 from formation.geometry import Box, World
 from formation.mission import obstacles_on_robots
+from formation.planning.summary import switch_text, switches
 from formation.scenario import Scenario, ScenarioError
 from launcher.tool import check_folder, check_writable
 from protocol.bus import Bus, BusError
@@ -381,18 +382,12 @@ def distances(w: Watch, pair_min: float) -> str:
 
 def _summary(run: Run, outcome: str, wall_s: float) -> str:
     w = run.watch
-    switches = []
-    for ref in w.plans[-1:]:
-        prev = None
-        for wp in ref.waypoints:
-            if prev is not None and (wp.formation, wp.scale) != prev:
-                switches.append(f"{prev[0]} -> {wp.formation} x{wp.scale:.2f} at ({wp.leader[0]:.1f}, {wp.leader[1]:.1f})")
-            prev = (wp.formation, wp.scale)
+    changes = [switch_text(a, b, digits=1) for ref in w.plans[-1:] for a, b in switches(ref.waypoints)]
     lines = [
         f"run {run.run_id}: {outcome}",
         f"  simulated {w.t:.1f} s in {wall_s:.1f} s wall; {len(w.plans)} plan(s); collisions (world ground truth): {w.collisions}",
         distances(w, run.sc.model.pair_min),
-        "  formation switches in the last plan: " + ("; ".join(switches) if switches else "none"),
+        "  formation switches in the last plan: " + ("; ".join(changes) if changes else "none"),
         *([f"  restarted: {', '.join(run.restarted)}"] if run.restarted else []),
         *_failed_lines(run.failed_dir),
         f"  recording: {run.rrd}   logs: {run.log_dir}",

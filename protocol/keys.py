@@ -29,6 +29,8 @@ class Keys:
         p = f"formation/@v1/{fleet}"
         self.prefix = p
         self.obstacles_all = f"{p}/world/obstacles/*"
+        # what the world listens on: a key of more chunks (an id with '/') arrives too, to be refused and counted
+        self.obstacles_any = f"{p}/world/obstacles/**"
         self.obstacle_set = f"{p}/world/obstacle_set"
         self.state = f"{p}/world/state"
         self.events = f"{p}/world/events"

@@ -22,17 +22,30 @@ import rerun.blueprint as rrb
 from formation.control import min_pair_distance
 from formation.costs import g_formation
 from formation.geometry import World
+from formation.planning.summary import switch_text, switches
 from formation.scenario import Scenario
 from formation.shapes import rms_radius
 from protocol.bus import Bus
 from protocol.convert import predicted_offsets, reference_arrays, to_box
 from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState
-from world_sim.recording import VIEWER_PORT, open_recording, shape_color, viewer_listening, viewer_url
+from world_sim.recording import (
+    LEADER_COLOR,
+    VIEWER_PORT,
+    agent_color,
+    log_bounds,
+    log_obstacles,
+    open_recording,
+    shape_color,
+    viewer_listening,
+    viewer_url,
+)
 
 log = logging.getLogger("formation.recorder")
 TRAIL_S = 40.0  # simulated seconds of trail the viewer shows behind each robot
+FILE_FLUSH_S = 2.0  # wall seconds between the recording's flushes when it goes to a file only
 METRIC_PERIOD_S = 0.1  # simulated seconds between time-series samples
 PREDICTED_COLOR = (80, 200, 200)  # the planner's predicted followers
+OLD_PLAN_COLOR = (150, 150, 150)  # a plan the leader no longer follows
 LOST_COLOR = (110, 110, 110)  # robots outside the team (lost followers, stopped where they are)
 
 
@@ -56,12 +69,13 @@ def run_blueprint() -> rrb.Blueprint:
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="/metrics/formation", name="formational error g_f, worst slot error (m)"),
                 rrb.TimeSeriesView(origin="/metrics/leader", name="the waypoint the leader heads to"),
-                rrb.TimeSeriesView(origin="/metrics/safety", name="min pair distance / obstacle clearance (m)"),
+                rrb.TimeSeriesView(origin="/metrics/safety", name="min pair distance (centres) / obstacle clearance (surfaces) (m)"),
                 rrb.TimeSeriesView(origin="/metrics/speed", name="speeds (m/s)"),
                 rrb.TextLogView(origin="/log", name="events"),
             ),
             column_shares=[3, 2],
         ),
+        rrb.TimePanel(timeline="sim_time"),
         collapse_panels=True,
     )
 
@@ -72,7 +86,9 @@ VIEWER_WAIT_S = 3.0  # how long the recorder looks for the viewer it was told to
 class Recorder:
     def __init__(self, bus: Bus, sc: Scenario, path: Path, recording_id: str, viewer: bool = False, viewer_port: int = VIEWER_PORT) -> None:
         self.bus, self.sc, self.path = bus, sc, path
-        self.rec = open_recording(path, recording_id, run_blueprint())
+        # to a file only, few large chunks (a kill loses at most FILE_FLUSH_S); a live viewer keeps
+        # Rerun's default, for a picture that lags a fifth of a second, not two
+        self.rec = open_recording(path, recording_id, run_blueprint(), None if viewer else FILE_FLUSH_S)
         self.viewer = False
         if viewer:  # the file and a live viewer (started by `formation run --viewer`, or by hand)
             # Only to a viewer that is there: a gRPC sink without one blocks set_sinks for 5 s (the
@@ -99,10 +115,14 @@ class Recorder:
         self.events = 0
         self._goal_reached = False  # after the goal, processes that stop are the run's end, not a fault
         self._plan_ids: set[str] = set()  # the plans recorded
+        self._plan_base = ""  # the entity path of the plan recorded last
+        self._x: np.ndarray | None = None  # the robots at the last state
+        self._look: tuple[object, ...] = ()  # the robots' colours and labels as last logged
         self._obstacles_at: tuple[int, int] | None = None  # (epoch, revision) of the obstacle set recorded
         self.rec.set_time("sim_time", duration=0.0)
-        self._log_bounds()
+        log_bounds(self.rec, self.world)
         self._log_obstacles()
+        self._log_constants()
         self.rec.log("log", rr.TextLog(f"run of scenario {sc.name!r}: {sc.description}", level="INFO"))
         k = bus.keys
         bus.subscribe_latest(k.state, WorldState, lambda _k, m: self._guarded(self._on_state, m))
@@ -130,30 +150,24 @@ class Recorder:
     def _at(self, t: float) -> None:
         self.rec.set_time("sim_time", duration=max(t, self.t))
 
-    def _log_bounds(self) -> None:
-        (x0, y0), (x1, y1) = self.world.bounds
-        self.rec.log(
-            "world/bounds",
-            rr.LineStrips3D([[[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0], [x0, y0, 0]]], colors=[(90, 90, 90)], radii=0.03),
-            static=True,
-        )
-
     def _log_obstacles(self) -> None:
-        obs = self.world.obstacles
-        if not obs:
-            self.rec.log("world/obstacles", rr.Clear(recursive=False))
-            return
-        self.rec.log(
-            "world/obstacles",
-            rr.Boxes3D(
-                centers=[b.center for b in obs],
-                sizes=[b.size for b in obs],
-                rotation_axis_angles=[rr.RotationAxisAngle(axis=[0, 0, 1], radians=b.yaw) for b in obs],
-                colors=[(120, 120, 120)] * len(obs),
-                fill_mode="solid",
-                labels=[b.id for b in obs],
-            ),
-        )
+        first = {b.id: b for b in self.sc.world.obstacles}
+        log_obstacles(self.rec, self.world, added=frozenset(b.id for b in self.world.obstacles if first.get(b.id) != b))
+
+    def _log_constants(self) -> None:
+        """What does not change during a run, once (static): re-sent with every state it made up
+        half the recording. The robots' sizes, the trails' colours (one per agent), the series' names."""
+        n = self.sc.n
+        half = [v / 2 for v in self.sc.world.robot.size]
+        self.rec.log("world/robots", rr.Boxes3D.from_fields(half_sizes=[half] * n, fill_mode="solid"), static=True)
+        self.rec.log("world/trails", rr.LineStrips3D.from_fields(colors=[agent_color(i) for i in range(n)], radii=0.025), static=True)
+        series = {
+            "safety/min_pair_distance_m": ("least distance between two robots' centres", (31, 119, 180)),
+            "safety/pair_safety_distance_m": ("pair safety distance (the least allowed)", (214, 39, 40)),
+            "safety/min_obstacle_clearance_m": ("least robot-obstacle clearance (box surfaces; 0 = contact)", (44, 160, 44)),
+        }
+        for name, (label, color) in series.items():
+            self.rec.log(f"metrics/{name}", rr.SeriesLines(names=label, colors=[color]), static=True)
 
     def _on_obstacles(self, s: ObstacleSet) -> None:
         if self._obstacles_at is not None and (s.epoch, s.revision) <= self._obstacles_at:
@@ -174,20 +188,21 @@ class Recorder:
         for a in ws.agents:
             if a.id < n:
                 x[a.id], v[a.id] = a.p, a.vel
+        self._x = x
         z = self.sc.world.robot.size[2] / 2
-        half = [s / 2 for s in self.sc.world.robot.size]
         col = shape_color(self._formation) if self.tau is not None else (160, 160, 160)
         team = set(self.team)
-        self.rec.log(
-            "world/robots",
-            rr.Boxes3D(
-                centers=[[p[0], p[1], z] for p in x],
-                half_sizes=[half] * n,
-                colors=[(230, 60, 60)] + [col if i in team else LOST_COLOR for i in range(1, n)],
-                labels=["leader"] + [str(i) if i in team else f"{i} (not in the team)" for i in range(1, n)],
-                fill_mode="solid",
-            ),
-        )
+        look = (col, self.team)
+        if look != self._look:  # colours and labels only when they change (sizes are static)
+            self._look = look
+            self.rec.log(
+                "world/robots",
+                rr.Boxes3D.from_fields(
+                    colors=[LEADER_COLOR] + [col if i in team else LOST_COLOR for i in range(1, n)],
+                    labels=["leader"] + [str(i) if i in team else f"{i} (not in the team)" for i in range(1, n)],
+                ),
+            )
+        self.rec.log("world/robots", rr.Boxes3D.from_fields(centers=[[p[0], p[1], z] for p in x]))
         if ws.t - self._last_metric < METRIC_PERIOD_S:
             return
         self._last_metric = ws.t
@@ -195,10 +210,11 @@ class Recorder:
             # only the newest segment of each trail: re-logging whole trails made the recording and the
             # recorder's memory grow with the trail length at every sample
             segs = [[[a[0], a[1], 0.02], [b[0], b[1], 0.02]] for a, b in zip(self._last_sample, x, strict=True)]
-            self.rec.log("world/trails", rr.LineStrips3D(segs, colors=[(230, 60, 60)] + [(90, 90, 200)] * (n - 1), radii=0.025))
+            self.rec.log("world/trails", rr.LineStrips3D.from_fields(strips=segs))  # colours and radii: static
         self._last_sample = x
         if n > 1:
             self.rec.log("metrics/safety/min_pair_distance_m", rr.Scalars(min_pair_distance(x)))
+            self.rec.log("metrics/safety/pair_safety_distance_m", rr.Scalars(self.sc.model.pair_min))
         if self.world.n_obstacles:
             self.rec.log("metrics/safety/min_obstacle_clearance_m", rr.Scalars(float(self.world.clearance(x).min())))
         if self.tau is not None and len(self.tau) == len(self.team):
@@ -232,7 +248,16 @@ class Recorder:
         self._at(self.t)
         lead, offs = reference_arrays(ref)
         base = f"plans/{self.plans:03d}_{ref.plan_id}"
-        self.rec.log(f"{base}/leader_path", rr.LineStrips3D([[[p[0], p[1], 0.05] for p in lead]], colors=[(230, 60, 60)], radii=0.05))
+        replaced = ""
+        if self._plan_base:
+            # the plan before: its path greyed (kept, to see what changed), its slots and predictions
+            # cleared (scrubbing back in time still shows them)
+            replaced = f" (replaces {self._plan_base.split('_', 1)[1]})"
+            self.rec.log(f"{self._plan_base}/leader_path", rr.LineStrips3D.from_fields(colors=[OLD_PLAN_COLOR], radii=0.03))
+            for part in ("slots", "predicted_followers"):
+                self.rec.log(f"{self._plan_base}/{part}", rr.Clear(recursive=False))
+        self._plan_base = base
+        self.rec.log(f"{base}/leader_path", rr.LineStrips3D([[[p[0], p[1], 0.05] for p in lead]], colors=[LEADER_COLOR], radii=0.05))
         slots = (lead[:, None, :] + offs).reshape(-1, 2)
         colors = [shape_color(w.formation) for w in ref.waypoints for _ in range(offs.shape[1])]
         self.rec.log(f"{base}/slots", rr.Points3D([[p[0], p[1], 0.01] for p in slots], colors=colors, radii=0.04))
@@ -255,18 +280,16 @@ class Recorder:
         if ref.agents != self.team:
             self.rec.log("log", rr.TextLog(f"team is now {list(ref.agents)} (was {list(self.team)})", level="WARN"))
             self.team = ref.agents
-        prev = None
-        for i, w in enumerate(ref.waypoints):
-            key = (w.formation, round(w.scale, 4))
-            if prev is not None and key != prev:
-                where = f"({w.leader[0]:.2f}, {w.leader[1]:.2f}) (waypoint {i})"
-                msg = f"plan {ref.plan_id}: switch {prev[0]} x{prev[1]:.2f} -> {w.formation} x{w.scale:.2f} at {where}"
-                self.rec.log("log", rr.TextLog(msg, level="INFO"))
-            prev = key
         self.rec.log(
             "log",
-            rr.TextLog(f"new plan {ref.plan_id}: {len(ref.waypoints)} waypoints (obstacle revision {ref.obstacle_revision})", level="INFO"),
+            rr.TextLog(
+                f"new plan {ref.plan_id}{replaced}: {len(ref.waypoints)} waypoints (obstacle revision {ref.obstacle_revision})",
+                level="INFO",
+            ),
         )
+        for a, b in switches(ref.waypoints):
+            msg = f"plan {ref.plan_id} switches {switch_text(a, b)} (waypoint {b.first - 1})"
+            self.rec.log("log", rr.TextLog(msg, level="INFO"))
 
     def _on_asked_reference(self, ref: Reference) -> None:
         """A plan asked for: recorded only while it is the one the leader says it follows (an answer
@@ -279,6 +302,16 @@ class Recorder:
             i = min(st.waypoint, len(self.offsets) - 1)
             self.tau = self.offsets[i]
             self.tau_predicted = None if self.predicted is None else self.predicted[i, 1:]
+            if st.formation and self._formation and st.formation != self._formation:
+                # what the team did, beside what each plan said it would
+                self._at(st.t)
+                at = f" at ({self._x[0, 0]:.2f}, {self._x[0, 1]:.2f})" if self._x is not None else ""
+                self.rec.log(
+                    "log",
+                    rr.TextLog(
+                        f"team switches {self._formation} -> {st.formation}{at} (leader heading to waypoint {st.waypoint})", level="INFO"
+                    ),
+                )
             self._formation = st.formation
         key = (st.state, st.plan_id, st.waypoint)
         if self._status is None or key[1:] != self._status[1:]:

@@ -18,7 +18,7 @@ from formation.control import Model, min_pair_distance
 from formation.costs import g_formation
 from formation.geometry import World
 from formation.planning.common import PlanResult
-from formation.planning.summary import stretches
+from formation.planning.summary import stretches, switch_text, switches
 from formation.shapes import rms_radius
 
 APP_ID = "formation"
@@ -83,6 +83,15 @@ SHAPE_COLORS: dict[str, tuple[int, int, int]] = {
     "wedge": (230, 180, 0),  # not the red of the leader in the figures
 }
 _FALLBACK = [(127, 127, 127), (174, 199, 232), (255, 187, 120), (152, 223, 138)]
+LEADER_COLOR = (230, 60, 60)
+ADDED_COLOR = (150, 110, 80)  # obstacles dropped into a running system (the scenario's are grey)
+# one colour per follower, for the robots' trails (no red: that is the leader's)
+_AGENT_PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189), (140, 86, 75), (227, 119, 194), (23, 190, 207)]
+
+
+def agent_color(agent: int) -> tuple[int, int, int]:
+    """The leader's red for agent 0, a colour of a small palette (repeating) for each follower."""
+    return LEADER_COLOR if agent == 0 else _AGENT_PALETTE[(agent - 1) % len(_AGENT_PALETTE)]
 
 
 def shape_color(name: str) -> tuple[int, int, int]:
@@ -91,10 +100,15 @@ def shape_color(name: str) -> tuple[int, int, int]:
     return _FALLBACK[sum(map(ord, name)) % len(_FALLBACK)]
 
 
-def open_recording(path: Path, recording_id: str | None = None, blueprint: rrb.Blueprint | None = None) -> rr.RecordingStream:
-    """A recording stream saving to `path` (parent folders created)."""
+def open_recording(
+    path: Path, recording_id: str | None = None, blueprint: rrb.Blueprint | None = None, flush_s: float | None = None
+) -> rr.RecordingStream:
+    """A recording stream saving to `path` (parent folders created). flush_s: seconds between the
+    batcher's flushes (Rerun's default 0.2 s without): each flush writes a chunk per entity, and a
+    chunk's own overhead is most of a small chunk (a run's file was 3.6 MB at 0.2 s, 0.76 MB at 2 s)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+    config = None if flush_s is None else rr.ChunkBatcherConfig(flush_tick=flush_s)
+    rec = rr.RecordingStream(APP_ID, recording_id=recording_id, batcher_config=config)
     rec.save(path, default_blueprint=blueprint)
     return rec
 
@@ -110,31 +124,50 @@ def plan_blueprint(prefix: str = "plan") -> rrb.Blueprint:
             ),
             column_shares=[3, 2],
         ),
+        rrb.TimePanel(timeline="waypoint"),
         collapse_panels=True,
     )
 
 
 def log_world(rec: rr.RecordingStream, world: World, prefix: str = "world") -> None:
-    """Obstacles as 3-D boxes and the bounds as a rectangle (static)."""
+    """The bounds and the obstacles, static."""
+    log_bounds(rec, world, prefix)
+    log_obstacles(rec, world, prefix, static=True)
+
+
+def log_bounds(rec: rr.RecordingStream, world: World, prefix: str = "world") -> None:
+    """The bounds as a rectangle (static), in a z-up frame."""
+    rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     (x0, y0), (x1, y1) = world.bounds
     rec.log(
         f"{prefix}/bounds",
         rr.LineStrips3D([[[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0], [x0, y0, 0]]], colors=[(90, 90, 90)], radii=0.03),
         static=True,
     )
-    if world.obstacles:
-        rec.log(
-            f"{prefix}/obstacles",
-            rr.Boxes3D(
-                centers=[b.center for b in world.obstacles],
-                sizes=[b.size for b in world.obstacles],
-                rotation_axis_angles=[rr.RotationAxisAngle(axis=[0, 0, 1], radians=b.yaw) for b in world.obstacles],
-                colors=[(120, 120, 120)] * len(world.obstacles),
-                fill_mode="solid",
-                labels=[b.id for b in world.obstacles],
-            ),
-            static=True,
-        )
+
+
+def log_obstacles(
+    rec: rr.RecordingStream, world: World, prefix: str = "world", static: bool = False, added: frozenset[str] = frozenset()
+) -> None:
+    """The obstacles as 3-D boxes, labelled with their ids; those in `added` (dropped into a running
+    system) in a colour of their own. Not static: logged again on every change (cleared when none)."""
+    obs = world.obstacles
+    if not obs:
+        if not static:
+            rec.log(f"{prefix}/obstacles", rr.Clear(recursive=False))
+        return
+    rec.log(
+        f"{prefix}/obstacles",
+        rr.Boxes3D(
+            centers=[b.center for b in obs],
+            sizes=[b.size for b in obs],
+            rotation_axis_angles=[rr.RotationAxisAngle(axis=[0, 0, 1], radians=b.yaw) for b in obs],
+            colors=[ADDED_COLOR if b.id in added else (120, 120, 120) for b in obs],
+            fill_mode="solid",
+            labels=[b.id for b in obs],
+        ),
+        static=static,
+    )
 
 
 def log_plan(rec: rr.RecordingStream, result: PlanResult, model: Model, prefix: str = "plan", summary: str = "") -> None:
@@ -161,7 +194,8 @@ def log_plan(rec: rr.RecordingStream, result: PlanResult, model: Model, prefix: 
             static=True,
         )
     half = [s / 2 for s in model.world.robot.size]
-    prev = None
+    # logged at the switch point, the last waypoint in the old shape (as the summary has it)
+    switch_at = {b.first - 1: switch_text(a, b) for a, b in switches(wps)}
     for k, w in enumerate(wps):
         rec.set_time("waypoint", sequence=k)
         x = w.positions()
@@ -171,7 +205,7 @@ def log_plan(rec: rr.RecordingStream, result: PlanResult, model: Model, prefix: 
             rr.Boxes3D(
                 centers=[[p[0], p[1], z] for p in x],
                 half_sizes=[half] * len(x),
-                colors=[(230, 60, 60)] + [col] * (len(x) - 1),
+                colors=[LEADER_COLOR] + [col] * (len(x) - 1),
                 labels=["leader"] + [str(i) for i in range(1, len(x))],
                 fill_mode="solid",
             ),
@@ -184,13 +218,5 @@ def log_plan(rec: rr.RecordingStream, result: PlanResult, model: Model, prefix: 
         if len(x) > 1:
             rec.log(f"{prefix}/metrics/min_pair_distance_m", rr.Scalars(min_pair_distance(x)))
             rec.log(f"{prefix}/metrics/formational_error_g_f", rr.Scalars(g_formation(x, w.offsets, rms_radius(w.offsets))))
-        key = (w.formation, round(w.scale, 6))
-        if prev is not None and key != prev:
-            rec.log(
-                f"{prefix}/events",
-                rr.TextLog(
-                    f"switch {prev[0]} x{prev[1]:.2f} -> {w.formation} x{w.scale:.2f} at ({w.leader[0]:.2f}, {w.leader[1]:.2f})",
-                    level="INFO",
-                ),
-            )
-        prev = key
+        if k in switch_at:
+            rec.log(f"{prefix}/events", rr.TextLog(f"switch {switch_at[k]}", level="INFO"))

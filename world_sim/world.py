@@ -103,7 +103,7 @@ class WorldSim:
         self._rebuild()
         k = bus.keys
         bus.subscribe(k.cmd_all, VelocityCommand, self._on_cmd, inline=True)
-        bus.subscribe(k.obstacles_all, Obstacle, self._on_obstacle, on_delete=self._on_obstacle_delete)
+        bus.subscribe(k.obstacles_any, Obstacle, self._on_obstacle, on_delete=self._on_obstacle_delete)
         bus.queryable(k.obstacles_all, self._on_get_obstacles)
         bus.queryable(k.obstacle_set, self._on_get_set)
         bus.watch_alive(self._on_alive)
@@ -193,8 +193,13 @@ class WorldSim:
         if len(pending) > 1:
             log.info("applied %d obstacle changes together (revision %d)", len(pending), self.revision)
 
+    def _not_an_obstacle_key(self, key: str) -> None:
+        self.bus.drop(key, "not an obstacle's key: the id after world/obstacles/ is one key chunk (letters, digits, '_', '-' or '.')")
+
     def _on_obstacle(self, key: str, o: Obstacle) -> None:
         oid = self.bus.keys.parse_obstacle(key)
+        if oid is None:
+            return self._not_an_obstacle_key(key)
         if oid != o.id:
             return self.bus.drop(key, f"obstacle id {o.id!r} does not match its key (expected {oid!r})")
         try:
@@ -210,8 +215,10 @@ class WorldSim:
 
     def _on_obstacle_delete(self, key: str) -> None:
         oid = self.bus.keys.parse_obstacle(key)
+        if oid is None:
+            return self._not_an_obstacle_key(key)
         with self._lock:
-            if oid is None or oid not in self.obstacles:
+            if oid not in self.obstacles:
                 return self.bus.drop(key, f"no obstacle {oid!r} to remove")
             del self.obstacles[oid]
             self._changed("obstacle_removed", oid)
@@ -219,8 +226,13 @@ class WorldSim:
     def _on_get_obstacles(self, query: Any) -> None:
         with query, self._lock:
             self._apply_changes()  # what is served has been applied: saved, published, its events sent
+            asked = query.key_expr
             for o in self.obstacles.values():
-                query.reply(self.bus.keys.obstacle(o.id), encode(to_obstacle(o)))
+                key = self.bus.keys.obstacle(o.id)
+                # only the obstacles asked for (one id, or a pattern): Zenoh refuses a reply off the
+                # query's key, and the first refusal ended the answer (a get of one id found nothing)
+                if asked.intersects(self.bus.zenoh.KeyExpr(key)):
+                    query.reply(key, encode(to_obstacle(o)))
 
     def _on_get_set(self, query: Any) -> None:
         with query, self._lock:

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -24,7 +27,18 @@ class Stretch:
     length: float  # leader path length (m)
 
 
-def stretches(waypoints: tuple[Waypoint, ...] | list[Waypoint]) -> list[Stretch]:
+class Stop(Protocol):
+    """What a stretch is read from: a planned Waypoint, or a waypoint of a Reference on the wire."""
+
+    @property
+    def leader(self) -> tuple[float, ...]: ...
+    @property
+    def formation(self) -> str: ...
+    @property
+    def scale(self) -> float: ...
+
+
+def stretches(waypoints: Sequence[Stop]) -> list[Stretch]:
     out: list[Stretch] = []
     i = 0
     while i < len(waypoints):
@@ -36,9 +50,21 @@ def stretches(waypoints: tuple[Waypoint, ...] | list[Waypoint]) -> list[Stretch]
         k0 = i - 1 if i > 0 else i
         pts = np.array([w.leader for w in waypoints[k0 : j + 1]])
         length = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1))) if len(pts) > 1 else 0.0
-        out.append(Stretch(key[0], waypoints[i].scale, i, j, waypoints[k0].leader, waypoints[j].leader, length))
+        a, b = waypoints[k0].leader, waypoints[j].leader
+        out.append(Stretch(key[0], waypoints[i].scale, i, j, (float(a[0]), float(a[1])), (float(b[0]), float(b[1])), length))
         i = j + 1
     return out
+
+
+def switches(waypoints: Sequence[Stop]) -> list[tuple[Stretch, Stretch]]:
+    """The plan's formation switches as (stretch left, stretch entered); the switch point is the
+    entered stretch's start (the last waypoint in the old shape, where the new one is taken up)."""
+    return list(itertools.pairwise(stretches(waypoints)))
+
+
+def switch_text(a: Stretch, b: Stretch, digits: int = 2) -> str:
+    """'circle x1.00 -> rectangle x1.00 at (18.00, 20.00)': one wording for summaries and logs."""
+    return f"{a.formation} x{a.scale:.2f} -> {b.formation} x{b.scale:.2f} at ({b.start[0]:.{digits}f}, {b.start[1]:.{digits}f})"
 
 
 def path_length(waypoints: tuple[Waypoint, ...] | list[Waypoint]) -> float:

@@ -11,7 +11,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from protocol.codec import encode
+from protocol.codec import decode_as, encode
 from protocol.messages import Obstacle, ObstacleSet, VelocityCommand, WorldEvent, WorldState
 from tests.conftest import SCENARIOS, load
 from tests.integration.conftest import client
@@ -86,6 +86,10 @@ def test_obstacles_are_added_replaced_removed_and_served(router, fleet):
         assert s.revision == first.revision + 2
         served = {str(r.ok.key_expr) for r in c.session.get(c.keys.obstacles_all, timeout=5.0) if r.ok is not None}
         assert c.keys.obstacle("rock") in served and len(served) == 3
+        for oid in ("box-b", "rock"):  # one obstacle by its own key (before, only the first of the world's list answered)
+            one = [r.ok for r in c.session.get(c.keys.obstacle(oid), timeout=5.0) if r.ok is not None]
+            assert [str(r.key_expr) for r in one] == [c.keys.obstacle(oid)]
+            assert decode_as(one[0].payload.to_bytes(), Obstacle).id == oid
         c.delete(c.keys.obstacle("rock"))
         s = until(sets, lambda s: all(o.id != "rock" for o in s.obstacles))
         assert s.revision == first.revision + 3
@@ -126,6 +130,18 @@ def test_an_obstacle_put_again_unchanged_over_the_bus_is_no_change(router, fleet
         c.put(c.keys.obstacle("rock"), Obstacle("rock", (8.0, 8.5, 1.0), (1.0, 1.0, 2.0)), must_arrive=True)  # a change
         moved = until(sets, lambda s: any(o.id == "rock" and o.center[1] == 8.5 for o in s.obstacles))
         assert moved.revision == s.revision + 1 and w.sim.revision == s.revision + 1
+
+
+def test_an_obstacle_put_or_removed_on_a_key_of_more_chunks_is_dropped_and_counted(router, fleet):
+    # an id with '/' used to go unseen: the world listened on obstacles/* only
+    with Running(router, fleet) as w, client(router, fleet) as c:
+        states = collect(c, c.keys.state, WorldState)
+        until(states, lambda s: s.tick >= 2)
+        key = f"{c.keys.prefix}/world/obstacles/x/y"
+        c.session.put(key, encode(Obstacle("x/y", (8.0, 8.0, 1.0), (1.0, 1.0, 2.0))))
+        c.session.delete(key)
+        assert_dropped(w, states, 2)
+        assert w.bus.dropped[key] == 2 and all(o.id != "x/y" for o in w.sim.obstacles.values())
 
 
 def test_a_command_moves_its_robot_for_its_time_to_live_then_the_robot_stops(router, fleet):

@@ -43,6 +43,16 @@ def test_plan_prints_a_summary_and_writes_the_figure_and_the_recording(tmp_path)
         assert want in paths, sorted(paths)
     assert any(p.startswith("/plan/search_tree/") for p in paths)
     assert any(p.startswith("/plan/leader_path/") for p in paths)
+    # the recording's switch is the summary's, at the same point
+    said = next(line.split("switch      ", 1)[1] for line in out.splitlines() if line.startswith("switch      "))
+    events = [
+        t
+        for ch in rerun.chunk.RrdReader(rrd).store().stream().to_chunks()
+        if str(ch.entity_path) == "/plan/events"
+        for row in ch.to_record_batch().column("TextLog:text").to_pylist()
+        for t in row
+    ]
+    assert events == [f"switch {said}"]
 
 
 def test_no_path_says_so_and_exits_1(tmp_path):

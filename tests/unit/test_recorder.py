@@ -58,8 +58,8 @@ def _settle(rec: Recorder) -> None:
 def _column(rrd, entity: str, component: str) -> list:
     out = []
     for ch in rerun.chunk.RrdReader(rrd).store().stream().to_chunks():
-        if str(ch.entity_path) == entity:
-            rb = ch.to_record_batch()
+        rb = ch.to_record_batch()
+        if str(ch.entity_path) == entity and component in rb.schema.names:  # (a chunk of other components: none)
             out += [v for v in rb.column(component).to_pylist() if v is not None]
     return out
 
@@ -228,3 +228,55 @@ def test_processes_that_stop_after_the_goal_are_logged_as_the_runs_end_and_befor
         ("world agent_lost [2]: follower 2", "WARN"),
         ("world agent_lost [1]: follower 1 (after the goal was reached: its process stopped)", "INFO"),
     ]
+
+
+def _chunks(rrd, entity: str) -> list:
+    return [ch for ch in rerun.chunk.RrdReader(rrd).store().stream().to_chunks() if str(ch.entity_path) == entity]
+
+
+def _texts(rrd) -> list[str]:
+    return [t for row in _column(rrd, "/log", "TextLog:text") for t in (row if isinstance(row, list) else [row])]
+
+
+def test_what_does_not_change_during_a_run_is_recorded_once_not_with_every_state(tmp_path):
+    # the robots' sizes, fill mode, colours and labels went out with each of the 50 states a second
+    # (half the recording); the trails' colours with every sample
+    sc = load("single_file")
+    rrd = tmp_path / "r.rrd"
+    rec = Recorder(_NoBus(), sc, rrd, "rec-test")  # type: ignore[arg-type]
+    _states(rec, sc, 30)
+    rec.close()
+    assert len(_column(rrd, "/world/robots", "Boxes3D:centers")) == 30
+    assert len(_column(rrd, "/world/robots", "Boxes3D:half_sizes")) == 1  # static
+    assert len(_column(rrd, "/world/robots", "Boxes3D:colors")) == 1  # the team's look did not change
+    half = np.array(_column(rrd, "/world/robots", "Boxes3D:half_sizes")[0])
+    assert half.shape == (sc.n, 3) and np.allclose(half[0], np.asarray(sc.world.robot.size) / 2)
+    trails = _column(rrd, "/world/trails", "LineStrips3D:colors")
+    assert len(trails) == 1 and len(set(trails[0])) == sc.n  # static, one colour per agent
+    assert _column(rrd, "/world/trails", "LineStrips3D:strips")
+    safety = [float(np.ravel(v)[0]) for v in _column(rrd, "/metrics/safety/pair_safety_distance_m", "Scalars:scalars")]
+    assert safety and all(abs(v - sc.model.pair_min) < 1e-9 for v in safety)  # the threshold beside the distance
+    assert _column(rrd, "/metrics/safety/pair_safety_distance_m", "SeriesLines:names")
+
+
+def test_a_replaced_plan_is_greyed_and_the_teams_own_switches_are_logged(tmp_path):
+    sc = load("narrow_passage")
+    rrd = tmp_path / "r.rrd"
+    rec = Recorder(_NoBus(), sc, rrd, "rec-test")  # type: ignore[arg-type]
+    a, b = sc.library[0], sc.library[1]
+    ta, tb = (tuple(tuple(map(float, o)) for o in f.offsets) for f in (a, b))
+    wps = (RefWaypoint((0.0, 0.0), a.name, ta), RefWaypoint((1.0, 0.0), a.name, ta), RefWaypoint((1.5, 0.2), b.name, tb))
+    rec._on_reference(Reference("p-1", 0, tuple(range(sc.n)), wps))
+    rec._on_status(LeaderStatus(0.0, "executing", "p-1", 0, a.name))
+    _states(rec, sc, 3)
+    rec._on_status(LeaderStatus(0.3, "executing", "p-1", 2, b.name))
+    rec._on_reference(_plan(sc, "p-2"))
+    rec.close()
+    texts = _texts(rrd)
+    # the plan's switch at the last waypoint in the old shape (as the summary has it), not the next one
+    assert f"plan p-1 switches {a.name} x1.00 -> {b.name} x1.00 at (1.00, 0.00) (waypoint 1)" in texts
+    assert any(t.startswith(f"team switches {a.name} -> {b.name} at (1.20, 2.00)") for t in texts), texts
+    assert any(t.startswith("new plan p-2 (replaces p-1)") for t in texts)
+    colors = _column(rrd, "/plans/001_p-1/leader_path", "LineStrips3D:colors")
+    assert len(colors) == 2 and colors[-1] != colors[0]  # red while followed, then grey
+    assert len(_chunks(rrd, "/plans/001_p-1/slots")) >= 2  # logged, then cleared
