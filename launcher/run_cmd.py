@@ -365,11 +365,15 @@ def progress_line(w: Watch, expected: set[tuple[str, str]]) -> str:
     return msg
 
 
-def _failed_lines(folder: Path) -> list[str]:
+def _failed_lines(folder: Path, fleet: str) -> list[str]:
+    """The requests the planner kept: the leader's (ids '<fleet>-<incarnation>-<n>') and any other
+    client's, told apart (the planner answers anyone on the bus)."""
     kept = sorted(folder.glob("*.msgpack")) if folder.is_dir() else []
     if not kept:
         return []
-    return [f"  {len(kept)} plan request(s) failed, kept in {folder}; replay one: formation plan --request {kept[0]}"]
+    others = sum(not f.name.startswith(f"{fleet}-") for f in kept)
+    whose = f" ({len(kept) - others} the leader's, {others} another client's)" if others else ""
+    return [f"  {len(kept)} plan request(s) failed{whose}, kept in {folder}; replay one: formation plan --request {kept[0]}"]
 
 
 def distances(w: Watch, pair_min: float) -> str:
@@ -389,7 +393,7 @@ def _summary(run: Run, outcome: str, wall_s: float) -> str:
         distances(w, run.sc.model.pair_min),
         "  formation switches in the last plan: " + ("; ".join(changes) if changes else "none"),
         *([f"  restarted: {', '.join(run.restarted)}"] if run.restarted else []),
-        *_failed_lines(run.failed_dir),
+        *_failed_lines(run.failed_dir, run.fleet),
         f"  recording: {run.rrd}   logs: {run.log_dir}",
         f"  endpoint: {run.endpoint} (fleet {run.fleet!r})",
     ]

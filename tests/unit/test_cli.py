@@ -469,3 +469,15 @@ def test_run_refuses_an_endpoint_whose_port_another_program_listens_on_before_it
     assert code == 2
     assert f"--endpoint tcp/127.0.0.1:{port}: port {port} is in use" in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
+
+
+def test_the_run_summary_tells_the_leaders_failed_requests_from_another_clients(tmp_path):
+    from launcher.run_cmd import _failed_lines
+
+    assert _failed_lines(tmp_path / "none", "default") == []
+    for name in ("default-0a1b-1", "default-0a1b-2"):
+        (tmp_path / f"{name}.msgpack").write_bytes(b"")
+    assert "2 plan request(s) failed, kept in" in _failed_lines(tmp_path, "default")[0]
+    (tmp_path / "r1.msgpack").write_bytes(b"")  # a request an outside tool sent
+    line = _failed_lines(tmp_path, "default")[0]
+    assert "3 plan request(s) failed (2 the leader's, 1 another client's), kept in" in line
