@@ -11,6 +11,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.artist import Artist
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
@@ -45,7 +46,7 @@ TRACK_GAP_S = 1.0  # simulated seconds between the track's samples (every 0.25 s
 LABEL_BOX = {"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.75}
 
 
-def _finish(fig: Figure, ax: Axes, path: Path, title: str, goal: tuple[float, float], extra: list[Line2D]) -> None:
+def _finish(fig: Figure, ax: Axes, path: Path, title: str, goal: tuple[float, float], extra: list[Artist]) -> None:
     """Goal star, title, and one legend: the formations' path lines drawn with labels, then the
     markers' meanings (`extra`, plus goal and leader)."""
     ax.plot(*goal, marker="*", ms=14, color="gold", mec="k", zorder=8)
@@ -58,10 +59,13 @@ def _finish(fig: Figure, ax: Axes, path: Path, title: str, goal: tuple[float, fl
         Line2D([], [], ls="none", marker="s", ms=6, mfc=LEADER, mec="k", mew=0.5, label="leader (agent 0)"),
         Line2D([], [], ls="none", marker="*", ms=11, mfc="gold", mec="k", label="goal"),
     ]
-    ax.legend(handles=[*handles, *keys], loc="upper left", fontsize=7, framealpha=0.85)
+    # beside the world, not on it: inside, it hid obstacles of some scenarios
+    ax.legend(handles=[*handles, *keys], loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize=7, framealpha=0.85)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, format="png")  # exactly at path, whatever its suffix (without one, matplotlib would add ".png")
+    # exactly at path, whatever its suffix (without one, matplotlib would add ".png"); the bounding
+    # box takes in the legend beside the world
+    fig.savefig(path, format="png", bbox_inches="tight")
     plt.close(fig)
 
 
@@ -77,7 +81,7 @@ def plan_figure(result: PlanResult, problem: Problem, path: Path, title: str) ->
         ax.add_patch(Polygon(box.corners_xy(), closed=True, fc="0.55", ec="0.3", lw=0.8, zorder=2))
     tree_forms: list[str] = []
     for a, b, name in result.tree:
-        ax.plot([a[0], b[0]], [a[1], b[1]], color=(*_rgb(name), 0.18), lw=0.5, zorder=1)
+        ax.plot([a[0], b[0]], [a[1], b[1]], color=(*_rgb(name), 0.35), lw=0.6, zorder=1)
         if name not in tree_forms:
             tree_forms.append(name)
     wps = result.waypoints
@@ -94,7 +98,7 @@ def plan_figure(result: PlanResult, problem: Problem, path: Path, title: str) ->
         w = wps[k]
         draw_robots(w.positions(), np.asarray(w.leader) + w.offsets, w.formation)
 
-    extra = [Line2D([], [], ls="none", marker="o", ms=7, color="k", label="start")]
+    extra: list[Artist] = [Line2D([], [], ls="none", marker="o", ms=7, color="k", label="start")]
     if wps:
         segs = stretches(wps)
         for st in segs:
@@ -152,13 +156,15 @@ def run_figure(
     goal: tuple[float, float],
     added_at: dict[str, float] | None = None,
     removed: dict[str, tuple[Box, float | None]] | None = None,
+    collisions: list[tuple[float, tuple[int, ...]]] | None = None,
 ) -> None:
     """A live run drawn after the fact: obstacles (ones added during the run outlined in red and
     labelled with the simulated time they came; ones removed during it dashed, with the time they
     went), every plan's leader path (earlier ones dashed),
     the robots' tracks, and the team at the start, at every formation change (in the colour of the
     shape it still stands in, labelled with the one it switches to), in the middle of each
-    formation's stretch (in its colour) and at the end."""
+    formation's stretch (in its colour) and at the end; each collision (time, agents) marks the
+    robots involved where the track has them then."""
     fig, ax = _axes(world)
     first = {b.id: b for b in initial.obstacles}
     added_any = False
@@ -180,9 +186,10 @@ def run_figure(
                 zorder=9,
                 bbox=LABEL_BOX,
             )
-    extra = [Line2D([], [], ls="none", marker="s", ms=6, mfc="0.45", mec="0.25", label="team at start, change, mid-stretch, end")]
+    team_key = Line2D([], [], ls="none", marker="s", ms=6, mfc="0.45", mec="0.25", label="team at start, change, mid-stretch, end")
+    extra: list[Artist] = [team_key]
     for oid, (box, t) in sorted((removed or {}).items()):
-        ax.add_patch(Polygon(box.corners_xy(), closed=True, fill=False, ec="0.35", ls="--", lw=1.0, zorder=2))
+        ax.add_patch(Polygon(box.corners_xy(), closed=True, fill=False, ec="0.45", hatch="///", ls="--", lw=0.8, zorder=2))
         put = f", put t = {added_at[oid]:.0f} s" if added_at and oid in added_at else ""
         when = f" t = {t:.0f} s" if t is not None else ""
         top = box.corners_xy()[:, 1].max()
@@ -200,7 +207,7 @@ def run_figure(
             bbox=LABEL_BOX,
         )
     if removed:
-        extra.append(Line2D([], [], ls="--", color="0.35", lw=1.0, label="obstacle removed during the run"))
+        extra.append(Rectangle((0, 0), 1, 1, fill=False, ec="0.45", hatch="///", ls="--", lw=0.8, label="obstacle removed during the run"))
     for k, (lead, forms) in enumerate(plans):
         last = k == len(plans) - 1
         if not last:
@@ -227,7 +234,11 @@ def run_figure(
             ax.plot(seen[:, 0], seen[:, 1], color=color, lw=0.6, alpha=0.7, zorder=3)
             for k in np.flatnonzero(gap).tolist():  # ... and a dotted line spans it
                 ax.plot(xs[k : k + 2, i, 0], xs[k : k + 2, i, 1], color=color, lw=0.6, ls=":", alpha=0.6, zorder=3)
-        extra.append(Line2D([], [], color="0.25", lw=0.8, label="robot tracks"))
+        extra.append(Line2D([], [], color=LEADER, lw=0.8, label="leader's track"))
+        extra.append(Line2D([], [], color="0.25", lw=0.8, label="followers' tracks"))
+        for f in dict.fromkeys(f for _, _, f in track if f):  # the team's shapes, as drawn (the last plan's may not have them all)
+            if f not in {lab for _, forms in plans[-1:] for lab in forms}:
+                extra.append(Line2D([], [], ls="none", marker="s", ms=6, mfc=_rgb(f), mec="k", mew=0.5, label=f"team in {f}"))
         if gap.any():
             extra.append(Line2D([], [], color="0.25", lw=0.8, ls=":", label=f"no state for > {TRACK_GAP_S:.0f} s"))
         sx, sy = world.robot.size[:2]
@@ -256,6 +267,15 @@ def run_figure(
             if b - a >= 8 and track[a][2]:  # a stretch of at least 2 s: the shape held, in its middle
                 team((a + b) // 2, track[a][2])
         team(len(track) - 1, track[-1][2])
+        times = np.array([t for t, _, _ in track])
+        for t, agents in collisions or []:
+            k = min(int(np.searchsorted(times, t)), len(track) - 1)
+            hit = [track[k][1][a] for a in agents if 0 <= a < len(track[k][1])]
+            if hit:
+                pts = np.array(hit)
+                ax.scatter(pts[:, 0], pts[:, 1], marker="X", s=120, color=LEADER, ec="k", lw=0.8, zorder=10)
+        if collisions:
+            extra.append(Line2D([], [], ls="none", marker="X", ms=9, mfc=LEADER, mec="k", label="collision (world ground truth)"))
     if added_any:
         extra.append(Line2D([], [], color=LEADER, lw=2.0, label="obstacle added during the run"))
     _finish(fig, ax, path, title, goal, extra)

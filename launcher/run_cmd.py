@@ -465,7 +465,8 @@ def main(args: argparse.Namespace) -> int:
         now = {b.id for b in run._world.obstacles}
         ever = {**{b.id: b for b in sc.world.obstacles}, **run.watch.ever}
         gone = {oid: (b, removed_at.get(oid)) for oid, b in ever.items() if oid not in now}
-        run_figure(run._world, sc.world, plans, run.watch.track, Path(args.png), title, sc.goal, added_at, gone)
+        hits = [(e.t, e.agents) for e in run.watch.events if e.kind == "collision"]
+        run_figure(run._world, sc.world, plans, run.watch.track, Path(args.png), title, sc.goal, added_at, gone, hits)
         print(f"  figure: {args.png}")
     return code
 

@@ -414,6 +414,24 @@ def test_the_run_figure_draws_a_changing_team_in_the_shape_it_stands_in_and_says
     assert len(dashed) == 1 and np.allclose(dashed[0].get_xy()[:4], stone.corners_xy())
 
 
+def test_the_run_figure_marks_a_collision_where_the_robots_were_and_names_every_shape_the_team_took(tmp_path, monkeypatch):
+    import launcher.figure as figure
+    from formation.geometry import World
+
+    figs = []
+    monkeypatch.setattr(figure.plt, "close", figs.append)
+    world = World(((0.0, 0.0), (40.0, 10.0)), (), load("open_field").world.robot)
+    offs = np.array([[0.0, 0.0], [-1.0, 0.0]])
+    track = [(0.25 * k, np.array([1.0 + 0.25 * k, 5.0]) + offs, "wide" if k < 40 else "narrow") for k in range(80)]
+    plans = [(np.array([[1.0, 5.0], [30.0, 5.0]]), ["narrow", "narrow"])]  # the last plan knows one shape
+    figure.run_figure(world, world, plans, track, tmp_path / "run.png", "t", (30.0, 5.0), collisions=[(10.0, (1,))])
+    ax = figs[0].axes[0]
+    marks = [c.get_offsets() for c in ax.collections if len(c.get_offsets()) == 1]
+    assert any(np.allclose(m[0], track[40][1][1]) for m in marks)  # follower 1 where it was at t = 10 s
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert "collision (world ground truth)" in legend and "team in wide" in legend and "leader's track" in legend
+
+
 def test_the_run_figure_draws_a_time_without_states_dotted_not_as_a_track(tmp_path, monkeypatch):
     import launcher.figure as figure
     from formation.geometry import World
