@@ -248,3 +248,25 @@ def make(shape: str, n: int, spacing: float = 1.0, yaw: float = 0.0, name: str |
 def from_offsets(name: str, offsets: Array | list[list[float]]) -> Formation:
     """An explicit formation: offsets (N, 2) in agent order; made leader-relative."""
     return Formation(name, np.asarray(offsets, dtype=float))
+
+
+# one colour per library shape (RGB), shared by the figures and every process's recording
+SHAPE_COLORS: dict[str, tuple[int, int, int]] = {
+    "circle": (31, 119, 180),
+    "rectangle": (44, 160, 44),
+    "square": (148, 103, 189),
+    "grid": (140, 86, 75),
+    "star": (227, 119, 194),
+    "hexagon": (188, 189, 34),
+    "line": (23, 190, 207),
+    "column": (255, 127, 14),
+    "wedge": (230, 180, 0),  # not the red of the leader in the figures
+}
+_FALLBACK = [(127, 127, 127), (174, 199, 232), (255, 187, 120), (152, 223, 138)]
+
+
+def shape_color(name: str) -> tuple[int, int, int]:
+    """A library shape's colour; any other name one of a few others, the same for the same name."""
+    if name in SHAPE_COLORS:
+        return SHAPE_COLORS[name]
+    return _FALLBACK[sum(map(ord, name)) % len(_FALLBACK)]

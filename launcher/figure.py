@@ -20,7 +20,7 @@ from matplotlib.patches import Polygon, Rectangle
 from formation.geometry import Box, World
 from formation.planning.common import PlanResult, Problem, initial_state
 from formation.planning.summary import stretches
-from world_sim.recording import shape_color
+from formation.shapes import shape_color
 
 
 def _rgb(name: str) -> tuple[float, float, float]:

@@ -24,7 +24,7 @@ from formation.costs import g_formation
 from formation.geometry import World
 from formation.planning.summary import switch_text, switches
 from formation.scenario import Scenario
-from formation.shapes import rms_radius
+from formation.shapes import rms_radius, shape_color
 from protocol.bus import Bus
 from protocol.convert import predicted_offsets, reference_arrays, to_box
 from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState
@@ -35,7 +35,6 @@ from world_sim.recording import (
     log_bounds,
     log_obstacles,
     open_recording,
-    shape_color,
     viewer_listening,
     viewer_url,
 )

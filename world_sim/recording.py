@@ -18,8 +18,8 @@ from formation.control import Model, min_pair_distance
 from formation.costs import g_formation
 from formation.geometry import World
 from formation.planning.common import PlanResult
-from formation.planning.summary import stretches, switch_text, switches
-from formation.shapes import rms_radius
+from formation.planning.summary import stretches, switch_text, switches, tree_by_formation
+from formation.shapes import rms_radius, shape_color
 
 APP_ID = "formation"
 VIEWER_PORT = 9876  # where a Rerun viewer (`rerun`, rr.spawn) listens for gRPC by default
@@ -70,19 +70,6 @@ def spawn_viewer(port: int = VIEWER_PORT) -> str | None:
     return f"it did not listen on 127.0.0.1:{port} within {VIEWER_START_S:g} s"
 
 
-# one colour per library shape (RGB), shared by the PNG figure
-SHAPE_COLORS: dict[str, tuple[int, int, int]] = {
-    "circle": (31, 119, 180),
-    "rectangle": (44, 160, 44),
-    "square": (148, 103, 189),
-    "grid": (140, 86, 75),
-    "star": (227, 119, 194),
-    "hexagon": (188, 189, 34),
-    "line": (23, 190, 207),
-    "column": (255, 127, 14),
-    "wedge": (230, 180, 0),  # not the red of the leader in the figures
-}
-_FALLBACK = [(127, 127, 127), (174, 199, 232), (255, 187, 120), (152, 223, 138)]
 LEADER_COLOR = (230, 60, 60)
 ADDED_COLOR = (150, 110, 80)  # obstacles dropped into a running system (the scenario's are grey)
 # one colour per follower, for the robots' trails (no red: that is the leader's)
@@ -92,12 +79,6 @@ _AGENT_PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189)
 def agent_color(agent: int) -> tuple[int, int, int]:
     """The leader's red for agent 0, a colour of a small palette (repeating) for each follower."""
     return LEADER_COLOR if agent == 0 else _AGENT_PALETTE[(agent - 1) % len(_AGENT_PALETTE)]
-
-
-def shape_color(name: str) -> tuple[int, int, int]:
-    if name in SHAPE_COLORS:
-        return SHAPE_COLORS[name]
-    return _FALLBACK[sum(map(ord, name)) % len(_FALLBACK)]
 
 
 def open_recording(
@@ -174,13 +155,8 @@ def log_plan(rec: rr.RecordingStream, result: PlanResult, model: Model, prefix: 
     """The leader path, the formation at every waypoint (timeline `waypoint`), switch events,
     margins as time series, and the search tree / expanded states (static)."""
     z = model.world.robot.size[2] / 2
-    if result.tree:
-        by_shape: dict[str, list[list[list[float]]]] = {}
-        for a, b, name in result.tree:
-            by_shape.setdefault(name, []).append([[a[0], a[1], 0.02], [b[0], b[1], 0.02]])
-        for name, strips in by_shape.items():
-            c = shape_color(name)
-            rec.log(f"{prefix}/search_tree/{name}", rr.LineStrips3D(strips, colors=[(*c, 90)], radii=0.015), static=True)
+    for name, strips in tree_by_formation(result.tree).items():
+        rec.log(f"{prefix}/search_tree/{name}", rr.LineStrips3D(strips, colors=[(*shape_color(name), 90)], radii=0.015), static=True)
     if summary:
         rec.log(f"{prefix}/summary", rr.TextDocument(summary, media_type="text/markdown"), static=True)
     wps = result.waypoints

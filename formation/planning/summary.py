@@ -94,3 +94,14 @@ def margins(waypoints: tuple[Waypoint, ...] | list[Waypoint], model: Model) -> M
         best_pair = min(best_pair, min_pair_distance(x))
         worst_e = max(worst_e, formational_error(x, w.offsets))
     return Margins(best_c, best_agent, best_pair, worst_e)
+
+
+def tree_by_formation(
+    tree: tuple[tuple[tuple[float, float], tuple[float, float], str], ...], z: float = 0.02
+) -> dict[str, list[list[list[float]]]]:
+    """A plan's search tree (edges, each with the formation at its end) as 3-D line segments at
+    height z, grouped by formation: one entity per shape in a recording."""
+    out: dict[str, list[list[list[float]]]] = {}
+    for a, b, name in tree:
+        out.setdefault(name, []).append([[a[0], a[1], z], [b[0], b[1], z]])
+    return out

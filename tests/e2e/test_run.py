@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from formation.control import min_pair_distance
 from formation.geometry import Box, World
 from formation.mission import plan_conflict
+from formation.planning.summary import switches
 from protocol.convert import reference_arrays
 from protocol.messages import Obstacle
 from tests.conftest import load
@@ -14,9 +17,7 @@ from tests.e2e.harness import ROOT, Observer, RunProcess
 
 
 def _switches(ref):
-    return [
-        (a.formation, b.formation, b.leader) for a, b in zip(ref.waypoints, ref.waypoints[1:], strict=False) if a.formation != b.formation
-    ]
+    return [(a.formation, b.formation, b.start) for a, b in switches(ref.waypoints)]
 
 
 @pytest.mark.timeout(300)
@@ -30,7 +31,7 @@ def test_narrow_passage_end_to_end(tmp_path):
         assert code == 0, out[-3000:]
         assert "goal reached with no collision" in out
         # the launcher saw the switch in the references it received, and so did we when we were in time
-        assert "circle -> rectangle" in out
+        assert re.search(r"circle x1\.00 -> rectangle x1\.00 at \((1[5-9]|20)\.\d, ", out), out
         if obs.seen.references:
             sw = _switches(obs.seen.references[-1])
             assert sw and all(15.0 <= p[0] <= 20.0 for _, _, p in sw)
