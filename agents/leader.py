@@ -541,7 +541,7 @@ class Leader:
             self.opts.algorithm,
             self._time_limit(),
         )
-        return live_request(req, self.opts.refine_s)
+        return dataclasses.replace(live_request(req, self.opts.refine_s), t=self.view.t)
 
     def _time_limit(self) -> float:
         return self.sc.planner.time_limit_s * self._time_factor

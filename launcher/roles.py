@@ -18,6 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from formation.scenario import Scenario, ScenarioError
+from launcher.tool import check_writable
 from protocol.bus import Bus, BusError, setup_logging
 from protocol.config import add_bus_arguments, bus_options
 from protocol.exits import EXIT_BAD_INPUT, EXIT_FAIL, EXIT_OK
@@ -115,6 +116,15 @@ def add_role_parsers(sub: argparse._SubParsersAction) -> None:
                 help="write each request answered without a plan here, to replay with `formation plan --request FILE` "
                 "(at most 50) [FORMATION_KEEP_FAILED]",
             )
+            p.add_argument(
+                "--rrd",
+                default=_env("FORMATION_PLANNER_RRD"),
+                metavar="FILE",
+                help="record each search's tree here, into the run's recording (needs --run-id) [FORMATION_PLANNER_RRD]",
+            )
+            p.add_argument(
+                "--run-id", default=_env("FORMATION_RUN_ID"), help="the run's Rerun recording id (the recorder's) [FORMATION_RUN_ID]"
+            )
         if role == "leader":
             p.add_argument(
                 "--algorithm", choices=["astar", "rrtstar"], default=_env("FORMATION_ALGORITHM"), help="planner (default: the scenario's)"
@@ -195,6 +205,10 @@ def run_role(args: argparse.Namespace) -> int:
             raise ValueError(f"--id must be in 1..{sc.n - 1} for scenario {sc.name!r} (N = {sc.n}), got {ident}")
         if role == "planner" and args.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {args.workers}")
+        if role == "planner" and args.rrd:
+            if not args.run_id:
+                raise ValueError("--rrd needs --run-id: the recording id of the run (the recorder's --run-id) for the searches to join")
+            check_writable(args.rrd, "--rrd")
     except (ScenarioError, ValueError) as e:
         print(f"formation {role}: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -251,7 +265,12 @@ def _role_main(args: argparse.Namespace, role: str, ident: int, bus: Bus, sc: Sc
         from planner_service import service
 
         keep = Path(args.keep_failed) if args.keep_failed else None
-        return lambda: service.run(bus, args.workers, keep)
+        recording = None
+        if args.rrd:
+            from planner_service.recording import PlanRecording
+
+            recording = PlanRecording(Path(args.rrd), args.run_id)
+        return lambda: service.run(bus, args.workers, keep, recording)
     assert sc is not None
     if role == "world":
         from world_sim import world

@@ -206,8 +206,10 @@ class Run:
         self.log_dir = out / self.run_id / "logs"
         self.state_file = out / self.run_id / "world-state.msgpack"  # only for restarts during the run
         self.failed_dir = out / self.run_id / "failed-requests"  # the planner keeps what it could not plan
+        self.planner_rrd = out / self.run_id / "planner.rrd"  # the planner's searches, merged into the run's recording at the end
         self.children: list[Child] = []
         self.restarted: list[str] = []
+        self.notes: list[str] = []  # lines for the summary
         # the world starts afresh from the scenario's start, before this launcher sees its first state
         self.watch = Watch(track=[(0.0, sc.start_positions(), sc.start_formation)])
         self.fleet = args.fleet
@@ -241,13 +243,25 @@ class Run:
         # a world started again (--restart) resumes from its snapshot; each run has its own
         world = [*sc, "--speed", str(a.speed), "--state", str(self.state_file)] + (["--lockstep"] if a.lockstep else [])
         self.spawn("world", "world", *world)
-        self.spawn("planner", "planner", "--keep-failed", str(self.failed_dir))
+        self.spawn("planner", "planner", "--keep-failed", str(self.failed_dir), "--rrd", str(self.planner_rrd), "--run-id", self.run_id)
         self.spawn("recorder", "recorder", *sc, "--rrd", str(self.rrd), "--run-id", self.run_id, *(["--viewer"] if self.viewer else []))
         for k in range(1, self.sc.n):
             self.spawn(f"follower-{k}", "follower", *sc, "--id", str(k))
         leader = [*sc, "--replan-period", str(a.replan_period), "--refine", str(a.refine)]
         leader += ["--algorithm", a.algorithm] if a.algorithm else []
         self.spawn("leader", "leader", *leader)
+
+    def merge_recordings(self) -> None:
+        """The planner's searches into the run's recording (one file to open); when that cannot be
+        done, both files stay and the summary says how to open them together."""
+        if not (self.planner_rrd.exists() and self.rrd.exists()):
+            return
+        from world_sim.recording import merge_into  # (imports rerun)
+
+        why = merge_into(self.rrd, self.planner_rrd)
+        if why is not None:
+            both = f"rerun {self.rrd} {self.planner_rrd}"
+            self.notes.append(f"  the planner's searches stay in {self.planner_rrd} ({why}): open both, {both}")
 
     def expected(self) -> set[tuple[str, str]]:
         exp = {("world", "0"), ("planner", "0"), ("recorder", "0"), ("leader", "0")}
@@ -394,6 +408,7 @@ def _summary(run: Run, outcome: str, wall_s: float) -> str:
         "  formation switches in the last plan: " + ("; ".join(changes) if changes else "none"),
         *([f"  restarted: {', '.join(run.restarted)}"] if run.restarted else []),
         *_failed_lines(run.failed_dir, run.fleet),
+        *run.notes,
         f"  recording: {run.rrd}   logs: {run.log_dir}",
         f"  endpoint: {run.endpoint} (fleet {run.fleet!r})",
     ]
@@ -449,6 +464,7 @@ def main(args: argparse.Namespace) -> int:
         run.teardown()
         for s, h in old.items():
             signal.signal(s, h)
+    run.merge_recordings()
     if caught:
         outcome, code = f"interrupted ({signal.Signals(caught[0]).name})", EXIT_SIGNAL_BASE + caught[0]
     print(_summary(run, outcome, time.monotonic() - t0))

@@ -15,25 +15,37 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from formation.planning import Deadline, astar, rrtstar
+from formation.planning import Deadline, PlanResult, astar, rrtstar
 from formation.planning.astar import AStarOptions
 from protocol.bus import Bus
 from protocol.codec import decode_as, encode, peek_id
 from protocol.convert import RequestError, problem_from_request, reply_from_result
 from protocol.messages import DecodeError, PlanError, PlanReply, PlanRequest
 
+if TYPE_CHECKING:
+    from planner_service.recording import PlanRecording
+
 log = logging.getLogger("formation.planner")
 KEEP_AT_MOST = 50  # failed requests kept per process (a leader retrying for hours must not fill the disk)
 
 
 class PlannerService:
-    def __init__(self, bus: Bus, workers: int = 2, max_in_flight: int = 16, keep_failed: Path | None = None) -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        workers: int = 2,
+        max_in_flight: int = 16,
+        keep_failed: Path | None = None,
+        recording: PlanRecording | None = None,
+    ) -> None:
         """keep_failed: a folder where each request the planner could not answer with a plan is
-        written (msgpack, as received), for `formation plan --request FILE` to replay offline."""
+        written (msgpack, as received), for `formation plan --request FILE` to replay offline.
+        recording: where each search's tree goes (planner_service.recording)."""
         self.bus = bus
         self.keep_failed = keep_failed
+        self.recording = recording
         self.kept = 0
         self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="plan")
         self.max_in_flight = max_in_flight
@@ -112,30 +124,46 @@ class PlannerService:
         return f"; replay it: formation plan --request {path}"
 
     def plan(self, req: PlanRequest) -> PlanReply | PlanError:
-        return answer(req, self.bus.stop.is_set)
+        out = solve(req, self.bus.stop.is_set)
+        if isinstance(out, PlanError):
+            return out
+        if self.recording is not None:
+            try:
+                self.recording.log(req, out)
+            except Exception:  # the recording is for watching: it never costs a caller its answer
+                log.exception("%s: could not record the search", req.request_id)
+        return reply_from_result(req.request_id, out)
 
     def close(self) -> None:
         self.bus.stop.set()
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 
-def answer(req: PlanRequest, cancel: Callable[[], bool] | None = None) -> PlanReply | PlanError:
-    """Plan one decoded request: a PlanReply, or a PlanError with the code and a reason."""
+def solve(req: PlanRequest, cancel: Callable[[], bool] | None = None) -> PlanResult | PlanError:
+    """Plan one decoded request: the planner's result (whatever its status), or a PlanError for a
+    request that does not make a problem."""
     try:
         problem, opts = problem_from_request(req)
     except RequestError as e:
         return PlanError(req.request_id, e.code, str(e))
     deadline = Deadline(req.time_limit_s, time.monotonic, cancel=cancel)
-    result = astar.plan(problem, opts, deadline) if isinstance(opts, AStarOptions) else rrtstar.plan(problem, opts, deadline)
-    return reply_from_result(req.request_id, result)
+    return astar.plan(problem, opts, deadline) if isinstance(opts, AStarOptions) else rrtstar.plan(problem, opts, deadline)
 
 
-def run(bus: Bus, workers: int = 2, keep_failed: Path | None = None) -> int:
-    svc = PlannerService(bus, workers, keep_failed=keep_failed)
+def answer(req: PlanRequest, cancel: Callable[[], bool] | None = None) -> PlanReply | PlanError:
+    """Plan one decoded request: a PlanReply, or a PlanError with the code and a reason."""
+    out = solve(req, cancel)
+    return out if isinstance(out, PlanError) else reply_from_result(req.request_id, out)
+
+
+def run(bus: Bus, workers: int = 2, keep_failed: Path | None = None, recording: PlanRecording | None = None) -> int:
+    svc = PlannerService(bus, workers, keep_failed=keep_failed, recording=recording)
     bus.mark_ready()
     log.info("planner serving %s with %d workers", bus.keys.plan, workers)
     try:
         bus.stop.wait()
     finally:
         svc.close()
+        if recording is not None:
+            recording.close()
     return 0

@@ -10,6 +10,7 @@ import re
 
 VERSION = 1
 DEFAULT_FLEET = "default"
+RECORDING_APP = "formation"  # the Rerun application id of a run's recording: every process adding to it uses it
 ROLES = ("world", "planner", "leader", "follower", "recorder")
 _CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
 

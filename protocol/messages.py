@@ -507,6 +507,7 @@ class PlanRequest(Message):
     control: dict[str, float] = field(default_factory=dict)  # added: the followers' controller gains
     goal_tolerance: float | None = None  # added; default: resolution
     planner_options: dict[str, float] = field(default_factory=dict)  # added: AStarOptions / RRTStarOptions fields
+    t: float | None = None  # added: the requester's simulated time (s), where a planner's recording puts the search
 
     def to_wire(self) -> dict[str, Any]:
         d: dict[str, Any] = {
@@ -536,6 +537,8 @@ class PlanRequest(Message):
             d["goal_formation"] = self.goal_formation
         if self.goal_tolerance is not None:
             d["goal_tolerance"] = self.goal_tolerance
+        if self.t is not None:
+            d["t"] = self.t
         return d
 
     @classmethod
@@ -587,6 +590,7 @@ class PlanRequest(Message):
                 for k, v in _map(d.get("planner_options", {}), "planner_options").items()
                 if isinstance(k, str) and len(k) <= 64
             },
+            t=None if d.get("t") is None else _num(d["t"], "t", 0.0, 1e9),
         )
 
 

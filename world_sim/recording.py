@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import socket
+import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -20,8 +21,8 @@ from formation.geometry import World
 from formation.planning.common import PlanResult
 from formation.planning.summary import stretches, switch_text, switches, tree_by_formation
 from formation.shapes import rms_radius, shape_color
+from protocol.keys import RECORDING_APP
 
-APP_ID = "formation"
 VIEWER_PORT = 9876  # where a Rerun viewer (`rerun`, rr.spawn) listens for gRPC by default
 
 
@@ -53,16 +54,44 @@ def no_display() -> str | None:
 VIEWER_START_S = 8.0  # for a spawned Rerun viewer to listen
 
 
+MERGE_TIMEOUT_S = 120.0  # for `rerun rrd merge` of a run's recordings
+
+
+def rerun_cli() -> str:
+    """The Rerun executable next to this interpreter (the venv's), even when the venv is not on PATH."""
+    here = Path(sys.executable).with_name("rerun")
+    return str(here) if here.exists() else "rerun"
+
+
+def merge_into(into: Path, part: Path) -> str | None:
+    """Merge recording `part` into `into` (`rerun rrd merge`, the result replacing `into` at once)
+    and delete `part`; None when done, else why not (both files are then left as they were)."""
+    tmp = into.with_name(into.name + ".merging")
+    try:
+        done = subprocess.run(
+            [rerun_cli(), "rrd", "merge", str(into), str(part), "-o", str(tmp)], capture_output=True, text=True, timeout=MERGE_TIMEOUT_S
+        )
+    except (OSError, subprocess.TimeoutExpired) as e:
+        tmp.unlink(missing_ok=True)
+        return f"rerun rrd merge did not run: {e}"
+    if done.returncode != 0 or not tmp.exists():
+        tmp.unlink(missing_ok=True)
+        last = (done.stderr.strip().splitlines() or ["no output"])[-1]
+        return f"rerun rrd merge failed (exit {done.returncode}): {last}"
+    os.replace(tmp, into)
+    part.unlink(missing_ok=True)
+    return None
+
+
 def spawn_viewer(port: int = VIEWER_PORT) -> str | None:
     """Start a Rerun viewer listening on 127.0.0.1:port; None once it listens, else why not."""
     why = no_display()
     if why is not None:
         return why
-    # the viewer next to this interpreter (the venv's), even when the venv is not on PATH
-    here = Path(sys.executable).with_name("rerun")
+    exe = rerun_cli()
     try:
         # spawn() needs an enabled recording to act on (without one it does nothing); it waits for the port
-        rr.spawn(port=port, connect=False, recording=rr.RecordingStream(APP_ID), executable_path=str(here) if here.exists() else None)
+        rr.spawn(port=port, connect=False, recording=rr.RecordingStream(RECORDING_APP), executable_path=exe if exe != "rerun" else None)
     except Exception as e:
         return f"it did not start: {e}"
     if viewer_listening(port, VIEWER_START_S):
@@ -89,7 +118,7 @@ def open_recording(
     chunk's own overhead is most of a small chunk (a run's file was 3.6 MB at 0.2 s, 0.76 MB at 2 s)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     config = None if flush_s is None else rr.ChunkBatcherConfig(flush_tick=flush_s)
-    rec = rr.RecordingStream(APP_ID, recording_id=recording_id, batcher_config=config)
+    rec = rr.RecordingStream(RECORDING_APP, recording_id=recording_id, batcher_config=config)
     rec.save(path, default_blueprint=blueprint)
     return rec
 

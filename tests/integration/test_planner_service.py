@@ -157,3 +157,37 @@ def test_a_request_answered_without_a_plan_is_kept_for_replay(router, fleet, tmp
     finally:
         svc.close()
         bus.close()
+
+
+def test_a_recording_planner_puts_each_search_in_the_runs_recording_at_the_requests_time(router, fleet, tmp_path):
+    import dataclasses
+
+    import rerun
+
+    from planner_service.recording import PlanRecording
+
+    bus = client(router, fleet, "planner")
+    rrd = tmp_path / "planner.rrd"
+    svc = PlannerService(bus, workers=1, recording=PlanRecording(rrd, "run-1"))
+    try:
+        with client(router, fleet) as c:
+            first = ask(c, encode(dataclasses.replace(request_for("narrow_passage", "r-1"), t=2.5)))
+            second = ask(c, encode(request_for("no_path", "r-2")))  # no time given: on the request timeline only
+        assert isinstance(first, PlanReply) and isinstance(second, PlanError) and second.code == "no_path"
+    finally:
+        svc.close()
+        svc.recording.close()  # type: ignore[union-attr]
+        bus.close()
+    store = rerun.chunk.RrdReader(rrd).store()
+    logs, trees = [], set()
+    for ch in store.stream().to_chunks():
+        rb = ch.to_record_batch()
+        if str(ch.entity_path) == "/planner/log":
+            at = rb.column("sim_time").to_pylist() if "sim_time" in rb.schema.names else [None] * rb.num_rows
+            logs += [(row[0], t) for row, t in zip(rb.column("TextLog:text").to_pylist(), at, strict=True)]
+        elif str(ch.entity_path).startswith("/planner/search_tree/") and "LineStrips3D:strips" in rb.schema.names:
+            trees.add(str(ch.entity_path).rsplit("/", 1)[1])
+    logs.sort(key=lambda e: e[0])
+    assert logs[0][0].startswith("r-1: ok (astar,") and logs[0][1].total_seconds() == 2.5
+    assert logs[1][0].startswith("r-2: no_path (astar,") and logs[1][1] is None
+    assert {"circle", "rectangle"} <= trees  # the narrow passage's search, by formation

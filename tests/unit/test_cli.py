@@ -499,3 +499,36 @@ def test_the_run_summary_tells_the_leaders_failed_requests_from_another_clients(
     (tmp_path / "r1.msgpack").write_bytes(b"")  # a request an outside tool sent
     line = _failed_lines(tmp_path, "default")[0]
     assert "3 plan request(s) failed (2 the leader's, 1 another client's), kept in" in line
+
+
+def test_a_planner_recording_without_the_runs_recording_id_is_refused(capsys, monkeypatch, tmp_path):
+    from launcher.cli import main
+
+    monkeypatch.delenv("FORMATION_RUN_ID", raising=False)
+    assert main(["planner", "--rrd", str(tmp_path / "p.rrd")]) == 2
+    assert "--rrd needs --run-id" in capsys.readouterr().err
+
+
+def test_recordings_are_merged_into_one_file_or_both_are_left_with_the_reason(tmp_path):
+    import rerun
+
+    from world_sim.recording import merge_into
+
+    def recording(path, entity):
+        rec = rerun.RecordingStream("formation", recording_id="run-1")
+        rec.save(path)
+        rec.log(entity, rerun.TextLog("hello"))
+        rec.flush(timeout_sec=5.0)
+        rec.disconnect()
+
+    run, part = tmp_path / "run.rrd", tmp_path / "planner.rrd"
+    recording(run, "log")
+    recording(part, "planner/log")
+    assert merge_into(run, part) is None and not part.exists()
+    paths = {str(p) for p in rerun.chunk.RrdReader(run).store().schema().entity_paths()}
+    assert {"/log", "/planner/log"} <= paths
+    part.write_bytes(b"not a recording")
+    before = run.read_bytes()
+    why = merge_into(run, part)
+    assert why is not None and why.startswith("rerun rrd merge failed") and run.read_bytes() == before and part.exists()
+    assert not (tmp_path / "run.rrd.merging").exists()

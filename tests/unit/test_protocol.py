@@ -99,6 +99,21 @@ def test_a_plan_request_round_trips_and_becomes_the_same_problem():
     assert opts.resolution == sc.planner.astar.resolution  # type: ignore[union-attr]
 
 
+def test_a_plan_requests_time_travels_when_given_and_is_refused_when_not_a_time():
+    import dataclasses
+
+    sc = load("open_field")
+    req = plan_request(sc, "r-8", (), sc.start, None)
+    assert "t" not in msgpack.unpackb(encode(req)) and decode_as(encode(req), PlanRequest).t is None  # optional
+    timed = dataclasses.replace(req, t=12.5)
+    assert decode_as(encode(timed), PlanRequest).t == 12.5
+    for bad, says in ((-1.0, "out of range"), (math.nan, "finite"), ("soon", "number")):
+        raw = msgpack.unpackb(encode(timed))
+        raw["t"] = bad
+        with pytest.raises(DecodeError, match=f"t: .*{says}"):
+            decode_as(msgpack.packb(raw), PlanRequest)
+
+
 def test_a_leader_left_alone_is_planned_for_its_request_has_no_followers():
     """The leader of a team whose followers are all lost sends `followers: []`; msgpack gives that
     back as a list of no pairs, which the planner refused ("must be 0 pairs, got shape (0,)")."""
