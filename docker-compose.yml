@@ -96,10 +96,11 @@ services:
       # every request answered without a plan is kept here (at most 50 per planner process), to
       # replay on the host with `formation plan --request runs/failed-requests/<file>`; empty: none
       FORMATION_KEEP_FAILED: ${FORMATION_KEEP_FAILED-/app/runs/failed-requests}
-      # each search's tree into the run's recording: set FORMATION_RUN_ID (the recorder's too) and a
-      # file, e.g. FORMATION_PLANNER_RRD=/app/runs/planner.rrd; open it beside the recorder's
-      # (`rerun runs/<id>.rrd runs/planner.rrd`) or merge them (`rerun rrd merge`); empty: none
-      FORMATION_PLANNER_RRD: ${FORMATION_PLANNER_RRD:-}
+      # each search's tree for the run's recording: set FORMATION_RUN_ID (the recorder's too) and a
+      # folder, e.g. FORMATION_PLANNER_RRD_DIR=/app/runs; each planner process writes
+      # planner-<pid>.rrd there: open them beside the recorder's (`rerun runs/<id>.rrd
+      # runs/planner-*.rrd`) or merge them (`rerun rrd merge`); empty: none
+      FORMATION_PLANNER_RRD_DIR: ${FORMATION_PLANNER_RRD_DIR:-}
       FORMATION_RUN_ID: ${FORMATION_RUN_ID:-}
 
   leader:

@@ -157,6 +157,7 @@ def run_figure(
     added_at: dict[str, float] | None = None,
     removed: dict[str, tuple[Box, float | None]] | None = None,
     collisions: list[tuple[float, tuple[int, ...]]] | None = None,
+    gap_s: float = TRACK_GAP_S,
 ) -> None:
     """A live run drawn after the fact: obstacles (ones added during the run outlined in red and
     labelled with the simulated time they came; ones removed during it dashed, with the time they
@@ -164,7 +165,8 @@ def run_figure(
     the robots' tracks, and the team at the start, at every formation change (in the colour of the
     shape it still stands in, labelled with the one it switches to), in the middle of each
     formation's stretch (in its colour) and at the end; each collision (time, agents) marks the
-    robots involved where the track has them then."""
+    robots involved where the track has them then. A gap of more than gap_s simulated seconds
+    between samples is drawn dotted."""
     fig, ax = _axes(world)
     first = {b.id: b for b in initial.obstacles}
     added_any = False
@@ -227,7 +229,7 @@ def run_figure(
         xs = np.array([x for _, x, _ in track])  # (T, N, 2)
         # where no state came for a while (the launcher's first one late, a link down) the robots'
         # way is not known: a dotted line across the gap, not a track
-        gap = np.diff([t for t, _, _ in track]) > TRACK_GAP_S
+        gap = np.diff([t for t, _, _ in track]) > gap_s
         for i in range(xs.shape[1]):
             color = LEADER if i == 0 else "0.25"
             seen = np.insert(xs[:, i], np.flatnonzero(gap) + 1, np.nan, axis=0)  # the track breaks at a gap ...
@@ -240,7 +242,7 @@ def run_figure(
             if f not in {lab for _, forms in plans[-1:] for lab in forms}:
                 extra.append(Line2D([], [], ls="none", marker="s", ms=6, mfc=_rgb(f), mec="k", mew=0.5, label=f"team in {f}"))
         if gap.any():
-            extra.append(Line2D([], [], color="0.25", lw=0.8, ls=":", label=f"no state for > {TRACK_GAP_S:.0f} s"))
+            extra.append(Line2D([], [], color="0.25", lw=0.8, ls=":", label=f"no state for > {gap_s:g} s"))
         sx, sy = world.robot.size[:2]
 
         def team(k: int, f: str) -> None:
@@ -269,7 +271,7 @@ def run_figure(
         team(len(track) - 1, track[-1][2])
         times = np.array([t for t, _, _ in track])
         for t, agents in collisions or []:
-            k = min(int(np.searchsorted(times, t)), len(track) - 1)
+            k = int(np.argmin(np.abs(times - t)))  # the sample nearest the event
             hit = [track[k][1][a] for a in agents if 0 <= a < len(track[k][1])]
             if hit:
                 pts = np.array(hit)

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from formation.scenario import Scenario, ScenarioError
-from launcher.tool import check_writable
+from launcher.tool import check_folder
 from protocol.bus import Bus, BusError, setup_logging
 from protocol.config import add_bus_arguments, bus_options
 from protocol.exits import EXIT_BAD_INPUT, EXIT_FAIL, EXIT_OK
@@ -117,10 +117,11 @@ def add_role_parsers(sub: argparse._SubParsersAction) -> None:
                 "(at most 50) [FORMATION_KEEP_FAILED]",
             )
             p.add_argument(
-                "--rrd",
-                default=_env("FORMATION_PLANNER_RRD"),
-                metavar="FILE",
-                help="record each search's tree here, into the run's recording (needs --run-id) [FORMATION_PLANNER_RRD]",
+                "--rrd-dir",
+                default=_env("FORMATION_PLANNER_RRD_DIR"),
+                metavar="DIR",
+                help="record each search's tree for the run's recording (needs --run-id): each planner process writes"
+                " DIR/planner-<pid>.rrd [FORMATION_PLANNER_RRD_DIR]",
             )
             p.add_argument(
                 "--run-id", default=_env("FORMATION_RUN_ID"), help="the run's Rerun recording id (the recorder's) [FORMATION_RUN_ID]"
@@ -205,10 +206,10 @@ def run_role(args: argparse.Namespace) -> int:
             raise ValueError(f"--id must be in 1..{sc.n - 1} for scenario {sc.name!r} (N = {sc.n}), got {ident}")
         if role == "planner" and args.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {args.workers}")
-        if role == "planner" and args.rrd:
+        if role == "planner" and args.rrd_dir:
             if not args.run_id:
-                raise ValueError("--rrd needs --run-id: the recording id of the run (the recorder's --run-id) for the searches to join")
-            check_writable(args.rrd, "--rrd")
+                raise ValueError("--rrd-dir needs --run-id: the recording id of the run (the recorder's --run-id) for the searches to join")
+            check_folder(args.rrd_dir, "--rrd-dir")
     except (ScenarioError, ValueError) as e:
         print(f"formation {role}: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -266,10 +267,11 @@ def _role_main(args: argparse.Namespace, role: str, ident: int, bus: Bus, sc: Sc
 
         keep = Path(args.keep_failed) if args.keep_failed else None
         recording = None
-        if args.rrd:
+        if args.rrd_dir:
             from planner_service.recording import PlanRecording
 
-            recording = PlanRecording(Path(args.rrd), args.run_id)
+            # a file of its own: a restarted planner, or a second one, would truncate or garble a shared one
+            recording = PlanRecording(Path(args.rrd_dir) / f"planner-{os.getpid()}.rrd", args.run_id)
         return lambda: service.run(bus, args.workers, keep, recording)
     assert sc is not None
     if role == "world":

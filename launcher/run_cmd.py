@@ -14,6 +14,7 @@ import contextlib
 import errno
 import math
 import os
+import shlex
 import shutil
 import signal
 import socket
@@ -206,7 +207,7 @@ class Run:
         self.log_dir = out / self.run_id / "logs"
         self.state_file = out / self.run_id / "world-state.msgpack"  # only for restarts during the run
         self.failed_dir = out / self.run_id / "failed-requests"  # the planner keeps what it could not plan
-        self.planner_rrd = out / self.run_id / "planner.rrd"  # the planner's searches, merged into the run's recording at the end
+        self.run_dir = out / self.run_id  # the planner's searches go here (planner-<pid>.rrd), merged into the recording at the end
         self.children: list[Child] = []
         self.restarted: list[str] = []
         self.notes: list[str] = []  # lines for the summary
@@ -243,7 +244,7 @@ class Run:
         # a world started again (--restart) resumes from its snapshot; each run has its own
         world = [*sc, "--speed", str(a.speed), "--state", str(self.state_file)] + (["--lockstep"] if a.lockstep else [])
         self.spawn("world", "world", *world)
-        self.spawn("planner", "planner", "--keep-failed", str(self.failed_dir), "--rrd", str(self.planner_rrd), "--run-id", self.run_id)
+        self.spawn("planner", "planner", "--keep-failed", str(self.failed_dir), "--rrd-dir", str(self.run_dir), "--run-id", self.run_id)
         self.spawn("recorder", "recorder", *sc, "--rrd", str(self.rrd), "--run-id", self.run_id, *(["--viewer"] if self.viewer else []))
         for k in range(1, self.sc.n):
             self.spawn(f"follower-{k}", "follower", *sc, "--id", str(k))
@@ -252,16 +253,22 @@ class Run:
         self.spawn("leader", "leader", *leader)
 
     def merge_recordings(self) -> None:
-        """The planner's searches into the run's recording (one file to open); when that cannot be
-        done, both files stay and the summary says how to open them together."""
-        if not (self.planner_rrd.exists() and self.rrd.exists()):
+        """The planner's searches (a file per planner process) into the run's recording, one file
+        to open; what cannot be merged stays, and the summary says how to open it with the run's."""
+        parts = sorted(self.run_dir.glob("planner-*.rrd"))
+        if not parts:
+            return
+        if not self.rrd.exists():
+            names = " ".join(shlex.quote(str(p)) for p in parts)
+            self.notes.append(f"  the planner's searches are in {names} (the run's recording {self.rrd} was not written)")
             return
         from world_sim.recording import merge_into  # (imports rerun)
 
-        why = merge_into(self.rrd, self.planner_rrd)
-        if why is not None:
-            both = f"rerun {self.rrd} {self.planner_rrd}"
-            self.notes.append(f"  the planner's searches stay in {self.planner_rrd} ({why}): open both, {both}")
+        for part in parts:
+            why = merge_into(self.rrd, part)
+            if why is not None:
+                both = f"rerun {shlex.quote(str(self.rrd))} {shlex.quote(str(part))}"
+                self.notes.append(f"  the planner's searches stay in {part} ({why}): open both, {both}")
 
     def expected(self) -> set[tuple[str, str]]:
         exp = {("world", "0"), ("planner", "0"), ("recorder", "0"), ("leader", "0")}
@@ -462,14 +469,14 @@ def main(args: argparse.Namespace) -> int:
                 return EXIT_FAIL
     finally:
         run.teardown()
+        run.merge_recordings()  # (a Ctrl-C meanwhile is only noted: the merge is bounded and leaves no half file)
         for s, h in old.items():
             signal.signal(s, h)
-    run.merge_recordings()
     if caught:
         outcome, code = f"interrupted ({signal.Signals(caught[0]).name})", EXIT_SIGNAL_BASE + caught[0]
     print(_summary(run, outcome, time.monotonic() - t0))
     if args.png and run.watch.plans:
-        from launcher.figure import run_figure
+        from launcher.figure import TRACK_GAP_S, run_figure
 
         plans = [(reference_arrays(r)[0], [wp.formation for wp in r.waypoints]) for r in run.watch.plans]
         title = f"{sc.name}: live run, {len(plans)} plan(s), {run.watch.collisions} collision(s), {run.watch.t:.0f} s simulated"
@@ -482,7 +489,10 @@ def main(args: argparse.Namespace) -> int:
         ever = {**{b.id: b for b in sc.world.obstacles}, **run.watch.ever}
         gone = {oid: (b, removed_at.get(oid)) for oid, b in ever.items() if oid not in now}
         hits = [(e.t, e.agents) for e in run.watch.events if e.kind == "collision"]
-        run_figure(run._world, sc.world, plans, run.watch.track, Path(args.png), title, sc.goal, added_at, gone, hits)
+        # a gap: no state for a second simulated, or half a wall second at a high --speed (the launcher
+        # keeps only the newest state: a short stall of its own at speed 6 skips 3 s simulated)
+        gap_s = max(TRACK_GAP_S, 0.5 * args.speed)
+        run_figure(run._world, sc.world, plans, run.watch.track, Path(args.png), title, sc.goal, added_at, gone, hits, gap_s)
         print(f"  figure: {args.png}")
     return code
 

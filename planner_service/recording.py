@@ -2,8 +2,8 @@
 time the request was made (`PlanRequest.t`), and a line per request.
 
 ARCHITECTURE.md: any process may add entities to the run's recording id. The planner saves them to
-a file of its own (`formation planner --rrd FILE --run-id ID`); `formation run` merges it into the
-run's recording at the end (or open both: `rerun run.rrd planner.rrd`)."""
+a file of its own (`formation planner --rrd-dir DIR --run-id ID` writes DIR/planner-<pid>.rrd);
+`formation run` merges it into the run's recording at the end (or open both: `rerun run.rrd DIR/planner-*.rrd`)."""
 
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ class PlanRecording:
                 self.rec.log(f"planner/search_tree/{name}", rr.LineStrips3D(strips, colors=[(*shape_color(name), 110)], radii=0.012))
             s = result.stats
             self.rec.log(
-                "planner/log",
+                "log/planner",
                 rr.TextLog(
                     f"{req.request_id}: {result.status} ({result.algorithm}, {s.nodes_expanded} nodes, {s.edges_evaluated} edges,"
                     f" {s.time_s:.2f} s) from ({req.start[0]:.2f}, {req.start[1]:.2f})",

@@ -74,7 +74,7 @@ def run_blueprint() -> rrb.Blueprint:
             ),
             column_shares=[3, 2],
         ),
-        rrb.TimePanel(timeline="sim_time"),
+        rrb.TimePanel(timeline="sim_time", state="collapsed"),  # (an explicit panel is not collapsed by collapse_panels)
         collapse_panels=True,
     )
 
@@ -155,10 +155,10 @@ class Recorder:
 
     def _log_constants(self) -> None:
         """What does not change during a run, once (static): re-sent with every state it made up
-        half the recording. The robots' sizes, the trails' colours (one per agent), the series' names."""
+        half the recording. The trails' colours (one per agent), the series' names. (The robots'
+        sizes go with their colours, on change: static, they drew the robots at the origin before
+        the first state.)"""
         n = self.sc.n
-        half = [v / 2 for v in self.sc.world.robot.size]
-        self.rec.log("world/robots", rr.Boxes3D.from_fields(half_sizes=[half] * n, fill_mode="solid"), static=True)
         self.rec.log("world/trails", rr.LineStrips3D.from_fields(colors=[agent_color(i) for i in range(n)], radii=0.025), static=True)
         series = {
             "safety/min_pair_distance_m": ("least distance between two robots' centres", (31, 119, 180)),
@@ -192,11 +192,13 @@ class Recorder:
         col = shape_color(self._formation) if self.tau is not None else (160, 160, 160)
         team = set(self.team)
         look = (col, self.team)
-        if look != self._look:  # colours and labels only when they change (sizes are static)
+        if look != self._look:  # sizes, colours and labels only when they change
             self._look = look
             self.rec.log(
                 "world/robots",
                 rr.Boxes3D.from_fields(
+                    half_sizes=[[v / 2 for v in self.sc.world.robot.size]] * n,
+                    fill_mode="solid",
                     colors=[LEADER_COLOR] + [col if i in team else LOST_COLOR for i in range(1, n)],
                     labels=["leader"] + [str(i) if i in team else f"{i} (not in the team)" for i in range(1, n)],
                 ),

@@ -67,18 +67,19 @@ def merge_into(into: Path, part: Path) -> str | None:
     """Merge recording `part` into `into` (`rerun rrd merge`, the result replacing `into` at once)
     and delete `part`; None when done, else why not (both files are then left as they were)."""
     tmp = into.with_name(into.name + ".merging")
+    cmd = [rerun_cli(), "rrd", "merge", str(into), str(part), "-o", str(tmp)]
     try:
         done = subprocess.run(
-            [rerun_cli(), "rrd", "merge", str(into), str(part), "-o", str(tmp)], capture_output=True, text=True, timeout=MERGE_TIMEOUT_S
+            cmd, capture_output=True, text=True, timeout=MERGE_TIMEOUT_S, env=dict(os.environ, RERUN_TELEMETRY_ENABLED="false")
         )
+        if done.returncode != 0 or not tmp.exists():
+            last = (done.stderr.strip().splitlines() or ["no output"])[-1]
+            return f"rerun rrd merge failed (exit {done.returncode}): {last}"
+        os.replace(tmp, into)
     except (OSError, subprocess.TimeoutExpired) as e:
-        tmp.unlink(missing_ok=True)
         return f"rerun rrd merge did not run: {e}"
-    if done.returncode != 0 or not tmp.exists():
-        tmp.unlink(missing_ok=True)
-        last = (done.stderr.strip().splitlines() or ["no output"])[-1]
-        return f"rerun rrd merge failed (exit {done.returncode}): {last}"
-    os.replace(tmp, into)
+    finally:
+        tmp.unlink(missing_ok=True)  # (gone already when it replaced `into`)
     part.unlink(missing_ok=True)
     return None
 
@@ -134,7 +135,7 @@ def plan_blueprint(prefix: str = "plan") -> rrb.Blueprint:
             ),
             column_shares=[3, 2],
         ),
-        rrb.TimePanel(timeline="waypoint"),
+        rrb.TimePanel(timeline="waypoint", state="collapsed"),
         collapse_panels=True,
     )
 

@@ -62,12 +62,12 @@ def test_narrow_passage_end_to_end(tmp_path):
         "/world/predicted",
         "/plans/current_predicted",
         "/log",
-        "/planner/log",  # the planner's searches, merged in at the end
+        "/log/planner",  # the planner's searches, merged in at the end
     ):
         assert want in paths, sorted(paths)
     assert any(p.startswith("/plans/") for p in paths)
     assert any(p.startswith("/planner/search_tree/") for p in paths)
-    assert not list(run.rrd.parent.glob("*/planner.rrd"))  # merged, not left beside it
+    assert not list(run.rrd.parent.glob("*/planner-*.rrd"))  # merged, not left beside it
 
 
 @pytest.mark.timeout(300)

@@ -182,7 +182,7 @@ def test_a_recording_planner_puts_each_search_in_the_runs_recording_at_the_reque
     logs, trees = [], set()
     for ch in store.stream().to_chunks():
         rb = ch.to_record_batch()
-        if str(ch.entity_path) == "/planner/log":
+        if str(ch.entity_path) == "/log/planner":  # in the run's events view
             at = rb.column("sim_time").to_pylist() if "sim_time" in rb.schema.names else [None] * rb.num_rows
             logs += [(row[0], t) for row, t in zip(rb.column("TextLog:text").to_pylist(), at, strict=True)]
         elif str(ch.entity_path).startswith("/planner/search_tree/") and "LineStrips3D:strips" in rb.schema.names:

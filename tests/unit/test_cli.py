@@ -505,8 +505,40 @@ def test_a_planner_recording_without_the_runs_recording_id_is_refused(capsys, mo
     from launcher.cli import main
 
     monkeypatch.delenv("FORMATION_RUN_ID", raising=False)
-    assert main(["planner", "--rrd", str(tmp_path / "p.rrd")]) == 2
-    assert "--rrd needs --run-id" in capsys.readouterr().err
+    assert main(["planner", "--rrd-dir", str(tmp_path)]) == 2
+    assert "--rrd-dir needs --run-id" in capsys.readouterr().err
+
+
+def _recording(path, entity):
+    import rerun
+
+    rec = rerun.RecordingStream("formation", recording_id="run-1")
+    rec.save(path)
+    rec.log(entity, rerun.TextLog("hello"))
+    rec.flush(timeout_sec=5.0)
+    rec.disconnect()
+
+
+def test_every_planner_processs_searches_are_merged_into_the_runs_recording(tmp_path):
+    import rerun
+
+    from launcher.cli import build_parser
+    from launcher.run_cmd import Run
+
+    path = str(SCENARIOS / "open_field.toml")
+    run = Run(build_parser().parse_args(["run", path, "--out", str(tmp_path)]), load("open_field"), path)
+    run.run_dir.mkdir(parents=True, exist_ok=True)  # (made by Run for its logs)
+    parts = [run.run_dir / "planner-11.rrd", run.run_dir / "planner-12.rrd"]  # a planner restarted once
+    for k, part in enumerate(parts):
+        _recording(part, f"log/planner/{k}")
+    run.merge_recordings()  # the run's own recording was not written (a run stopped early)
+    assert all(part.exists() for part in parts) and "the run's recording" in run.notes[0]
+    run.notes.clear()
+    _recording(run.rrd, "log")
+    run.merge_recordings()
+    assert run.notes == [] and not any(part.exists() for part in parts)
+    paths = {str(p) for p in rerun.chunk.RrdReader(run.rrd).store().schema().entity_paths()}
+    assert {"/log", "/log/planner/0", "/log/planner/1"} <= paths
 
 
 def test_recordings_are_merged_into_one_file_or_both_are_left_with_the_reason(tmp_path):
@@ -514,19 +546,14 @@ def test_recordings_are_merged_into_one_file_or_both_are_left_with_the_reason(tm
 
     from world_sim.recording import merge_into
 
-    def recording(path, entity):
-        rec = rerun.RecordingStream("formation", recording_id="run-1")
-        rec.save(path)
-        rec.log(entity, rerun.TextLog("hello"))
-        rec.flush(timeout_sec=5.0)
-        rec.disconnect()
+    recording = _recording
 
     run, part = tmp_path / "run.rrd", tmp_path / "planner.rrd"
     recording(run, "log")
-    recording(part, "planner/log")
+    recording(part, "log/planner")
     assert merge_into(run, part) is None and not part.exists()
     paths = {str(p) for p in rerun.chunk.RrdReader(run).store().schema().entity_paths()}
-    assert {"/log", "/planner/log"} <= paths
+    assert {"/log", "/log/planner"} <= paths
     part.write_bytes(b"not a recording")
     before = run.read_bytes()
     why = merge_into(run, part)
