@@ -117,6 +117,7 @@ class Recorder:
         self._plan_base = ""  # the entity path of the plan recorded last
         self._x: np.ndarray | None = None  # the robots at the last state
         self._look: tuple[object, ...] = ()  # the robots' colours and labels as last logged
+        self._hits: list[tuple[list[float], str]] = []  # where robots were in collisions so far, and when
         self._obstacles_at: tuple[int, int] | None = None  # (epoch, revision) of the obstacle set recorded
         self.rec.set_time("sim_time", duration=0.0)
         log_bounds(self.rec, self.world)
@@ -340,7 +341,15 @@ class Recorder:
             level = "INFO"
             if ev.kind == "agent_lost":
                 detail += " (after the goal was reached: its process stopped)"
-        self.rec.log("log", rr.TextLog(f"world {ev.kind} {list(ev.agents)}: {detail}", level=level))
+        who = f" {list(ev.agents)}" if ev.agents else ""
+        self.rec.log("log", rr.TextLog(f"world {ev.kind}{who}: {detail}", level=level))
+        if ev.kind == "collision" and self._x is not None:
+            # marked in the scene too, where the robots were: every collision of the run so far
+            z = self.sc.world.robot.size[2] + 0.1
+            here = f"collision t = {ev.t:.1f} s"
+            self._hits += [([float(self._x[a, 0]), float(self._x[a, 1]), z], here) for a in ev.agents if 0 <= a < len(self._x)]
+            pts, labels = [h[0] for h in self._hits], [h[1] for h in self._hits]
+            self.rec.log("world/collisions", rr.Points3D(pts, colors=[LEADER_COLOR], radii=0.15, labels=labels))
 
     def close(self) -> None:
         with self._lock:

@@ -280,3 +280,17 @@ def test_a_replaced_plan_is_greyed_and_the_teams_own_switches_are_logged(tmp_pat
     colors = _column(rrd, "/plans/001_p-1/leader_path", "LineStrips3D:colors")
     assert len(colors) == 2 and colors[-1] != colors[0]  # red while followed, then grey
     assert len(_chunks(rrd, "/plans/001_p-1/slots")) >= 2  # logged, then cleared
+
+
+def test_a_collision_is_marked_in_the_scene_where_the_robots_were_and_events_without_agents_name_none(tmp_path):
+    sc = load("single_file")
+    rrd = tmp_path / "r.rrd"
+    rec = Recorder(_NoBus(), sc, rrd, "rec-test")  # type: ignore[arg-type]
+    _states(rec, sc, 3)  # the last state: the team at x = 1.2
+    rec._on_event(WorldEvent(0.2, "collision", (0, 1), "leader and follower 1 in contact"))
+    rec._on_event(WorldEvent(0.3, "obstacle_added", (), "obstacle 'rock', revision 1"))
+    rec.close()
+    marks = np.array(_column(rrd, "/world/collisions", "Points3D:positions")[-1])
+    x = np.array([1.2, 2.0]) + np.asarray(sc.library[0].offsets)
+    assert marks.shape == (2, 3) and np.allclose(marks[:, :2], x[:2], atol=1e-6)
+    assert "world obstacle_added: obstacle 'rock', revision 1" in _texts(rrd)
