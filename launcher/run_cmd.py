@@ -93,15 +93,18 @@ def choose_endpoint(requested: str | None) -> tuple[str, str]:
 def start_viewer(rrd: Path, port: int | None = None) -> tuple[bool, str]:
     """(whether the recorder should stream to a viewer, what to tell the user): a viewer already
     listening on 127.0.0.1:port (default 9876) is used; else one is spawned where a window can open."""
-    from world_sim.recording import VIEWER_PORT, spawn_viewer, viewer_listening  # (imports rerun)
+    from world_sim.recording import VIEWER_PORT, spawn_viewer, speaks_grpc  # (imports rerun)
 
     port = VIEWER_PORT if port is None else port
-    if viewer_listening(port):
+    there = speaks_grpc(port)
+    if there:
         return True, f"streaming the run to the Rerun viewer on 127.0.0.1:{port}"
+    later = f"recording to {rrd} only; open it afterwards with `rerun {rrd}`"
+    if there is False:  # a viewer could not listen there either
+        return False, f"no Rerun viewer: something else listens on 127.0.0.1:{port} (not a gRPC server); {later}"
     why = spawn_viewer(port)
     if why is None:
         return True, f"started a Rerun viewer on 127.0.0.1:{port}"
-    later = f"recording to {rrd} only; open it afterwards with `rerun {rrd}`"
     return False, f"no Rerun viewer: {why}; {later}, or start `rerun` first (it listens on port {port})"
 
 

@@ -30,18 +30,43 @@ def viewer_url(port: int = VIEWER_PORT) -> str:
     return f"rerun+http://127.0.0.1:{port}/proxy"
 
 
+_H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])  # + an empty SETTINGS frame
+_H2_SETTINGS = 4  # the frame type an HTTP/2 server's first frame has
+
+
+def speaks_grpc(port: int, timeout_s: float = 1.0) -> bool | None:
+    """What listens on 127.0.0.1:port: None nothing; True an HTTP/2 server (a Rerun viewer's gRPC
+    answers the client preface with its SETTINGS frame); False something else (it accepts and
+    says nothing, closes, or answers otherwise)."""
+    try:
+        conn = socket.create_connection(("127.0.0.1", port), timeout=timeout_s)
+    except OSError:
+        return None
+    try:
+        conn.sendall(_H2_PREFACE)
+        head = b""
+        while len(head) < 9:
+            got = conn.recv(9 - len(head))
+            if not got:
+                break
+            head += got
+        return len(head) == 9 and head[3] == _H2_SETTINGS
+    except OSError:
+        return False
+    finally:
+        conn.close()
+
+
 def viewer_listening(port: int = VIEWER_PORT, wait_s: float = 0.0, clock: Callable[[], float] = time.monotonic) -> bool:
-    """Does something accept connections on 127.0.0.1:port (a Rerun viewer)? Tried every 0.2 s for
-    up to wait_s seconds."""
+    """Does a Rerun viewer listen on 127.0.0.1:port (an HTTP/2 server: something else there is no
+    viewer)? Tried every 0.2 s for up to wait_s seconds."""
     end = clock() + wait_s
     while True:
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+        if speaks_grpc(port):
             return True
-        except OSError:
-            if clock() >= end:
-                return False
-            time.sleep(0.2)
+        if clock() >= end:
+            return False
+        time.sleep(0.2)
 
 
 def no_display() -> str | None:

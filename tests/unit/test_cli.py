@@ -240,16 +240,26 @@ def test_run_refuses_bad_flags_before_it_starts_anything(tmp_path, capsys, args,
 def test_a_viewer_already_listening_is_streamed_to_and_without_one_or_a_display_the_file_is_said(tmp_path, monkeypatch):
     import socket
 
-    from launcher.run_cmd import start_viewer
+    import rerun
+
+    from launcher.run_cmd import free_port, start_viewer
 
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    with socket.socket() as srv:
+    port = free_port()
+    rec = rerun.RecordingStream("viewer-stand-in")
+    rerun.serve_grpc(grpc_port=port, recording=rec)  # Rerun's own gRPC server, as a viewer runs it
+    try:
+        assert start_viewer(tmp_path / "r.rrd", port) == (True, f"streaming the run to the Rerun viewer on 127.0.0.1:{port}")
+    finally:
+        rec.disconnect()
+    with socket.socket() as srv:  # something else on the port: accepts and says nothing
         srv.bind(("127.0.0.1", 0))
         srv.listen()
-        port = srv.getsockname()[1]
-        assert start_viewer(tmp_path / "r.rrd", port) == (True, f"streaming the run to the Rerun viewer on 127.0.0.1:{port}")
-    ok, note = start_viewer(tmp_path / "r.rrd", port)
+        other = srv.getsockname()[1]
+        ok, note = start_viewer(tmp_path / "r.rrd", other)
+        assert not ok and f"something else listens on 127.0.0.1:{other}" in note
+    ok, note = start_viewer(tmp_path / "r.rrd", other)
     assert not ok and "no display" in note and f"open it afterwards with `rerun {tmp_path / 'r.rrd'}`" in note
 
 

@@ -180,7 +180,8 @@ def test_a_recorder_told_to_stream_to_a_viewer_that_is_not_there_records_the_who
 
 
 def test_a_viewer_that_goes_away_during_the_run_costs_the_file_nothing(tmp_path, caplog):
-    """A listener that accepts and closes every connection stands in for a viewer that was there
+    """A listener that answers the first connection as an HTTP/2 server does (the recorder's look
+    for a viewer), then accepts and closes every connection, stands in for a viewer that was there
     when the run began and is gone: the gRPC sink fails; the file has every state."""
     sc = load("single_file")
     rrd = tmp_path / "r.rrd"
@@ -191,9 +192,14 @@ def test_a_viewer_that_goes_away_during_the_run_costs_the_file_nothing(tmp_path,
     done = threading.Event()
 
     def refuse() -> None:
+        answered = False
         while not done.is_set():
             with contextlib.suppress(OSError):
-                srv.accept()[0].close()
+                conn = srv.accept()[0]
+                if not answered:  # an HTTP/2 server's first frame: SETTINGS
+                    conn.sendall(bytes([0, 0, 0, 4, 0, 0, 0, 0, 0]))
+                    answered = True
+                conn.close()
 
     th = threading.Thread(target=refuse, daemon=True)
     th.start()
