@@ -533,7 +533,7 @@ class Leader:
         self._req_team, self._req_x = team, x.copy()
         req = plan_request(
             sc,
-            f"{self.bus.keys.fleet}-{self._incarnation}-{self._seq}",
+            self.bus.keys.request_id(self._incarnation, self._seq),
             tuple(to_obstacle(b) for b in boxes),
             (float(x[0, 0]), float(x[0, 1])),
             x[1:],

@@ -160,7 +160,7 @@ def run_figure(
     gap_s: float = TRACK_GAP_S,
 ) -> None:
     """A live run drawn after the fact: obstacles (ones added during the run outlined in red and
-    labelled with the simulated time they came; ones removed during it dashed, with the time they
+    labelled with the simulated time they came; ones removed during it hatched, with the time they
     went), every plan's leader path (earlier ones dashed),
     the robots' tracks, and the team at the start, at every formation change (in the colour of the
     shape it still stands in, labelled with the one it switches to), in the middle of each
@@ -229,7 +229,8 @@ def run_figure(
         xs = np.array([x for _, x, _ in track])  # (T, N, 2)
         # where no state came for a while (the launcher's first one late, a link down) the robots'
         # way is not known: a dotted line across the gap, not a track
-        gap = np.diff([t for t, _, _ in track]) > gap_s
+        times = np.array([t for t, _, _ in track])
+        gap = np.diff(times) > gap_s
         for i in range(xs.shape[1]):
             color = LEADER if i == 0 else "0.25"
             seen = np.insert(xs[:, i], np.flatnonzero(gap) + 1, np.nan, axis=0)  # the track breaks at a gap ...
@@ -238,8 +239,9 @@ def run_figure(
                 ax.plot(xs[k : k + 2, i, 0], xs[k : k + 2, i, 1], color=color, lw=0.6, ls=":", alpha=0.6, zorder=3)
         extra.append(Line2D([], [], color=LEADER, lw=0.8, label="leader's track"))
         extra.append(Line2D([], [], color="0.25", lw=0.8, label="followers' tracks"))
-        for f in dict.fromkeys(f for _, _, f in track if f):  # the team's shapes, as drawn (the last plan's may not have them all)
-            if f not in {lab for _, forms in plans[-1:] for lab in forms}:
+        planned = {f for _, forms in plans[-1:] for f in forms}  # in the legend already, with the last plan's path
+        for f in dict.fromkeys(f for _, _, f in track if f):  # the team's shapes, as drawn
+            if f not in planned:
                 extra.append(Line2D([], [], ls="none", marker="s", ms=6, mfc=_rgb(f), mec="k", mew=0.5, label=f"team in {f}"))
         if gap.any():
             extra.append(Line2D([], [], color="0.25", lw=0.8, ls=":", label=f"no state for > {gap_s:g} s"))
@@ -269,7 +271,6 @@ def run_figure(
             if b - a >= 8 and track[a][2]:  # a stretch of at least 2 s: the shape held, in its middle
                 team((a + b) // 2, track[a][2])
         team(len(track) - 1, track[-1][2])
-        times = np.array([t for t, _, _ in track])
         for t, agents in collisions or []:
             k = int(np.argmin(np.abs(times - t)))  # the sample nearest the event
             hit = [track[k][1][a] for a in agents if 0 <= a < len(track[k][1])]

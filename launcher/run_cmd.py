@@ -38,7 +38,7 @@ from protocol.bus import Bus, BusError
 from protocol.config import DEFAULT_ENDPOINT, BusOptions, check_endpoint, ip_address
 from protocol.convert import reference_arrays, to_box
 from protocol.exits import EXIT_BAD_INPUT, EXIT_FAIL, EXIT_OK, EXIT_SIGNAL_BASE
-from protocol.keys import check_chunk
+from protocol.keys import Keys, check_chunk
 from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState, parse_obstacle_detail
 
 ROUTER_WAIT_S = 30.0  # for the router child to take connections (at most --timeout)
@@ -207,10 +207,10 @@ class Run:
         out = Path(args.out)
         self.run_id = _new_run_dir(out, f"{time.strftime('%Y%m%d-%H%M%S')}-{sc.name}")
         self.rrd = Path(args.rrd) if args.rrd else out / f"{self.run_id}.rrd"
-        self.log_dir = out / self.run_id / "logs"
-        self.state_file = out / self.run_id / "world-state.msgpack"  # only for restarts during the run
-        self.failed_dir = out / self.run_id / "failed-requests"  # the planner keeps what it could not plan
-        self.run_dir = out / self.run_id  # the planner's searches go here (planner-<pid>.rrd), merged into the recording at the end
+        self.run_dir = out / self.run_id  # the planner's searches go here too (planner-<pid>.rrd), merged into the recording at the end
+        self.log_dir = self.run_dir / "logs"
+        self.state_file = self.run_dir / "world-state.msgpack"  # only for restarts during the run
+        self.failed_dir = self.run_dir / "failed-requests"  # the planner keeps what it could not plan
         self.children: list[Child] = []
         self.restarted: list[str] = []
         self.notes: list[str] = []  # lines for the summary
@@ -390,12 +390,12 @@ def progress_line(w: Watch, expected: set[tuple[str, str]]) -> str:
 
 
 def _failed_lines(folder: Path, fleet: str) -> list[str]:
-    """The requests the planner kept: the leader's (ids '<fleet>-<incarnation>-<n>') and any other
+    """The requests the planner kept (files named after their ids): the leader's and any other
     client's, told apart (the planner answers anyone on the bus)."""
     kept = sorted(folder.glob("*.msgpack")) if folder.is_dir() else []
     if not kept:
         return []
-    others = sum(not f.name.startswith(f"{fleet}-") for f in kept)
+    others = sum(not Keys(fleet).leaders_request(f.name) for f in kept)
     whose = f" ({len(kept) - others} the leader's, {others} another client's)" if others else ""
     return [f"  {len(kept)} plan request(s) failed{whose}, kept in {folder}; replay one: formation plan --request {kept[0]}"]
 

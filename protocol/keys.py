@@ -58,6 +58,15 @@ class Keys:
     def health(self, role: str, ident: str | int) -> str:
         return self.alive(role, ident).replace(self.alive_prefix, self.health_prefix, 1)
 
+    def request_id(self, incarnation: str, seq: int) -> str:
+        """The id of the leader's plan requests and plans: `<fleet>-<incarnation>-<n>`, so a restarted
+        leader never reuses one a follower holds."""
+        return f"{self.fleet}-{incarnation}-{seq}"
+
+    def leaders_request(self, request_id: str) -> bool:
+        """Whether an id (or a file named after it) is of this fleet's leader (`request_id`)."""
+        return request_id.startswith(f"{self.fleet}-")
+
     def parse_alive(self, key: str) -> tuple[str, str] | None:
         """(role, id) of a liveliness key of this fleet, or None."""
         head = self.alive_prefix + "/"

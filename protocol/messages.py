@@ -723,7 +723,8 @@ class Health(Message):
     ready: bool = False  # set up: everything it listens to is declared
     # one world, leader, follower per id (Bus.refuse_duplicate): "checking" while the process waits
     # for a token of its role to go, "pending" while it contends for the role, "held" once it keeps
-    # it, "yielded" once it has given way (it is exiting), "" for roles several may run; a value
+    # it, "yielded" once it has given way (it waits for a rival to hold, then exits), "" for roles
+    # several may run; a value
     # this version does not know is read as "held"
     claim: str = ""
     nonce: str = ""  # random, per process: decides between two started at the same moment

@@ -114,7 +114,7 @@ class Recorder:
         self.events = 0
         self._goal_reached = False  # after the goal, processes that stop are the run's end, not a fault
         self._plan_ids: set[str] = set()  # the plans recorded
-        self._plan_base = ""  # the entity path of the plan recorded last
+        self._plan_base, self._plan_id = "", ""  # the entity path and id of the plan recorded last
         self._x: np.ndarray | None = None  # the robots at the last state
         self._look: tuple[object, ...] = ()  # the robots' colours and labels as last logged
         self._hits: list[tuple[list[float], str]] = []  # where robots were in collisions so far, and when
@@ -254,11 +254,11 @@ class Recorder:
         if self._plan_base:
             # the plan before: its path greyed (kept, to see what changed), its slots and predictions
             # cleared (scrubbing back in time still shows them)
-            replaced = f" (replaces {self._plan_base.split('_', 1)[1]})"
+            replaced = f" (replaces {self._plan_id})"
             self.rec.log(f"{self._plan_base}/leader_path", rr.LineStrips3D.from_fields(colors=[OLD_PLAN_COLOR], radii=0.03))
             for part in ("slots", "predicted_followers"):
                 self.rec.log(f"{self._plan_base}/{part}", rr.Clear(recursive=False))
-        self._plan_base = base
+        self._plan_base, self._plan_id = base, ref.plan_id
         self.rec.log(f"{base}/leader_path", rr.LineStrips3D([[[p[0], p[1], 0.05] for p in lead]], colors=[LEADER_COLOR], radii=0.05))
         slots = (lead[:, None, :] + offs).reshape(-1, 2)
         colors = [shape_color(w.formation) for w in ref.waypoints for _ in range(offs.shape[1])]

@@ -186,7 +186,8 @@ def log_obstacles(
     rec: rr.RecordingStream, world: World, prefix: str = "world", static: bool = False, added: frozenset[str] = frozenset()
 ) -> None:
     """The obstacles as 3-D boxes, labelled with their ids; those in `added` (dropped into a running
-    system) in a colour of their own. Not static: logged again on every change (cleared when none)."""
+    system) in a colour of their own. Static for a world that never changes; else logged again on
+    every change (cleared when none are left)."""
     obs = world.obstacles
     if not obs:
         if not static:

@@ -287,6 +287,8 @@ def test_keys_are_spelled_once_and_parse_back():
     assert k.cmd(3) == "formation/@v1/alpha/agent/3/cmd" and k.parse_cmd(k.cmd(3)) == 3
     assert k.parse_cmd("formation/@v1/beta/agent/3/cmd") is None
     assert k.parse_obstacle(k.obstacle("box-1")) == "box-1"
+    assert k.request_id("0612", 3) == "alpha-0612-3" and k.leaders_request(k.request_id("0612", 3))
+    assert not k.leaders_request("r1") and not Keys("alp").leaders_request(k.request_id("0612", 3))
     assert k.alive("follower", 2) == "@formation/v1/alpha/alive/follower/2"
     assert k.parse_alive(k.alive("follower", 2)) == ("follower", "2")
     for bad in ("a/b", "*", "", "x y"):
