@@ -398,7 +398,7 @@ class Leader:
         self._last_status, self._status_at = key, now
         err = step.error if step is not None else 0.0
         status = LeaderStatus(self.view.t, self.state, key[1], wp, form, self.detail, err)
-        self.bus.put(self.bus.keys.status, status, must_arrive=True)
+        self.bus.put(self.bus.keys.status, status)
 
     # --- planning (its own thread) ---------------------------------------------------------------
     def _promote(self) -> bool:
@@ -588,7 +588,7 @@ class Leader:
         self.tracker = Tracker(lead, offs, self.view.model, self.pacing, start_index=start, predicted=predicted_offsets(ref))
         self._conflict = None
         self._last_plan_t = self.view.t
-        self.bus.put(self.bus.keys.reference, ref, must_arrive=True)
+        self.bus.put(self.bus.keys.reference, ref)
         switches = sum(
             1 for a, b in zip(ref.waypoints, ref.waypoints[1:], strict=False) if a.formation != b.formation or a.scale != b.scale
         )

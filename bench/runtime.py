@@ -1046,7 +1046,7 @@ def burst_once(endpoint: str, fleet: str, b: int, tag: str) -> tuple[float, floa
         holding(0, 20.0)
         t0 = time.monotonic()
         for i in range(b):
-            bus.put(bus.keys.obstacle(f"{tag}{i}"), Obstacle(f"{tag}{i}", (35.0, 10.0 + 0.01 * i, 0.1), (0.2, 0.2, 0.2)), must_arrive=True)
+            bus.put(bus.keys.obstacle(f"{tag}{i}"), Obstacle(f"{tag}{i}", (35.0, 10.0 + 0.01 * i, 0.1), (0.2, 0.2, 0.2)))
         t1 = holding(b, 120.0)
         t_end = max(t1, t0 + BURST_WINDOW_S)  # the states of at least a second from the burst on
         with cond:

@@ -65,7 +65,7 @@ def main(args: argparse.Namespace) -> int:
             if change(old.get(args.id), ob) == "unchanged":
                 print(f"obstacle {args.id!r} is already there as given: nothing changed (the world is at revision {cur.revision})")
                 return 0
-            bus.put(bus.keys.obstacle(ob.id), ob, must_arrive=True)
+            bus.put(bus.keys.obstacle(ob.id), ob)
         else:
             bus.delete(bus.keys.obstacle(args.id))
 

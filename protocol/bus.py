@@ -350,16 +350,17 @@ class Bus:
         more = f"; {quiet} more dropped without a log line" if quiet else ""
         log.warning("dropped a message on %s (%d so far%s): %s", key, self.dropped[key], more, reason)
 
-    def put(self, key: str, msg: Message, express: bool = False, must_arrive: bool = False) -> None:
-        """Publish msg on key. express: no batching (the world state). must_arrive: block rather
-        than drop when a receiver's queue is full, for the rare messages nobody may miss (events,
-        references, status, obstacle changes); the 50 Hz streams keep Zenoh's default of
-        dropping for a slow receiver, who wants the newest anyway.
+    def put(self, key: str, msg: Message, express: bool = False) -> None:
+        """Publish msg on key. express: no batching (the world state). The message's class decides
+        what happens when a receiver's queue is full: the 50 Hz streams (`Message.STREAM`: world
+        state, commands) keep Zenoh's default of dropping for a slow receiver, who wants the newest
+        anyway; every other message (events, references, status, obstacles, obstacle sets) blocks
+        rather than drops, for nobody may miss it.
 
         The roles publish with session puts, not declared publishers: behind a router with access
         control (zenoh 1.10), only the first put of a declared publisher gets through
         (docs/security.md)."""
-        cc = self.zenoh.CongestionControl.BLOCK if must_arrive else self.zenoh.CongestionControl.DROP
+        cc = self.zenoh.CongestionControl.DROP if msg.STREAM else self.zenoh.CongestionControl.BLOCK
         self.session.put(key, encode(msg), express=express, congestion_control=cc)
 
     def delete(self, key: str) -> None:

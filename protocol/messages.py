@@ -138,6 +138,9 @@ def _floats(d: dict[str, Any], where: str, names: tuple[str, ...], positive: boo
 
 class Message:
     TYPE: ClassVar[str]
+    # A periodic stream (world state, commands): a receiver whose queue is full gets the next one,
+    # so Zenoh may drop it. Everything else is rare and nobody may miss it: a put blocks instead.
+    STREAM: ClassVar[bool] = False
 
     def to_wire(self) -> dict[str, Any]:
         raise NotImplementedError
@@ -250,6 +253,7 @@ def _agent(a: Any, w: str) -> AgentState:
 @dataclass(frozen=True)
 class WorldState(Message):
     TYPE: ClassVar[str] = "WorldState"
+    STREAM: ClassVar[bool] = True
     t: float
     tick: int
     agents: tuple[AgentState, ...]
@@ -326,6 +330,7 @@ def parse_obstacle_detail(detail: str) -> tuple[str, int] | None:
 @dataclass(frozen=True)
 class VelocityCommand(Message):
     TYPE: ClassVar[str] = "VelocityCommand"
+    STREAM: ClassVar[bool] = True
     id: int
     tick: int
     u: Vec

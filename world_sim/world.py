@@ -181,7 +181,7 @@ class WorldSim:
         pending, self._pending = self._pending, []
         self._rebuild()
         self.save_snapshot()
-        self.bus.put(self.bus.keys.obstacle_set, self.obstacle_set(), must_arrive=True)
+        self.bus.put(self.bus.keys.obstacle_set, self.obstacle_set())
         for kind, oid, revision in pending:
             box = self.obstacles.get(oid)
             under: list[int] = []
@@ -270,7 +270,7 @@ class WorldSim:
         self._wake.set()
 
     def event(self, kind: str, agents: tuple[int, ...] = (), detail: str = "") -> None:
-        self.bus.put(self.bus.keys.events, WorldEvent(self.t, kind, agents, detail), must_arrive=True)
+        self.bus.put(self.bus.keys.events, WorldEvent(self.t, kind, agents, detail))
 
     # --- simulation -----------------------------------------------------------------------------
     def _answered(self) -> bool:
@@ -316,7 +316,7 @@ class WorldSim:
 
     def run(self) -> int:
         period = self.dt / self.opts.speed
-        self.bus.put(self.bus.keys.obstacle_set, self.obstacle_set(), must_arrive=True)
+        self.bus.put(self.bus.keys.obstacle_set, self.obstacle_set())
         set_at = time.monotonic()
         # tick 0 is the initial state
         with self._lock:
@@ -351,7 +351,7 @@ class WorldSim:
                 with self._lock:
                     self._apply_changes()
                     s = self.obstacle_set()
-                self.bus.put(self.bus.keys.obstacle_set, s, must_arrive=True)
+                self.bus.put(self.bus.keys.obstacle_set, s)
         return 0
 
     def _missing(self) -> set[int]:

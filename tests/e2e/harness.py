@@ -87,9 +87,15 @@ class Observer:
                 self.seen.cmd_plan[c.id] = (c.plan_id, time.monotonic())
                 self.cond.notify_all()
 
-    def wait_for(self, pred: Callable[[Seen], object], timeout: float, what: str) -> object:
+    def wait_for(self, pred: Callable[[Seen], object], timeout: float, what: str, poke: Callable[[], None] | None = None) -> object:
+        """Wait until pred holds. poke, if given, is called at once and then every second while
+        waiting: for a message that may be lost on the way (a stream's, dropped for a slow receiver)."""
         deadline = time.monotonic() + timeout
+        poked = -math.inf
         while True:
+            if poke is not None and time.monotonic() - poked >= 1.0:
+                poke()
+                poked = time.monotonic()
             with self.cond:
                 got = pred(self.seen)
                 if got:

@@ -70,7 +70,7 @@ def test_a_handler_that_hangs_neither_stalls_the_publisher_nor_other_receivers_n
         assert pub.wait_matching(p, 10)
         filler = "x" * 2000  # 6 MB in all: far more than the link's queues hold
         for i in range(n):
-            pub.put(pub.keys.events, WorldEvent(float(i), "info", (), filler), must_arrive=True)
+            pub.put(pub.keys.events, WorldEvent(float(i), "info", (), filler))
         assert all_in.wait(20), f"the other receiver got {len(other)} of {n} while one handler hung"
         assert other == list(range(n))
         release.set()  # the hung process then handles everything that waited, in order

@@ -124,10 +124,10 @@ def test_an_obstacle_put_again_unchanged_over_the_bus_is_no_change(router, fleet
     with Running(router, fleet) as w, client(router, fleet) as c:
         sets = collect(c, c.keys.obstacle_set, ObstacleSet)
         rock = Obstacle("rock", (8.0, 8.0, 1.0), (1.0, 1.0, 2.0))
-        c.put(c.keys.obstacle("rock"), rock, must_arrive=True)
+        c.put(c.keys.obstacle("rock"), rock)
         s = until(sets, lambda s: any(o.id == "rock" for o in s.obstacles))
-        c.put(c.keys.obstacle("rock"), rock, must_arrive=True)  # the same again: no change
-        c.put(c.keys.obstacle("rock"), Obstacle("rock", (8.0, 8.5, 1.0), (1.0, 1.0, 2.0)), must_arrive=True)  # a change
+        c.put(c.keys.obstacle("rock"), rock)  # the same again: no change
+        c.put(c.keys.obstacle("rock"), Obstacle("rock", (8.0, 8.5, 1.0), (1.0, 1.0, 2.0)))  # a change
         moved = until(sets, lambda s: any(o.id == "rock" and o.center[1] == 8.5 for o in s.obstacles))
         assert moved.revision == s.revision + 1 and w.sim.revision == s.revision + 1
 
