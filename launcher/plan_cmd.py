@@ -210,14 +210,15 @@ def main(args: object, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> in
     written = []
     if not a.no_files:  # type: ignore[attr-defined]
         from launcher.figure import plan_figure
-        from world_sim.recording import log_plan, log_world, open_recording, plan_blueprint
+        from protocol.recording import open_recording
+        from world_sim.recording import log_plan, log_world, plan_blueprint
 
         status = "ok" if result.ok else result.status
         title = f"{job.name} - {algorithm} - {status}" + (f" - cost {result.cost.total:.2f}" if result.ok else "")
         model = job.problem.model
         plan_figure(result, job.problem, png, title)
         written.append(str(png))
-        rec = open_recording(rrd, blueprint=plan_blueprint())
+        rec, _ = open_recording(rrd, blueprint=plan_blueprint())
         log_world(rec, model.world)
         log_plan(rec, result, model, summary="```\n" + text + "\n```")
         rec.flush()

@@ -126,6 +126,9 @@ def add_role_parsers(sub: argparse._SubParsersAction) -> None:
             p.add_argument(
                 "--run-id", default=_env("FORMATION_RUN_ID"), help="the run's Rerun recording id (the recorder's) [FORMATION_RUN_ID]"
             )
+            p.add_argument(
+                "--viewer", action="store_true", help="also stream each search's tree to a Rerun viewer on 127.0.0.1:9876 (needs --run-id)"
+            )
         if role == "leader":
             p.add_argument(
                 "--algorithm", choices=["astar", "rrtstar"], default=_env("FORMATION_ALGORITHM"), help="planner (default: the scenario's)"
@@ -206,9 +209,10 @@ def run_role(args: argparse.Namespace) -> int:
             raise ValueError(f"--id must be in 1..{sc.n - 1} for scenario {sc.name!r} (N = {sc.n}), got {ident}")
         if role == "planner" and args.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {args.workers}")
+        if role == "planner" and (args.rrd_dir or args.viewer) and not args.run_id:
+            flag = "--rrd-dir" if args.rrd_dir else "--viewer"
+            raise ValueError(f"{flag} needs --run-id: the recording id of the run (the recorder's --run-id) for the searches to join")
         if role == "planner" and args.rrd_dir:
-            if not args.run_id:
-                raise ValueError("--rrd-dir needs --run-id: the recording id of the run (the recorder's --run-id) for the searches to join")
             check_folder(args.rrd_dir, "--rrd-dir")
     except (ScenarioError, ValueError) as e:
         print(f"formation {role}: error: {e}", file=sys.stderr)
@@ -267,11 +271,13 @@ def _role_main(args: argparse.Namespace, role: str, ident: int, bus: Bus, sc: Sc
 
         keep = Path(args.keep_failed) if args.keep_failed else None
         recording = None
-        if args.rrd_dir:
+        if args.rrd_dir or args.viewer:
             from planner_service.recording import PlanRecording
+            from protocol.recording import VIEWER_PORT
 
             # a file of its own: a restarted planner, or a second one, would truncate or garble a shared one
-            recording = PlanRecording(Path(args.rrd_dir) / f"planner-{os.getpid()}.rrd", args.run_id)
+            path = Path(args.rrd_dir) / f"planner-{os.getpid()}.rrd" if args.rrd_dir else None
+            recording = PlanRecording(path, args.run_id, VIEWER_PORT if args.viewer else None)
         return lambda: service.run(bus, args.workers, keep, recording)
     assert sc is not None
     if role == "world":

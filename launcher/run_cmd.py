@@ -93,7 +93,8 @@ def choose_endpoint(requested: str | None) -> tuple[str, str]:
 def start_viewer(rrd: Path, port: int | None = None) -> tuple[bool, str]:
     """(whether the recorder should stream to a viewer, what to tell the user): a viewer already
     listening on 127.0.0.1:port (default 9876) is used; else one is spawned where a window can open."""
-    from world_sim.recording import VIEWER_PORT, spawn_viewer, speaks_grpc  # (imports rerun)
+    from protocol.recording import VIEWER_PORT, speaks_grpc
+    from world_sim.recording import spawn_viewer  # (imports rerun)
 
     port = VIEWER_PORT if port is None else port
     there = speaks_grpc(port)
@@ -247,8 +248,10 @@ class Run:
         # a world started again (--restart) resumes from its snapshot; each run has its own
         world = [*sc, "--speed", str(a.speed), "--state", str(self.state_file)] + (["--lockstep"] if a.lockstep else [])
         self.spawn("world", "world", *world)
-        self.spawn("planner", "planner", "--keep-failed", str(self.failed_dir), "--rrd-dir", str(self.run_dir), "--run-id", self.run_id)
-        self.spawn("recorder", "recorder", *sc, "--rrd", str(self.rrd), "--run-id", self.run_id, *(["--viewer"] if self.viewer else []))
+        viewer = ["--viewer"] if self.viewer else []  # the planner's searches join the recorder's in the viewer
+        recording = ["--rrd-dir", str(self.run_dir), "--run-id", self.run_id, *viewer]
+        self.spawn("planner", "planner", "--keep-failed", str(self.failed_dir), *recording)
+        self.spawn("recorder", "recorder", *sc, "--rrd", str(self.rrd), "--run-id", self.run_id, *viewer)
         for k in range(1, self.sc.n):
             self.spawn(f"follower-{k}", "follower", *sc, "--id", str(k))
         leader = [*sc, "--replan-period", str(a.replan_period), "--refine", str(a.refine)]

@@ -3,7 +3,8 @@ time the request was made (`PlanRequest.t`), and a line per request.
 
 ARCHITECTURE.md: any process may add entities to the run's recording id. The planner saves them to
 a file of its own (`formation planner --rrd-dir DIR --run-id ID` writes DIR/planner-<pid>.rrd);
-`formation run` merges it into the run's recording at the end (or open both: `rerun run.rrd DIR/planner-*.rrd`)."""
+`formation run` merges it into the run's recording at the end (or open both: `rerun run.rrd DIR/planner-*.rrd`).
+With `--viewer` it also streams them to a live Rerun viewer, where they join the recorder's."""
 
 from __future__ import annotations
 
@@ -16,8 +17,8 @@ import rerun as rr
 from formation.planning import PlanResult
 from formation.planning.summary import tree_by_formation
 from formation.shapes import shape_color
-from protocol.keys import RECORDING_APP
 from protocol.messages import PlanRequest
+from protocol.recording import open_recording
 
 log = logging.getLogger("formation.planner")
 FLUSH_S = 2.0  # the batcher's flush period: plans are rare, few large chunks
@@ -26,11 +27,17 @@ FLUSH_S = 2.0  # the batcher's flush period: plans are rare, few large chunks
 class PlanRecording:
     """Thread-safe: the planner's workers log their plans here as they end."""
 
-    def __init__(self, path: Path, recording_id: str) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
+    def __init__(self, path: Path | None, recording_id: str, viewer_port: int | None = None) -> None:
+        """To the file `path` (None: none) and, with viewer_port, to the live viewer there if one
+        listens (a warning if none does)."""
         self.path = path
-        self.rec = rr.RecordingStream(RECORDING_APP, recording_id=recording_id, batcher_config=rr.ChunkBatcherConfig(flush_tick=FLUSH_S))
-        self.rec.save(path)
+        self.rec, self.viewer = open_recording(path, recording_id, flush_s=FLUSH_S, viewer_port=viewer_port)
+        if viewer_port is not None and not self.viewer:
+            log.warning(
+                "no Rerun viewer on 127.0.0.1:%d: %s",
+                viewer_port,
+                f"the searches go to {path} only" if path else "the searches are not recorded",
+            )
         self.plans = 0
         self._lock = threading.Lock()
 
@@ -62,4 +69,5 @@ class PlanRecording:
                 self.rec.flush(timeout_sec=5.0)
             finally:
                 self.rec.disconnect()
-        log.info("planner recording %s written: %d plans", self.path, self.plans)
+        where = " and ".join(([str(self.path)] if self.path else []) + (["the live viewer"] if self.viewer else []))
+        log.info("planner's searches recorded to %s: %d plans", where or "nowhere", self.plans)

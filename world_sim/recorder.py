@@ -28,16 +28,8 @@ from formation.shapes import rms_radius, shape_color
 from protocol.bus import Bus
 from protocol.convert import predicted_offsets, reference_arrays, to_box
 from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState
-from world_sim.recording import (
-    LEADER_COLOR,
-    VIEWER_PORT,
-    agent_color,
-    log_bounds,
-    log_obstacles,
-    open_recording,
-    viewer_listening,
-    viewer_url,
-)
+from protocol.recording import VIEWER_PORT, open_recording
+from world_sim.recording import LEADER_COLOR, agent_color, log_bounds, log_obstacles
 
 log = logging.getLogger("formation.recorder")
 TRAIL_S = 40.0  # simulated seconds of trail the viewer shows behind each robot
@@ -79,24 +71,14 @@ def run_blueprint() -> rrb.Blueprint:
     )
 
 
-VIEWER_WAIT_S = 3.0  # how long the recorder looks for the viewer it was told to stream to
-
-
 class Recorder:
     def __init__(self, bus: Bus, sc: Scenario, path: Path, recording_id: str, viewer: bool = False, viewer_port: int = VIEWER_PORT) -> None:
         self.bus, self.sc, self.path = bus, sc, path
-        # to a file only, few large chunks (a kill loses at most FILE_FLUSH_S); a live viewer keeps
-        # Rerun's default, for a picture that lags a fifth of a second, not two
-        self.rec = open_recording(path, recording_id, run_blueprint(), None if viewer else FILE_FLUSH_S)
-        self.viewer = False
-        if viewer:  # the file and a live viewer (started by `formation run --viewer`, or by hand)
-            # Only to a viewer that is there: a gRPC sink without one blocks set_sinks for 5 s (the
-            # run's first states are lost meanwhile) and fails every flush after 6 s.
-            if viewer_listening(viewer_port, VIEWER_WAIT_S):
-                self.rec.set_sinks(rr.FileSink(str(path)), rr.GrpcSink(viewer_url(viewer_port)), default_blueprint=run_blueprint())
-                self.viewer = True
-            else:
-                log.warning("no Rerun viewer on 127.0.0.1:%d: recording to %s only", viewer_port, path)
+        # to a file only, few large chunks (a kill loses at most FILE_FLUSH_S); with a live viewer
+        # (started by `formation run --viewer`, or by hand) Rerun's default flush
+        self.rec, self.viewer = open_recording(path, recording_id, run_blueprint(), FILE_FLUSH_S, viewer_port if viewer else None)
+        if viewer and not self.viewer:
+            log.warning("no Rerun viewer on 127.0.0.1:%d: recording to %s only", viewer_port, path)
         self.world = sc.world
         self.tau: np.ndarray | None = None
         self.offsets: np.ndarray | None = None

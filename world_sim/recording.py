@@ -4,11 +4,8 @@ from __future__ import annotations
 
 import math
 import os
-import socket
 import subprocess
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -22,51 +19,7 @@ from formation.planning.common import PlanResult
 from formation.planning.summary import stretches, switch_text, switches, tree_by_formation
 from formation.shapes import rms_radius, shape_color
 from protocol.keys import RECORDING_APP
-
-VIEWER_PORT = 9876  # where a Rerun viewer (`rerun`, rr.spawn) listens for gRPC by default
-
-
-def viewer_url(port: int = VIEWER_PORT) -> str:
-    return f"rerun+http://127.0.0.1:{port}/proxy"
-
-
-_H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])  # + an empty SETTINGS frame
-_H2_SETTINGS = 4  # the frame type an HTTP/2 server's first frame has
-
-
-def speaks_grpc(port: int, timeout_s: float = 1.0) -> bool | None:
-    """What listens on 127.0.0.1:port: None nothing; True an HTTP/2 server (a Rerun viewer's gRPC
-    answers the client preface with its SETTINGS frame); False something else (it accepts and
-    says nothing, closes, or answers otherwise)."""
-    try:
-        conn = socket.create_connection(("127.0.0.1", port), timeout=timeout_s)
-    except OSError:
-        return None
-    try:
-        conn.sendall(_H2_PREFACE)
-        head = b""
-        while len(head) < 9:
-            got = conn.recv(9 - len(head))
-            if not got:
-                break
-            head += got
-        return len(head) == 9 and head[3] == _H2_SETTINGS
-    except OSError:
-        return False
-    finally:
-        conn.close()
-
-
-def viewer_listening(port: int = VIEWER_PORT, wait_s: float = 0.0, clock: Callable[[], float] = time.monotonic) -> bool:
-    """Does a Rerun viewer listen on 127.0.0.1:port (an HTTP/2 server: something else there is no
-    viewer)? Tried every 0.2 s for up to wait_s seconds."""
-    end = clock() + wait_s
-    while True:
-        if speaks_grpc(port):
-            return True
-        if clock() >= end:
-            return False
-        time.sleep(0.2)
+from protocol.recording import VIEWER_PORT, viewer_listening
 
 
 def no_display() -> str | None:
@@ -134,19 +87,6 @@ _AGENT_PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189)
 def agent_color(agent: int) -> tuple[int, int, int]:
     """The leader's red for agent 0, a colour of a small palette (repeating) for each follower."""
     return LEADER_COLOR if agent == 0 else _AGENT_PALETTE[(agent - 1) % len(_AGENT_PALETTE)]
-
-
-def open_recording(
-    path: Path, recording_id: str | None = None, blueprint: rrb.Blueprint | None = None, flush_s: float | None = None
-) -> rr.RecordingStream:
-    """A recording stream saving to `path` (parent folders created). flush_s: seconds between the
-    batcher's flushes (Rerun's default 0.2 s without): each flush writes a chunk per entity, and a
-    chunk's own overhead is most of a small chunk (a run's file was 3.6 MB at 0.2 s, 0.76 MB at 2 s)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    config = None if flush_s is None else rr.ChunkBatcherConfig(flush_tick=flush_s)
-    rec = rr.RecordingStream(RECORDING_APP, recording_id=recording_id, batcher_config=config)
-    rec.save(path, default_blueprint=blueprint)
-    return rec
 
 
 def plan_blueprint(prefix: str = "plan") -> rrb.Blueprint:

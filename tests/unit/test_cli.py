@@ -517,6 +517,8 @@ def test_a_planner_recording_without_the_runs_recording_id_is_refused(capsys, mo
     monkeypatch.delenv("FORMATION_RUN_ID", raising=False)
     assert main(["planner", "--rrd-dir", str(tmp_path)]) == 2
     assert "--rrd-dir needs --run-id" in capsys.readouterr().err
+    assert main(["planner", "--viewer"]) == 2  # a live view of the searches joins the run's recording too
+    assert "--viewer needs --run-id" in capsys.readouterr().err
 
 
 def _recording(path, entity):

@@ -1,0 +1,89 @@
+"""What a live Rerun viewer receives: the rerun CLI as a headless viewer (`rerun --port P --save F`
+serves the viewer's gRPC endpoint and writes what arrives to F), read back with rerun's reader."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import signal
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import rerun
+
+from launcher.run_cmd import free_port
+from planner_service.recording import PlanRecording
+from planner_service.service import solve
+from protocol.keys import RECORDING_APP
+from protocol.recording import viewer_listening
+from tests.conftest import load
+from tests.integration.test_planner_service import request_for
+from tests.unit.test_recorder import _NoBus, _states
+from world_sim.recorder import Recorder
+from world_sim.recording import rerun_cli
+
+pytestmark = [pytest.mark.timeout(120), pytest.mark.filterwarnings("ignore:RRD file has no footer")]  # (the viewer's saved stream)
+
+
+@contextlib.contextmanager
+def headless_viewer(tmp_path: Path) -> Iterator[tuple[int, Path]]:
+    port, out = free_port(), tmp_path / "viewer.rrd"
+    env = dict(os.environ, RERUN_TELEMETRY_ENABLED="false")
+    cmd = [rerun_cli(), "--port", str(port), "--save", str(out)]
+    log = tmp_path / "viewer.log"  # (a pipe nobody reads could fill and stall it)
+    with log.open("wb") as err:
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        if not viewer_listening(port, 20.0):
+            pytest.fail(f"the headless viewer did not listen on {port}: {log.read_text()[-2000:]}")
+        yield port, out
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)  # it finishes writing what it received
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=10)
+
+
+def _entities(rrd: Path) -> set[str]:
+    return {str(ch.entity_path) for ch in rerun.chunk.RrdReader(rrd).stream().to_chunks()}
+
+
+def test_the_recorder_and_the_planner_stream_to_one_live_recording_in_the_viewer(tmp_path):
+    # ARCHITECTURE: any process may add entities to the run's recording id; with a viewer, the
+    # planner's searches join the recorder's picture live (before, they reached the files only)
+    sc = load("single_file")
+    req = dataclasses.replace(request_for("single_file", "r-1"), t=1.5)
+    result = solve(req)
+    assert not isinstance(result, Exception) and hasattr(result, "tree"), result
+    with headless_viewer(tmp_path) as (port, saved):
+        rec = Recorder(_NoBus(), sc, tmp_path / "run.rrd", "run-v", viewer=True, viewer_port=port)  # type: ignore[arg-type]
+        plans = PlanRecording(None, "run-v", viewer_port=port)
+        assert rec.viewer and plans.viewer
+        _states(rec, sc, 10)
+        plans.log(req, result)  # type: ignore[arg-type]
+        plans.close()
+        rec.close()
+    got = _entities(saved)
+    assert "/world/robots" in got and "/log/planner" in got, sorted(got)
+    assert any(e.startswith("/planner/search_tree/") for e in got), sorted(got)
+    ids = {(r.application_id, r.recording_id) for r in rerun.chunk.RrdReader(saved).recordings()}
+    assert ids == {(RECORDING_APP, "run-v")}, ids  # one recording, not two side by side
+    assert "/world/robots" in _entities(tmp_path / "run.rrd")  # and the recorder's file as well
+
+
+def test_a_planner_told_to_stream_to_a_viewer_that_is_not_there_says_so_and_keeps_its_file(tmp_path, caplog):
+    import logging
+
+    req = dataclasses.replace(request_for("single_file", "r-1"), t=1.5)
+    with caplog.at_level(logging.WARNING, logger="formation.planner"):
+        plans = PlanRecording(tmp_path / "planner.rrd", "run-v", viewer_port=free_port())
+    assert not plans.viewer and "no Rerun viewer on 127.0.0.1:" in caplog.text and "planner.rrd only" in caplog.text
+    plans.log(req, solve(req))  # type: ignore[arg-type]
+    plans.close()
+    assert "/log/planner" in _entities(tmp_path / "planner.rrd")
