@@ -18,7 +18,7 @@ from formation.planning import PlanResult
 from formation.planning.summary import tree_by_formation
 from formation.shapes import shape_color
 from protocol.messages import PlanRequest
-from protocol.recording import open_recording
+from protocol.recording import close_recording, open_recording
 
 log = logging.getLogger("formation.planner")
 FLUSH_S = 2.0  # the batcher's flush period: plans are rare, few large chunks
@@ -65,9 +65,8 @@ class PlanRecording:
 
     def close(self) -> None:
         with self._lock:
-            try:
-                self.rec.flush(timeout_sec=5.0)
-            finally:
-                self.rec.disconnect()
+            missed = close_recording(self.rec)
+        if missed is not None:
+            log.warning("the live viewer missed the planner's last searches (%s)", missed)
         where = " and ".join(([str(self.path)] if self.path else []) + (["the live viewer"] if self.viewer else []))
         log.info("planner's searches recorded to %s: %d plans", where or "nowhere", self.plans)

@@ -93,3 +93,15 @@ def open_recording(
     if sinks:
         rec.set_sinks(*sinks, default_blueprint=blueprint)
     return rec, viewer
+
+
+def close_recording(rec: rr.RecordingStream, timeout_s: float = 5.0) -> str | None:
+    """Flush and end a stream opened by open_recording; None, or why a live viewer missed the end
+    (a viewer closed or gone fails the flush: the file's sink is flushed all the same)."""
+    try:
+        rec.flush(timeout_sec=timeout_s)
+        return None
+    except RuntimeError as e:
+        return str(e)
+    finally:
+        rec.disconnect()

@@ -28,7 +28,7 @@ from formation.shapes import rms_radius, shape_color
 from protocol.bus import Bus
 from protocol.convert import predicted_offsets, reference_arrays, to_box
 from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState
-from protocol.recording import VIEWER_PORT, open_recording
+from protocol.recording import VIEWER_PORT, close_recording, open_recording
 from world_sim.recording import LEADER_COLOR, agent_color, log_bounds, log_obstacles
 
 log = logging.getLogger("formation.recorder")
@@ -335,11 +335,9 @@ class Recorder:
 
     def close(self) -> None:
         with self._lock:
-            try:
-                self.rec.flush(timeout_sec=5.0)
-            except RuntimeError as e:  # the viewer's sink (a viewer closed or gone); the file's is flushed
-                log.warning("the live viewer missed the end of the run (%s); the file %s is complete", e, self.path)
-            self.rec.disconnect()
+            missed = close_recording(self.rec)
+            if missed is not None:
+                log.warning("the live viewer missed the end of the run (%s); the file %s is complete", missed, self.path)
         log.info("recording %s written: %d states, %d plans, %d events", self.path, self.states, self.plans, self.events)
 
 

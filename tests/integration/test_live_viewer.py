@@ -29,7 +29,7 @@ pytestmark = [pytest.mark.timeout(120), pytest.mark.filterwarnings("ignore:RRD f
 
 
 @contextlib.contextmanager
-def headless_viewer(tmp_path: Path) -> Iterator[tuple[int, Path]]:
+def headless_viewer(tmp_path: Path) -> Iterator[tuple[int, Path, subprocess.Popen[bytes]]]:
     port, out = free_port(), tmp_path / "viewer.rrd"
     env = dict(os.environ, RERUN_TELEMETRY_ENABLED="false")
     cmd = [rerun_cli(), "--port", str(port), "--save", str(out)]
@@ -39,7 +39,7 @@ def headless_viewer(tmp_path: Path) -> Iterator[tuple[int, Path]]:
     try:
         if not viewer_listening(port, 20.0):
             pytest.fail(f"the headless viewer did not listen on {port}: {log.read_text()[-2000:]}")
-        yield port, out
+        yield port, out, proc
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)  # it finishes writing what it received
@@ -61,7 +61,7 @@ def test_the_recorder_and_the_planner_stream_to_one_live_recording_in_the_viewer
     req = dataclasses.replace(request_for("single_file", "r-1"), t=1.5)
     result = solve(req)
     assert not isinstance(result, Exception) and hasattr(result, "tree"), result
-    with headless_viewer(tmp_path) as (port, saved):
+    with headless_viewer(tmp_path) as (port, saved, _proc):
         rec = Recorder(_NoBus(), sc, tmp_path / "run.rrd", "run-v", viewer=True, viewer_port=port)  # type: ignore[arg-type]
         plans = PlanRecording(None, "run-v", viewer_port=port)
         assert rec.viewer and plans.viewer
@@ -87,3 +87,25 @@ def test_a_planner_told_to_stream_to_a_viewer_that_is_not_there_says_so_and_keep
     plans.log(req, solve(req))  # type: ignore[arg-type]
     plans.close()
     assert "/log/planner" in _entities(tmp_path / "planner.rrd")
+
+
+def test_a_viewer_killed_while_the_planner_streams_to_it_costs_the_planners_file_nothing(tmp_path):
+    req = dataclasses.replace(request_for("single_file", "r-1"), t=1.5)
+    result = solve(req)
+    rrd = tmp_path / "planner.rrd"
+    with headless_viewer(tmp_path) as (port, _saved, proc):
+        plans = PlanRecording(rrd, "run-v", viewer_port=port)
+        assert plans.viewer
+        plans.log(req, result)  # type: ignore[arg-type]
+        proc.kill()
+        proc.wait(timeout=10)
+        plans.log(dataclasses.replace(req, request_id="r-2", t=2.5), result)  # type: ignore[arg-type]
+        plans.close()  # (a viewer gone fails a flush after a while, which close_recording says)
+    texts = [
+        t
+        for ch in rerun.chunk.RrdReader(rrd).store().stream().to_chunks()
+        if str(ch.entity_path) == "/log/planner"
+        for t in ch.to_record_batch().column("TextLog:text").to_pylist()
+        if t is not None
+    ]
+    assert len(texts) == 2, texts  # both searches in the file
