@@ -29,7 +29,7 @@ from protocol.bus import Bus
 from protocol.convert import predicted_offsets, reference_arrays, to_box
 from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState
 from protocol.recording import VIEWER_PORT, close_recording, open_recording
-from world_sim.recording import LEADER_COLOR, agent_color, log_bounds, log_obstacles
+from world_sim.recording import LEADER_COLOR, SAFETY_VIEW, agent_color, log_bounds, log_obstacles, log_series_names
 
 log = logging.getLogger("formation.recorder")
 TRAIL_S = 40.0  # simulated seconds of trail the viewer shows behind each robot
@@ -60,7 +60,7 @@ def run_blueprint() -> rrb.Blueprint:
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="/metrics/formation", name="formational error g_f, worst slot error (m)"),
                 rrb.TimeSeriesView(origin="/metrics/leader", name="the waypoint the leader heads to"),
-                rrb.TimeSeriesView(origin="/metrics/safety", name="min pair distance (centres) / obstacle clearance (surfaces) (m)"),
+                rrb.TimeSeriesView(origin="/metrics/safety", name=SAFETY_VIEW),
                 rrb.TimeSeriesView(origin="/metrics/speed", name="speeds (m/s)"),
                 rrb.TextLogView(origin="/log", name="events"),
             ),
@@ -143,13 +143,7 @@ class Recorder:
         the first state.)"""
         n = self.sc.n
         self.rec.log("world/trails", rr.LineStrips3D.from_fields(colors=[agent_color(i) for i in range(n)], radii=0.025), static=True)
-        series = {
-            "safety/min_pair_distance_m": ("least distance between two robots' centres", (31, 119, 180)),
-            "safety/pair_safety_distance_m": ("pair safety distance (the least allowed)", (214, 39, 40)),
-            "safety/min_obstacle_clearance_m": ("least robot-obstacle clearance (box surfaces; 0 = contact)", (44, 160, 44)),
-        }
-        for name, (label, color) in series.items():
-            self.rec.log(f"metrics/{name}", rr.SeriesLines(names=label, colors=[color]), static=True)
+        log_series_names(self.rec, "metrics")
 
     def _on_obstacles(self, s: ObstacleSet) -> None:
         if self._obstacles_at is not None and (s.epoch, s.revision) <= self._obstacles_at:

@@ -89,12 +89,29 @@ def agent_color(agent: int) -> tuple[int, int, int]:
     return LEADER_COLOR if agent == 0 else _AGENT_PALETTE[(agent - 1) % len(_AGENT_PALETTE)]
 
 
+SAFETY_SERIES = {  # the safety plot's series, in the run's and the plan's recordings alike: (name, colour)
+    "safety/min_pair_distance_m": ("least distance between two robots' centres", (31, 119, 180)),
+    "safety/pair_safety_distance_m": ("pair safety distance (the least allowed)", (214, 39, 40)),
+    "safety/min_obstacle_clearance_m": ("least robot-obstacle clearance (box surfaces; 0 = contact)", (44, 160, 44)),
+}
+
+
+SAFETY_VIEW = "min pair distance (centres) / obstacle clearance (surfaces) (m)"
+
+
+def log_series_names(rec: rr.RecordingStream, metrics: str) -> None:
+    """The safety series' names and colours under `metrics` (static)."""
+    for name, (label, color) in SAFETY_SERIES.items():
+        rec.log(f"{metrics}/{name}", rr.SeriesLines(names=label, colors=[color]), static=True)
+
+
 def plan_blueprint(prefix: str = "plan") -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial3DView(origin="/", name="world (top view: look down z)"),
             rrb.Vertical(
-                rrb.TimeSeriesView(origin=f"/{prefix}/metrics", name="margins along the plan"),
+                rrb.TimeSeriesView(origin=f"/{prefix}/metrics/safety", name=SAFETY_VIEW),
+                rrb.TimeSeriesView(origin=f"/{prefix}/metrics/formation", name="formational error g_f"),
                 rrb.TextLogView(origin=f"/{prefix}/events", name="switches"),
                 rrb.TextDocumentView(origin=f"/{prefix}/summary", name="summary"),
             ),
@@ -166,6 +183,7 @@ def log_plan(rec: rr.RecordingStream, result: PlanResult, model: Model, prefix: 
             static=True,
         )
     half = [s / 2 for s in model.world.robot.size]
+    log_series_names(rec, f"{prefix}/metrics")
     # logged at the switch point, the last waypoint in the old shape (as the summary has it)
     switch_at = {b.first - 1: switch_text(a, b) for a, b in switches(wps)}
     for k, w in enumerate(wps):
@@ -184,11 +202,12 @@ def log_plan(rec: rr.RecordingStream, result: PlanResult, model: Model, prefix: 
         )
         slots = np.asarray(w.leader) + w.offsets
         rec.log(f"{prefix}/team/slots", rr.Points3D([[p[0], p[1], 0.01] for p in slots], colors=[col], radii=0.05))
-        rec.log(
-            f"{prefix}/metrics/min_clearance_m", rr.Scalars(float(model.world.clearance(x).min()) if model.world.n_obstacles else math.nan)
-        )
+        # named as the run's recording names them (world_sim.recorder), for the two to compare
+        clearance = float(model.world.clearance(x).min()) if model.world.n_obstacles else math.nan
+        rec.log(f"{prefix}/metrics/safety/min_obstacle_clearance_m", rr.Scalars(clearance))
         if len(x) > 1:
-            rec.log(f"{prefix}/metrics/min_pair_distance_m", rr.Scalars(min_pair_distance(x)))
-            rec.log(f"{prefix}/metrics/formational_error_g_f", rr.Scalars(g_formation(x, w.offsets, rms_radius(w.offsets))))
+            rec.log(f"{prefix}/metrics/safety/min_pair_distance_m", rr.Scalars(min_pair_distance(x)))
+            rec.log(f"{prefix}/metrics/safety/pair_safety_distance_m", rr.Scalars(model.pair_min))
+            rec.log(f"{prefix}/metrics/formation/g_f", rr.Scalars(g_formation(x, w.offsets, rms_radius(w.offsets))))
         if k in switch_at:
             rec.log(f"{prefix}/events", rr.TextLog(f"switch {switch_at[k]}", level="INFO"))

@@ -36,7 +36,10 @@ def test_plan_prints_a_summary_and_writes_the_figure_and_the_recording(tmp_path)
         "/world/obstacles",
         "/world/bounds",
         "/plan/team/robots",
-        "/plan/metrics/min_clearance_m",
+        "/plan/metrics/safety/min_obstacle_clearance_m",  # named as in the run's recording
+        "/plan/metrics/safety/min_pair_distance_m",
+        "/plan/metrics/safety/pair_safety_distance_m",
+        "/plan/metrics/formation/g_f",
         "/plan/events",
         "/plan/summary",
     ):
