@@ -20,23 +20,19 @@ import zenoh
 from launcher.health_cmd import collect
 from launcher.run_cmd import free_port
 from protocol.bus import Bus, BusError
-from protocol.codec import encode
 from protocol.config import BusOptions, zenoh_config
-from protocol.messages import AgentState, Message, Obstacle, ObstacleSet, Reference, RefWaypoint, VelocityCommand, WorldState
+from protocol.messages import AgentState, Obstacle, ObstacleSet, Reference, RefWaypoint, VelocityCommand, WorldState
 from protocol.security import access_control, router_config
 from tests.e2e.harness import ROOT
 from tests.faults.certs import CA
 from tests.faults.fleet import Fleet, Secure
+from tests.integration.conftest import put_blocking
 
 pytestmark = pytest.mark.timeout(300)
 
 
 def _client(fleet: Fleet, tls: tuple[str, str, str] | None, timeout_s: float = 3.0) -> Bus:
     return Bus(BusOptions(connect=(fleet.endpoint,), fleet=fleet.fleet, connect_timeout_s=timeout_s, tls=tls), "tool")
-
-
-def _put(bus: Bus, key: str, msg: Message) -> None:
-    bus.session.put(key, encode(msg), congestion_control=bus.zenoh.CongestionControl.BLOCK)
 
 
 def test_the_committed_secure_router_config_is_what_formation_secure_config_prints() -> None:
@@ -85,10 +81,10 @@ def test_only_certified_roles_join_and_no_role_can_fake_another(tmp_path: Path) 
             wp = RefWaypoint((4.0, 20.0), "circle", tuple((0.0, float(i)) for i in range(n)))
             # every put blocks rather than drops for a slow receiver: what the router let through
             # would arrive, so what does not arrive was refused
-            _put(liar, k.reference, Reference("fake-plan", 0, tuple(range(n)), (wp,)))
-            _put(liar, k.obstacle("fake"), Obstacle("fake", (12.0, 20.0, 1.0), (1.0, 1.0, 2.0)))
-            _put(liar, k.state, WorldState(999_999.0, 10**9, tuple(AgentState(i, (0.0, float(i)), (0.0, 0.0)) for i in range(n))))
-            _put(liar, k.cmd(1), VelocityCommand(1, 0, (1.0, 0.0), "impostor"))
+            put_blocking(liar, k.reference, Reference("fake-plan", 0, tuple(range(n)), (wp,)))
+            put_blocking(liar, k.obstacle("fake"), Obstacle("fake", (12.0, 20.0, 1.0), (1.0, 1.0, 2.0)))
+            put_blocking(liar, k.state, WorldState(999_999.0, 10**9, tuple(AgentState(i, (0.0, float(i)), (0.0, 0.0)) for i in range(n))))
+            put_blocking(liar, k.cmd(1), VelocityCommand(1, 0, (1.0, 0.0), "impostor"))
             served = threading.Event()
 
             def fake_planner(query: Any) -> None:
@@ -103,7 +99,9 @@ def test_only_certified_roles_join_and_no_role_can_fake_another(tmp_path: Path) 
             # a barrier: a message the liar may send (its own command) arrives after the ones it may not
             # (sent again each second while waiting, should the observer be slow)
             barrier = VelocityCommand(2, 0, (0.0, 0.0), "barrier")
-            obs.wait_for(lambda s: (2, "barrier") in s.cmd_plan_ids, 10, "its own command", poke=lambda: _put(liar, k.cmd(2), barrier))
+            obs.wait_for(
+                lambda s: (2, "barrier") in s.cmd_plan_ids, 10, "its own command", poke=lambda: put_blocking(liar, k.cmd(2), barrier)
+            )
 
         # the recorder may ask for what it joined too late for: the obstacle set and the reference
         with _client(fleet, secure.files("recorder"), timeout_s=10.0) as late:

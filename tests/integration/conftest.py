@@ -9,7 +9,9 @@ import pytest
 
 from launcher.run_cmd import free_port
 from protocol.bus import Bus
+from protocol.codec import encode
 from protocol.config import BusOptions
+from protocol.messages import Message
 
 
 @pytest.fixture
@@ -32,3 +34,9 @@ def client(endpoint: str, fleet: str, role: str = "tool", ident: int | str = 0) 
     bus = Bus(BusOptions(connect=(endpoint,), fleet=fleet, connect_timeout_s=10.0), role, ident)
     bus.mark_ready()
     return bus
+
+
+def put_blocking(bus: Bus, key: str, msg: Message | bytes) -> None:
+    """A test's one-off put that blocks rather than drops for a slow receiver, whatever the message
+    (Bus.put lets a stream's message, a command or a state, be dropped: the next one follows)."""
+    bus.session.put(key, msg if isinstance(msg, bytes) else encode(msg), congestion_control=bus.zenoh.CongestionControl.BLOCK)

@@ -14,7 +14,7 @@ import pytest
 from protocol.codec import decode_as, encode
 from protocol.messages import Obstacle, ObstacleSet, VelocityCommand, WorldEvent, WorldState
 from tests.conftest import SCENARIOS, load
-from tests.integration.conftest import client
+from tests.integration.conftest import client, put_blocking
 from world_sim.world import WorldOptions, WorldSim
 
 pytestmark = pytest.mark.timeout(60)
@@ -138,7 +138,7 @@ def test_an_obstacle_put_or_removed_on_a_key_of_more_chunks_is_dropped_and_count
         states = collect(c, c.keys.state, WorldState)
         until(states, lambda s: s.tick >= 2)
         key = f"{c.keys.prefix}/world/obstacles/x/y"
-        c.session.put(key, encode(Obstacle("x/y", (8.0, 8.0, 1.0), (1.0, 1.0, 2.0))))
+        put_blocking(c, key, Obstacle("x/y", (8.0, 8.0, 1.0), (1.0, 1.0, 2.0)))
         c.session.delete(key)
         assert_dropped(w, states, 2)
         assert w.bus.dropped[key] == 2 and all(o.id != "x/y" for o in w.sim.obstacles.values())
@@ -151,7 +151,7 @@ def test_a_command_moves_its_robot_for_its_time_to_live_then_the_robot_stops(rou
         p0 = np.array(st.agents[2].p)
         # stamped with the world's tick now, not the state's: at speed 5 the time-to-live is 20 ms of
         # wall time, and the state taken from the queue may already be a few ticks old
-        c.put(c.keys.cmd(2), VelocityCommand(2, w.sim.tick, (0.0, -1.0)))
+        put_blocking(c, c.keys.cmd(2), VelocityCommand(2, w.sim.tick, (0.0, -1.0)))
         moved = until(states, lambda s: s.agents[2].vel[1] < 0)
         # it stops once the command is older than its time-to-live, without any new command
         stopped = until(states, lambda s: s.tick > moved.tick and s.agents[2].vel == (0.0, 0.0))
@@ -164,12 +164,12 @@ def test_bad_commands_are_dropped_and_counted_without_moving_anything(router, fl
     with Running(router, fleet) as w, client(router, fleet) as c:
         states = collect(c, c.keys.state, WorldState)
         st = until(states, lambda s: s.tick >= 2)
-        c.put(c.keys.cmd(1), VelocityCommand(2, st.tick, (1.0, 0.0)))  # agent 2's command on agent 1's key
-        c.session.put(c.keys.cmd(1), b"\x00garbage")
+        put_blocking(c, c.keys.cmd(1), VelocityCommand(2, st.tick, (1.0, 0.0)))  # agent 2's command on agent 1's key
+        put_blocking(c, c.keys.cmd(1), b"\x00garbage")
         raw = msgpack.unpackb(encode(VelocityCommand(1, st.tick, (1.0, 0.0))))
         raw["u"] = [float("nan"), 0.0]
-        c.session.put(c.keys.cmd(1), msgpack.packb(raw))
-        c.put(c.keys.cmd(9), VelocityCommand(9, st.tick, (1.0, 0.0)))  # no such agent
+        put_blocking(c, c.keys.cmd(1), msgpack.packb(raw))
+        put_blocking(c, c.keys.cmd(9), VelocityCommand(9, st.tick, (1.0, 0.0)))  # no such agent
         assert_dropped(w, states, 4)
         assert all(a.vel == (0.0, 0.0) for a in until(states, lambda s: True).agents)
 
@@ -207,7 +207,7 @@ def test_a_command_for_a_tick_that_has_not_happened_is_dropped(router, fleet):
     with Running(router, fleet) as w, client(router, fleet) as c:
         states = collect(c, c.keys.state, WorldState)
         st = until(states, lambda s: s.tick >= 2)
-        c.put(c.keys.cmd(1), VelocityCommand(1, st.tick + 10_000, (1.0, 0.0)))  # from a world run before a restart
+        put_blocking(c, c.keys.cmd(1), VelocityCommand(1, st.tick + 10_000, (1.0, 0.0)))  # from a world run before a restart
         assert_dropped(w, states, 1)
         assert until(states, lambda s: True).agents[1].vel == (0.0, 0.0)
 
