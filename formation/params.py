@@ -8,6 +8,7 @@ from dataclasses import dataclass
 # Sizes beyond which a team or a planning grid is refused with an error instead of exhausting memory
 # (a scenario, a plan request on the wire). The wire format carries at most MAX_AGENTS agents.
 MAX_AGENTS = 1000
+SEED_MAX = 2**32 - 1  # RRT*'s seed travels as an unsigned 32-bit integer (PlanRequest.seed)
 MAX_GRID_CELLS = 4_000_000  # cells of the A* grid (the heuristic's Dijkstra spans the whole world)
 
 

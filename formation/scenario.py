@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from formation.control import Model
 from formation.geometry import Box, World
-from formation.params import MAX_AGENTS, ControlParams, Robot, Safety, Weights, check_grid
+from formation.params import MAX_AGENTS, SEED_MAX, ControlParams, Robot, Safety, Weights, check_grid
 from formation.planning.astar import AStarOptions
 from formation.planning.common import Problem
 from formation.planning.rrtstar import RRTStarOptions
@@ -499,7 +499,7 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
         else:
             rkw[k] = r.num(rraw, k, "planner.rrtstar.")
     time_limit_s = r.num(pt, "time_limit_s", "planner.", 10.0, lo=0, lo_open=True)
-    seed = r.integer(pt, "seed", "planner.", 0)
+    seed = r.integer(pt, "seed", "planner.", 0, hi=SEED_MAX)
     scales = r.integer(pt, "scales", "planner.", 1, lo=1)
     heuristic_weight = r.num(pt, "heuristic_weight", "planner.", 1.0, lo=1.0)
     try:

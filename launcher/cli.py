@@ -33,7 +33,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("scenario", help="scenario TOML file (see scenarios/)")
     run.add_argument("--endpoint", metavar="E", help="router endpoint (default tcp/127.0.0.1:7447, or a free port if that is taken)")
     run.add_argument("--speed", type=float, default=1.0, metavar="X", help="simulated seconds per wall second (default 1)")
-    run.add_argument("--lockstep", action="store_true", help="world ticks only when every agent answered (deterministic)")
+    run.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="world ticks only when every agent answered (no missed ticks under load; runs still vary with planning time)",
+    )
     run.add_argument("--rrd", metavar="FILE", help="recording path (default OUT/<time>-<scenario>.rrd)")
     run.add_argument("--out", default="runs", metavar="DIR", help="folder for the recording and the process logs (default runs)")
     run.add_argument("--viewer", action="store_true", help="also show the run live in a Rerun viewer")

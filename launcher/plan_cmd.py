@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
+from formation.params import SEED_MAX
 from formation.planning import Deadline, PlanResult, Problem, Progress, astar, rrtstar
 from formation.planning.astar import AStarOptions
 from formation.planning.rrtstar import RRTStarOptions
@@ -172,6 +173,9 @@ def main(args: object, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> in
     scenario, request = a.scenario, a.request  # type: ignore[attr-defined]
     if (scenario is None) == (request is None):
         err.write("formation plan: error: give a scenario file or --request FILE (one of the two)\n")
+        return EXIT_BAD_INPUT
+    if a.seed is not None and not 0 <= a.seed <= SEED_MAX:  # type: ignore[attr-defined]
+        err.write(f"formation plan: error: --seed must be in 0..{SEED_MAX} (as plan requests carry it), got {a.seed}\n")  # type: ignore[attr-defined]
         return EXIT_BAD_INPUT
     if request is not None and a.algorithm:  # type: ignore[attr-defined]
         err.write("formation plan: error: --algorithm does not go with --request: the request names its planner\n")

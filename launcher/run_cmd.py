@@ -433,8 +433,10 @@ def main(args: argparse.Namespace) -> int:
 
     try:
         sc = load_scenario(args.scenario)
-        if not (args.speed > 0 and args.timeout > 0):
-            raise ValueError("--speed and --timeout must be > 0")
+        if not (math.isfinite(args.speed) and args.speed > 0):
+            raise ValueError(f"--speed must be a finite number > 0 (simulated seconds per wall second), got {args.speed:g}")
+        if not args.timeout > 0:
+            raise ValueError(f"--timeout must be > 0 seconds, got {args.timeout:g}")
         from agents.leader import LeaderOptions
 
         LeaderOptions(replan_period_s=args.replan_period, refine_s=args.refine)  # the leader's own checks, before it starts

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from formation.params import MAX_AGENTS  # the core's limit: every scenario's team fits the wire
+from formation.params import MAX_AGENTS, SEED_MAX  # the core's limit: every scenario's team fits the wire
 
 VERSION = 1
 MAX_OBSTACLES = 10_000
@@ -584,7 +584,7 @@ class PlanRequest(Message):
             weights=wfloats,
             resolution=_num(_get(d, "resolution", ""), "resolution", 0.0, 1e3, lo_open=True),
             time_limit_s=_num(_get(d, "time_limit_s", ""), "time_limit_s", 0.0, 3600.0, lo_open=True),
-            seed=_int(d.get("seed", 0), "seed", 0, 2**32 - 1),
+            seed=_int(d.get("seed", 0), "seed", 0, SEED_MAX),
             followers=followers,
             goal_formation=None if d.get("goal_formation") is None else _str(d["goal_formation"], "goal_formation", max_len=128),
             min_scale=_num(d.get("min_scale", 1.0), "min_scale", 0.0, 1.0, lo_open=True),

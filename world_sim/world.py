@@ -77,8 +77,8 @@ def _looks_like_text(path: Path) -> bool:
 
 class WorldSim:
     def __init__(self, bus: Bus, sc: Scenario, opts: WorldOptions) -> None:
-        if not (opts.rate_hz > 0 and opts.speed > 0):
-            raise ValueError("rate and speed must be > 0")
+        if not all(math.isfinite(v) and v > 0 for v in (opts.rate_hz, opts.speed)):
+            raise ValueError(f"--rate and --speed must be finite numbers > 0, got rate {opts.rate_hz:g} Hz, speed x{opts.speed:g}")
         self.bus, self.sc, self.opts = bus, sc, opts
         self.dt = 1.0 / opts.rate_hz
         self.x = sc.start_positions()

@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 
 from formation.costs import CostBreakdown, EdgeCost, edge_costs
 from formation.geometry import sq_norm
+from formation.params import SEED_MAX
 from formation.planning.common import (
     Deadline,
     PlanResult,
@@ -91,6 +92,8 @@ class RRTStarOptions:
             raise ValueError(f"refine_s must be >= 0 seconds (inf: until the time limit), got {self.refine_s}")
         if not (math.isfinite(self.retract) and self.retract >= 0):
             raise ValueError(f"retract must be finite and >= 0, got {self.retract}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= SEED_MAX:
+            raise ValueError(f"seed must be an integer in 0..{SEED_MAX}, got {self.seed!r}")
         if self.scales < 1 or self.max_iterations < 1 or self.max_parent_candidates < 1:
             raise ValueError("scales, max_iterations and max_parent_candidates must be >= 1")
 

@@ -208,6 +208,14 @@ def test_the_progress_line_on_a_terminal_is_cut_and_padded_to_its_width(monkeypa
     assert lines[1].rstrip().endswith("collisions 0") and lines[1].endswith("\n")
 
 
+@pytest.mark.parametrize("seed", ["-1", str(2**32)])
+def test_a_seed_a_plan_request_cannot_carry_is_refused_with_its_range(seed):
+    # a negative seed was a numpy traceback (exit 1) with RRT*, and accepted with A*
+    for algorithm in ("rrtstar", "astar"):
+        code, out, err = plan(str(SCENARIOS / "open_field.toml"), "--no-files", "--algorithm", algorithm, "--seed", seed)
+        assert code == 2 and f"--seed must be in 0..{2**32 - 1}" in err and out == "" and "Traceback" not in err
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -230,6 +238,9 @@ def test_an_output_path_that_cannot_be_written_is_refused_before_planning(tmp_pa
         (["--endpoint", "tcp/127.0.0.1"], "the address must be host:port"),
         (["--rrd", "/proc/no/x.rrd"], "--rrd /proc/no/x.rrd: cannot write there"),
         (["--replan-period", "-1"], "--replan-period must be >= 0"),
+        (["--speed", "inf"], "--speed must be a finite number > 0"),  # (it ran, 30 times slower than at x4)
+        (["--speed", "0"], "--speed must be a finite number > 0"),
+        (["--timeout", "-5"], "--timeout must be > 0 seconds, got -5"),
     ],
 )
 def test_run_refuses_bad_flags_before_it_starts_anything(tmp_path, capsys, args, message):

@@ -53,6 +53,11 @@ def test_defaults_fill_a_minimal_scenario():
         (("start = [2, 5]", "start = [0.1, 5]"), "mission.start", "its centre must be within [0.2175, 19.7825]"),
         (("[team]", "[world.random_boxes]\ncount = 3\nyaw = 'false'\n[team]"), "world.random_boxes.yaw", "must be true or false"),
         (("[mission]", "[planner]\nseed = -5\n[mission]"), "planner.seed", "integer >= 0, got -5"),
+        (
+            ("[mission]", "[planner]\nseed = 4294967296\n[mission]"),
+            "planner.seed",
+            "must be at most 4294967295",
+        ),  # what a plan request carries
         (("[mission]", "[planner.rrtstar]\nseed = 11\n[mission]"), "planner.rrtstar.seed", "the seed is set as planner.seed"),
         (("[mission]", "[planner.rrtstar]\nstop_at_first = 1\n[mission]"), "planner.rrtstar.stop_at_first", "must be true or false"),
         (("[mission]", "[weights]\nlength = 0\n[mission]"), "weights.length: ", "must be > 0 (it keeps the heuristic admissible)"),
