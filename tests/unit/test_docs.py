@@ -1,4 +1,5 @@
-"""The Python examples of docs/scenarios.md run as written (from the repository root)."""
+"""The docs hold: the Python examples of docs/scenarios.md run as written (from the repository
+root), every relative link points into the repository, and the design copies are the design."""
 
 from __future__ import annotations
 
@@ -48,3 +49,28 @@ def test_the_define_example_is_a_valid_library():
     assert [f.name for f in sc.library] == ["circle", "column", "column_ns", "file_diag"]
     ns = sc.library[2].offsets
     assert abs(ns[:, 0]).max() < 1e-4 and abs(ns[:, 1]).max() > 2.0  # single file along y
+
+
+def test_every_relative_link_in_the_docs_points_to_a_file_in_the_repository():
+    # the README and runtime.md sent users to ../shared/design/, which a clone does not have
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+    broken = []
+    for page in pages:
+        text = page.read_text()
+        for target in re.findall(r"\]\(([^)\s]+)\)", text):
+            if re.match(r"[a-z]+:", target) or target.startswith("#"):
+                continue
+            path = (page.parent / target.split("#", 1)[0]).resolve()
+            if not path.exists() or ROOT.resolve() not in path.parents:
+                broken.append(f"{page.relative_to(ROOT)}: {target}")
+        broken += [f"{page.relative_to(ROOT)}: `{m}`" for m in re.findall(r"\.\./shared/[\w/.-]+", text)]
+    assert not broken, broken
+
+
+def test_the_design_copies_are_the_teams_design_where_the_originals_are_at_hand():
+    originals = ROOT.parent / "shared" / "design"
+    if not originals.is_dir():
+        pytest.skip(f"the team's originals are not at {originals} (a clone elsewhere has the copies only)")
+    copies = ROOT / "docs" / "design"
+    stale = [p.name for p in sorted(copies.glob("*.md")) if p.name != "README.md" and p.read_text() != (originals / p.name).read_text()]
+    assert not stale, f"docs/design/{stale} differ from {originals}: copy them again"
