@@ -69,7 +69,9 @@ class Follower:
     def _on_alive(self, role: str, ident: str, alive: bool) -> None:
         if role == "leader":
             self.leader_alive = alive
-            if not alive:
+            if not alive and self.status is not None and self.status.state == "reached":
+                log.info("leader stopped after the goal was reached: holding")
+            elif not alive:
                 log.warning("leader lost: holding")
 
     def _on_reference(self, ref: Reference) -> None:

@@ -48,8 +48,11 @@ def main(args: argparse.Namespace) -> int:
         cur = bus.get_one(bus.keys.obstacle_set, ObstacleSet, timeout_s=args.wait)
         if cur is None:
             took = time.monotonic() - t0
-            within = f"within {args.wait:g} s" if took >= args.wait - 0.1 else "(no world is answering)"
-            print(f"formation obstacle: no world answered on fleet {opts.fleet!r} {within}; is a world running?", file=sys.stderr)
+            within = f" within {args.wait:g} s" if took >= args.wait - 0.1 else ""
+            print(
+                f"formation obstacle: no world answered on fleet {opts.fleet!r}{within}; is a world running (on that fleet)?",
+                file=sys.stderr,
+            )
             return 1
         if args.action == "list":
             print(f"revision {cur.revision}, {len(cur.obstacles)} obstacles:")

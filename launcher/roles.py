@@ -164,7 +164,7 @@ def add_role_parsers(sub: argparse._SubParsersAction) -> None:
 
 def _scenario(args: argparse.Namespace) -> Scenario:
     if not args.scenario:
-        raise ScenarioError("<none>", "", "no scenario given: pass --scenario FILE or set FORMATION_SCENARIO")
+        raise ValueError("no scenario given: pass --scenario FILE or set FORMATION_SCENARIO")
     from launcher.plan_cmd import load_scenario
 
     return load_scenario(args.scenario)

@@ -265,6 +265,8 @@ class WorldSim:
             elif not alive and i in self.alive:
                 self.alive.discard(i)
                 why = "its robot stops when its last command goes stale"
+                if self.goal_reached:
+                    why += " (after the goal was reached: the run's end)"
                 log.info("%s %d lost (%d of %d agents alive): %s", role, i, len(self.alive), self.n, why)
                 self.event("agent_lost", (i,), f"{role} {i}")
         self._wake.set()

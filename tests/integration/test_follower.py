@@ -65,3 +65,18 @@ def test_a_follower_that_missed_the_plan_asks_the_leader_for_the_one_its_status_
         serving[0] = current
         statuses_until(lambda: follower.ref is not None)
         assert follower.ref is not None and follower.ref.plan_id == "plan-current"
+
+
+def test_a_leader_gone_after_the_goal_is_the_runs_end_in_the_log_not_a_warning(router, fleet, caplog):
+    import logging
+
+    sc = load("open_field")
+    with client(router, fleet, "follower", 1) as fb:
+        follower = Follower(fb, sc, 1)
+        with caplog.at_level(logging.INFO, logger="formation.follower"):
+            follower._on_alive("leader", "0", False)  # under way: a lost leader is a warning
+            follower.status = LeaderStatus(9.0, "reached", "plan-1", 5)
+            follower._on_alive("leader", "0", False)  # a clean end: the leader stopped at the goal
+    levels = [(r.levelname, r.getMessage()) for r in caplog.records if r.name == "formation.follower"]
+    assert ("WARNING", "leader lost: holding") in levels
+    assert ("INFO", "leader stopped after the goal was reached: holding") in levels

@@ -47,7 +47,8 @@ def test_a_bad_obstacle_id_is_refused_before_anything_is_sent(capsys):
 
 def test_no_world_answering_is_said_without_waiting_for_the_whole_wait(router, fleet, capsys):
     assert main(_cli(router, fleet, "list")) == 1
-    assert f"no world answered on fleet {fleet!r} (no world is answering)" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"no world answered on fleet {fleet!r}; is a world running (on that fleet)?" in err and "within" not in err
 
 
 def test_a_change_is_confirmed_by_a_newer_set_or_by_a_world_started_afresh_meanwhile():
