@@ -119,6 +119,7 @@ class Leader:
         self._waiting_for: str | None = None  # what the first plan waits for (said in the log by `run`)
         self._req_team: tuple[int, ...] = ()
         self._req_x: np.ndarray | None = None  # the request team's positions when the plan was asked for
+        self._moved_by_world = False  # a restarted world put the team elsewhere: its plan's formation says nothing of it
         # followers outside the team closing in on it: id -> (least distance to the team so far, world
         # time it was reached); those the team no longer waits for; what the team waits for now
         self._closing: dict[int, tuple[float, float]] = {}
@@ -306,6 +307,7 @@ class Leader:
                 jump = float(np.max(np.linalg.norm(x - before, axis=1)))
                 log.warning("the world restarted (epoch %d); the team is %.2f m from where it was", ws.epoch, jump)
                 if jump > WORLD_JUMP_M:
+                    self._moved_by_world = True
                     self.request_plan(f"the world restarted and the team moved {jump:.1f} m", background=False)
             u = np.zeros(2)
             if self.state == "idle" and self._team_ready():
@@ -522,10 +524,11 @@ class Leader:
             return str(e)
         x = x_all[list(team)]
         self._seq += 1
-        if self.tracker is not None and self.ref is not None and team == self.view.team:
+        if self.tracker is not None and self.ref is not None and team == self.view.team and not self._moved_by_world:
             wp = self.ref.waypoints[self.tracker.index]
             start_form = from_offsets(wp.formation, np.asarray(wp.offsets))
-        else:  # a new team, or a leader (re)started while the team may be under way: where they stand
+        else:  # a new team, a leader (re)started while the team may be under way, or a world restarted
+            # elsewhere (without its snapshot the team is back at the start): in the shape it stands in
             m = sc.model
             start_form = closest_formation(sc.library, x, m.safety, m.world.robot, sc.min_scale, sc.planner.astar.scales)
         strays = [i for i in range(self.sc.n) if i not in team]
@@ -586,6 +589,7 @@ class Leader:
         self.view.set_team(team)
         self.ref = ref
         self.tracker = Tracker(lead, offs, self.view.model, self.pacing, start_index=start, predicted=predicted_offsets(ref))
+        self._moved_by_world = False  # (a plan from where the world put the team)
         self._conflict = None
         self._last_plan_t = self.view.t
         self.bus.put(self.bus.keys.reference, ref)

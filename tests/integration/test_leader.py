@@ -413,3 +413,32 @@ def test_a_leader_started_before_its_followers_waits_for_one_says_so_and_plans_w
                 assert req.n_agents == 2 and len(req.followers or ()) == 1
         finally:
             lb.close()
+
+
+def test_a_world_restarted_without_its_snapshot_is_planned_for_in_the_shape_the_team_stands_in(router, fleet):
+    """A world restarted without --state puts the team back at the start, in its start formation.
+    The leader used to ask for the plan from there in the formation its old plan had reached (a
+    walkthrough: the team at the start in a circle, a plan with no switch, then "formation stuck")."""
+    requests: queue.Queue[PlanRequest] = queue.Queue()
+    with Running(router, fleet, "single_file") as w, client(router, fleet, "planner") as pb, client(router, fleet) as c:
+
+        def on_query(query):
+            req = decode_as(query.payload.to_bytes(), PlanRequest)
+            requests.put(req)
+            reply(query, pb, answer(req))
+
+        pb.queryable(pb.keys.plan, on_query)
+        statuses = collect(c, c.keys.status, LeaderStatus)
+        sc = w.sc
+        with leading(router, fleet, sc, LeaderOptions(), moving=True):
+            assert requests.get(timeout=30).start_formation == sc.start_formation
+            moved = until(statuses, lambda s: s.state == "executing" and s.formation not in ("", sc.start_formation), timeout=60)
+            with w.sim._lock:  # what a restart without a snapshot does: a new epoch, the team at the start
+                w.sim.x = sc.start_positions()
+                w.sim.vel[:] = 0.0
+                w.sim.epoch += 1
+            while True:  # (a replan asked for before the restart may come first)
+                req = requests.get(timeout=30)
+                if np.linalg.norm(np.subtract(req.start, sc.start)) < 0.5:
+                    break
+            assert req.start_formation == sc.start_formation != moved.formation, (req.start_formation, moved.formation)
