@@ -36,7 +36,17 @@ MERGE_TIMEOUT_S = 120.0  # for `rerun rrd merge` of a run's recordings
 
 
 def rerun_cli() -> str:
-    """The Rerun executable next to this interpreter (the venv's), even when the venv is not on PATH."""
+    """The Rerun executable itself: the binary the rerun-sdk wheel bundles (rerun_cli/rerun), not
+    the venv's `rerun` script, which runs it as a child: a timeout or a kill would end the script
+    and leave the binary running. Else the script next to this interpreter, else `rerun` on PATH."""
+    try:
+        import rerun_cli as bundled
+
+        binary = Path(bundled.__file__).with_name("rerun")
+        if binary.exists():
+            return str(binary)
+    except ImportError:
+        pass
     here = Path(sys.executable).with_name("rerun")
     return str(here) if here.exists() else "rerun"
 

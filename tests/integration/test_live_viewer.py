@@ -109,3 +109,10 @@ def test_a_viewer_killed_while_the_planner_streams_to_it_costs_the_planners_file
         if t is not None
     ]
     assert len(texts) == 2, texts  # both searches in the file
+
+
+def test_the_rerun_cli_run_is_the_binary_itself_so_a_kill_or_a_timeout_ends_it():
+    # the venv's `rerun` is a Python script that runs the binary as a child: killing it (the merge's
+    # timeout, a test's teardown) left the binary running
+    exe = Path(rerun_cli())
+    assert exe.is_file() and exe.read_bytes()[:2] != b"#!", f"{exe} is a script, not the binary"
