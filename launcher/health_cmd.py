@@ -120,9 +120,10 @@ def main(args: argparse.Namespace) -> int:
             both.wait(min(args.wait, 1.0))  # world state comes at 50 Hz, leader status at >= 2.5 Hz
         if any(h.role == "world" for h in got):
             seen.obstacles = bus.get_one(bus.keys.obstacle_set, ObstacleSet, timeout_s=min(args.wait, 1.0))
+        others = tool.other_fleets(bus) if not got else ""
     if not got:
         print(
-            f"formation health: no process of fleet {opts.fleet!r} answered (is the system running, on this endpoint and fleet?)",
+            f"formation health: no process of fleet {opts.fleet!r} answered (is the system running, on this endpoint and fleet?){others}",
             file=sys.stderr,
         )
         return 1

@@ -50,7 +50,8 @@ def main(args: argparse.Namespace) -> int:
             took = time.monotonic() - t0
             within = f" within {args.wait:g} s" if took >= args.wait - 0.1 else ""
             print(
-                f"formation obstacle: no world answered on fleet {opts.fleet!r}{within}; is a world running (on that fleet)?",
+                f"formation obstacle: no world answered on fleet {opts.fleet!r}{within}; is a world running (on that fleet)?"
+                + tool.other_fleets(bus),
                 file=sys.stderr,
             )
             return 1

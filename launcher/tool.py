@@ -32,6 +32,16 @@ def connect(opts: BusOptions, prog: str) -> Bus | None:
         return None
 
 
+def other_fleets(bus: Bus) -> str:
+    """A hint for a command that found nobody on its fleet: the fleets that do run on this router
+    (their liveliness tokens), as " (fleets running here: 'a', 'b'; pass --fleet NAME)", or ""."""
+    try:
+        fleets = sorted(bus.fleets_alive() - {bus.keys.fleet})
+    except Exception:  # a hint only (a secure router may not let a tool see other fleets)
+        return ""
+    return f" (fleets running here: {', '.join(map(repr, fleets))}; pass --fleet NAME)" if fleets else ""
+
+
 def check_writable(path: str | Path, flag: str) -> Path:
     """A file the command will write at the end of its work, checked before the work starts: not a
     folder; if it exists, it opens for writing (without being changed); else its folder exists

@@ -25,7 +25,7 @@ from typing import Any, TypeVar
 
 from protocol.codec import decode_as, encode
 from protocol.config import BusOptions, zenoh_config, zenoh_message
-from protocol.keys import ROLES, Keys
+from protocol.keys import ALIVE_ANY_FLEET, ROLES, Keys
 from protocol.messages import DecodeError, Health, Message
 
 M = TypeVar("M", bound=Message)
@@ -520,6 +520,16 @@ class Bus:
                 del self._asking[key]
                 raise
         return th
+
+    def fleets_alive(self, timeout_s: float = 1.0) -> set[str]:
+        """The fleets whose processes hold liveliness tokens on this router (any fleet's: for a tool
+        that found nobody on its own fleet to say which fleets are there)."""
+        fleets = set()
+        for r in self.session.liveliness().get(ALIVE_ANY_FLEET, timeout=timeout_s):
+            fleet = Keys.fleet_of_alive(str(r.ok.key_expr)) if r.ok is not None else None
+            if fleet is not None:
+                fleets.add(fleet)
+        return fleets
 
     def watch_alive(self, handler: Callable[[str, str, bool], None]) -> None:
         """handler(role, id, alive) for every liveliness token of the fleet, current ones first;

@@ -22,6 +22,9 @@ def check_chunk(value: str, what: str) -> str:
     return value
 
 
+ALIVE_ANY_FLEET = "@formation/v1/*/alive/**"  # every fleet's liveliness tokens (a tool's hint: which fleets run here)
+
+
 class Keys:
     """Every key of one fleet."""
 
@@ -74,6 +77,12 @@ class Keys:
             return None
         parts = key[len(head) :].split("/")
         return (parts[0], parts[1]) if len(parts) == 2 and parts[0] in ROLES else None
+
+    @staticmethod
+    def fleet_of_alive(key: str) -> str | None:
+        """The fleet of any fleet's liveliness key (`ALIVE_ANY_FLEET`), or None."""
+        m = re.fullmatch(r"@formation/v1/([^/]+)/alive/[^/]+/[^/]+", key)
+        return m.group(1) if m else None
 
     def parse_cmd(self, key: str) -> int | None:
         """Agent id of an `agent/<id>/cmd` key, or None."""

@@ -79,3 +79,13 @@ def test_what_putting_an_obstacle_did_is_said_from_the_one_it_replaced():
     assert change(rock, Obstacle("rock", (2.0, 1.0, 1.0), (1.0, 1.0, 2.0))) == "moved"
     assert change(rock, Obstacle("rock", (1.0, 1.0, 1.0), (1.0, 1.0, 2.0), 0.5)) == "changed"
     assert change(rock, Obstacle("rock", (2.0, 1.0, 1.0), (3.0, 1.0, 2.0))) == "moved and changed"
+
+
+def test_a_command_on_a_fleet_nobody_runs_names_the_fleets_that_do(router, fleet, capsys):
+    # the walkthrough's wrong --fleet: "nobody answered", and no hint that fleet 'xyz' was running
+    with Running(router, "other" + fleet):
+        assert main(_cli(router, fleet, "list")) == 1
+        assert f"(fleets running here: 'other{fleet}'; pass --fleet NAME)" in capsys.readouterr().err
+        assert main(["health", "-e", router, "--fleet", fleet, "--wait", "2"]) == 1
+        err = capsys.readouterr().err
+        assert f"no process of fleet {fleet!r} answered" in err and f"(fleets running here: 'other{fleet}'" in err
