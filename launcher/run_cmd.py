@@ -228,7 +228,8 @@ class Run:
         f = open(path, "ab" if restarts else "wb")  # noqa: SIM115 - closed in teardown
         flag = ["-l", self.endpoint] if role == "router" else ["-e", self.endpoint]
         cmd = [sys.executable, "-m", "launcher.cli", role, *flag, "--fleet", self.fleet, *extra]
-        env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_TELEMETRY_ENABLED="false")
+        # NO_COLOR: the log is a file (Rerun's Rust log lines came with ANSI colour codes in it)
+        env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_TELEMETRY_ENABLED="false", NO_COLOR="1")
         proc = subprocess.Popen(
             cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, start_new_session=True, preexec_fn=_die_with_parent
         )
