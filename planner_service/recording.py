@@ -44,6 +44,8 @@ class PlanRecording:
     def log(self, req: PlanRequest, result: PlanResult) -> None:
         """The search tree of one answered request (replacing the one before), where and when it was
         asked; a request without `t` goes on the `plan_request` timeline only."""
+        if self.path is None and not self.viewer:
+            return  # nowhere to go (a stream without sinks would keep every search in memory)
         with self._lock:
             self.plans += 1
             self.rec.reset_time()

@@ -87,6 +87,10 @@ def test_a_planner_told_to_stream_to_a_viewer_that_is_not_there_says_so_and_keep
     plans.log(req, solve(req))  # type: ignore[arg-type]
     plans.close()
     assert "/log/planner" in _entities(tmp_path / "planner.rrd")
+    nowhere = PlanRecording(None, "run-v", viewer_port=free_port())  # --viewer alone, and no viewer
+    nowhere.log(req, solve(req))  # type: ignore[arg-type]
+    assert nowhere.plans == 0  # not kept in memory for ever
+    nowhere.close()
 
 
 def test_a_viewer_killed_while_the_planner_streams_to_it_costs_the_planners_file_nothing(tmp_path):
