@@ -70,5 +70,6 @@ class PlanRecording:
             missed = close_recording(self.rec)
         if missed is not None:
             log.warning("the live viewer missed the planner's last searches (%s)", missed)
-        where = " and ".join(([str(self.path)] if self.path else []) + (["the live viewer"] if self.viewer else []))
+        viewer = ["the live viewer"] if self.viewer and missed is None else []
+        where = " and ".join(([str(self.path)] if self.path else []) + viewer)
         log.info("planner's searches recorded to %s: %d plans", where or "nowhere", self.plans)

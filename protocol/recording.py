@@ -6,6 +6,7 @@ listens. The recorder, the planner and `formation plan` open their streams here;
 from __future__ import annotations
 
 import socket
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -96,12 +97,18 @@ def open_recording(
 
 
 def close_recording(rec: rr.RecordingStream, timeout_s: float = 5.0) -> str | None:
-    """Flush and end a stream opened by open_recording; None, or why a live viewer missed the end
-    (a viewer closed or gone fails the flush: the file's sink is flushed all the same)."""
+    """Flush and end a stream opened by open_recording, within about 2 × timeout_s; None, or why a
+    live viewer missed the end. A viewer gone fails the flush at once (the file's sink is flushed
+    all the same); a viewer frozen (stopped, not gone) lets the flush time out, and ending the
+    stream would then wait for it without limit: that is left to a daemon thread, so the process
+    still ends (the file then lacks its footer, which Rerun's reader tolerates)."""
     try:
         rec.flush(timeout_sec=timeout_s)
+        rec.disconnect()
         return None
     except RuntimeError as e:
-        return str(e)
-    finally:
-        rec.disconnect()
+        missed = str(e)
+    ending = threading.Thread(target=rec.disconnect, name="recording-end", daemon=True)
+    ending.start()
+    ending.join(timeout_s)
+    return missed if not ending.is_alive() else f"{missed}; the viewer does not take the rest either (stuck?)"

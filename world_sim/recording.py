@@ -38,7 +38,10 @@ MERGE_TIMEOUT_S = 120.0  # for `rerun rrd merge` of a run's recordings
 def rerun_cli() -> str:
     """The Rerun executable itself: the binary the rerun-sdk wheel bundles (rerun_cli/rerun), not
     the venv's `rerun` script, which runs it as a child: a timeout or a kill would end the script
-    and leave the binary running. Else the script next to this interpreter, else `rerun` on PATH."""
+    and leave the binary running. RERUN_CLI_PATH overrides it (as it does the script's); else
+    the script next to this interpreter, else `rerun` on PATH."""
+    if os.environ.get("RERUN_CLI_PATH"):
+        return os.environ["RERUN_CLI_PATH"]
     try:
         import rerun_cli as bundled
 

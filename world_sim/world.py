@@ -266,7 +266,7 @@ class WorldSim:
                 self.alive.discard(i)
                 why = "its robot stops when its last command goes stale"
                 if self.goal_reached:
-                    why += " (after the goal was reached: the run's end)"
+                    why += " (after the goal was reached)"
                 log.info("%s %d lost (%d of %d agents alive): %s", role, i, len(self.alive), self.n, why)
                 self.event("agent_lost", (i,), f"{role} {i}")
         self._wake.set()

@@ -119,4 +119,26 @@ def test_the_rerun_cli_run_is_the_binary_itself_so_a_kill_or_a_timeout_ends_it()
     # the venv's `rerun` is a Python script that runs the binary as a child: killing it (the merge's
     # timeout, a test's teardown) left the binary running
     exe = Path(rerun_cli())
-    assert exe.is_file() and exe.read_bytes()[:2] != b"#!", f"{exe} is a script, not the binary"
+    with exe.open("rb") as f:  # (two bytes of a 290 MB binary)
+        assert f.read(2) != b"#!", f"{exe} is a script, not the binary"
+
+
+def test_a_frozen_viewer_does_not_keep_a_recording_process_from_ending(tmp_path):
+    # a viewer stopped (SIGSTOP), not gone: the flush times out, and ending the stream used to wait
+    # for the viewer without limit (the planner was then killed by its exit watchdog)
+    import numpy as np
+
+    from protocol.recording import close_recording, open_recording
+
+    with headless_viewer(tmp_path) as (port, _saved, proc):
+        rec, viewer = open_recording(tmp_path / "r.rrd", "run-v", viewer_port=port)
+        assert viewer
+        proc.send_signal(signal.SIGSTOP)
+        try:
+            pts = np.random.default_rng(0).random((20_000, 3))
+            for k in range(100):  # more than the connection's buffers take
+                rec.log(f"cloud/{k}", rerun.Points3D(pts))
+            missed = close_recording(rec, timeout_s=1.0)  # returns (the test's timeout guards a hang)
+        finally:
+            proc.send_signal(signal.SIGCONT)
+    assert missed is not None and "timed out" in missed.lower(), missed

@@ -72,5 +72,8 @@ def test_the_design_copies_are_the_teams_design_where_the_originals_are_at_hand(
     if not originals.is_dir():
         pytest.skip(f"the team's originals are not at {originals} (a clone elsewhere has the copies only)")
     copies = ROOT / "docs" / "design"
-    stale = [p.name for p in sorted(copies.glob("*.md")) if p.name != "README.md" and p.read_text() != (originals / p.name).read_text()]
+    have = {p.name for p in copies.glob("*.md")} - {"README.md"}  # (the copies' own index)
+    want = {p.name for p in originals.glob("*.md")}
+    assert have == want, f"docs/design/ has {sorted(have)}, the originals {sorted(want)}: copy them again"
+    stale = sorted(name for name in have if (copies / name).read_text() != (originals / name).read_text())
     assert not stale, f"docs/design/{stale} differ from {originals}: copy them again"
