@@ -10,7 +10,6 @@ import argparse
 import faulthandler
 import gc
 import logging
-import math
 import os
 import sys
 import threading
@@ -208,8 +207,10 @@ def run_role(args: argparse.Namespace) -> int:
             if given_id is None:
                 raise ValueError(f"a follower needs its agent id: pass --id K (1..{sc.n - 1} for scenario {sc.name!r}) or set FORMATION_ID")
             raise ValueError(f"--id must be in 1..{sc.n - 1} for scenario {sc.name!r} (N = {sc.n}), got {ident}")
-        if role == "world" and not all(math.isfinite(v) and v > 0 for v in (args.rate, args.speed)):
-            raise ValueError(f"--rate and --speed must be finite numbers > 0, got rate {args.rate:g} Hz, speed x{args.speed:g}")
+        if role == "world":
+            from world_sim.world import WorldOptions
+
+            WorldOptions(rate_hz=args.rate, speed=args.speed)  # the world's own checks, before the bus opens
         if role == "planner" and args.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {args.workers}")
         if role == "planner" and (args.rrd_dir or args.viewer) and not args.run_id:

@@ -434,8 +434,9 @@ def main(args: argparse.Namespace) -> int:
 
     try:
         sc = load_scenario(args.scenario)
-        if not (math.isfinite(args.speed) and args.speed > 0):
-            raise ValueError(f"--speed must be a finite number > 0 (simulated seconds per wall second), got {args.speed:g}")
+        from world_sim.world import WorldOptions
+
+        WorldOptions(speed=args.speed)  # the world's own check of --speed, before anything starts
         if not args.timeout > 0:
             raise ValueError(f"--timeout must be > 0 seconds, got {args.timeout:g}")
         from agents.leader import LeaderOptions

@@ -288,20 +288,19 @@ class Bus:
                 return  # told to stop while waiting (the caller sees bus.stop set)
         self._claim = "pending"  # contending from here: before, a process waiting on a stale token made others give way
         end = time.monotonic() + DUPLICATE_WAIT_S
-        gave_way = False  # to a rival of lower nonce: this one waits, "yielded", until one holds
         while True:
             them, holder = rivals()
             if holder is not None:
-                if gave_way:
+                if self._claim == "yielded":  # (it gave way to a rival of lower nonce, and waited for one to hold)
                     same = f"{who} was started {where} at the same moment as this one (pid {holder.pid})"
                     raise ValueError(f"{same}; that one keeps the role: {fix}")
                 raise running(holder)
             if any(h.nonce < self.nonce for h in them):
-                gave_way, self._claim = True, "yielded"
-            elif gave_way:
+                self._claim = "yielded"  # this one gives way, and waits until one holds
+            elif self._claim == "yielded":
                 # those it gave way to went (killed in their contest) without taking the role, which
                 # nobody would hold if this one gave up: it contends again, asking afresh
-                gave_way, self._claim = False, "pending"
+                self._claim = "pending"
                 continue
             elif not them:
                 self._claim = "held"

@@ -54,6 +54,12 @@ class WorldOptions:
     snapshot_every_s: float = 0.2  # simulated seconds between snapshots
     obstacle_set_period_s: float = 1.0  # wall seconds between republications of the obstacle set
 
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.speed) and self.speed > 0):
+            raise ValueError(f"--speed must be a finite number > 0 (simulated seconds per wall second), got {self.speed:g}")
+        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ValueError(f"--rate must be a finite number > 0 (ticks per simulated second), got {self.rate_hz:g}")
+
 
 class SnapshotError(ValueError):
     """A state file that cannot be resumed from (names the file and the reason)."""
@@ -77,8 +83,6 @@ def _looks_like_text(path: Path) -> bool:
 
 class WorldSim:
     def __init__(self, bus: Bus, sc: Scenario, opts: WorldOptions) -> None:
-        if not all(math.isfinite(v) and v > 0 for v in (opts.rate_hz, opts.speed)):
-            raise ValueError(f"--rate and --speed must be finite numbers > 0, got rate {opts.rate_hz:g} Hz, speed x{opts.speed:g}")
         self.bus, self.sc, self.opts = bus, sc, opts
         self.dt = 1.0 / opts.rate_hz
         self.x = sc.start_positions()
