@@ -31,13 +31,7 @@ class PlanRecording:
         """To the file `path` (None: none) and, with viewer_port, to the live viewer there if one
         listens (a warning if none does)."""
         self.path = path
-        self.rec, self.viewer = open_recording(path, recording_id, flush_s=FLUSH_S, viewer_port=viewer_port)
-        if viewer_port is not None and not self.viewer:
-            log.warning(
-                "no Rerun viewer on 127.0.0.1:%d: %s",
-                viewer_port,
-                f"the searches go to {path} only" if path else "the searches are not recorded",
-            )
+        self.rec, self.viewer = open_recording(path, recording_id, flush_s=FLUSH_S, viewer_port=viewer_port, log=log)
         self.plans = 0
         self._lock = threading.Lock()
 

@@ -5,6 +5,7 @@ listens. The recorder, the planner and `formation plan` open their streams here;
 
 from __future__ import annotations
 
+import logging
 import socket
 import threading
 import time
@@ -71,6 +72,7 @@ def open_recording(
     blueprint: rrb.Blueprint | None = None,
     flush_s: float | None = None,
     viewer_port: int | None = None,
+    log: logging.Logger | None = None,
 ) -> tuple[rr.RecordingStream, bool]:
     """A recording stream saving to `path` (parent folders created; None: no file) and, with
     viewer_port, streaming to the viewer there if one listens within VIEWER_WAIT_S; and whether it
@@ -80,8 +82,10 @@ def open_recording(
     flush_s: seconds between the batcher's flushes of a file-only stream (Rerun's default 0.2 s
     without, and always with a viewer, for a picture that lags a fifth of a second): each flush
     writes a chunk per entity, and a chunk's own overhead is most of a small chunk (a run's file
-    was 3.6 MB at 0.2 s, 0.76 MB at 2 s)."""
+    was 3.6 MB at 0.2 s, 0.76 MB at 2 s). log: where to warn of a viewer asked for and not found."""
     viewer = viewer_port is not None and viewer_listening(viewer_port, VIEWER_WAIT_S)
+    if viewer_port is not None and not viewer and log is not None:
+        log.warning("no Rerun viewer on 127.0.0.1:%d: %s", viewer_port, f"recording to {path} only" if path else "not recording")
     config = None if flush_s is None or viewer else rr.ChunkBatcherConfig(flush_tick=flush_s)
     rec = rr.RecordingStream(RECORDING_APP, recording_id=recording_id, batcher_config=config)
     sinks: list[rr.FileSink | rr.GrpcSink] = []

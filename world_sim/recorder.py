@@ -76,9 +76,7 @@ class Recorder:
         self.bus, self.sc, self.path = bus, sc, path
         # to a file only, few large chunks (a kill loses at most FILE_FLUSH_S); with a live viewer
         # (started by `formation run --viewer`, or by hand) Rerun's default flush
-        self.rec, self.viewer = open_recording(path, recording_id, run_blueprint(), FILE_FLUSH_S, viewer_port if viewer else None)
-        if viewer and not self.viewer:
-            log.warning("no Rerun viewer on 127.0.0.1:%d: recording to %s only", viewer_port, path)
+        self.rec, self.viewer = open_recording(path, recording_id, run_blueprint(), FILE_FLUSH_S, viewer_port if viewer else None, log)
         self.world = sc.world
         self.tau: np.ndarray | None = None
         self.offsets: np.ndarray | None = None
