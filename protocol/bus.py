@@ -477,6 +477,11 @@ class Bus:
     def queryable(self, key: str, handler: Callable[[Any], None]) -> None:
         self._entities.append(self.session.declare_queryable(key, handler))
 
+    def asks_for(self, query: Any, key: str) -> bool:
+        """Whether a query (on a key or a pattern) asks for key: Zenoh refuses a reply off the
+        query's key, and the first refusal ends the answer."""
+        return bool(query.key_expr.intersects(self.zenoh.KeyExpr(key)))
+
     def get_one(self, key: str, cls: type[M], timeout_s: float = 2.0, payload: bytes | None = None) -> M | None:
         """First valid reply of cls to a get on key, or None (no replier, error reply or timeout)."""
         replies = self.session.get(key, payload=payload, timeout=timeout_s)

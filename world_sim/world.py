@@ -230,12 +230,9 @@ class WorldSim:
     def _on_get_obstacles(self, query: Any) -> None:
         with query, self._lock:
             self._apply_changes()  # what is served has been applied: saved, published, its events sent
-            asked = query.key_expr
             for o in self.obstacles.values():
                 key = self.bus.keys.obstacle(o.id)
-                # only the obstacles asked for (one id, or a pattern): Zenoh refuses a reply off the
-                # query's key, and the first refusal ended the answer (a get of one id found nothing)
-                if asked.intersects(self.bus.zenoh.KeyExpr(key)):
+                if self.bus.asks_for(query, key):  # only the obstacles asked for (a get of one id found nothing)
                     query.reply(key, encode(to_obstacle(o)))
 
     def _on_get_set(self, query: Any) -> None:
