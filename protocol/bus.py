@@ -552,12 +552,24 @@ class Bus:
         self._entities.append(self.session.liveliness().declare_subscriber(self.keys.alive_all, cb, history=True))
 
     def wait_matching(self, pub: Any, timeout_s: float) -> bool:
-        """Wait (bounded) until a publisher has a matching subscriber."""
+        """Wait (bounded) until a publisher has a matching subscriber (or a querier a matching
+        queryable): whether it has one at the end."""
         deadline = time.monotonic() + timeout_s
         while not pub.matching_status.matching:
             if self.stop.wait(0.01) or time.monotonic() > deadline:
                 return bool(pub.matching_status.matching)
         return True
+
+    def wait_queryable(self, key: str, timeout_s: float) -> bool:
+        """Wait (bounded) until this session knows of a queryable on key: whether it does. A get
+        sent before the router has told this session of a queryable just declared elsewhere finds
+        none and ends at once with no reply (for a process that starts one and asks it at once, as
+        tests do; a role asks again on its own schedule)."""
+        querier = self.session.declare_querier(key)
+        try:
+            return self.wait_matching(querier, timeout_s)
+        finally:
+            querier.undeclare()
 
 
 def setup_logging(role: str, ident: str | int = "", verbose: bool = False) -> None:

@@ -123,6 +123,7 @@ def test_a_get_still_out_when_the_bus_closes_has_ended_when_close_returns(router
         key = f"{replier.keys.fleet}/test-slow"
         replier.queryable(key, keep)
         bus = client(router, fleet)
+        assert bus.wait_queryable(key, 10.0)
         real_get = bus.get_one
 
         def slow_get(*args, **kwargs):  # the get's thread takes a while to leave Zenoh's code
@@ -160,6 +161,7 @@ def test_the_threads_of_gets_still_out_share_one_wait_on_close(router, fleet):
         for key in keys:
             replier.queryable(key, keep)
         bus = client(router, fleet)
+        assert all(bus.wait_queryable(k, 10.0) for k in keys)
         real_get = bus.get_one
 
         def slow_get(*args, **kwargs):
@@ -183,6 +185,18 @@ def test_the_threads_of_gets_still_out_share_one_wait_on_close(router, fleet):
             for q in held:
                 q.drop()
     assert took < ASK_JOIN_S + 2.0, f"close took {took:.1f} s with four slow gets out"
+
+
+def test_wait_queryable_says_when_a_get_would_find_a_queryable_declared_elsewhere(router, fleet):
+    with client(router, fleet) as replier, client(router, fleet) as asker:
+        key = f"{replier.keys.fleet}/test-q"
+        t0 = time.monotonic()
+        assert not asker.wait_queryable(key, 0.3)  # none yet: False, after the bounded wait
+        assert time.monotonic() - t0 >= 0.3
+        replier.queryable(key, lambda q: (q.reply_err(b"here"), q.drop()))
+        assert asker.wait_queryable(key, 10.0)
+        replies = list(asker.session.get(key, timeout=5.0))
+        assert len(replies) == 1 and replies[0].err.payload.to_bytes() == b"here"
 
 
 def test_liveliness_tokens_are_seen_and_their_loss_too(router, fleet):

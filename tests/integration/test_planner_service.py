@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
+from collections.abc import Iterator
 
 import msgpack
 import pytest
 
 from planner_service.service import PlannerService
+from protocol.bus import Bus
 from protocol.codec import decode_as, encode
 from protocol.convert import plan_request, to_obstacle
 from protocol.messages import PlanError, PlanReply, PlanRequest
@@ -29,6 +32,14 @@ def service(router, fleet):
         bus.close()
 
 
+@contextlib.contextmanager
+def asking(router: str, fleet: str) -> Iterator[Bus]:
+    """A client that knows of the planner's queryable (a get sent before it does finds none)."""
+    with client(router, fleet) as bus:
+        assert bus.wait_queryable(bus.keys.plan, 10.0), "the planner's queryable never reached this client"
+        yield bus
+
+
 def request_for(name: str, rid: str, **kw) -> PlanRequest:
     sc = load(name)
     return plan_request(sc, rid, tuple(to_obstacle(b) for b in sc.world.obstacles), sc.start, None, **kw)
@@ -44,7 +55,7 @@ def ask(bus, payload: bytes, timeout: float = 60.0) -> PlanReply | PlanError:
 
 
 def test_a_valid_request_gets_a_plan_from_start_to_goal(router, fleet, service):
-    with client(router, fleet) as bus:
+    with asking(router, fleet) as bus:
         req = request_for("open_field", "ok-1")
         out = ask(bus, encode(req))
     assert isinstance(out, PlanReply), out
@@ -54,13 +65,13 @@ def test_a_valid_request_gets_a_plan_from_start_to_goal(router, fleet, service):
     assert ((last[0] - req.goal[0]) ** 2 + (last[1] - req.goal[1]) ** 2) ** 0.5 <= req.resolution
     assert all(len(w.offsets) == req.n_agents and len(w.followers) == req.n_agents - 1 for w in out.waypoints)
     assert out.cost["total"] > 0 and out.stats["nodes_expanded"] > 0
-    with client(router, fleet) as bus:
+    with asking(router, fleet) as bus:
         raw = msgpack.unpackb(next(iter(bus.session.get(bus.keys.plan, payload=encode(req), timeout=60.0))).ok.payload.to_bytes())
     assert all(type(raw["stats"][k]) is int for k in ("nodes_expanded", "edges_evaluated")) and type(raw["cost"]["switches"]) is int
 
 
 def test_no_path_and_infeasible_requests_get_their_codes(router, fleet, service):
-    with client(router, fleet) as bus:
+    with asking(router, fleet) as bus:
         out = ask(bus, encode(request_for("no_path", "np-1")))
         assert isinstance(out, PlanError) and out.code == "no_path" and out.request_id == "np-1"
         req = request_for("open_field", "inf-1")
@@ -81,7 +92,7 @@ def test_no_path_and_infeasible_requests_get_their_codes(router, fleet, service)
     ],
 )
 def test_malformed_requests_get_a_plan_error_that_says_why(router, fleet, service, payload, code, says):
-    with client(router, fleet) as bus:
+    with asking(router, fleet) as bus:
         replies = list(bus.session.get(bus.keys.plan, payload=payload, timeout=10.0))
     assert len(replies) == 1 and replies[0].err is not None
     err = decode_as(replies[0].err.payload.to_bytes(), PlanError)
@@ -91,7 +102,7 @@ def test_malformed_requests_get_a_plan_error_that_says_why(router, fleet, servic
 def test_schema_lies_in_a_request_are_refused_naming_the_field(router, fleet, service):
     raw = request_for("open_field", "lie-1").to_wire()
     raw["formations"][0]["offsets"] = raw["formations"][0]["offsets"][:2]  # wrong count
-    with client(router, fleet) as bus:
+    with asking(router, fleet) as bus:
         out = ask(bus, msgpack.packb(raw))
     assert isinstance(out, PlanError) and out.code == "invalid_request" and "formations[0]" in out.message
     assert out.request_id == "lie-1"  # named even when the request does not decode
@@ -108,7 +119,7 @@ def test_schema_lies_in_a_request_are_refused_naming_the_field(router, fleet, se
 def test_what_v1_cannot_mean_is_refused_not_guessed_and_the_error_names_the_request(router, fleet, service, patch, says):
     raw = request_for("open_field", "odd-1").to_wire()
     patch(raw)
-    with client(router, fleet) as bus:
+    with asking(router, fleet) as bus:
         out = ask(bus, msgpack.packb(raw))
     assert isinstance(out, PlanError) and says in out.message and out.request_id == "odd-1", out
 
@@ -118,7 +129,7 @@ def test_requests_are_served_concurrently_and_a_quick_one_is_not_stuck_behind_a_
     quick = [request_for("open_field", f"quick-{i}") for i in range(3)]
     answered: dict[str, float] = {}
     lock = threading.Lock()
-    with client(router, fleet) as bus:
+    with asking(router, fleet) as bus:
 
         def run(req: PlanRequest) -> None:
             out = ask(bus, encode(req))
@@ -146,7 +157,7 @@ def test_a_request_answered_without_a_plan_is_kept_for_replay(router, fleet, tmp
     bus = client(router, fleet, "planner")
     svc = PlannerService(bus, workers=1, keep_failed=tmp_path / "failed")
     try:
-        with client(router, fleet) as c:
+        with asking(router, fleet) as c:
             assert isinstance(ask(c, encode(request_for("open_field", "ok/1"))), PlanReply)
             req = request_for("no_path", "np/1")  # a '/' in an id must not make a sub-folder
             out = ask(c, encode(req))
@@ -170,7 +181,7 @@ def test_a_recording_planner_puts_each_search_in_the_runs_recording_at_the_reque
     rrd = tmp_path / "planner.rrd"
     svc = PlannerService(bus, workers=1, recording=PlanRecording(rrd, "run-1"))
     try:
-        with client(router, fleet) as c:
+        with asking(router, fleet) as c:
             first = ask(c, encode(dataclasses.replace(request_for("narrow_passage", "r-1"), t=2.5)))
             second = ask(c, encode(request_for("no_path", "r-2")))  # no time given: on the request timeline only
         assert isinstance(first, PlanReply) and isinstance(second, PlanError) and second.code == "no_path"
