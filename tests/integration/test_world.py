@@ -73,6 +73,7 @@ def test_obstacles_are_added_replaced_removed_and_served(router, fleet):
     with Running(router, fleet), client(router, fleet) as c:
         sets = collect(c, c.keys.obstacle_set, ObstacleSet)
         events = collect(c, c.keys.events, WorldEvent)
+        assert c.wait_queryable(c.keys.obstacle_set, 10.0)  # the world declared it a moment ago
         first = c.get_one(c.keys.obstacle_set, ObstacleSet)
         assert first is not None and {o.id for o in first.obstacles} == {"box-a", "box-b"}
         assert (first.scenario, first.scenario_digest) == ("open_field", load("open_field").digest)  # who may join it
