@@ -564,7 +564,8 @@ class Bus:
         """Wait (bounded) until this session knows of a queryable on key: whether it does. A get
         sent before the router has told this session of a queryable just declared elsewhere finds
         none and ends at once with no reply (for a process that starts one and asks it at once, as
-        tests do; a role asks again on its own schedule)."""
+        tests do; a role asks again on its own schedule). Behind a router with access control the
+        match never came (zenoh 1.10): there, ask until answered."""
         querier = self.session.declare_querier(key)
         try:
             return self.wait_matching(querier, timeout_s)

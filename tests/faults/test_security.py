@@ -11,6 +11,7 @@ import json
 import shutil
 import subprocess
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +21,7 @@ import zenoh
 from launcher.health_cmd import collect
 from launcher.run_cmd import free_port
 from protocol.bus import Bus, BusError
+from protocol.codec import encode
 from protocol.config import BusOptions, zenoh_config
 from protocol.messages import AgentState, Obstacle, ObstacleSet, Reference, RefWaypoint, VelocityCommand, WorldState
 from protocol.security import access_control, router_config
@@ -92,7 +94,20 @@ def test_only_certified_roles_join_and_no_role_can_fake_another(tmp_path: Path) 
                 served.set()
                 query.drop()
 
+            mark = k.health("follower", 2)  # a key this certificate may serve on
+            before = len(obs.bus.healths(mark))  # the real follower 2's Health
+
+            def answer_mark(query: Any) -> None:
+                with query:
+                    query.reply(mark, encode(liar.health()))
+
             liar.queryable(k.plan, fake_planner)
+            # a barrier for the refusal: a queryable the liar may declare, declared after the one it
+            # may not; once the operator's get finds it, the router has dealt with the plan queryable
+            liar.queryable(mark, answer_mark)
+            deadline = time.monotonic() + 10.0
+            while len(obs.bus.healths(mark)) <= before:
+                assert time.monotonic() < deadline, "the liar's Health queryable never reached the operator"
             # the operator asks the planner: only the real one may be asked
             replies = list(obs.bus.session.get(k.plan, payload=b"junk", timeout=5.0))
             assert replies and all(r.err is not None for r in replies)  # the real planner's invalid_request
@@ -137,7 +152,13 @@ def test_the_make_certs_script_makes_certificates_the_secure_router_accepts(tmp_
             Bus(opts, "world") as world,
             Bus(dataclasses.replace(opts, tls=(str(d / "ca.pem"), str(d / "tool.pem"), str(d / "tool.key"))), "tool") as tool,
         ):
-            assert [(h.role, h.id) for h in collect(tool, 2.0)] == [("world", "0")]
+            # the world's Health was declared a moment ago: a get before the router knew of it finds
+            # nothing (Bus.wait_queryable is no help here: behind this router's access control the
+            # querier's match never came, seen with zenoh 1.10)
+            deadline = time.monotonic() + 10.0
+            while not (got := collect(tool, 2.0)):
+                assert time.monotonic() < deadline, "the world's Health never answered"
+            assert [(h.role, h.id) for h in got] == [("world", "0")]
             assert world.session is not None
         with pytest.raises(BusError):
             Bus(dataclasses.replace(opts, tls=None), "world")

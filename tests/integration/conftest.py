@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 import uuid
 from collections.abc import Iterator
 
@@ -40,3 +41,18 @@ def put_blocking(bus: Bus, key: str, msg: Message | bytes) -> None:
     """A test's one-off put that blocks rather than drops for a slow receiver, whatever the message
     (Bus.put lets a stream's message, a command or a state, be dropped: the next one follows)."""
     bus.session.put(key, msg if isinstance(msg, bytes) else encode(msg), congestion_control=bus.zenoh.CongestionControl.BLOCK)
+
+
+def known_to_router(endpoint: str, fleet: str, key: str, token: bool = False, timeout_s: float = 10.0) -> None:
+    """Wait (bounded) until the router knows of a queryable (or, with token, a liveliness token) on
+    key that another session declared a moment ago, so that a get from any session from now on
+    finds it: one that reaches the router before the declaration finds nothing and ends at once
+    with no reply. A probe session of its own sees the declaration only through the router."""
+    with client(endpoint, fleet, "tool", "probe") as probe:
+        if not token:
+            assert probe.wait_queryable(key, timeout_s), f"the router never knew of a queryable on {key}"
+            return
+        deadline = time.monotonic() + timeout_s
+        while not any(r.ok is not None for r in probe.session.liveliness().get(key, timeout=1.0)):
+            assert time.monotonic() < deadline, f"the router never knew of the liveliness token {key}"
+            probe.stop.wait(0.01)

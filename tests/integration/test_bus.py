@@ -14,7 +14,7 @@ from launcher.health_cmd import collect
 from protocol.bus import ASK_JOIN_S, CLOSE_TIMEOUT_S, JOIN_BUDGET_S, LOG_BURST, Bus
 from protocol.config import BusOptions
 from protocol.messages import AgentState, WorldEvent, WorldState
-from tests.integration.conftest import client
+from tests.integration.conftest import client, known_to_router
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -66,6 +66,11 @@ def test_a_handler_that_hangs_neither_stalls_the_publisher_nor_other_receivers_n
 
         stuck.subscribe(stuck.keys.events, WorldEvent, hang)
         fine.subscribe(fine.keys.events, WorldEvent, keep)
+        # a publisher's match proves one subscriber known, not both: each receiver declares a mark
+        # after its subscriber, and the router knows the subscriber once it knows the mark
+        for name, b in (("stuck", stuck), ("fine", fine)):
+            b.queryable(f"{b.keys.fleet}/test-mark-{name}", lambda q: q.drop())
+            assert pub.wait_queryable(f"{b.keys.fleet}/test-mark-{name}", 10.0)
         p = pub.publisher(pub.keys.events)
         assert pub.wait_matching(p, 10)
         filler = "x" * 2000  # 6 MB in all: far more than the link's queues hold
@@ -227,12 +232,15 @@ def test_a_second_world_leader_or_follower_of_the_same_id_in_a_fleet_is_refused_
         with Bus(BusOptions(connect=(router,), fleet=fleet, connect_timeout_s=10.0), role, ident) as b:
             b.refuse_duplicate()
 
-    with client(router, fleet, "leader"):
+    with client(router, fleet, "leader") as first:
+        known_to_router(router, fleet, first.keys.health("leader", 0))  # its Health, declared a moment ago
         already = f"a leader is already running on fleet '{fleet}'.*stop it first, or start this one with another --fleet"
         with pytest.raises(ValueError, match=already):
             second("leader")
-        with client(router, fleet, "follower", 2), pytest.raises(ValueError, match="follower 2 is already running"):
-            second("follower", 2)
+        with client(router, fleet, "follower", 2) as f2:
+            known_to_router(router, fleet, f2.keys.health("follower", 2))
+            with pytest.raises(ValueError, match="follower 2 is already running"):
+                second("follower", 2)
         second("follower", 3)  # another id is another robot
         with client(router, fleet, "planner"):
             second("planner")  # more than one planner or recorder may serve a fleet
@@ -288,10 +296,20 @@ def test_a_process_still_waiting_for_a_stale_token_does_not_make_a_later_one_giv
     with Bus(opts, "world") as contending, Bus(opts, "world") as later:
         contending.nonce, contending._claim = "0" * 16, "pending"
         later.nonce = "f" * 16
+        answered_by(later, contending)
         outcome = claim_until_given_way(later)
         contending._claim = "held"  # the lower nonce takes the role once the higher has given way
         refused = outcome()
         assert "at the same moment as this one" in refused and "that one keeps the role" in refused
+
+
+def answered_by(bus: Bus, other: Bus, timeout_s: float = 10.0) -> None:
+    """Wait (bounded) until other, whose Health was declared a moment ago, answers bus's gets on its
+    health key (a get that reaches the router before the declaration finds nothing; the check under
+    test asks once). Told apart from bus's own Health on that key by its nonce."""
+    deadline = time.monotonic() + timeout_s
+    while not any(h.nonce == other.nonce for h in bus.healths(other.keys.health(other.role, other.ident))):
+        assert time.monotonic() < deadline, f"{other.role}'s Health never answered"
 
 
 def claim_until_given_way(bus: Bus) -> Callable[[], str]:
@@ -329,6 +347,7 @@ def test_one_that_gave_way_contends_again_when_the_rival_goes_without_taking_the
         contending = Bus(opts, "leader")
         contending.nonce, contending._claim = "0" * 16, "pending"
         try:
+            answered_by(later, contending)
             outcome = claim_until_given_way(later)
         finally:
             contending.close()  # gone without holding
@@ -364,6 +383,7 @@ def test_a_token_nobody_answers_for_is_waited_for_and_a_role_told_to_stop_meanwh
     # the token of a world that has just died, still alive in the router: a token with no Health behind it
     with client(router, fleet) as ghost:
         token = ghost.session.liveliness().declare_token(ghost.keys.alive("world", "0"))
+        known_to_router(router, fleet, ghost.keys.alive("world", "0"), token=True)
         opts = BusOptions(connect=(router,), fleet=fleet, connect_timeout_s=10.0)
         with Bus(opts, "world") as b:
             threading.Timer(0.3, b.stop.set).start()  # SIGTERM's effect, during the wait (DUPLICATE_WAIT_S is 5 s)
@@ -392,6 +412,7 @@ def test_a_process_answers_for_its_health_with_its_counters(router, fleet):
     with client(router, fleet, "follower", 4) as bus, client(router, fleet) as tool:
         bus.drop(bus.keys.reference, "a test")
         bus.skipped[bus.keys.state] += 2
+        assert tool.wait_queryable(bus.keys.health("follower", 4), 10.0)  # declared a moment ago
         got = collect(tool, 1.0)
         assert [(h.role, h.id) for h in got] == [("follower", "4")]
         h = got[0]

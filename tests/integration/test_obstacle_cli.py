@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from launcher.cli import main
+from tests.integration.conftest import known_to_router
 from tests.integration.test_world import Running
 
 pytestmark = pytest.mark.timeout(60)
@@ -15,7 +16,8 @@ def _cli(router: str, fleet: str, *words: str) -> list[str]:
 
 
 def test_removing_an_obstacle_the_world_does_not_have_is_an_error_that_names_what_it_has(router, fleet, capsys):
-    with Running(router, fleet):
+    with Running(router, fleet) as w:
+        known_to_router(router, fleet, w.bus.keys.obstacle_set)  # the world's, declared a moment ago
         assert main(_cli(router, fleet, "remove", "nosuch")) == 1
         err = capsys.readouterr().err
         assert "the world has no obstacle 'nosuch' (it has: box-a, box-b)" in err
@@ -25,6 +27,7 @@ def test_removing_an_obstacle_the_world_does_not_have_is_an_error_that_names_wha
 
 def test_an_obstacle_put_again_is_moved_or_unchanged_and_one_put_on_robots_is_warned_of(router, fleet, capsys):
     with Running(router, fleet) as w:
+        known_to_router(router, fleet, w.bus.keys.obstacle_set)
         assert main(_cli(router, fleet, "add", "rock", "--center", "12", "8")) == 0
         assert "obstacle 'rock' added" in capsys.readouterr().out
         assert main(_cli(router, fleet, "add", "rock", "--center", "13", "8")) == 0
@@ -83,7 +86,8 @@ def test_what_putting_an_obstacle_did_is_said_from_the_one_it_replaced():
 
 def test_a_command_on_a_fleet_nobody_runs_names_the_fleets_that_do(router, fleet, capsys):
     # the walkthrough's wrong --fleet: "nobody answered", and no hint that fleet 'xyz' was running
-    with Running(router, "other" + fleet):
+    with Running(router, "other" + fleet) as w:
+        known_to_router(router, "other" + fleet, w.bus.keys.alive("world", 0), token=True)  # its world, a moment ago
         assert main(_cli(router, fleet, "list")) == 1
         assert f"(fleets running here: 'other{fleet}'; pass --fleet NAME)" in capsys.readouterr().err
         assert main(["health", "-e", router, "--fleet", fleet, "--wait", "2"]) == 1

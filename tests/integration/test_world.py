@@ -124,6 +124,7 @@ def test_the_changes_of_a_tick_are_applied_together_each_with_its_revision_and_e
 def test_an_obstacle_put_again_unchanged_over_the_bus_is_no_change(router, fleet):
     with Running(router, fleet) as w, client(router, fleet) as c:
         sets = collect(c, c.keys.obstacle_set, ObstacleSet)
+        assert c.wait_queryable(c.keys.obstacle_set, 10.0)  # declared after the world's subscribers, a moment ago
         rock = Obstacle("rock", (8.0, 8.0, 1.0), (1.0, 1.0, 2.0))
         c.put(c.keys.obstacle("rock"), rock)
         s = until(sets, lambda s: any(o.id == "rock" for o in s.obstacles))
