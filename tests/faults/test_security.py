@@ -108,6 +108,7 @@ def test_only_certified_roles_join_and_no_role_can_fake_another(tmp_path: Path) 
             deadline = time.monotonic() + 10.0
             while len(obs.bus.healths(mark)) <= before:
                 assert time.monotonic() < deadline, "the liar's Health queryable never reached the operator"
+                obs.bus.stop.wait(0.01)
             # the operator asks the planner: only the real one may be asked
             replies = list(obs.bus.session.get(k.plan, payload=b"junk", timeout=5.0))
             assert replies and all(r.err is not None for r in replies)  # the real planner's invalid_request

@@ -310,6 +310,7 @@ def answered_by(bus: Bus, other: Bus, timeout_s: float = 10.0) -> None:
     deadline = time.monotonic() + timeout_s
     while not any(h.nonce == other.nonce for h in bus.healths(other.keys.health(other.role, other.ident))):
         assert time.monotonic() < deadline, f"{other.role}'s Health never answered"
+        bus.stop.wait(0.01)
 
 
 def claim_until_given_way(bus: Bus) -> Callable[[], str]:
