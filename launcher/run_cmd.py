@@ -399,7 +399,8 @@ def _failed_lines(folder: Path, fleet: str) -> list[str]:
     kept = sorted(folder.glob("*.msgpack")) if folder.is_dir() else []
     if not kept:
         return []
-    others = sum(not Keys(fleet).leaders_request(f.name) for f in kept)
+    keys = Keys(fleet)
+    others = sum(not keys.leaders_request(f.name) for f in kept)
     whose = f" ({len(kept) - others} the leader's, {others} another client's)" if others else ""
     return [f"  {len(kept)} plan request(s) failed{whose}, kept in {folder}; replay one: formation plan --request {kept[0]}"]
 

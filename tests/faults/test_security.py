@@ -11,7 +11,6 @@ import json
 import shutil
 import subprocess
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +27,7 @@ from protocol.security import access_control, router_config
 from tests.e2e.harness import ROOT
 from tests.faults.certs import CA
 from tests.faults.fleet import Fleet, Secure
-from tests.integration.conftest import put_blocking
+from tests.integration.conftest import eventually, put_blocking
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -105,10 +104,7 @@ def test_only_certified_roles_join_and_no_role_can_fake_another(tmp_path: Path) 
             # a barrier for the refusal: a queryable the liar may declare, declared after the one it
             # may not; once the operator's get finds it, the router has dealt with the plan queryable
             liar.queryable(mark, answer_mark)
-            deadline = time.monotonic() + 10.0
-            while len(obs.bus.healths(mark)) <= before:
-                assert time.monotonic() < deadline, "the liar's Health queryable never reached the operator"
-                obs.bus.stop.wait(0.01)
+            eventually(lambda: len(obs.bus.healths(mark)) > before, "the liar's Health queryable at the operator")
             # the operator asks the planner: only the real one may be asked
             replies = list(obs.bus.session.get(k.plan, payload=b"junk", timeout=5.0))
             assert replies and all(r.err is not None for r in replies)  # the real planner's invalid_request
@@ -156,9 +152,7 @@ def test_the_make_certs_script_makes_certificates_the_secure_router_accepts(tmp_
             # the world's Health was declared a moment ago: a get before the router knew of it finds
             # nothing (Bus.wait_queryable is no help here: behind this router's access control the
             # querier's match never came, seen with zenoh 1.10)
-            deadline = time.monotonic() + 10.0
-            while not (got := collect(tool, 2.0)):
-                assert time.monotonic() < deadline, "the world's Health never answered"
+            got = eventually(lambda: collect(tool, 2.0), "the world's Health")
             assert [(h.role, h.id) for h in got] == [("world", "0")]
             assert world.session is not None
         with pytest.raises(BusError):

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import TypeVar
 
 import pytest
 
@@ -13,6 +15,8 @@ from protocol.bus import Bus
 from protocol.codec import encode
 from protocol.config import BusOptions
 from protocol.messages import Message
+
+T = TypeVar("T")
 
 
 @pytest.fixture
@@ -52,7 +56,18 @@ def known_to_router(endpoint: str, fleet: str, key: str, token: bool = False, ti
         if not token:
             assert probe.wait_queryable(key, timeout_s), f"the router never knew of a queryable on {key}"
             return
-        deadline = time.monotonic() + timeout_s
-        while not any(r.ok is not None for r in probe.session.liveliness().get(key, timeout=1.0)):
-            assert time.monotonic() < deadline, f"the router never knew of the liveliness token {key}"
-            probe.stop.wait(0.01)
+        eventually(
+            lambda: any(r.ok is not None for r in probe.session.liveliness().get(key, timeout=1.0)),
+            f"the liveliness token {key}",
+            timeout_s,
+        )
+
+
+def eventually(get: Callable[[], T], what: str, timeout_s: float = 10.0) -> T:
+    """Call get until it returns something true, with a pause between calls (each asks the bus
+    afresh): what it returned. The test fails naming `what` if that takes longer than timeout_s."""
+    deadline = time.monotonic() + timeout_s
+    while not (got := get()):
+        assert time.monotonic() < deadline, f"{what}: not within {timeout_s:g} s"
+        threading.Event().wait(0.01)
+    return got

@@ -14,7 +14,7 @@ from launcher.health_cmd import collect
 from protocol.bus import ASK_JOIN_S, CLOSE_TIMEOUT_S, JOIN_BUDGET_S, LOG_BURST, Bus
 from protocol.config import BusOptions
 from protocol.messages import AgentState, WorldEvent, WorldState
-from tests.integration.conftest import client, known_to_router
+from tests.integration.conftest import client, eventually, known_to_router
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -307,10 +307,11 @@ def answered_by(bus: Bus, other: Bus, timeout_s: float = 10.0) -> None:
     """Wait (bounded) until other, whose Health was declared a moment ago, answers bus's gets on its
     health key (a get that reaches the router before the declaration finds nothing; the check under
     test asks once). Told apart from bus's own Health on that key by its nonce."""
-    deadline = time.monotonic() + timeout_s
-    while not any(h.nonce == other.nonce for h in bus.healths(other.keys.health(other.role, other.ident))):
-        assert time.monotonic() < deadline, f"{other.role}'s Health never answered"
-        bus.stop.wait(0.01)
+    eventually(
+        lambda: any(h.nonce == other.nonce for h in bus.healths(other.keys.health(other.role, other.ident))),
+        f"{other.role}'s Health",
+        timeout_s,
+    )
 
 
 def claim_until_given_way(bus: Bus) -> Callable[[], str]:
