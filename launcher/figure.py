@@ -4,6 +4,7 @@ at the start, at every switch and at the goal."""
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
@@ -18,7 +19,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon, Rectangle
 
 from formation.geometry import Box, World
-from formation.planning.common import PlanResult, Problem, initial_state
+from formation.planning.common import PlanResult, Problem, Waypoint, initial_state
 from formation.planning.summary import stretches
 from formation.shapes import shape_color
 
@@ -69,6 +70,31 @@ def _finish(fig: Figure, ax: Axes, path: Path, title: str, goal: tuple[float, fl
     plt.close(fig)
 
 
+SETTLED_ERROR_M = 0.15  # worst slot error (m) at which a switch counts as settled in the figure
+SWITCH_WINDOW_M = 4.0  # the team after a switch is drawn within this much leader path of it
+
+
+def _switched(wps: Sequence[Waypoint], first: int, last: int) -> int:
+    """The waypoint of a stretch (first..last) at which to draw the team after its switch: the first
+    whose worst slot error is below SETTLED_ERROR_M (where the paper draws it), looked for only
+    within SWITCH_WINDOW_M of leader path after the switch. A team still taking up its shape there
+    (an RRT* plan's followers may trail all through a passage) is drawn where its error is least,
+    so that the figure shows it near its switch, not beside the goal."""
+    errors: list[tuple[float, int]] = []
+    travelled = 0.0
+    for k in range(first, last + 1):
+        if k > first:
+            travelled += float(np.linalg.norm(np.subtract(wps[k].leader, wps[k - 1].leader)))
+            if travelled > SWITCH_WINDOW_M:
+                break
+        w = wps[k]
+        err = float(np.abs(w.positions() - (np.asarray(w.leader) + w.offsets)).max())
+        if err < SETTLED_ERROR_M:
+            return k
+        errors.append((err, k))
+    return min(errors)[1]
+
+
 def plan_figure(result: PlanResult, problem: Problem, path: Path, title: str) -> None:
     """The plan like the paper's Fig. 3: the leader path coloured by formation, the team at the
     start, where each switch has settled and at the goal, each switch point marked and labelled,
@@ -109,16 +135,7 @@ def plan_figure(result: PlanResult, problem: Problem, path: Path, title: str) ->
             ax.plot(pts[:, 0], pts[:, 1], color=_rgb(st.formation), lw=2.4, zorder=4, label=lab)
         draw_team(0)
         for st in segs[1:]:
-            # the team where the switch has settled (slot error small), where the paper draws it
-            settled = next(
-                (
-                    k
-                    for k in range(st.first, st.last + 1)
-                    if float(np.abs(wps[k].positions() - (np.asarray(wps[k].leader) + wps[k].offsets)).max()) < 0.15
-                ),
-                st.first,
-            )
-            draw_team(settled)
+            draw_team(_switched(wps, st.first, st.last))
             at = st.start  # the switch point: where the summary puts it (the last waypoint in the old shape)
             ax.plot(*at, marker="D", ms=6, mfc="white", mec=_rgb(st.formation), mew=1.6, zorder=7)
             ax.annotate(

@@ -96,7 +96,8 @@ class Problem:
 class Deadline:
     """Termination condition: a time limit on a clock the caller passes in, and a cancel callback.
 
-    The core reads no clock itself; `clock` is e.g. time.monotonic, given by the shell.
+    The core reads no clock itself; `clock` is e.g. time.monotonic, given by the shell. A finite
+    time limit needs one (ValueError otherwise); with no clock `elapsed` is 0.
     """
 
     def __init__(
@@ -107,6 +108,12 @@ class Deadline:
     ) -> None:
         if not (time_limit_s > 0):
             raise ValueError(f"time_limit_s must be > 0, got {time_limit_s}")
+        if clock is None and math.isfinite(time_limit_s):
+            # without a clock the limit could never run out and the plan time would read 0 s
+            raise ValueError(
+                f"a time limit of {time_limit_s:g} s needs a clock (the core reads none): "
+                f"pass one, e.g. Deadline({time_limit_s:g}, time.monotonic)"
+            )
         self.time_limit_s = time_limit_s
         self.clock = clock
         self.cancel = cancel

@@ -19,7 +19,7 @@ def test_the_breakdown_times_the_controller_steps_inside_a_plan_and_restores_the
     acc: dict[str, float] = defaultdict(float)
     with timed_parts(acc):
         t = time.perf_counter()
-        res = astar.plan(sc.problem(), sc.planner.astar, Deadline(60))
+        res = astar.plan(sc.problem(), sc.planner.astar, Deadline(60, time.monotonic))
         whole = time.perf_counter() - t
     assert res.status == "ok"
     steps = acc["controller steps (search and final pass)"]
@@ -50,7 +50,7 @@ def test_the_floor_re_steps_the_plans_own_step_inputs_and_batching_them_changes_
     inputs: list = []
     saved = prediction.step_checked
     with kept_steps(inputs):
-        assert astar.plan(sc.problem(), sc.planner.astar, Deadline(60)).status == "ok"
+        assert astar.plan(sc.problem(), sc.planner.astar, Deadline(60, time.monotonic)).status == "ok"
     assert prediction.step_checked is saved and len(inputs) > 100
     one: list = []
     rebatched(inputs, 0, one)

@@ -108,6 +108,26 @@ def test_the_figure_of_a_failed_plan_shows_the_team_at_its_start_and_is_written_
     assert (tmp_path / "failed").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not (tmp_path / "failed.png").exists()
 
 
+def test_the_plan_figure_draws_a_switched_team_where_it_settles_or_near_its_switch_when_it_trails():
+    from formation.planning.common import Waypoint
+    from launcher.figure import SWITCH_WINDOW_M, _switched
+
+    offsets = np.array([[0.0, 0.0], [-1.0, 0.0]])
+
+    def team(xs, errors):  # the leader at (x, 0), its follower that far behind its slot
+        return [Waypoint((x, 0.0), "line", 1.0, offsets, np.array([[x - 1.0 - e, 0.0]])) for x, e in zip(xs, errors, strict=True)]
+
+    xs = [float(x) for x in range(12)]
+    settling = team(xs, [0.9, 0.5, 0.1, 0.0, *[0.0] * 8])
+    assert _switched(settling, 0, 11) == 2  # the first waypoint with the slot error under 0.15 m
+    # followers that trail all along (an RRT* plan through a passage): drawn where the error is
+    # least within the window after the switch, not at the first settled waypoint by the goal
+    trailing = team(xs, [0.9, 0.6, 0.4, 0.5, 0.7, 0.8, 0.8, 0.8, 0.8, 0.8, 0.1, 0.0])
+    k = _switched(trailing, 0, 11)
+    assert k == 2 and xs[k] - xs[0] <= SWITCH_WINDOW_M
+    assert _switched(trailing, 5, 11) == 5  # a stretch's window starts at its own first waypoint
+
+
 def test_a_kept_plan_request_is_replayed_offline_with_its_summary_and_files(tmp_path):
     path = _kept_request(tmp_path, "single_file", "fleet-7-3")
     code, out, _ = plan("--request", str(path), "--out", str(tmp_path))

@@ -105,6 +105,13 @@ def test_deadline_is_honoured(algorithm, narrow):
     assert not r.waypoints
 
 
+def test_a_time_limit_without_a_clock_is_refused_not_silently_unlimited():
+    with pytest.raises(ValueError, match=r"a time limit of 5 s needs a clock"):
+        Deadline(5.0)
+    assert Deadline().check() is None and Deadline().elapsed() == 0.0  # no limit: no clock needed
+    assert Deadline(5.0, StepClock(1.0)).elapsed() == 1.0
+
+
 @pytest.mark.parametrize("algorithm", PLANNERS)
 def test_cancel_callback_stops_planning(algorithm, narrow):
     calls = {"n": 0}
