@@ -1,7 +1,8 @@
 """Planner benchmarks: `python -m bench.run [--repeats R] [--quick]`. Prints numbers; asserts nothing.
 
 1. narrow_passage: A* plan time and RRT* time to first solution (medians), each beside the
-   leader-only planner on the same world measured in the same run.
+   leader-only planner on the same world measured in the same run, and RRT*'s whole anytime plan
+   (the scenario's samples and time limit, as `formation plan` runs it).
 2. Formation-aware A* against leader-only A* on the same grid for N = 6, 10, 20, 50
    (`--png FILE`: also as a chart of both times and their ratio against N).
 3. RRT* (leader only) against OMPL's RRT* on the leader-only version of narrow_passage: time to first
@@ -94,6 +95,8 @@ def bench_narrow_passage(repeats: int) -> None:
     firsts, fails = [], 0
     lead_firsts: list[float] = []
     samples: list[int] = []
+    whole: list[float] = []
+    costs: list[float] = []
     for seed in range(repeats):
         opts = dataclasses.replace(sc.planner.rrtstar, seed=seed, stop_at_first=True)
         r = rrtstar.plan(sc.problem(), opts, deadline(60))
@@ -105,13 +108,24 @@ def bench_narrow_passage(repeats: int) -> None:
         rl = rrtstar.plan(leader_only(sc.problem()), opts, deadline(60))
         if rl.ok and rl.stats.first_solution_s is not None:
             lead_firsts.append(rl.stats.first_solution_s)
+        # the whole anytime plan as `formation plan` runs it: the scenario's samples and time limit
+        t0 = time.perf_counter()
+        rw = rrtstar.plan(sc.problem(), dataclasses.replace(sc.planner.rrtstar, seed=seed), deadline(sc.planner.time_limit_s))
+        if rw.ok:
+            whole.append(time.perf_counter() - t0)
+            costs.append(rw.cost.total)
     med = f"median {statistics.median(firsts):.3f} s (min {min(firsts):.3f}, max {max(firsts):.3f})" if firsts else "no solution"
-    print(f"RRT* formation-aware first solution: {med} over seeds 0..{repeats - 1}")
+    print(f"RRT* formation-aware first solution: {med} over seeds 0..{repeats - 1}   (target: <= 2 s)")
     if samples:
         print(f"     median {statistics.median(samples):g} samples to it (min {min(samples)}, max {max(samples)})")
     print(f"     {fails} seed(s) without a solution in {sc.planner.rrtstar.max_iterations} samples")
     if lead_firsts:
-        print(f"RRT* leader-only first solution:     median {statistics.median(lead_firsts):.3f} s   (target: RRT* first solution <= 2 s)")
+        print(f"RRT* leader-only first solution:     median {statistics.median(lead_firsts):.3f} s")
+    if whole:
+        print(
+            f"RRT* formation-aware whole plan ({sc.planner.rrtstar.max_iterations} samples or {sc.planner.time_limit_s:g} s):"
+            f" median {statistics.median(whole):.3f} s, cost {statistics.median(costs):.2f} over {len(whole)} seed(s)"
+        )
 
 
 def scaling_world() -> World:

@@ -326,6 +326,7 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
     oraw = wt.get("obstacles", [])
     if not isinstance(oraw, list):
         raise r.fail("world.obstacles", "must be a list of tables")
+    first_of: dict[str, int] = {}  # id -> the index of the obstacle that has it
     for i, o in enumerate(oraw):
         where = f"world.obstacles[{i}]"
         if not isinstance(o, dict):
@@ -334,6 +335,9 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
         if extra:
             raise r.fail(f"{where}.{extra[0]}", "unknown field (known: center, id, size, yaw)")
         oid = r.string(o, "id", where + ".", f"box-{i}")
+        if oid in first_of:
+            raise r.fail(f"{where}.id", f"{oid!r} is already the id of world.obstacles[{first_of[oid]}] (ids must differ)")
+        first_of[oid] = i
         center = r.vec(o.get("center"), 3, where + ".center")
         size = r.vec(o.get("size"), 3, where + ".size", positive=True)
         yaw = r.num(o, "yaw", where + ".", 0.0)

@@ -128,7 +128,12 @@ def summary_text(job: Job, r: PlanResult) -> str:
     """The human-readable report (also stored in the recording)."""
     lines = [f"{job.name}: {job.description}" if job.description else job.name]
     st = r.stats
-    res = f" (resolution {job.options.resolution} m)" if isinstance(job.options, AStarOptions) else ""
+    res = ""
+    if isinstance(job.options, AStarOptions):
+        o, min_scale = job.options, job.problem.min_scale
+        # A* shrinks shapes only with scale levels (planner.scales): say so where min_scale asks for it
+        unused = f"; scale 1 only: planner.scales = 1 leaves min_scale {min_scale:g} to RRT*" if min_scale < 1 and o.scales == 1 else ""
+        res = f" (resolution {o.resolution} m{unused})"
     lines.append(f"planner     {r.algorithm}{res}")
     if not r.ok:
         lines.append(f"status      {r.status}: {r.message}")

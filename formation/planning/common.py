@@ -187,11 +187,12 @@ class PlanResult:
 
 def static_problem(x: Array, model: Model) -> str | None:
     """Why robots at x (N, 2) are not a valid configuration (boxes in obstacles, out of bounds,
-    pairs too close or beyond r_s), or None."""
+    pairs too close or beyond r_s), or None. A leader (agent 0) out of bounds or in an obstacle is
+    named before any follower."""
     w = model.world
     out = ~w.in_bounds(x)
     if out.any():
-        i = int(np.argmax(out))
+        i = int(np.argmax(out))  # the first: the leader when it is one of them
         (x0, y0), (x1, y1) = w.bounds
         return (
             f"agent {i} at ({x[i, 0]:.2f}, {x[i, 1]:.2f}) is outside the world bounds ({x0:g}, {y0:g}) .. ({x1:g}, {y1:g})"
@@ -200,7 +201,7 @@ def static_problem(x: Array, model: Model) -> str | None:
     if w.n_obstacles:
         cl = w.clearance(x)
         if float(cl.min()) <= 0.0:
-            i = int(np.argmin(cl))
+            i = 0 if cl[0] <= 0.0 else int(np.argmin(cl))  # the leader first: its place is where the rest stand
             return f"agent {i} at ({x[i, 0]:.2f}, {x[i, 1]:.2f}) is inside obstacle {w.nearest_obstacle(x[i]).id!r}"
     n = x.shape[0]
     if n > 1:

@@ -86,6 +86,20 @@ def _kept_request(tmp_path, name: str, rid: str):
     return path
 
 
+def test_the_summary_says_when_a_star_leaves_the_scenarios_min_scale_unused(tmp_path):
+    sc = load("forest")  # min_scale 0.8
+    assert sc.min_scale < 1 and sc.planner.astar.scales == 1
+    note = "scale 1 only: planner.scales = 1 leaves min_scale 0.8 to RRT*"
+    code, out, _ = plan(str(SCENARIOS / "forest.toml"), "--algorithm", "astar", "--no-files")
+    assert code == 0 and f"planner     astar (resolution {sc.planner.astar.resolution} m; {note})" in out
+    levels = tmp_path / "levels.toml"
+    levels.write_text((SCENARIOS / "forest.toml").read_text().replace("[planner]\n", "[planner]\nscales = 2\n", 1))
+    code, out, _ = plan(str(levels), "--algorithm", "astar", "--no-files")
+    assert code == 0 and "planner     astar (resolution" in out and "scale 1 only" not in out
+    code, out, _ = plan(str(SCENARIOS / "single_file.toml"), "--no-files")  # min_scale 1: nothing to say
+    assert code == 0 and "scale 1 only" not in out
+
+
 def test_the_figure_of_a_failed_plan_shows_the_team_at_its_start_and_is_written_at_the_path_given(tmp_path, monkeypatch):
     from matplotlib.patches import Rectangle
 

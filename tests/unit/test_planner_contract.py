@@ -133,9 +133,12 @@ def test_a_no_path_world_returns_no_path_before_searching(algorithm):
 
 
 @pytest.mark.parametrize("algorithm", PLANNERS)
-def test_an_infeasible_start_is_reported(algorithm, single_file):
+def test_an_infeasible_start_is_reported(algorithm, single_file, narrow):
     r = run(algorithm, single_file.problem(start=(17.0, 12.0)))  # inside the upper block
     assert r.status == "infeasible_start" and "inside obstacle 'upper'" in r.message
+    # a leader in a wall is named, not the follower of its circle that stands deepest in it
+    r = run(algorithm, narrow.problem(start=(22.0, 15.0)))
+    assert r.status == "infeasible_start" and "agent 0 at (22.00, 15.00) is inside obstacle 'wall-s3'" in r.message, r.message
 
 
 @pytest.mark.parametrize("algorithm", PLANNERS)

@@ -68,6 +68,15 @@ def test_defaults_fill_a_minimal_scenario():
         (("n = 4", "n = 4\nrobot_size = [1.2, 1.2, 0.3]"), "safety.d_c", "d_c > the pair safety distance 1.697 m"),
         (("n = 4", "n = 4\nrobot_size = [0.8, 0.8, 0.3]"), "safety.d_c", "raise safety.d_c"),
         (("n = 4", "n = 1"), "team.n", "integer >= 2"),
+        (
+            (
+                "[team]",
+                "[[world.obstacles]]\nid = 'rock'\ncenter = [5, 5, 1]\nsize = [1, 1, 2]\n"
+                "[[world.obstacles]]\nid = 'rock'\ncenter = [9, 5, 1]\nsize = [1, 1, 2]\n[team]",
+            ),
+            "world.obstacles[1].id",
+            "'rock' is already the id of world.obstacles[0] (ids must differ)",
+        ),
         (("[team]", "[team]\nrobot_size = [0.4, -1, 0.3]"), "team.robot_size", "> 0"),
         (("[mission]", "[formations]\nallowed = ['blob']\n[mission]"), "formations.allowed", "unknown formation 'blob'"),
         (
