@@ -10,13 +10,17 @@ Karaman & Frazzoli; Perez et al. 2011).
   and cost, and both are checked.
 - After a first solution, samples are drawn from the informed ellipse (valid because every edge costs
   at least w_L times its length).
+- Fewer switches: random sampling leaves short detours through a third shape (column -> rectangle
+  -> circle at one spot). Before replying, a short stretch between two others is given the shape
+  of the stretch before or after it, and the change is kept when the whole path, re-simulated,
+  stays feasible and costs less (`prune_switches`, while the deadline allows).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,6 +30,7 @@ from formation.geometry import sq_norm
 from formation.params import SEED_MAX
 from formation.planning.common import (
     Deadline,
+    PathNode,
     PlanResult,
     PlanStats,
     Problem,
@@ -57,7 +62,9 @@ class RRTStarOptions:
     is no longer extended (it stays in the tree); retract: half-width (m) of the segment across the
     steering direction on which a sample whose formation does not fit is moved to where one fits
     (0: re-try the shapes at the sample only; this turns off the retraction alone, not the
-    frontier guide or the re-use of nodes switched in place)."""
+    frontier guide or the re-use of nodes switched in place); prune_switches: the longest stretch
+    (m of leader path) between two others that the final pass tries to give a neighbour's shape
+    (0: off)."""
 
     eta: float = 2.0
     goal_bias: float = 0.1
@@ -75,6 +82,7 @@ class RRTStarOptions:
     informed: bool = True
     progress_every: int = 10
     retract: float = 0.6
+    prune_switches: float = 3.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -92,6 +100,8 @@ class RRTStarOptions:
             raise ValueError(f"refine_s must be >= 0 seconds (inf: until the time limit), got {self.refine_s}")
         if not (math.isfinite(self.retract) and self.retract >= 0):
             raise ValueError(f"retract must be finite and >= 0, got {self.retract}")
+        if not (math.isfinite(self.prune_switches) and self.prune_switches >= 0):
+            raise ValueError(f"prune_switches must be finite and >= 0 m, got {self.prune_switches}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= SEED_MAX:
             raise ValueError(f"seed must be an integer in 0..{SEED_MAX}, got {self.seed!r}")
         if self.scales < 1 or self.max_iterations < 1 or self.max_parent_candidates < 1:
@@ -215,6 +225,7 @@ def plan(
         return k
 
     extracted: dict[tuple[int, int], tuple[bool, str, list[Waypoint], CostBreakdown]] = {}
+    paths: dict[int, list[PathNode]] = {}  # goal node -> its path, as last extracted
     rewired = 0  # parent changes so far: a path to a node is the same while this is
 
     def extract(gi: int) -> tuple[bool, str, list[Waypoint], CostBreakdown]:
@@ -230,6 +241,7 @@ def plan(
         nonlocal resims
         resims += 1
         chain, path = trace_path(nodes, gi, variants)
+        paths[gi] = path
         ok, why, wps, cost, k = verify_path(x0, path, goal, model, weights)
         if not ok:
             # the tree's stored followers were optimistic here: retire this node's subtree
@@ -390,9 +402,13 @@ def plan(
         if gi in retired:
             continue
         ok, why, wps, cost = extract(gi)
-        stats = PlanStats(deadline.elapsed(), len(nodes), edges, fast, it, first_s, first_cost, resims)
         if ok:
+            if options.prune_switches > 0:
+                wps, cost, tried = fewer_switches(x0, paths[gi], goal, problem, wps, cost, options.prune_switches, deadline)
+                resims += tried
+            stats = PlanStats(deadline.elapsed(), len(nodes), edges, fast, it, first_s, first_cost, resims)
             return PlanResult("ok", "rrtstar", "", tuple(wps), cost, stats, tree)
+        stats = PlanStats(deadline.elapsed(), len(nodes), edges, fast, it, first_s, first_cost, resims)
     if status is None:
         status = "no_path"
     msg = {
@@ -403,3 +419,67 @@ def plan(
     if why:
         msg += f"; the best candidate failed re-simulation: {why}"
     return PlanResult(status, "rrtstar", msg, (), CostBreakdown(), stats, tree)
+
+
+def fewer_switches(
+    x0: Array,
+    path: list[PathNode],
+    goal: Array,
+    problem: Problem,
+    wps: list[Waypoint],
+    cost: CostBreakdown,
+    max_len: float,
+    deadline: Deadline,
+) -> tuple[list[Waypoint], CostBreakdown, int]:
+    """The final pass's switch pruning: while some change lowers the re-simulated cost, give one
+    stretch between two others, of at most max_len m of leader path (shortest first), the shape of
+    the stretch before it or of the one after (that stretch's slot assignment), re-simulate the whole
+    path (verify_path) and keep the first feasible change that costs less. Stops before a
+    re-simulation that the deadline's time left would not cover (as long as the last one took).
+    Returns the waypoints, the cost and the number of re-simulations run."""
+    model, weights = problem.model, problem.weights
+    tried = 0
+    last_s = 0.0
+    improved = True
+    while improved:
+        improved = False
+        for i, j in sorted(_inner_stretches(path, max_len), key=lambda ij: _stretch_length(path, *ij)):
+            for like in (path[i - 1], path[j + 1]):
+                left = deadline.time_limit_s - deadline.elapsed()
+                if deadline.check() is not None or left <= last_s:
+                    return wps, cost, tried
+                t0 = deadline.elapsed()
+                cand = [*path[:i], *(_shaped_like(nd, like) for nd in path[i : j + 1]), *path[j + 1 :]]
+                ok, _, cwps, ccost, _ = verify_path(x0, cand, goal, model, weights)
+                tried += 1
+                last_s = deadline.elapsed() - t0
+                if ok and ccost.total < cost.total - 1e-9:
+                    path, wps, cost, improved = cand, cwps, ccost, True
+                    break
+            if improved:
+                break
+    return wps, cost, tried
+
+
+def _shaped_like(node: PathNode, like: PathNode) -> PathNode:
+    """node's leader position in like's formation (shape, scale, slot assignment), without the
+    search's prediction there (the re-simulation makes it)."""
+    return replace(node, name=like.name, scale=like.scale, offsets=like.offsets, beta=like.beta, x=None, c_o=None)
+
+
+def _inner_stretches(path: list[PathNode], max_len: float) -> list[tuple[int, int]]:
+    """(first, last) node indices of each stretch of one shape and scale that has a stretch before and
+    after it and at most max_len m of leader path from its switch point (node first - 1) on."""
+    runs = []
+    i = 0
+    while i < len(path):
+        j = i
+        while j + 1 < len(path) and (path[j + 1].name, path[j + 1].scale) == (path[i].name, path[i].scale):
+            j += 1
+        runs.append((i, j))
+        i = j + 1
+    return [(i, j) for i, j in runs[1:-1] if _stretch_length(path, i, j) <= max_len]
+
+
+def _stretch_length(path: list[PathNode], i: int, j: int) -> float:
+    return float(sum(np.linalg.norm(path[k].p - path[k - 1].p) for k in range(i, j + 1)))

@@ -359,3 +359,53 @@ def test_a_team_that_no_shape_lets_through_is_told_why_and_a_turned_single_file_
     turned = loads(t.replace('"circle", "rectangle", "column"', '"circle", "rectangle", "line"'), "north.toml")
     r = astar.plan(turned.problem(), turned.planner.astar, Deadline(60.0, time.monotonic))
     assert r.ok and "line" in {w.formation for w in r.waypoints}
+
+
+def test_the_final_pass_takes_out_a_short_detour_through_a_third_shape_when_that_costs_less(monkeypatch):
+    """rrtstar.fewer_switches: a plan whose stretch in one shape is broken by two nodes in another
+    (as random sampling leaves them) gets its own shape back there: two switches fewer, cheaper;
+    a plan with no short stretch between two others is left as it is."""
+    from formation.planning import common
+    from formation.planning.prediction import assign_slots
+
+    sc = load("single_file")
+    seen = []
+    real = common.resimulate
+
+    def keep(x0, path, model, weights, spacing=0.3):
+        seen.append((x0, path))
+        return real(x0, path, model, weights, spacing)
+
+    monkeypatch.setattr(common, "resimulate", keep)
+    problem = sc.problem()
+    assert astar.plan(problem, AStarOptions(resolution=1.0)).ok
+    monkeypatch.setattr(common, "resimulate", real)
+    x0, path = seen[-1]
+    path = path if path[-1].x is not None else path[:-1]  # without the exact-goal tail verify_path adds
+    goal = np.asarray(problem.goal)
+    ok, _, wps, cost, _ = common.verify_path(x0, path, goal, problem.model, problem.weights)
+    assert ok and cost.switches == 1  # circle, then column through the passage
+    clock = time.monotonic
+    same = rrtstar.fewer_switches(x0, path, goal, problem, wps, cost, 3.0, Deadline(60.0, clock))
+    assert same[1] == cost and same[2] == 0  # nothing to try
+
+    k = 3  # two nodes early in the circle's stretch (in the open) become a column's
+    column = problem.formation("column")
+    tau = assign_slots(np.asarray(path[k - 1].p) + path[k - 1].offsets, column.offsets)
+    detour = [
+        *path[:k],
+        *(dataclasses.replace(p, name="column", scale=1.0, offsets=tau, beta=column.beta, x=None, c_o=None) for p in path[k : k + 2]),
+        *path[k + 2 :],
+    ]
+    assert detour[k - 1].name == "circle" and detour[k + 2].name == "circle"
+    ok, _, dwps, dcost, _ = common.verify_path(x0, detour, goal, problem.model, problem.weights)
+    assert ok and dcost.switches == 3 and dcost.total > cost.total
+
+    fwps, fcost, tried = rrtstar.fewer_switches(x0, detour, goal, problem, dwps, dcost, 3.0, Deadline(60.0, clock))
+    assert fcost.switches == 1 and fcost.total < dcost.total and tried >= 1
+    assert [w.formation for w in fwps[: len(wps) // 2]] == [w.formation for w in wps[: len(wps) // 2]]
+    assert fcost.total == pytest.approx(cost.total, rel=1e-9)  # the plan the search had found
+    # off: max_len 0 leaves the detour; a deadline already past stops before any re-simulation
+    assert rrtstar.fewer_switches(x0, detour, goal, problem, dwps, dcost, 0.0, Deadline(60.0, clock))[2] == 0
+    ticks = iter(range(100))
+    assert rrtstar.fewer_switches(x0, detour, goal, problem, dwps, dcost, 3.0, Deadline(0.5, lambda: float(next(ticks))))[2] == 0
