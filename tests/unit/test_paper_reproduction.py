@@ -38,7 +38,9 @@ def test_team_reaches_the_goal_switching_to_a_narrower_shape_before_the_passage(
     for s in in_passage:
         w = r.waypoints[s.first]
         assert np.ptp(w.offsets[:, 1]) < circle_width  # narrower across the passage than the circle
-    switch_x = in_passage[0].start[0]
+    # the team's first switch is the one into the shape it crosses in, between x = 15 and x = 20
+    assert in_passage[0] is segs[1]
+    switch_x = segs[1].start[0]
     assert 15.0 <= switch_x <= 20.0
 
 
