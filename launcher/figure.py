@@ -4,6 +4,7 @@ at the start, at every switch and at the goal."""
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -44,6 +45,7 @@ def _axes(world: World) -> tuple[Figure, Axes]:
 
 LEADER = "#d62728"
 TRACK_GAP_S = 1.0  # simulated seconds between the track's samples (every 0.25 s) drawn as a gap
+LABEL_NEAR_M = 4.0  # switch points closer than this get their labels on opposite sides
 LABEL_BOX = {"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.75}
 
 
@@ -134,15 +136,22 @@ def plan_figure(result: PlanResult, problem: Problem, path: Path, title: str) ->
                 shown.append(st.formation)
             ax.plot(pts[:, 0], pts[:, 1], color=_rgb(st.formation), lw=2.4, zorder=4, label=lab)
         draw_team(0)
+        top = problem.model.world.bounds[1][1]
+        last: tuple[tuple[float, float], bool] | None = None  # the previous switch point, its label above?
         for st in segs[1:]:
             draw_team(_switched(wps, st.first, st.last))
             at = st.start  # the switch point: where the summary puts it (the last waypoint in the old shape)
             ax.plot(*at, marker="D", ms=6, mfc="white", mec=_rgb(st.formation), mew=1.6, zorder=7)
+            # the label above the point, unless the previous switch's label is above it nearby or the
+            # world's top edge is near: then below
+            near = last is not None and last[1] and math.dist(at, last[0]) < LABEL_NEAR_M
+            above = not near and at[1] < top - LABEL_NEAR_M / 2
+            last = (at, above)
             ax.annotate(
                 f"→ {st.formation} x{st.scale:.2f}",
                 at,
                 textcoords="offset points",
-                xytext=(6, 8),
+                xytext=(6, 8) if above else (6, -16),
                 fontsize=8,
                 color=_rgb(st.formation),
                 zorder=9,

@@ -100,6 +100,38 @@ def test_the_summary_says_when_a_star_leaves_the_scenarios_min_scale_unused(tmp_
     assert code == 0 and "scale 1 only" not in out
 
 
+def test_the_plan_figure_puts_the_labels_of_nearby_switches_on_opposite_sides(tmp_path, monkeypatch):
+    from matplotlib.text import Annotation
+
+    from formation.planning.common import PlanResult, Waypoint
+    from launcher import figure
+
+    problem = load("open_field").problem()  # three robots on a 16 x 10 m field
+    shapes = ["wedge"] * 3 + ["line"] * 2 + ["column"] * 3 + ["wedge"] * 3 + ["line"] * 2
+    wps = []
+    for k, name in enumerate(shapes):
+        offsets = problem.formation(name).offsets
+        leader = (2.5 + k, 5.0 if k < 9 else 9.5)  # the last switch near the world's top edge
+        wps.append(Waypoint(leader, name, 1.0, offsets, np.asarray(leader) + offsets[1:]))
+    labels: list[tuple[str, tuple[float, float]]] = []
+    finish = figure._finish
+
+    def keep(fig, ax, *a):
+        labels.extend((t.get_text(), t.xyann) for t in ax.texts if isinstance(t, Annotation))
+        finish(fig, ax, *a)
+
+    monkeypatch.setattr(figure, "_finish", keep)
+    figure.plan_figure(PlanResult("ok", "astar", "", tuple(wps)), problem, tmp_path / "p.png", "t")
+    # switches at x = 4.5 (-> line), 6.5 (-> column, 2 m on: below), 9.5 (3 m on, after one below:
+    # above) and (12.5, 9.5), 0.5 m from the world's top edge (below)
+    assert [(text, off[1] > 0) for text, off in labels] == [
+        ("→ line x1.00", True),
+        ("→ column x1.00", False),
+        ("→ wedge x1.00", True),
+        ("→ line x1.00", False),
+    ]
+
+
 def test_the_figure_of_a_failed_plan_shows_the_team_at_its_start_and_is_written_at_the_path_given(tmp_path, monkeypatch):
     from matplotlib.patches import Rectangle
 
