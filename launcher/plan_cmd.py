@@ -18,7 +18,7 @@ from formation.planning.astar import AStarOptions
 from formation.planning.rrtstar import RRTStarOptions
 from formation.planning.summary import margins, path_length, stretches, switch_text
 from formation.scenario import Scenario, ScenarioError, loads
-from launcher.tool import check_writable
+from launcher.tool import check_writable, unmake
 from protocol.exits import EXIT_BAD_INPUT, EXIT_FAIL, EXIT_OK
 
 EXIT_NO_PATH = EXIT_FAIL  # a plan's own word for it
@@ -205,10 +205,12 @@ def main(args: object, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> in
         err.write("formation plan: error: --no-files does not go with --png or --rrd\n")
         return EXIT_BAD_INPUT
     if not a.no_files:  # type: ignore[attr-defined]
+        made: list[Path] = []
         try:  # before planning: a path that cannot be written must not cost the plan
-            check_writable(png, "--png" if a.png else "--out")  # type: ignore[attr-defined]
-            check_writable(rrd, "--rrd" if a.rrd else "--out")  # type: ignore[attr-defined]
+            check_writable(png, "--png" if a.png else "--out", made)  # type: ignore[attr-defined]
+            check_writable(rrd, "--rrd" if a.rrd else "--out", made)  # type: ignore[attr-defined]
         except ValueError as e:
+            unmake(made)
             err.write(f"formation plan: error: {e}\n")
             return EXIT_BAD_INPUT
     progress = ProgressLine(err)

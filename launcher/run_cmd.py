@@ -33,7 +33,7 @@ from formation.geometry import Box, World
 from formation.mission import obstacles_on_robots
 from formation.planning.summary import switch_text, switches
 from formation.scenario import Scenario, ScenarioError
-from launcher.tool import check_folder, check_writable
+from launcher.tool import check_folder, check_writable, unmake
 from protocol.bus import Bus, BusError
 from protocol.config import DEFAULT_ENDPOINT, BusOptions, check_endpoint, ip_address
 from protocol.convert import reference_arrays, to_box
@@ -433,6 +433,7 @@ def _summary(run: Run, outcome: str, wall_s: float) -> str:
 def main(args: argparse.Namespace) -> int:
     from launcher.plan_cmd import load_scenario
 
+    made: list[Path] = []  # folders the checks made, removed again when the run is refused
     try:
         sc = load_scenario(args.scenario)
         from world_sim.world import WorldOptions
@@ -449,9 +450,10 @@ def main(args: argparse.Namespace) -> int:
             check_endpoint_free(args.endpoint)
         for flag in ("rrd", "png"):  # before anything starts: not after the run
             if getattr(args, flag):
-                check_writable(getattr(args, flag), f"--{flag}")
-        check_folder(args.out, "--out")
+                check_writable(getattr(args, flag), f"--{flag}", made)
+        check_folder(args.out, "--out", made)
     except (ScenarioError, ValueError) as e:
+        unmake(made)  # a refused run leaves no folders behind
         print(f"formation run: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     stopping = threading.Event()

@@ -4,6 +4,7 @@ from the bus flags, with the error said the same way."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import tempfile
 from pathlib import Path
@@ -42,15 +43,16 @@ def other_fleets(bus: Bus) -> str:
     return f" (fleets running here: {', '.join(map(repr, fleets))}; pass --fleet NAME)" if fleets else ""
 
 
-def check_writable(path: str | Path, flag: str) -> Path:
+def check_writable(path: str | Path, flag: str, made: list[Path] | None = None) -> Path:
     """A file the command will write at the end of its work, checked before the work starts: not a
     folder; if it exists, it opens for writing (without being changed); else its folder exists
-    (made if missing) and takes a new file. Raises ValueError naming the flag and the reason."""
+    (made if missing; the folders made are added to `made`, for `unmake` when a later check fails)
+    and takes a new file. Raises ValueError naming the flag and the reason."""
     p = Path(path)
     if p.is_dir():
         raise ValueError(f"{flag} {p}: is a folder, not a file")
     if not p.exists():
-        _takes_files(p.parent, p, flag)
+        _takes_files(p.parent, p, flag, made)
         return p
     try:
         with open(p, "ab"):  # append mode: opened for writing, nothing changed
@@ -60,22 +62,36 @@ def check_writable(path: str | Path, flag: str) -> Path:
     return p
 
 
-def check_folder(path: str | Path, flag: str) -> Path:
-    """A folder the command will write into: made if missing, and it takes a new file. Raises
-    ValueError naming the flag and the reason."""
+def check_folder(path: str | Path, flag: str, made: list[Path] | None = None) -> Path:
+    """A folder the command will write into: made if missing (added to `made`, as check_writable
+    does), and it takes a new file. Raises ValueError naming the flag and the reason."""
     p = Path(path)
-    _takes_files(p, p, flag)
+    _takes_files(p, p, flag, made)
     return p
 
 
-def _takes_files(folder: Path, named: Path, flag: str) -> None:
-    """Make the folder if missing and create (and remove) a file in it; ValueError naming `named`."""
+def unmake(made: list[Path]) -> None:
+    """Remove the folders the checks made (newest first), those still empty: a command refused
+    for a later check leaves no trace."""
+    for folder in reversed(made):
+        with contextlib.suppress(OSError):  # not empty (or gone): kept
+            folder.rmdir()
+    made.clear()
+
+
+def _takes_files(folder: Path, named: Path, flag: str, made: list[Path] | None = None) -> None:
+    """Make the folder if missing and create (and remove) a file in it; ValueError naming `named`.
+    The folders made, outermost first, are added to `made`; on failure they are removed again."""
     blocker = next((q for q in (folder, *folder.parents) if q.exists() and not q.is_dir()), None)
     if blocker is not None:
         raise ValueError(f"{flag} {named}: cannot write there ({blocker} is a file, not a folder)")
+    missing = [q for q in (folder, *folder.parents) if not q.exists()][::-1]
     try:
         folder.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-check-"):
             pass
     except OSError as e:
+        unmake([q for q in missing if q.exists()])
         raise ValueError(f"{flag} {named}: cannot write there ({e.strerror or e})") from None
+    if made is not None:
+        made.extend(missing)

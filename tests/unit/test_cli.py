@@ -448,6 +448,26 @@ def test_an_existing_output_file_is_opened_for_writing_unchanged_and_an_unusable
     assert f"--out {afile / 'runs'}: cannot write there" in capsys.readouterr().err
 
 
+def test_a_refused_command_leaves_no_folder_its_checks_made(tmp_path, capsys):
+    from launcher.cli import main
+
+    scenario = str(SCENARIOS / "open_field.toml")
+    new = tmp_path / "new" / "deeper"
+    code, out, err = plan(scenario, "--png", str(new / "x.png"), "--rrd", "/proc/no/x.rrd")
+    assert code == 2 and "--rrd /proc/no/x.rrd: cannot write there" in err and out == ""
+    assert not (tmp_path / "new").exists()  # made for --png, removed when --rrd was refused
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    assert main(["run", scenario, "--png", str(new / "run.png"), "--out", str(afile / "runs")]) == 2
+    assert "cannot write there" in capsys.readouterr().err and not (tmp_path / "new").exists()
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    code, _, _ = plan(scenario, "--png", str(kept / "x.png"), "--rrd", "/proc/no/x.rrd")
+    assert code == 2 and kept.is_dir()  # a folder that was there before stays
+    code, _, _ = plan(scenario, "--png", str(new / "x.png"), "--rrd", str(new / "x.rrd"))
+    assert code == 0 and (new / "x.png").is_file() and (new / "x.rrd").is_file()  # accepted: made and written
+
+
 def test_a_text_file_is_told_from_a_snapshot_even_when_a_character_is_cut_at_the_end_of_the_look(tmp_path):
     import msgpack
 
