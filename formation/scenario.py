@@ -336,7 +336,8 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
             raise r.fail(f"{where}.{extra[0]}", "unknown field (known: center, id, size, yaw)")
         oid = r.string(o, "id", where + ".", f"box-{i}")
         if oid in first_of:
-            raise r.fail(f"{where}.id", f"{oid!r} is already the id of world.obstacles[{first_of[oid]}] (ids must differ)")
+            given = "" if "id" in o else f" (the default of an obstacle without an id: box-{i})"
+            raise r.fail(f"{where}.id", f"{oid!r}{given} is already the id of world.obstacles[{first_of[oid]}] (ids must differ)")
         first_of[oid] = i
         center = r.vec(o.get("center"), 3, where + ".center")
         size = r.vec(o.get("size"), 3, where + ".size", positive=True)

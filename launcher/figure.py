@@ -83,12 +83,12 @@ def _switched(wps: Sequence[Waypoint], first: int, last: int) -> int:
     (an RRT* plan's followers may trail all through a passage) is drawn where its error is least,
     so that the figure shows it near its switch, not beside the goal."""
     errors: list[tuple[float, int]] = []
-    travelled = 0.0
+    travelled = 0.0  # from the switch point (the waypoint before the stretch)
     for k in range(first, last + 1):
-        if k > first:
+        if k > 0:
             travelled += float(np.linalg.norm(np.subtract(wps[k].leader, wps[k - 1].leader)))
-            if travelled > SWITCH_WINDOW_M:
-                break
+        if travelled > SWITCH_WINDOW_M and errors:
+            break
         w = wps[k]
         err = float(np.abs(w.positions() - (np.asarray(w.leader) + w.offsets)).max())
         if err < SETTLED_ERROR_M:
@@ -137,16 +137,16 @@ def plan_figure(result: PlanResult, problem: Problem, path: Path, title: str) ->
             ax.plot(pts[:, 0], pts[:, 1], color=_rgb(st.formation), lw=2.4, zorder=4, label=lab)
         draw_team(0)
         top = problem.model.world.bounds[1][1]
-        last: tuple[tuple[float, float], bool] | None = None  # the previous switch point, its label above?
+        placed: list[tuple[tuple[float, float], bool]] = []  # switch points so far, and their labels above?
         for st in segs[1:]:
             draw_team(_switched(wps, st.first, st.last))
             at = st.start  # the switch point: where the summary puts it (the last waypoint in the old shape)
             ax.plot(*at, marker="D", ms=6, mfc="white", mec=_rgb(st.formation), mew=1.6, zorder=7)
-            # the label above the point, unless the previous switch's label is above it nearby or the
-            # world's top edge is near: then below
-            near = last is not None and last[1] and math.dist(at, last[0]) < LABEL_NEAR_M
-            above = not near and at[1] < top - LABEL_NEAR_M / 2
-            last = (at, above)
+            # the label above the point, unless a nearby switch's label is above or the world's top
+            # edge is near: then below, unless a nearby one is below too
+            near = {up for p, up in placed if math.dist(at, p) < LABEL_NEAR_M}
+            above = (True not in near and at[1] < top - LABEL_NEAR_M / 2) or (False in near and True not in near)
+            placed.append((at, above))
             ax.annotate(
                 f"→ {st.formation} x{st.scale:.2f}",
                 at,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 import tempfile
 from pathlib import Path
@@ -85,13 +86,19 @@ def _takes_files(folder: Path, named: Path, flag: str, made: list[Path] | None =
     blocker = next((q for q in (folder, *folder.parents) if q.exists() and not q.is_dir()), None)
     if blocker is not None:
         raise ValueError(f"{flag} {named}: cannot write there ({blocker} is a file, not a folder)")
-    missing = [q for q in (folder, *folder.parents) if not q.exists()][::-1]
+    whole = Path(os.path.abspath(folder))  # ".." resolved: each level below is a folder of its own
+    mine: list[Path] = []  # the folders this call made, outermost first (none that was there)
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-check-"):
+        for q in (*reversed(whole.parents), whole):
+            try:
+                q.mkdir()
+                mine.append(q)
+            except FileExistsError:
+                pass
+        with tempfile.NamedTemporaryFile(dir=whole, prefix=".write-check-"):
             pass
     except OSError as e:
-        unmake([q for q in missing if q.exists()])
+        unmake(mine)
         raise ValueError(f"{flag} {named}: cannot write there ({e.strerror or e})") from None
     if made is not None:
-        made.extend(missing)
+        made.extend(mine)

@@ -187,8 +187,8 @@ class PlanResult:
 
 def static_problem(x: Array, model: Model) -> str | None:
     """Why robots at x (N, 2) are not a valid configuration (boxes in obstacles, out of bounds,
-    pairs too close or beyond r_s), or None. A leader (agent 0) out of bounds or in an obstacle is
-    named before any follower."""
+    pairs too close or beyond r_s), or None. Within each of the first two checks the leader
+    (agent 0) is named before any follower."""
     w = model.world
     out = ~w.in_bounds(x)
     if out.any():

@@ -226,6 +226,7 @@ def plan(
 
     extracted: dict[tuple[int, int], tuple[bool, str, list[Waypoint], CostBreakdown]] = {}
     paths: dict[int, list[PathNode]] = {}  # goal node -> its path, as last extracted
+    verify_s: dict[int, float] = {}  # goal node -> how long its final pass took
     rewired = 0  # parent changes so far: a path to a node is the same while this is
 
     def extract(gi: int) -> tuple[bool, str, list[Waypoint], CostBreakdown]:
@@ -242,7 +243,9 @@ def plan(
         resims += 1
         chain, path = trace_path(nodes, gi, variants)
         paths[gi] = path
+        t0 = deadline.elapsed()
         ok, why, wps, cost, k = verify_path(x0, path, goal, model, weights)
+        verify_s[gi] = deadline.elapsed() - t0
         if not ok:
             # the tree's stored followers were optimistic here: retire this node's subtree
             stack = [chain[k]]
@@ -404,7 +407,11 @@ def plan(
         ok, why, wps, cost = extract(gi)
         if ok:
             if options.prune_switches > 0:
-                wps, cost, tried = fewer_switches(x0, paths[gi], goal, problem, wps, cost, options.prune_switches, deadline)
+                # within the deadline and, like refinement, within refine_s (a running leader's hold)
+                until = min(deadline.time_limit_s, deadline.elapsed() + options.refine_s)
+                wps, cost, tried = fewer_switches(
+                    x0, paths[gi], goal, problem, wps, cost, options.prune_switches, deadline, until, verify_s[gi]
+                )
                 resims += tried
             stats = PlanStats(deadline.elapsed(), len(nodes), edges, fast, it, first_s, first_cost, resims)
             return PlanResult("ok", "rrtstar", "", tuple(wps), cost, stats, tree)
@@ -430,35 +437,65 @@ def fewer_switches(
     cost: CostBreakdown,
     max_len: float,
     deadline: Deadline,
+    until_s: float = math.inf,
+    expect_s: float = 0.0,
 ) -> tuple[list[Waypoint], CostBreakdown, int]:
     """The final pass's switch pruning: while some change lowers the re-simulated cost, give one
     stretch between two others, of at most max_len m of leader path (shortest first), the shape of
-    the stretch before it or of the one after (that stretch's slot assignment), re-simulate the whole
-    path (verify_path) and keep the first feasible change that costs less. Stops before a
-    re-simulation that the deadline's time left would not cover (as long as the last one took).
-    Returns the waypoints, the cost and the number of re-simulations run."""
+    the stretch before it (with its slot assignment) or of the one after (that stretch's slots
+    assigned anew from the team before, for the whole of it, unless it runs to the goal); re-simulate
+    the whole path (verify_path) and keep the first feasible change that costs less and still ends
+    where the plan ends. A change once found wanting is not tried again, so a path of R such
+    stretches takes at most 2R re-simulations. Stops before a re-simulation that would not end by
+    until_s (deadline time, at most its limit), taking each to last as long as the last one did (the
+    first: expect_s, the search's own final pass). Returns the waypoints, the cost and the number
+    of re-simulations run."""
     model, weights = problem.model, problem.weights
+    until_s = min(until_s, deadline.time_limit_s)
     tried = 0
-    last_s = 0.0
+    last_s = expect_s
+    refused: set[tuple[int, int, int]] = set()  # (first, last, side): tried and not kept
     improved = True
     while improved:
         improved = False
         for i, j in sorted(_inner_stretches(path, max_len), key=lambda ij: _stretch_length(path, *ij)):
-            for like in (path[i - 1], path[j + 1]):
-                left = deadline.time_limit_s - deadline.elapsed()
-                if deadline.check() is not None or left <= last_s:
+            for side in (0, 1):
+                if (i, j, side) in refused:
+                    continue
+                if deadline.check() is not None or deadline.elapsed() + last_s >= until_s:
                     return wps, cost, tried
                 t0 = deadline.elapsed()
-                cand = [*path[:i], *(_shaped_like(nd, like) for nd in path[i : j + 1]), *path[j + 1 :]]
+                prev, end = path[i - 1], j
+                like = prev
+                if side == 1:  # the stretch after's shape, its slots assigned from the team before
+                    end = _run_end(path, j + 1)
+                    if end == len(path) - 1:  # up to the goal: its last node keeps the search's state
+                        like, end = path[j + 1], j
+                    else:
+                        like = _assigned(path[j + 1], np.asarray(prev.p) + prev.offsets)
+                cand = [*path[:i], *(_shaped_like(nd, like) for nd in path[i : end + 1]), *path[end + 1 :]]
                 ok, _, cwps, ccost, _ = verify_path(x0, cand, goal, model, weights)
                 tried += 1
                 last_s = deadline.elapsed() - t0
-                if ok and ccost.total < cost.total - 1e-9:
+                if ok and ccost.total < cost.total - 1e-9 and cwps[-1].leader == wps[-1].leader:
                     path, wps, cost, improved = cand, cwps, ccost, True
                     break
+                refused.add((i, j, side))
             if improved:
                 break
     return wps, cost, tried
+
+
+def _run_end(path: list[PathNode], k: int) -> int:
+    """The last node of the stretch (one shape and scale) that node k is in."""
+    while k + 1 < len(path) and (path[k + 1].name, path[k + 1].scale) == (path[k].name, path[k].scale):
+        k += 1
+    return k
+
+
+def _assigned(like: PathNode, x: Array) -> PathNode:
+    """like's formation with its slots assigned to the team standing at x (N, 2)."""
+    return replace(like, offsets=assign_slots(x, like.offsets))
 
 
 def _shaped_like(node: PathNode, like: PathNode) -> PathNode:
@@ -473,9 +510,7 @@ def _inner_stretches(path: list[PathNode], max_len: float) -> list[tuple[int, in
     runs = []
     i = 0
     while i < len(path):
-        j = i
-        while j + 1 < len(path) and (path[j + 1].name, path[j + 1].scale) == (path[i].name, path[i].scale):
-            j += 1
+        j = _run_end(path, i)
         runs.append((i, j))
         i = j + 1
     return [(i, j) for i, j in runs[1:-1] if _stretch_length(path, i, j) <= max_len]

@@ -466,6 +466,14 @@ def test_a_refused_command_leaves_no_folder_its_checks_made(tmp_path, capsys):
     assert code == 2 and kept.is_dir()  # a folder that was there before stays
     code, _, _ = plan(scenario, "--png", str(new / "x.png"), "--rrd", str(new / "x.rrd"))
     assert code == 0 and (new / "x.png").is_file() and (new / "x.rrd").is_file()  # accepted: made and written
+    from launcher.tool import check_writable, unmake
+
+    made: list = []
+    pre = tmp_path / "pre"
+    pre.mkdir()
+    check_writable(tmp_path / "gone" / ".." / "pre" / "x.png", "--png", made)  # a path that only passes by 'gone'
+    unmake(made)
+    assert pre.is_dir() and not (tmp_path / "gone").exists()  # only what the check made is removed
 
 
 def test_a_text_file_is_told_from_a_snapshot_even_when_a_character_is_cut_at_the_end_of_the_look(tmp_path):

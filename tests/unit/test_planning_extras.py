@@ -409,3 +409,6 @@ def test_the_final_pass_takes_out_a_short_detour_through_a_third_shape_when_that
     assert rrtstar.fewer_switches(x0, detour, goal, problem, dwps, dcost, 0.0, Deadline(60.0, clock))[2] == 0
     ticks = iter(range(100))
     assert rrtstar.fewer_switches(x0, detour, goal, problem, dwps, dcost, 3.0, Deadline(0.5, lambda: float(next(ticks))))[2] == 0
+    # its own budget (a leader's refine_s): none when a re-simulation, as long as expected, would overrun it
+    assert rrtstar.fewer_switches(x0, detour, goal, problem, dwps, dcost, 3.0, Deadline(60.0, clock), until_s=0.0)[2] == 0
+    assert rrtstar.fewer_switches(x0, detour, goal, problem, dwps, dcost, 3.0, Deadline(60.0, clock), expect_s=61.0)[2] == 0
