@@ -15,6 +15,12 @@ from formation.params import Robot, Safety
 Array = NDArray[np.float64]
 
 
+def shape_key(name: str, scale: float) -> tuple[str, float]:
+    """What tells formations apart (a stretch of a plan is one): the shape and its scale, rounded so
+    that scales differing by arithmetic only are one."""
+    return name, round(scale, 6)
+
+
 @dataclass(frozen=True, eq=False)
 class Formation:
     """A formation f: offsets[i] is agent i's slot relative to the leader (agent 0, offsets[0] = 0).
@@ -43,7 +49,7 @@ class Formation:
 
     @property
     def key(self) -> tuple[str, float]:
-        return (self.name, round(self.scale, 6))
+        return shape_key(self.name, self.scale)
 
     @cached_property
     def beta(self) -> float:

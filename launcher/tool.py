@@ -83,10 +83,10 @@ def unmake(made: list[Path]) -> None:
 def _takes_files(folder: Path, named: Path, flag: str, made: list[Path] | None = None) -> None:
     """Make the folder if missing and create (and remove) a file in it; ValueError naming `named`.
     The folders made, outermost first, are added to `made`; on failure they are removed again."""
-    blocker = next((q for q in (folder, *folder.parents) if q.exists() and not q.is_dir()), None)
+    whole = Path(os.path.abspath(folder))  # ".." resolved: each level below is a folder of its own
+    blocker = next((q for q in (whole, *whole.parents) if q.exists() and not q.is_dir()), None)
     if blocker is not None:
         raise ValueError(f"{flag} {named}: cannot write there ({blocker} is a file, not a folder)")
-    whole = Path(os.path.abspath(folder))  # ".." resolved: each level below is a folder of its own
     mine: list[Path] = []  # the folders this call made, outermost first (none that was there)
     try:
         for q in (*reversed(whole.parents), whole):

@@ -19,7 +19,7 @@ from formation.costs import CostBreakdown, edge_cost
 from formation.geometry import FclWorld, sq_norm
 from formation.params import Weights
 from formation.planning.prediction import EdgeRequest, simulate_edge, simulate_edges
-from formation.shapes import Formation, scales_for
+from formation.shapes import Formation, scales_for, shape_key
 
 Array = NDArray[np.float64]
 MOVES8 = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
@@ -726,7 +726,7 @@ def resimulate(
             out = simulate_edge(x, node.p, node.offsets, model, c_start=c_prev, record=True, allow_fast=False, snap=True)
         if not out.ok:
             return False, f"edge {k} to ({node.p[0]:.2f}, {node.p[1]:.2f}) failed on re-simulation: {out.reason}", wps, cost, k
-        switched = (prev.name, round(prev.scale, 6)) != (node.name, round(node.scale, 6))
+        switched = shape_key(prev.name, prev.scale) != shape_key(node.name, node.scale)
         e = edge_cost(
             float(np.linalg.norm(node.p - prev.p)), out.x, node.offsets, node.beta, out.c_o, c_prev, model.safety.o_s, switched, weights
         )

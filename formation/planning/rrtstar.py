@@ -45,6 +45,8 @@ from formation.planning.common import (
     verify_path,
 )
 from formation.planning.prediction import EdgeOutcome, EdgeRequest, PredictionCache, assign_slots, simulate_edges
+from formation.planning.summary import runs
+from formation.shapes import shape_key
 
 Array = NDArray[np.float64]
 _RETRACT_STEP = 0.05  # m, between the shifts a retraction tries
@@ -405,17 +407,15 @@ def plan(
         if gi in retired:
             continue
         ok, why, wps, cost = extract(gi)
-        if ok:
-            if options.prune_switches > 0:
-                # within the deadline and, like refinement, within refine_s (a running leader's hold)
-                until = min(deadline.time_limit_s, deadline.elapsed() + options.refine_s)
-                wps, cost, tried = fewer_switches(
-                    x0, paths[gi], goal, problem, wps, cost, options.prune_switches, deadline, until, verify_s[gi]
-                )
-                resims += tried
-            stats = PlanStats(deadline.elapsed(), len(nodes), edges, fast, it, first_s, first_cost, resims)
-            return PlanResult("ok", "rrtstar", "", tuple(wps), cost, stats, tree)
+        if ok and options.prune_switches > 0:
+            # within the deadline and, like refinement, within refine_s (a running leader's hold)
+            until = deadline.elapsed() + options.refine_s
+            limit = options.prune_switches
+            wps, cost, tried = fewer_switches(x0, paths[gi], goal, problem, wps, cost, limit, deadline, until, verify_s[gi])
+            resims += tried
         stats = PlanStats(deadline.elapsed(), len(nodes), edges, fast, it, first_s, first_cost, resims)
+        if ok:
+            return PlanResult("ok", "rrtstar", "", tuple(wps), cost, stats, tree)
     if status is None:
         status = "no_path"
     msg = {
@@ -458,7 +458,7 @@ def fewer_switches(
     improved = True
     while improved:
         improved = False
-        for i, j in sorted(_inner_stretches(path, max_len), key=lambda ij: _stretch_length(path, *ij)):
+        for i, j, after in sorted(_inner_stretches(path, max_len), key=lambda s: _stretch_length(path, s[0], s[1])):
             for side in (0, 1):
                 if (i, j, side) in refused:
                     continue
@@ -468,7 +468,7 @@ def fewer_switches(
                 prev, end = path[i - 1], j
                 like = prev
                 if side == 1:  # the stretch after's shape, its slots assigned from the team before
-                    end = _run_end(path, j + 1)
+                    end = after
                     if end == len(path) - 1:  # up to the goal: its last node keeps the search's state
                         like, end = path[j + 1], j
                     else:
@@ -486,13 +486,6 @@ def fewer_switches(
     return wps, cost, tried
 
 
-def _run_end(path: list[PathNode], k: int) -> int:
-    """The last node of the stretch (one shape and scale) that node k is in."""
-    while k + 1 < len(path) and (path[k + 1].name, path[k + 1].scale) == (path[k].name, path[k].scale):
-        k += 1
-    return k
-
-
 def _assigned(like: PathNode, x: Array) -> PathNode:
     """like's formation with its slots assigned to the team standing at x (N, 2)."""
     return replace(like, offsets=assign_slots(x, like.offsets))
@@ -504,16 +497,12 @@ def _shaped_like(node: PathNode, like: PathNode) -> PathNode:
     return replace(node, name=like.name, scale=like.scale, offsets=like.offsets, beta=like.beta, x=None, c_o=None)
 
 
-def _inner_stretches(path: list[PathNode], max_len: float) -> list[tuple[int, int]]:
-    """(first, last) node indices of each stretch of one shape and scale that has a stretch before and
-    after it and at most max_len m of leader path from its switch point (node first - 1) on."""
-    runs = []
-    i = 0
-    while i < len(path):
-        j = _run_end(path, i)
-        runs.append((i, j))
-        i = j + 1
-    return [(i, j) for i, j in runs[1:-1] if _stretch_length(path, i, j) <= max_len]
+def _inner_stretches(path: list[PathNode], max_len: float) -> list[tuple[int, int, int]]:
+    """(first, last, last of the next) node indices of each stretch of one shape and scale that has a
+    stretch before and after it and at most max_len m of leader path from its switch point (node
+    first - 1) on; the third is the last node of the stretch after it."""
+    spans = runs([shape_key(nd.name, nd.scale) for nd in path])
+    return [(i, j, spans[r + 1][1]) for r, (i, j) in enumerate(spans[1:-1], 1) if _stretch_length(path, i, j) <= max_len]
 
 
 def _stretch_length(path: list[PathNode], i: int, j: int) -> float:

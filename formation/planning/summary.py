@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import itertools
-from collections.abc import Sequence
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -12,6 +12,7 @@ import numpy as np
 from formation.control import Model, min_pair_distance
 from formation.costs import formational_error
 from formation.planning.common import Waypoint
+from formation.shapes import shape_key
 
 
 @dataclass(frozen=True)
@@ -38,21 +39,29 @@ class Stop(Protocol):
     def scale(self) -> float: ...
 
 
+def runs(keys: Sequence[Hashable]) -> list[tuple[int, int]]:
+    """(first, last) index of each run of equal consecutive keys, in order."""
+    out = []
+    i = 0
+    while i < len(keys):
+        j = i
+        while j + 1 < len(keys) and keys[j + 1] == keys[i]:
+            j += 1
+        out.append((i, j))
+        i = j + 1
+    return out
+
+
 def stretches(waypoints: Sequence[Stop]) -> list[Stretch]:
     out: list[Stretch] = []
-    i = 0
-    while i < len(waypoints):
-        j = i
-        key = (waypoints[i].formation, round(waypoints[i].scale, 6))
-        while j + 1 < len(waypoints) and (waypoints[j + 1].formation, round(waypoints[j + 1].scale, 6)) == key:
-            j += 1
+    for i, j in runs([shape_key(w.formation, w.scale) for w in waypoints]):
         # the stretch's leader path runs from the switch point (the previous stretch's end) to its last waypoint
         k0 = i - 1 if i > 0 else i
         pts = np.array([w.leader for w in waypoints[k0 : j + 1]])
         length = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1))) if len(pts) > 1 else 0.0
         a, b = waypoints[k0].leader, waypoints[j].leader
-        out.append(Stretch(key[0], waypoints[i].scale, i, j, (float(a[0]), float(a[1])), (float(b[0]), float(b[1])), length))
-        i = j + 1
+        w = waypoints[i]
+        out.append(Stretch(w.formation, w.scale, i, j, (float(a[0]), float(a[1])), (float(b[0]), float(b[1])), length))
     return out
 
 
