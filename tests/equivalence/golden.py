@@ -1,0 +1,226 @@
+"""Golden records of the planners (tests/data/golden/): every edge prediction a plan asked for, with
+its inputs and outcome, and the plan itself, for every scenario and both algorithms, planned with a
+clockless deadline (no step of the search stops on the clock) and the scenario's RRT* seed.
+
+`python -m tests.equivalence.golden [NAME ...]` records them anew from the code as it is: do that
+only for a deliberate change of the planners' behaviour, and say so in the commit. The first record
+was made at commit 0469354, before the compiled kernels, with the numpy oracle (tests/oracle) run on
+every edge alone for its back-off halvings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from formation.planning import Deadline, PlanResult, astar, prediction, rrtstar
+from formation.planning import common as planning_common
+from formation.scenario import Scenario, loads
+
+ROOT = Path(__file__).resolve().parents[2]
+GOLDEN = ROOT / "tests" / "data" / "golden"
+SCENARIOS = ("narrow_passage", "zigzag", "forest", "single_file", "no_path", "open_field", "crowd20")
+ALGORITHMS = ("astar", "rrtstar")
+MODES = ("allow_fast", "record", "snap", "cached")  # an edge's prediction options (EdgePool's)
+
+
+def load_scenario(name: str) -> Scenario:
+    path = ROOT / "scenarios" / f"{name}.toml"
+    return loads(path.read_text(), str(path))
+
+
+def plan(sc: Scenario, algorithm: str) -> PlanResult:
+    """The scenario planned as the golden records were: its own options, a clockless deadline."""
+    if algorithm == "astar":
+        return astar.plan(sc.problem(), sc.planner.astar, Deadline())
+    return rrtstar.plan(sc.problem(), sc.planner.rrtstar, Deadline())
+
+
+@dataclass
+class Capture:
+    """What a plan predicted: one row per edge, in the order the edges were submitted."""
+
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    paths: list[list[tuple[float, float, str, float]]] = field(default_factory=list)  # per final pass: (x, y, shape, scale)
+
+
+@contextmanager
+def capturing() -> Iterator[Capture]:
+    """Record every EdgePool submission (its options and normalised requests) and outcome, and the
+    path of every final pass, while the block runs. Edges still running when a search stops are
+    left out (they have no outcome)."""
+    cap = Capture()
+    pool_cls = prediction.EdgePool
+    submit, tick, verify = pool_cls.submit, pool_cls.tick, planning_common.verify_path
+    slots: dict[tuple[int, int], int] = {}  # (pool id, edge number) -> row
+
+    def done(pool: Any, results: list[tuple[int, Any]]) -> None:
+        for number, out in results:
+            row = cap.rows[slots.pop((id(pool), number))]
+            row.update(ok=out.ok, reason=out.reason, x=np.array(out.x), c_o=np.array(out.c_o), steps=out.steps, fast=out.fast)
+            row["n_states"] = len(out.states)
+
+    def submit_rec(self: Any, requests: list[Any]) -> list[tuple[int, Any]]:
+        w = self.model.world
+        first = self._count
+        mode = {"allow_fast": self.allow_fast, "record": self.record, "snap": self._run.snap, "cached": self.cache is not None}
+        for i, r in enumerate(requests):
+            x = np.array(r.x0, dtype=float)
+            c0 = w.clearance(x) if r.c_start is None else np.asarray(r.c_start, dtype=float)
+            slots[(id(self), first + i)] = len(cap.rows)
+            cap.rows.append(
+                {"x0": x, "b": np.array(r.b, dtype=float), "tau": np.array(r.tau, dtype=float), "c_start": np.array(c0), **mode}
+            )
+        answered = submit(self, requests)
+        done(self, answered)
+        return answered
+
+    def tick_rec(self: Any) -> list[tuple[int, Any]]:
+        ended = tick(self)
+        done(self, ended)
+        return ended
+
+    def verify_rec(x0: Any, path: Any, *args: Any, **kwargs: Any) -> Any:
+        cap.paths.append([(float(nd.p[0]), float(nd.p[1]), nd.name, float(nd.scale)) for nd in path])
+        return verify(x0, path, *args, **kwargs)
+
+    pool_cls.submit, pool_cls.tick = submit_rec, tick_rec  # type: ignore[method-assign]
+    modules = [m for m in (planning_common, astar, rrtstar) if getattr(m, "verify_path", None) is verify]
+    for m in modules:
+        m.verify_path = verify_rec  # type: ignore[attr-defined]
+    try:
+        yield cap
+    finally:
+        pool_cls.submit, pool_cls.tick = submit, tick  # type: ignore[method-assign]
+        for m in modules:
+            m.verify_path = verify  # type: ignore[attr-defined]
+    # edges still running when the search stopped (it found the goal) never ended: leave them out
+    abandoned = set(slots.values())
+    cap.rows = [r for k, r in enumerate(cap.rows) if k not in abandoned]
+
+
+def oracle_alone(sc: Scenario, rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """Each edge predicted again alone by the numpy oracle with its recorded options, without a cache:
+    the controller's own answer to that request. Returns its back-off halvings for every edge, and,
+    for the edges where its outcome is not bit for bit the search's (a cache hit is a stored outcome
+    translated, its key rounded to 1e-9 m, and of a failed edge it keeps the end's clearances; a
+    batched step sums in another order than a step alone), its outcome ("alone_*")."""
+    from tests.oracle import oracle_model
+    from tests.oracle.prediction import EdgeRequest, simulate_edges
+
+    model = oracle_model(sc.model)
+    halvings = np.zeros(len(rows), dtype=np.int64)
+    differ: list[tuple[int, Any]] = []
+    for k, r in enumerate(rows):
+        o = simulate_edges(
+            [EdgeRequest(r["x0"], r["b"], r["tau"], r["c_start"])], model, record=r["record"], allow_fast=r["allow_fast"], snap=r["snap"]
+        )[0]
+        halvings[k] = o.halvings
+        same = (
+            o.ok == r["ok"]
+            and o.reason == r["reason"]
+            and o.steps == r["steps"]
+            and len(o.states) == r["n_states"]
+            and np.array_equal(o.x, r["x"])
+            and np.array_equal(o.c_o, r["c_o"])
+        )
+        if not same:
+            differ.append((k, o))
+    n = rows[0]["x0"].shape[0] if rows else 1
+    return {
+        "halvings": halvings,
+        "alone_index": np.array([k for k, _ in differ], dtype=np.int64),
+        "alone_ok": np.array([o.ok for _, o in differ], dtype=bool),
+        "alone_reason": np.array([o.reason for _, o in differ], dtype=str),
+        "alone_steps": np.array([o.steps for _, o in differ], dtype=np.int64),
+        "alone_n_states": np.array([len(o.states) for _, o in differ], dtype=np.int64),
+        "alone_x": np.array([o.x for _, o in differ], dtype=float).reshape(-1, n, 2),
+        "alone_c_o": np.array([o.c_o for _, o in differ], dtype=float).reshape(-1, n),
+    }
+
+
+def record(name: str, algorithm: str) -> dict[str, np.ndarray]:
+    """The golden record of one scenario and algorithm, as arrays (see `save`)."""
+    sc = load_scenario(name)
+    with capturing() as cap:
+        result = plan(sc, algorithm)
+    rows = cap.rows
+    n = sc.n
+    wps = result.waypoints
+    arrays: dict[str, np.ndarray] = {
+        "n": np.array(n),
+        **oracle_alone(sc, rows),
+        "status": np.array(result.status),
+        "message": np.array(result.message),
+        "wp_leader": np.array([w.leader for w in wps], dtype=float).reshape(-1, 2),
+        "wp_formation": np.array([w.formation for w in wps], dtype=str),
+        "wp_scale": np.array([w.scale for w in wps], dtype=float),
+        "wp_offsets": np.array([w.offsets for w in wps], dtype=float).reshape(-1, n, 2),
+        "wp_followers": np.array([w.followers for w in wps], dtype=float).reshape(-1, n - 1, 2),
+        "cost": np.array([result.cost.total, result.cost.length, result.cost.formation, result.cost.obstacle], dtype=float),
+        "switches": np.array(result.cost.switches),
+        "stats": np.array([result.stats.nodes_expanded, result.stats.edges_evaluated, result.stats.fast_edges, result.stats.iterations]),
+        "tree": np.array([[a, b] for a, b, _ in result.tree], dtype=float).reshape(-1, 2, 2),
+        "tree_formation": np.array([f for _, _, f in result.tree], dtype=str),
+        "path_call": np.array([i for i, p in enumerate(cap.paths) for _ in p], dtype=np.int64),
+        "path_p": np.array([(x, y) for p in cap.paths for x, y, _, _ in p], dtype=float).reshape(-1, 2),
+        "path_formation": np.array([f for p in cap.paths for _, _, f, _ in p], dtype=str),
+        "path_scale": np.array([s for p in cap.paths for _, _, _, s in p], dtype=float),
+    }
+    for key in ("x0", "tau", "x"):
+        arrays[key] = np.array([r[key] for r in rows], dtype=float).reshape(-1, n, 2)
+    for key in ("c_start", "c_o"):
+        arrays[key] = np.array([r[key] for r in rows], dtype=float).reshape(-1, n)
+    arrays["b"] = np.array([r["b"] for r in rows], dtype=float).reshape(-1, 2)
+    for key in ("steps", "n_states"):
+        arrays[key] = np.array([r[key] for r in rows], dtype=np.int64)
+    for key in ("ok", "fast", *MODES):
+        arrays[key] = np.array([r[key] for r in rows], dtype=bool)
+    arrays["reason"] = np.array([r["reason"] for r in rows], dtype=str)
+    return arrays
+
+
+def path_of(name: str, algorithm: str) -> Path:
+    return GOLDEN / f"{name}-{algorithm}.npz"
+
+
+def save(name: str, algorithm: str, arrays: dict[str, np.ndarray]) -> Path:
+    GOLDEN.mkdir(parents=True, exist_ok=True)
+    p = path_of(name, algorithm)
+    np.savez_compressed(p, **arrays)  # type: ignore[arg-type]
+    return p
+
+
+def load(name: str, algorithm: str) -> dict[str, np.ndarray]:
+    with np.load(path_of(name, algorithm), allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("names", nargs="*", help=f"scenarios (default: all of {', '.join(SCENARIOS)})")
+    ap.add_argument("--algorithm", choices=ALGORITHMS, action="append", help="only this algorithm (repeatable)")
+    args = ap.parse_args(argv)
+    for name in args.names or SCENARIOS:
+        for algorithm in args.algorithm or ALGORITHMS:
+            t0 = time.perf_counter()
+            arrays = record(name, algorithm)
+            p = save(name, algorithm, arrays)
+            print(
+                f"{name:15s} {algorithm:8s} {arrays['status']!s:9s} {len(arrays['ok']):6d} edges"
+                f" ({len(arrays['alone_index'])} end otherwise alone)  {p.stat().st_size / 1e6:6.2f} MB  {time.perf_counter() - t0:6.1f} s",
+                flush=True,
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
