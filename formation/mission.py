@@ -19,8 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.control import Model, follower_velocity
+from formation.control import Model
 from formation.geometry import FclWorld, World
+from formation.kernels import controller as kernel
 from formation.planning.common import MOVES8, grid_dijkstra
 from formation.team import REJOIN_DISTANCE_M, has_closed_in, robot_boxes
 
@@ -190,42 +191,33 @@ def resume_index(leader: Array, offsets: Array, x_now: Array, x_planned: Array, 
     return min(max(1, j), last)
 
 
-def safe_command(agent: int, u: Array, x: Array, model: Model, dt: float, max_backoff: int = 6) -> Array:
-    """Back off agent's velocity u (2,) (halving) until its step over dt, others held, breaks no
-    barrier (pairs >= pair safety distance, clearance >= c_s, inside bounds — or at least does not
-    make a violation worse); zero if no halving is safe. The runtime twin of the controller's
-    discrete back-off."""
-    u = np.asarray(u, dtype=float)
-    for _ in range(max_backoff + 1):
-        if not step_unsafe(agent, x[agent] + u * dt, x, model):
-            return u
-        u = u * 0.5
-    return np.zeros(2)
-
-
-def step_unsafe(agent: int, p_new: Array, x: Array, model: Model) -> bool:
-    """`unsafe_agents(x with x[agent] = p_new, x, model)[agent]` for one moving agent, in O(N):
-    closer than the pair safety distance and closer than before to someone, a clearance below c_s
-    and lower than before, or leaving the bounds."""
-    others = np.delete(x, agent, axis=0)
-    d_old = np.linalg.norm(others - x[agent], axis=1)
-    d_new = np.linalg.norm(others - p_new, axis=1)
-    if bool(np.any((d_new < model.pair_min) & (d_new < d_old - 1e-12))):
-        return True
-    w = model.world
-    if w.n_obstacles:
-        cs = model.clear.c_s
-        c_new = float(w.clearance(p_new[None], cap=cs)[0])
-        if c_new < cs and c_new < float(w.clearance(x[agent][None])[0]) - 1e-12:
-            return True
-    return bool(not w.in_bounds(p_new) and w.in_bounds(x[agent]))
+def safe_command(agent: int, u: Array, x: Array, model: Model, dt: float) -> Array:
+    """agent's velocity u (2,) backed off (halving, up to control.max_backoff times, then zero) until
+    its step over dt, the others held, breaks no barrier (pairs >= the pair safety distance,
+    clearance >= c_s, inside the bounds — or at least does not make a violation worse): the
+    controller's back-off (formation.kernels.controller.backoff) for one moving robot."""
+    x = np.ascontiguousarray(x, dtype=float)
+    vel = np.zeros_like(x)
+    vel[agent] = u
+    moving = np.zeros(x.shape[0], dtype=bool)
+    moving[agent] = True
+    out = np.empty_like(x)
+    obs, poly, box = model.world.kernel_arrays
+    kernel.safe_velocities(x, vel, moving, float(dt), obs, poly, box, model.kernel_params, out)
+    return out[agent].copy()
 
 
 def follower_command(agent: int, x: Array, tau: Array, model: Model, dt: float) -> Array:
-    """The follower law for one agent (the planner's prediction runs the same law), made safe for a
-    step of dt."""
-    u = follower_velocity(agent, x, tau, model)
-    return safe_command(agent, u, x, model, dt)
+    """The follower law for one agent made safe for a step of dt, as the planner predicts it: the
+    team's law and the joint back-off of every follower with the leader held (one kernel,
+    formation.kernels.controller.follower_command), this agent's row. x, tau (N, 2)."""
+    if not 1 <= agent < x.shape[0]:
+        raise ValueError(f"follower index must be in 1..{x.shape[0] - 1}, got {agent}")
+    obs, poly, box = model.world.kernel_arrays
+    ux, uy = kernel.follower_command(
+        agent, np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(tau, dtype=float), float(dt), obs, poly, box, model.kernel_params
+    )
+    return np.array([ux, uy])
 
 
 def plan_conflict(

@@ -14,3 +14,8 @@ if [ ! -f "$stamp" ]; then
   .venv/bin/python -m pip install --quiet -e ".[test]"
   rm -f .venv/.installed-* && touch "$stamp"
 fi
+# the compiled planning kernels: loaded from numba's cache in a second, compiled the first time
+# (about a minute on 2 cores) after an install or an edit of formation/kernels
+start=$SECONDS
+.venv/bin/python -m formation.warmup
+echo "setup: kernels ready in $((SECONDS - start)) s"

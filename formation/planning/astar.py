@@ -2,7 +2,8 @@
 
 Lazy A*: a successor is queued with the lower bound g + w_L L (+ w_s for a switch) and its edge
 (the barrier-controller prediction) is evaluated only when it is popped, so most switch edges in
-open space are never simulated. The octile heuristic is admissible because every other cost term is
+open space are never simulated; edges popped together are predicted in one
+compiled call. The octile heuristic is admissible because every other cost term is
 >= 0 (g_o after clipping, METHOD.md).
 """
 
@@ -16,7 +17,6 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.costs import CostBreakdown, edge_costs
 from formation.planning.common import (
     Deadline,
     PlanResult,
@@ -31,7 +31,7 @@ from formation.planning.common import (
     trace_path,
     verify_path,
 )
-from formation.planning.prediction import EdgeOutcome, EdgePool, EdgeRequest, PredictionCache, assign_slots
+from formation.planning.prediction import assign_slots, predict
 
 Array = NDArray[np.float64]
 _Key = tuple[int, int, int]  # (cell x, cell y, formation variant)
@@ -52,13 +52,9 @@ _STOPPED = {
 class AStarOptions:
     """resolution: grid step (m); scales: scale levels per shape from 1 down to min_scale;
     max_nodes: expansion budget; resim_retries: searches re-run after a failed final pass;
-    batch: lazy edges popped together (within batch_window of the best f) and started together in
-    the pool of running predictions, one batched controller step per control period for all of
-    them (a batched step costs little more than a single one); run_window: while edges run, the
-    search goes on with the entries whose f is within run_window of the least lower bound of the
-    running edges' f, so an edge that ends early is followed up without waiting for the slowest
-    (0: strictly in f order; more: more work ahead of the order, fewer control periods); expand_batch: nodes
-    expanded together (within batch_window of the best f), so that their successors start together
+    batch: lazy edges popped together (within batch_window of the best f) and predicted together in
+    one compiled call (which costs little more than a single edge); expand_batch: nodes expanded
+    together (within batch_window of the best f), so that their successors are predicted together
     (nodes closed early are re-opened by a cheaper path);
     heuristic_weight: epsilon of weighted A* (1 = A*; epsilon > 1 expands fewer states and
     returns a plan costing at most epsilon times the optimum);
@@ -77,15 +73,12 @@ class AStarOptions:
     heuristic_weight: float = 1.0
     batch_window: float = 0.5
     expand_batch: int = 32
-    run_window: float = 0.25
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.resolution) and self.resolution > 0):
             raise ValueError(f"resolution must be finite and > 0, got {self.resolution}")
-        for name in ("batch_window", "run_window"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        if not (math.isfinite(self.batch_window) and self.batch_window >= 0):
+            raise ValueError(f"batch_window must be finite and >= 0, got {self.batch_window}")
         if not (math.isfinite(self.heuristic_weight) and self.heuristic_weight >= 1.0):
             raise ValueError(f"heuristic_weight must be >= 1, got {self.heuristic_weight}")
         if self.scales < 1 or self.max_nodes < 1 or self.batch < 1 or self.expand_batch < 1:
@@ -100,22 +93,75 @@ TEAM_BLOCKED = (
 )
 
 
-@dataclass
-class _Node:
-    cell: tuple[int, int]
-    v: int  # index into variants
-    p: Array
-    x: Array
-    tau: Array
-    c_o: Array
-    g: float
-    parent: int
-    cost: CostBreakdown
-    key: _Key = (0, 0, 0)
+class _Nodes:
+    """The search's nodes as arrays (grown by doubling): predicted robots x (N, 2), their
+    clearances c (N,) and slot offsets tau (N, 2) per node; the rest in lists."""
 
-    def __post_init__(self) -> None:
-        if self.key != _START:
-            self.key = (self.cell[0], self.cell[1], self.v)
+    def __init__(self, n: int) -> None:
+        self.x = np.zeros((64, n, 2))
+        self.c = np.zeros((64, n))
+        self.tau = np.zeros((64, n, 2))
+        self.cell: list[tuple[int, int]] = []
+        self.v: list[int] = []
+        self.p: list[Array] = []
+        self.g: list[float] = []
+        self.parent: list[int] = []
+        self.key: list[_Key] = []
+        self.mean_c: list[float] = []  # mean clipped clearance, what the heuristic needs of a state
+
+    def __len__(self) -> int:
+        return len(self.g)
+
+    def add(
+        self, cell: tuple[int, int], v: int, p: Array, x: Array, tau: Array, c: Array, g: float, parent: int, key: _Key, mean_c: float
+    ) -> int:
+        i = len(self.g)
+        if i == self.x.shape[0]:
+            self.x, self.c, self.tau = (np.concatenate([a, np.zeros_like(a)]) for a in (self.x, self.c, self.tau))
+        self.x[i], self.c[i], self.tau[i] = x, c, tau
+        self.cell.append(cell)
+        self.v.append(v)
+        self.p.append(p)
+        self.g.append(g)
+        self.parent.append(parent)
+        self.key.append(key)
+        self.mean_c.append(mean_c)
+        return i
+
+    def path_nodes(self) -> list[_PathView]:
+        return [_PathView(self, i) for i in range(len(self.g))]
+
+
+@dataclass(frozen=True)
+class _PathView:
+    """One node seen as a TreeNode (trace_path's)."""
+
+    nodes: _Nodes
+    i: int
+
+    @property
+    def p(self) -> Array:
+        return self.nodes.p[self.i]
+
+    @property
+    def v(self) -> int:
+        return self.nodes.v[self.i]
+
+    @property
+    def tau(self) -> Array:
+        return self.nodes.tau[self.i]
+
+    @property
+    def x(self) -> Array:
+        return self.nodes.x[self.i]
+
+    @property
+    def c_o(self) -> Array:
+        return self.nodes.c[self.i]
+
+    @property
+    def parent(self) -> int:
+        return self.nodes.parent[self.i]
 
 
 def plan(
@@ -172,8 +218,6 @@ def _search(
     # lattice through the goal threads. The start joins the lattice through its nearest cell.
     cell0 = (round(float(start[0] - goal[0]) / res), round(float(start[1] - goal[1]) / res))
     on_lattice = float(np.linalg.norm(goal + res * np.array(cell0, dtype=float) - start)) <= 1e-9
-    o_s = model.safety.o_s
-    cache = PredictionCache()
     ends = tuple(f.offsets for f in variants if problem.goal_formation is None or f.name == problem.goal_formation)
     team = TeamShapes(tuple(f.offsets for f in variants), ends, model.control.stall_tol)
     try:
@@ -181,14 +225,19 @@ def _search(
     except Stopped as e:
         why = _STOPPED[e.status].format(res=res)
         return PlanResult(e.status, "astar", why, stats=PlanStats(time_s=deadline.elapsed())), None
+    w_len, w_f, w_o, w_s = weights.length, weights.formation, weights.obstacle, weights.switch
+    eps = options.heuristic_weight
+    goal_name = problem.goal_formation
+    names = [f.name for f in variants]
+    betas = [f.beta for f in variants]
 
     def h(cell: tuple[int, int], v: int, mean_c: float) -> float:
         """A lower bound of the cost to the goal from the leader at the cell in variant v, for robots
         of mean clipped clearance mean_c (the state's own, or its parent's for an edge not yet
         predicted: the bound then covers the edge and what follows it, see CostToGo)."""
-        hv = options.heuristic_weight * h2d(cell, mean_c)
-        if problem.goal_formation is not None and variants[v].name != problem.goal_formation:
-            hv += weights.switch
+        hv = eps * h2d(cell, mean_c)
+        if goal_name is not None and names[v] != goal_name:
+            hv += w_s
         return hv
 
     # The start's followers take the slots nearest them. A team out of formation (a replan from where
@@ -200,8 +249,10 @@ def _search(
     formed = float(np.max(np.linalg.norm(x0 - x0[0] - tau0, axis=1))) <= _FORMED_TOL
     v0 = vindex[f0.key]
     key0 = (cell0[0], cell0[1], v0) if formed and on_lattice else _START
-    nodes = [_Node(cell0, v0, start, x0, tau0, model.world.clearance(x0), 0.0, -1, CostBreakdown(), key0)]
-    best_g: dict[_Key, float] = {nodes[0].key: 0.0}
+    nodes = _Nodes(x0.shape[0])
+    c_start = model.world.clearance(x0)
+    nodes.add(cell0, v0, start, x0, tau0, c_start, 0.0, -1, key0, h2d.mean_clearance(c_start))
+    best_g: dict[_Key, float] = {key0: 0.0}
     # key -> g when expanded; a key is expanded again only when a cheaper path to it turns up (possible
     # because a round expands nodes a little above the minimum f, see below)
     closed: dict[_Key, float] = {}
@@ -211,174 +262,147 @@ def _search(
 
     seq = 0
     # heap entries: (f, -g, seq, parent_id, child cell, child variant, evaluated node id or -1); ties go deeper
-    f_start = h(cell0, nodes[0].v, h2d.mean_clearance(nodes[0].c_o))
-    heap: list[tuple[float, float, int, int, tuple[int, int], int, int]] = [(f_start, 0.0, 0, -1, cell0, nodes[0].v, 0)]
+    heap: list[tuple[float, float, int, int, tuple[int, int], int, int]] = [(h(cell0, v0, nodes.mean_c[0]), 0.0, 0, -1, cell0, v0, 0)]
     expanded = edges = fast = 0
     tree: list[tuple[tuple[float, float], tuple[float, float], str]] = []
+    goal_xy, tol = (float(goal[0]), float(goal[1])), problem.goal_tolerance
 
-    def is_goal(node: _Node) -> bool:
-        return float(np.linalg.norm(node.p - goal)) <= problem.goal_tolerance and (
-            problem.goal_formation is None or variants[node.v].name == problem.goal_formation
+    def is_goal(nid: int) -> bool:
+        p = nodes.p[nid]
+        return math.hypot(float(p[0]) - goal_xy[0], float(p[1]) - goal_xy[1]) <= tol and (
+            goal_name is None or names[nodes.v[nid]] == goal_name
         )
 
     def stale(nid: int) -> bool:
-        node = nodes[nid]
-        return best_g.get(node.key, math.inf) < node.g - 1e-12 or is_closed(node.key, node.g)
+        key, g = nodes.key[nid], nodes.g[nid]
+        return best_g.get(key, math.inf) < g - 1e-12 or is_closed(key, g)
 
-    pool = EdgePool(model, cache=cache)
-    # edges being predicted: edge number -> ((parent id, child cell, child variant, child key, leader
-    # target, switched, offsets), the lower bound of its f, which the A* order counts)
-    running: dict[int, tuple[tuple[int, tuple[int, int], int, _Key, Array, bool, Array], float]] = {}
-
-    def submit(batch: list[tuple[int, tuple[int, int], int, float, float]]) -> None:
-        """Start predicting the lazy edges (parent id, child cell, child variant, lower-bound g and f);
-        the batched run takes them in at its next step, and those answered at once are queued now."""
-        nonlocal edges
-        new = []
-        for bpid, bcell, bv, g_lb, f_lb in batch:
+    def evaluate(batch: list[tuple[int, tuple[int, int], int, float]]) -> None:
+        """Predict the lazy edges (parent id, child cell, child variant, lower-bound g) in one
+        compiled call and queue the children that improve on what is known."""
+        nonlocal edges, fast, seq
+        jobs = []
+        for bpid, bcell, bv, g_lb in batch:
             bkey = (bcell[0], bcell[1], bv)
-            parent = nodes[bpid]
-            if is_closed(bkey, g_lb) or (parent.key, bkey) in blocked:
+            if is_closed(bkey, g_lb) or (nodes.key[bpid], bkey) in blocked:
                 continue
-            p = goal + res * np.array(bcell, dtype=float)
-            switched = bv != parent.v
-            tau = assign_slots(parent.x, variants[bv].offsets) if switched else parent.tau
-            new.append(((bpid, bcell, bv, bkey, p, switched, tau), f_lb))
-        first = pool.submitted
-        answered = pool.submit([EdgeRequest(nodes[j[0]].x, j[4], j[6], nodes[j[0]].c_o) for j, _ in new])
-        running.update(enumerate(new, start=first))
-        edges += len(new)
-        take(answered)
-
-    def take(results: list[tuple[int, EdgeOutcome]]) -> None:
-        """Queue the children of these predicted edges that improve on what is known."""
-        nonlocal fast, seq
-        done = []
-        for number, out in results:
-            job, _ = running.pop(number)
-            fast += int(out.fast)
-            if out.ok:
-                done.append((job, out))
-        if not done:
+            switched = bv != nodes.v[bpid]
+            tau = assign_slots(nodes.x[bpid], variants[bv].offsets) if switched else nodes.tau[bpid]
+            jobs.append((bpid, bcell, bv, bkey, goal + res * np.array(bcell, dtype=float), switched, tau))
+        if not jobs:
             return
-        costs = edge_costs(
-            [float(np.linalg.norm(j[4] - nodes[j[0]].p)) for j, _ in done],
-            [o.x for _, o in done],
-            [j[6] for j, _ in done],
-            [variants[j[2]].beta for j, _ in done],
-            [o.c_o for _, o in done],
-            [nodes[j[0]].c_o for j, _ in done],
-            o_s,
-            [j[5] for j, _ in done],
-            weights,
+        pids = [j[0] for j in jobs]
+        out = predict(
+            model,
+            nodes.x[pids],
+            np.array([j[4] for j in jobs]),
+            np.array([j[6] for j in jobs]),
+            nodes.c[pids],
+            np.array([betas[j[2]] for j in jobs]),
         )
-        for ((bpid, bcell, bv, bkey, p, _switched, tau), out), e in zip(done, costs, strict=True):
-            parent = nodes[bpid]
-            g = parent.g + e.total
+        edges += len(jobs)
+        fast += int(np.count_nonzero(out.fast))
+        ok = out.ok
+        for q, (bpid, bcell, bv, bkey, p, switched, tau) in enumerate(jobs):
+            if not ok[q]:
+                continue
+            pp = nodes.p[bpid]
+            dx, dy = float(p[0] - pp[0]), float(p[1] - pp[1])
+            total = w_len * math.sqrt(dx * dx + dy * dy) + w_f * float(out.g[q, 0]) + w_o * float(out.g[q, 1]) + (w_s if switched else 0.0)
+            g = nodes.g[bpid] + total
             if g >= best_g.get(bkey, math.inf) or is_closed(bkey, g):
                 continue
             best_g[bkey] = g
-            nodes.append(_Node(bcell, bv, p, out.x, tau, out.c_o, g, bpid, parent.cost.add(e)))
+            mean_c = h2d.mean_clearance(out.c_o[q])
+            nid = nodes.add(bcell, bv, p, out.x[q], tau, out.c_o[q], g, bpid, bkey, mean_c)
             seq += 1
-            heapq.heappush(heap, (g + h(bcell, bv, h2d.mean_clearance(out.c_o)), -g, seq, bpid, bcell, bv, len(nodes) - 1))
+            heapq.heappush(heap, (g + h(bcell, bv, mean_c), -g, seq, bpid, bcell, bv, nid))
 
     (lo_x, lo_y), (hi_x, hi_y) = model.world.centre_box()
 
     def expand(nid: int) -> None:
         """Close a node and queue its successors lazily: 8 moves in the same formation, and switches in place."""
         nonlocal expanded, seq
-        node = nodes[nid]
-        cell = node.cell
-        closed[node.key] = node.g
-        mean_c = h2d.mean_clearance(node.c_o)
+        cell, v, g, key = nodes.cell[nid], nodes.v[nid], nodes.g[nid], nodes.key[nid]
+        closed[key] = g
+        mean_c = nodes.mean_c[nid]
         expanded += 1
-        if node.parent >= 0:
-            parent = nodes[node.parent]
-            tree.append(((float(parent.p[0]), float(parent.p[1])), (float(node.p[0]), float(node.p[1])), variants[node.v].name))
+        parent = nodes.parent[nid]
+        if parent >= 0:
+            a, b = nodes.p[parent], nodes.p[nid]
+            tree.append(((float(a[0]), float(a[1])), (float(b[0]), float(b[1])), names[v]))
         if progress is not None and expanded % options.progress_every == 0:
             progress(Progress("astar", expanded, edges, None, deadline.elapsed()))
         off_lattice = nid == 0 and not on_lattice
         for dx, dy in _SNAP_MOVES if off_lattice else _MOVES:
             c2 = (cell[0] + dx, cell[1] + dy)
-            k2 = (c2[0], c2[1], node.v)
+            k2 = (c2[0], c2[1], v)
             px, py = goal[0] + res * c2[0], goal[1] + res * c2[1]
             # the length term of the edge, a lower bound of its cost (from an off-lattice start, its true length)
-            g2 = node.g + weights.length * (math.hypot(px - start[0], py - start[1]) if off_lattice else res * math.hypot(dx, dy))
+            g2 = g + w_len * (math.hypot(px - start[0], py - start[1]) if off_lattice else res * math.hypot(dx, dy))
             if is_closed(k2, g2) or g2 >= best_g.get(k2, math.inf):
                 continue
             if not (lo_x <= px <= hi_x and lo_y <= py <= hi_y):
                 continue  # the leader's box would leave the bounds (World.in_bounds, per coordinate)
             seq += 1
-            heapq.heappush(heap, (g2 + h(c2, node.v, mean_c), -g2, seq, nid, c2, node.v, -1))
-        if node.key == _START:
+            heapq.heappush(heap, (g2 + h(c2, v, mean_c), -g2, seq, nid, c2, v, -1))
+        if key == _START:
             return  # switching in place would close the start cell's states for a team still out of formation
-        near_clutter = float(node.c_o.min()) < options.switch_clearance
+        near_clutter = float(nodes.c[nid].min()) < options.switch_clearance
         for v2 in range(len(variants)):
             k2 = (cell[0], cell[1], v2)
-            g2 = node.g + weights.switch
-            if v2 == node.v or is_closed(k2, g2) or g2 >= best_g.get(k2, math.inf):
+            g2 = g + w_s
+            if v2 == v or is_closed(k2, g2) or g2 >= best_g.get(k2, math.inf):
                 continue
-            if not near_clutter and variants[v2].name != problem.goal_formation:
+            if not near_clutter and names[v2] != goal_name:
                 continue
-            if not formation_fits(node.p, variants[v2], model):
+            if not formation_fits(nodes.p[nid], variants[v2], model):
                 continue  # switching in place into slots that collide can only stall
             seq += 1
             heapq.heappush(heap, (g2 + h(cell, v2, mean_c), -g2, seq, nid, cell, v2, -1))
 
     status = None
     goal_id = -1
-    while heap or running:
+    while heap:
         status = deadline.check()
         if status is not None:
             break
         if expanded >= options.max_nodes:
             status = "no_path"
             break
-        # The queue's order counts the edges being predicted at their lower bound f. Nothing within the
-        # window of the least f: step the running edges (one control period; those that end queue
-        # their children). Otherwise go on while they run: the edges that end early, most of them,
-        # let the search go on instead of waiting for the slowest edge in a batch.
-        f_run = min(f for _, f in running.values()) if running else math.inf
-        if not heap or heap[0][0] > f_run + options.run_window:
-            take(pool.tick())
-            continue
         top = heapq.heappop(heap)
         f_top, neg_g, _, pid, cell, v, nid = top
         window = f_top + options.batch_window
-        if nid < 0:  # lazy edges: start this one and the lazy edges right behind it together
+        if nid < 0:  # lazy edges: predict this one and the lazy edges right behind it together
             # Evaluating an edge early only costs work, never correctness: expansions still happen in
             # f order. Look past evaluated nodes within a small f window to fill the batch.
             if is_closed((cell[0], cell[1], v), -neg_g):
                 continue
-            batch = [(pid, cell, v, -neg_g, f_top)]
+            batch = [(pid, cell, v, -neg_g)]
             stash = []
             while heap and len(batch) < options.batch and heap[0][0] <= window:
                 entry = heapq.heappop(heap)
                 if entry[6] < 0:
-                    batch.append((entry[3], entry[4], entry[5], -entry[1], entry[0]))
+                    batch.append((entry[3], entry[4], entry[5], -entry[1]))
                 else:
                     stash.append(entry)
             for entry in stash:
                 heapq.heappush(heap, entry)
-            submit(batch)
+            evaluate(batch)
             continue
         if stale(nid):
             continue
-        if is_goal(nodes[nid]):  # the goal is accepted only as the minimum of the queue
-            if f_top > f_run:  # an edge being predicted may still lead somewhere cheaper
-                heapq.heappush(heap, top)
-                take(pool.tick())
-                continue
+        if is_goal(nid):  # the goal is accepted only as the minimum of the queue
             goal_id = nid
             break
         # Expand the evaluated nodes within the window together (up to expand_batch), so their lazy
-        # children are predicted in one batched run. Expanding a node early never loses the optimum:
-        # a cheaper path found later re-opens it, and the goal is only taken as the queue's minimum.
+        # children are predicted in one batch. Expanding a node early never loses the optimum: a
+        # cheaper path found later re-opens it, and the goal is only taken as the queue's minimum.
         group = [nid]
         stash = []
         while heap and len(group) < options.expand_batch and heap[0][0] <= window:
             entry = heapq.heappop(heap)
-            if entry[6] < 0 or is_goal(nodes[entry[6]]):
+            if entry[6] < 0 or is_goal(entry[6]):
                 stash.append(entry)
             elif not stale(entry[6]):
                 group.append(entry[6])
@@ -400,16 +424,11 @@ def _search(
             "cancelled": "planning was cancelled",
         }[status]
         return PlanResult(status, "astar", msg, stats=stats, tree=tuple(tree)), None
-    chain, path = trace_path(nodes, goal_id, variants)
-    last = nodes[goal_id]
-    stats = replace(stats, first_solution_s=deadline.elapsed(), first_solution_cost=last.g)
+    chain, path = trace_path(nodes.path_nodes(), goal_id, variants)
+    stats = replace(stats, first_solution_s=deadline.elapsed(), first_solution_cost=nodes.g[goal_id])
     ok, why, wps, cost, k = verify_path(x0, path, goal, model, weights)
     if not ok:
         if not 1 <= k < len(chain):  # nothing to block: give up
             return PlanResult("no_path", "astar", why, stats=stats, tree=tuple(tree)), None
-        a, b = nodes[chain[k - 1]], nodes[chain[k]]
-        return PlanResult("no_path", "astar", why, stats=stats, tree=tuple(tree)), (
-            a.key,
-            b.key,
-        )
+        return PlanResult("no_path", "astar", why, stats=stats, tree=tuple(tree)), (nodes.key[chain[k - 1]], nodes.key[chain[k]])
     return PlanResult("ok", "astar", "", tuple(wps), cost, stats, tuple(tree)), None

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -14,9 +13,10 @@ from scipy.ndimage import label
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from formation.control import Model, pair_sq
+from formation.control import Model
 from formation.costs import CostBreakdown, edge_cost
-from formation.geometry import FclWorld, sq_norm
+from formation.geometry import FclWorld
+from formation.kernels import edge as edge_kernel
 from formation.params import Weights
 from formation.planning.prediction import EdgeRequest, simulate_edge, simulate_edges
 from formation.shapes import Formation, scales_for, shape_key
@@ -591,36 +591,38 @@ class PathNode:
     c_o: Array | None = None
 
 
-def segment_safe(xa: Array, xb: Array, model: Model, step: float = 0.05) -> bool:
+SEGMENT_STEP = 0.05  # m between the points at which a straight move of the team is checked
+
+
+def segment_safe(xa: Array, xb: Array, model: Model, step: float = SEGMENT_STEP) -> bool:
     """Is straight-line motion of every robot from xa to xb (N, 2) collision-free (boxes vs obstacles,
-    boxes vs boxes, inside the bounds)? Sampled finely with a convexity margin (all samples at once)."""
-    span = float(np.max(np.linalg.norm(xb - xa, axis=1)))
-    m = max(1, math.ceil(span / step))
-    x = xa[None] + (xb - xa)[None] * (np.arange(m + 1, dtype=float) / m)[:, None, None]  # (m + 1, N, 2)
-    if not bool(np.all(model.world.in_bounds(x))):
-        return False
-    if model.world.n_obstacles and float(model.world.clearance(x.reshape(-1, 2), cap=step).min()) <= 0.5 * step:
-        return False
-    n = x.shape[1]
-    if n > 1:
-        # only pairs closer than diag + 2 span at the start can come within diag (each robot moves <= span)
-        diag = model.world.robot.diagonal
-        i, j = np.nonzero(pair_sq(xa, np.inf) < (diag + 2 * span + 1e-9) ** 2)
-        if i.size and float(np.min(sq_norm(x[:, i] - x[:, j]))) < diag * diag:
-            return False
-    return True
+    boxes vs boxes, inside the bounds)? Sampled finely with a convexity margin (compiled:
+    formation.kernels.edge.segment_safe)."""
+    w = model.world
+    obs, poly, box = w.kernel_arrays
+    return bool(
+        edge_kernel.segment_safe(
+            np.ascontiguousarray(xa, dtype=float), np.ascontiguousarray(xb, dtype=float), w.robot.diagonal, obs, poly, box, step
+        )
+    )
 
 
 class TreeNode(Protocol):
     """What both planners' nodes carry: leader position, formation variant index, offsets, the
     predicted robots and their clearances, parent."""
 
-    p: Array
-    v: int
-    tau: Array
-    x: Array
-    c_o: Array
-    parent: int
+    @property
+    def p(self) -> Array: ...
+    @property
+    def v(self) -> int: ...
+    @property
+    def tau(self) -> Array: ...
+    @property
+    def x(self) -> Array: ...
+    @property
+    def c_o(self) -> Array: ...
+    @property
+    def parent(self) -> int: ...
 
 
 def trace_path(nodes: Sequence[TreeNode], last: int, variants: Sequence[Formation]) -> tuple[list[int], list[PathNode]]:
@@ -675,21 +677,12 @@ def fcl_violation(wps: list[Waypoint], model: Model) -> str | None:
 
 
 def _thin(states: list[Array], model: Model, spacing: float) -> list[Array]:
-    """Keep states so that consecutive kept ones are <= spacing apart per robot and straight-line safe."""
-    kept = [states[0]]
-    for s in states[1:-1]:
-        if float(np.max(np.linalg.norm(s - kept[-1], axis=1))) >= spacing:
-            kept.append(s)
-    kept.append(states[-1])
-    out = [kept[0]]
-    for a, b in itertools.pairwise(kept):
-        if segment_safe(a, b, model):
-            out.append(b)
-        else:  # fall back to every controller step between a and b
-            ia = next(i for i, s in enumerate(states) if s is a)
-            ib = next(i for i, s in enumerate(states) if s is b)
-            out.extend(states[ia + 1 : ib + 1])
-    return out
+    """Keep states so that consecutive kept ones are <= spacing apart per robot and straight-line
+    safe (`segment_safe`), else every controller step between them (compiled: formation.kernels.edge.thin)."""
+    w = model.world
+    obs, poly, box = w.kernel_arrays
+    idx = edge_kernel.thin(np.ascontiguousarray(np.stack(states)), spacing, w.robot.diagonal, obs, poly, box, SEGMENT_STEP)
+    return [states[i] for i in idx.tolist()]
 
 
 _JOIN_TOL = 1e-9  # m: a search state this close to the true one starts the true edge (see resimulate)

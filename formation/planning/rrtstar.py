@@ -25,7 +25,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.costs import CostBreakdown, EdgeCost, edge_costs
+from formation.costs import CostBreakdown, EdgeCost
 from formation.geometry import sq_norm
 from formation.params import SEED_MAX
 from formation.planning.common import (
@@ -44,7 +44,7 @@ from formation.planning.common import (
     trace_path,
     verify_path,
 )
-from formation.planning.prediction import EdgeOutcome, EdgeRequest, PredictionCache, assign_slots, simulate_edges
+from formation.planning.prediction import EdgeOutcome, assign_slots, predict
 from formation.planning.summary import runs
 from formation.shapes import shape_key
 
@@ -147,8 +147,6 @@ def plan(
     (bx0, by0), (bx1, by1) = model.world.bounds
     area = (bx1 - bx0) * (by1 - by0) - sum(b.size[0] * b.size[1] for b in model.world.obstacles)
     gamma = 1.1 * math.sqrt(3 * max(area, 1.0) / math.pi)
-    o_s = model.safety.o_s
-    cache = PredictionCache()
     # guide samples go one steer length past the furthest guide point a node has come near (the
     # tree's frontier along the guide), not anywhere along it: behind the frontier the tree is
     # already there, further ahead no node can reach in one extension
@@ -179,34 +177,33 @@ def plan(
     it = 0
 
     def edges_from(jobs: list[tuple[int, Array, int, Array | None]]) -> list[tuple[EdgeOutcome, Array, EdgeCost] | None]:
-        """Predict edges (from node i to q in variant v, offsets tau or assigned) in one batch."""
+        """Predict edges (from node i to q in variant v, offsets tau or assigned) in one compiled call."""
         nonlocal edges, fast
+        if not jobs:
+            return []
         taus = []
         for i, _, v, tau in jobs:
             src = nodes[i]
             if tau is None:
                 tau = src.tau if v == src.v else assign_slots(src.x, variants[v].offsets)
             taus.append(tau)
-        outs = simulate_edges(
-            [EdgeRequest(nodes[i].x, q, t, nodes[i].c_o) for (i, q, _, _), t in zip(jobs, taus, strict=True)], model, cache=cache
+        out = predict(
+            model,
+            np.stack([nodes[i].x for i, _, _, _ in jobs]),
+            np.stack([q for _, q, _, _ in jobs]),
+            np.stack(taus),
+            np.stack([nodes[i].c_o for i, _, _, _ in jobs]),
+            np.array([variants[v].beta for _, _, v, _ in jobs]),
         )
         edges += len(jobs)
-        fast += sum(int(o.fast) for o in outs)
-        ok = [k for k, o in enumerate(outs) if o.ok]
-        costs = edge_costs(
-            [float(np.linalg.norm(jobs[k][1] - nodes[jobs[k][0]].p)) for k in ok],
-            [outs[k].x for k in ok],
-            [taus[k] for k in ok],
-            [variants[jobs[k][2]].beta for k in ok],
-            [outs[k].c_o for k in ok],
-            [nodes[jobs[k][0]].c_o for k in ok],
-            o_s,
-            [variants[jobs[k][2]].key != variants[nodes[jobs[k][0]].v].key for k in ok],
-            weights,
-        )
+        fast += int(np.count_nonzero(out.fast))
         res: list[tuple[EdgeOutcome, Array, EdgeCost] | None] = [None] * len(jobs)
-        for k, e in zip(ok, costs, strict=True):
-            res[k] = (outs[k], taus[k], e)
+        for k in np.nonzero(out.ok)[0].tolist():
+            i, q, v, _ = jobs[k]
+            dx, dy = float(q[0] - nodes[i].p[0]), float(q[1] - nodes[i].p[1])
+            switched = variants[v].key != variants[nodes[i].v].key
+            e = EdgeCost.of(math.sqrt(dx * dx + dy * dy), float(out.g[k, 0]), float(out.g[k, 1]), switched, weights)
+            res[k] = (out.outcome(k, model), taus[k], e)
         return res
 
     def edge(i: int, q: Array, v: int, tau: Array | None = None) -> tuple[EdgeOutcome, Array, EdgeCost] | None:

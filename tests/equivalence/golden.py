@@ -3,9 +3,10 @@ its inputs and outcome, and the plan itself, for every scenario and both algorit
 clockless deadline (no step of the search stops on the clock) and the scenario's RRT* seed.
 
 `python -m tests.equivalence.golden [NAME ...]` records them anew from the code as it is: do that
-only for a deliberate change of the planners' behaviour, and say so in the commit. The first record
-was made at commit 0469354, before the compiled kernels, with the numpy oracle (tests/oracle) run on
-every edge alone for its back-off halvings.
+only for a deliberate change of the planners' behaviour, and say so in the commit. The record was
+made at commit 0469354, before the compiled kernels (with the capture of that commit, which read
+the numpy EdgePool), with the numpy oracle (tests/oracle) run on every edge alone for its back-off
+halvings and, where the search's outcome was not bit for bit the controller's alone, its outcome.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from formation.kernels import edge as kernel
 from formation.planning import Deadline, PlanResult, astar, prediction, rrtstar
 from formation.planning import common as planning_common
 from formation.scenario import Scenario, loads
@@ -54,57 +56,47 @@ class Capture:
 
 @contextmanager
 def capturing() -> Iterator[Capture]:
-    """Record every EdgePool submission (its options and normalised requests) and outcome, and the
-    path of every final pass, while the block runs. Edges still running when a search stops are
-    left out (they have no outcome)."""
+    """Record every edge the compiled kernel predicts (its options, inputs and outcome; a batch's
+    edges in order) and the path of every final pass, while the block runs."""
     cap = Capture()
-    pool_cls = prediction.EdgePool
-    submit, tick, verify = pool_cls.submit, pool_cls.tick, planning_common.verify_path
-    slots: dict[tuple[int, int], int] = {}  # (pool id, edge number) -> row
+    predict, recorded, verify = kernel.predict, kernel.predict_recorded, planning_common.verify_path
 
-    def done(pool: Any, results: list[tuple[int, Any]]) -> None:
-        for number, out in results:
-            row = cap.rows[slots.pop((id(pool), number))]
-            row.update(ok=out.ok, reason=out.reason, x=np.array(out.x), c_o=np.array(out.c_o), steps=out.steps, fast=out.fast)
-            row["n_states"] = len(out.states)
+    def row(x0: Any, b: Any, tau: Any, c0: Any, mode: dict[str, bool], pr: Any, out: tuple[Any, ...]) -> dict[str, Any]:
+        code, info, x, c_o, steps, fast, n_states = out
+        return {
+            "x0": np.array(x0), "b": np.array(b), "tau": np.array(tau), "c_start": np.array(c0), **mode,
+            "ok": code == kernel.OK, "reason": prediction.reason(code, info, pr), "x": np.array(x), "c_o": np.array(c_o),
+            "steps": int(steps), "fast": bool(fast), "n_states": int(n_states),
+        }  # fmt: skip
 
-    def submit_rec(self: Any, requests: list[Any]) -> list[tuple[int, Any]]:
-        w = self.model.world
-        first = self._count
-        mode = {"allow_fast": self.allow_fast, "record": self.record, "snap": self._run.snap, "cached": self.cache is not None}
-        for i, r in enumerate(requests):
-            x = np.array(r.x0, dtype=float)
-            c0 = w.clearance(x) if r.c_start is None else np.asarray(r.c_start, dtype=float)
-            slots[(id(self), first + i)] = len(cap.rows)
-            cap.rows.append(
-                {"x0": x, "b": np.array(r.b, dtype=float), "tau": np.array(r.tau, dtype=float), "c_start": np.array(c0), **mode}
-            )
-        answered = submit(self, requests)
-        done(self, answered)
-        return answered
+    def predict_rec(x0: Any, b: Any, tau: Any, c0: Any, beta: Any, allow_fast: bool, snap: bool, *rest: Any) -> None:
+        predict(x0, b, tau, c0, beta, allow_fast, snap, *rest)
+        code, info, xout, cout, steps, _halvings, fast = rest[4:11]
+        mode = {"allow_fast": allow_fast, "record": False, "snap": snap, "cached": False}
+        for e in range(x0.shape[0]):
+            cap.rows.append(row(x0[e], b[e], tau[e], c0[e], mode, rest[3], (int(code[e]), info[e], xout[e], cout[e], steps[e], fast[e], 0)))
 
-    def tick_rec(self: Any) -> list[tuple[int, Any]]:
-        ended = tick(self)
-        done(self, ended)
-        return ended
+    def recorded_rec(x0: Any, b: Any, tau: Any, c0: Any, snap: bool, *rest: Any) -> Any:
+        out = recorded(x0, b, tau, c0, snap, *rest)
+        xout, cout, info = rest[4:7]
+        mode = {"allow_fast": False, "record": True, "snap": snap, "cached": False}
+        cap.rows.append(row(x0, b, tau, c0, mode, rest[3], (int(out[0]), info, xout, cout, out[1], False, len(out[4]))))
+        return out
 
-    def verify_rec(x0: Any, path: Any, *args: Any, **kwargs: Any) -> Any:
+    def verify_rec(x0: Any, path: Any, goal: Any, m: Any, *args: Any, **kwargs: Any) -> Any:
         cap.paths.append([(float(nd.p[0]), float(nd.p[1]), nd.name, float(nd.scale)) for nd in path])
-        return verify(x0, path, *args, **kwargs)
+        return verify(x0, path, goal, m, *args, **kwargs)
 
-    pool_cls.submit, pool_cls.tick = submit_rec, tick_rec  # type: ignore[method-assign]
+    kernel.predict, kernel.predict_recorded = predict_rec, recorded_rec
     modules = [m for m in (planning_common, astar, rrtstar) if getattr(m, "verify_path", None) is verify]
     for m in modules:
         m.verify_path = verify_rec  # type: ignore[attr-defined]
     try:
         yield cap
     finally:
-        pool_cls.submit, pool_cls.tick = submit, tick  # type: ignore[method-assign]
+        kernel.predict, kernel.predict_recorded = predict, recorded
         for m in modules:
             m.verify_path = verify  # type: ignore[attr-defined]
-    # edges still running when the search stopped (it found the goal) never ended: leave them out
-    abandoned = set(slots.values())
-    cap.rows = [r for k, r in enumerate(cap.rows) if k not in abandoned]
 
 
 def oracle_alone(sc: Scenario, rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:

@@ -7,58 +7,40 @@ from collections import defaultdict
 
 import numpy as np
 
-import formation.planning.prediction as prediction
-from bench.breakdown import PARTS, REBATCH, timed_parts
+import formation.planning.astar as astar_module
+from bench.breakdown import PARTS, REST, parts_of, timed_parts
 from formation.planning import Deadline, astar
 from tests.conftest import load
 
 
-def test_the_breakdown_times_the_controller_steps_inside_a_plan_and_restores_the_planner():
+def test_the_breakdown_times_the_parts_of_a_plan_and_restores_the_planner():
     sc = load("open_field")
-    before = {name: getattr(obj, attr) for name, (obj, attr) in PARTS.items()}
+    before = {(id(obj), attr): getattr(obj, attr) for pairs in PARTS.values() for obj, attr in pairs}
     acc: dict[str, float] = defaultdict(float)
     with timed_parts(acc):
         t = time.perf_counter()
         res = astar.plan(sc.problem(), sc.planner.astar, Deadline(60, time.monotonic))
         whole = time.perf_counter() - t
     assert res.status == "ok"
-    steps = acc["controller steps (search and final pass)"]
-    assert 0.0 < steps < whole and 0.0 < acc["final pass (with its own steps)"] < whole
-    assert {name: getattr(obj, attr) for name, (obj, attr) in PARTS.items()} == before
-    assert prediction._Run._step is before["controller steps (search and final pass)"]
+    assert all(0.0 < acc[name] < whole for name in PARTS)
+    assert sum(acc.values()) < whole
+    assert {(id(obj), attr): getattr(obj, attr) for pairs in PARTS.values() for obj, attr in pairs} == before
+    assert astar_module.predict is before[(id(astar_module), "predict")]
+    parts = parts_of(sc.problem(), sc.planner.astar)
+    assert parts[REST] > 0 and abs(sum(v for k, v in parts.items() if k != "whole") - parts["whole"]) < 1e-9
 
 
-def test_the_breakdown_prints_each_plans_parts_and_their_medians_for_a_scenario(capsys):
+def test_the_breakdown_prints_each_part_for_both_searches_and_their_ratio(capsys):
     from bench.breakdown import main
 
     assert main(["--scenario", "open_field", "--repeats", "2"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    med = next(ln for ln in lines if ln.startswith("median: "))
-    rows = [ln for ln in lines[: lines.index(med)] if ln.startswith("   ")]
-    assert len(rows) == 2 and lines[1].startswith("open_field: whole plan")
-    whole, steps, *_rest, ratio = med.removeprefix("median: ").split(" | ")
-    assert 0.0 < float(steps) < float(whole) and ratio.endswith("x")
-    floor = lines[lines.index(med) + 1 :]
-    assert floor[0].startswith("steps of one plan: ") and floor[1].startswith("   as they ran: ")
-    assert [ln.split(":")[0] for ln in floor[2:]] == [f"   re-batched by {k}" for k in REBATCH]
-
-
-def test_the_floor_re_steps_the_plans_own_step_inputs_and_batching_them_changes_no_state_beyond_rounding():
-    from bench.breakdown import kept_steps, rebatched
-
-    sc = load("narrow_passage")
-    inputs: list = []
-    saved = prediction.step_checked
-    with kept_steps(inputs):
-        assert astar.plan(sc.problem(), sc.planner.astar, Deadline(60, time.monotonic)).status == "ok"
-    assert prediction.step_checked is saved and len(inputs) > 100
-    one: list = []
-    rebatched(inputs, 0, one)
-    joined: list = []
-    rebatched(inputs, 16, joined)
-    a, b = np.concatenate(one), np.concatenate(joined)
-    assert a.shape == b.shape and a.shape[0] == sum(i[0].shape[0] for i in inputs)
-    assert np.allclose(a, b, rtol=0.0, atol=1e-12)  # equal to rounding (sums in another order)
+    assert lines[1].startswith("open_field: seconds, median of 2 plans")
+    rows = {ln[3:33].strip(): ln[33:].split() for ln in lines[3:]}
+    assert list(rows) == ["whole", *PARTS, REST]
+    for f, g, ratio in rows.values():
+        assert float(f) > 0 and float(g) > 0 and ratio.endswith("x")
+    assert float(rows["whole"][0]) >= float(rows["edge predictions (compiled)"][0])
 
 
 def test_the_close_in_figure_shows_the_routed_follower_reaching_the_team_and_the_straight_one_held(tmp_path):

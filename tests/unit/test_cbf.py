@@ -6,9 +6,9 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
 
-from formation.cbf import solve_qp_2d
 from formation.control import Model, step_followers
 from formation.geometry import Box, World
+from formation.kernels.controller import solve_qp
 from formation.params import ControlParams, Safety
 from formation.shapes import make
 
@@ -20,9 +20,10 @@ def test_small_qp_solver_matches_a_general_solver(seed, c):
     u_nom = rng.normal(0, 2, 2)
     a = rng.normal(0, 1, (c, 2))
     b = np.abs(rng.normal(0, 1, c))  # u = 0 feasible, as in a safe state
-    u, ok = solve_qp_2d(u_nom[None], a[None], b[None])
-    assert ok[0]
-    assert np.all(a @ u[0] <= b + 1e-7)
+    ux, uy, ok = solve_qp(u_nom[0], u_nom[1], a, b, c)
+    u = np.array([ux, uy])
+    assert ok
+    assert np.all(a @ u <= b + 1e-7)
     ref = minimize(
         lambda v: np.sum((v - u_nom) ** 2),
         np.zeros(2),
@@ -30,19 +31,19 @@ def test_small_qp_solver_matches_a_general_solver(seed, c):
         method="SLSQP",
         tol=1e-12,
     )
-    assert np.sum((u[0] - u_nom) ** 2) <= ref.fun + 1e-6
+    assert np.sum((u - u_nom) ** 2) <= ref.fun + 1e-6
 
 
 def test_an_unconstrained_nominal_velocity_passes_unchanged():
-    u, ok = solve_qp_2d(np.array([[0.3, -0.2]]), np.array([[[1.0, 0.0]]]), np.array([[5.0]]))
-    assert ok[0] and np.allclose(u[0], [0.3, -0.2])
+    ux, uy, ok = solve_qp(0.3, -0.2, np.array([[1.0, 0.0]]), np.array([5.0]), 1)
+    assert ok and (ux, uy) == (0.3, -0.2)
 
 
 def test_infeasible_problems_are_flagged():
-    a = np.array([[[1.0, 0.0], [-1.0, 0.0]]])
-    b = np.array([[-1.0, -1.0]])  # x <= -1 and x >= 1
-    _, ok = solve_qp_2d(np.zeros((1, 2)), a, b)
-    assert not ok[0]
+    a = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    b = np.array([-1.0, -1.0])  # x <= -1 and x >= 1
+    ux, uy, ok = solve_qp(0.0, 0.0, a, b, 2)
+    assert not ok and (ux, uy) == (0.0, 0.0)
 
 
 @given(seed=st.integers(0, 10_000), n=st.integers(2, 6))
@@ -95,3 +96,34 @@ def test_the_planner_predicts_with_the_cbf_filter_when_selected():
     out = simulate_edge(x0, np.array([21.0, 20.0]), tau, model)
     assert out.ok and not out.fast  # no closed-form shortcut for the filter
     assert np.abs(out.x - (out.x[0] + tau)).max() < model.control.settle_tol
+
+
+def test_the_compiled_filter_predicts_every_edge_as_its_numpy_form_did():
+    # the CBF mode's edges (no closed form) near the narrow passage's walls: the kernel's run equals
+    # the numpy oracle's bit for bit (outcome, steps, halvings, every state)
+    import dataclasses
+
+    from formation.planning.prediction import EdgeRequest, simulate_edges
+    from tests.conftest import load
+    from tests.oracle import oracle_model
+    from tests.oracle.prediction import EdgeRequest as OracleRequest
+    from tests.oracle.prediction import simulate_edges as oracle_simulate
+
+    sc = load("narrow_passage")
+    model = Model(sc.world, sc.model.safety, dataclasses.replace(sc.model.control, mode="cbf"))
+    om = oracle_model(model)
+    rng = np.random.default_rng(3)
+    tau0 = sc.library[0].offsets
+    outcomes = set()
+    for _ in range(30):
+        a = np.array([rng.uniform(8, 26), rng.uniform(17, 23)])
+        x0 = a + tau0 + rng.normal(0, 0.15, tau0.shape)
+        x0[0] = a
+        b = a + rng.choice([-1.0, 0.0, 1.0], 2)
+        tau = sc.library[int(rng.integers(len(sc.library)))].offsets
+        want = oracle_simulate([OracleRequest(x0, b, tau, None)], om, record=True, allow_fast=False)[0]
+        got = simulate_edges([EdgeRequest(x0, b, tau)], model, record=True, allow_fast=False)[0]
+        assert (got.ok, got.reason, got.steps, got.halvings) == (want.ok, want.reason, want.steps, want.halvings)
+        assert len(got.states) == len(want.states) and all(np.array_equal(p, q) for p, q in zip(got.states, want.states, strict=True))
+        outcomes.add((got.ok, got.halvings > 0))
+    assert len(outcomes) >= 3, outcomes  # successes and failures, with and without back-off

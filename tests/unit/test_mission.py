@@ -254,25 +254,34 @@ def test_late_and_sparse_commands_stay_safe_under_the_worlds_time_to_live(narrow
     assert min_pair >= model.safety.d_s
 
 
-def test_the_single_agent_step_check_agrees_with_the_team_check():
+def test_a_safe_command_is_the_controllers_back_off_of_one_robot_with_the_others_held():
     from hypothesis import given
     from hypothesis import strategies as st
 
-    from formation.control import unsafe_agents
-    from formation.mission import step_unsafe
+    from tests.oracle import oracle_model
+    from tests.oracle.control import unsafe_agents
 
     sc = load("open_field")
     model = sc.model
+    om = oracle_model(model)
+    dt = model.control.dt
 
     @given(st.integers(0, 10_000), st.floats(0.05, 2.0))
     def check(seed, spread):
         rng = np.random.default_rng(seed)
         x = np.array([6.0, 5.8]) + rng.normal(0.0, spread, (3, 2))
         for k in range(3):
-            p = x[k] + rng.normal(0.0, 0.1, 2)
-            xn = x.copy()
-            xn[k] = p
-            assert step_unsafe(k, p, x, model) == bool(unsafe_agents(xn, x, model)[k])
+            u = rng.normal(0.0, 0.6, 2)
+            got = safe_command(k, u, x, model, dt)
+            # halved (up to max_backoff times) until the step is safe by the full check, else zero
+            want = np.zeros(2)
+            for h in range(model.control.max_backoff + 1):
+                xn = x.copy()
+                xn[k] = x[k] + (u * 0.5**h) * dt
+                if not unsafe_agents(xn, x, om)[k]:
+                    want = u * 0.5**h
+                    break
+            assert np.allclose(got, want, rtol=0, atol=1e-12), (seed, k)
 
     check()
 

@@ -62,24 +62,22 @@ def test_the_straight_segment_check_sees_every_pair_that_comes_too_close():
 
 
 def test_expanding_nodes_in_groups_finds_the_same_optimum():
-    # Grouped expansion, and going on while edges are still being predicted, close some nodes before
-    # they are the queue's minimum; re-opening must keep the search exact: the same search cost as
-    # one node at a time in f order. (On this map, without re-opening the grouped search returns a
-    # path costing 102.86 instead of 101.62.)
+    # Grouped expansion closes some nodes before they are the queue's minimum; re-opening must keep
+    # the search exact: the same search cost as one node at a time in f order. (On this map, without
+    # re-opening the grouped search returns a path costing 102.86 instead of 101.62.)
     sc = load("zigzag")
-    one = astar.plan(sc.problem(), AStarOptions(resolution=1.0, expand_batch=1, batch=12, run_window=0.0))
-    grouped = astar.plan(sc.problem(), AStarOptions(resolution=1.0, expand_batch=64, batch=200, batch_window=1.0, run_window=1.0))
+    one = astar.plan(sc.problem(), AStarOptions(resolution=1.0, expand_batch=1, batch=12, batch_window=0.0))
+    grouped = astar.plan(sc.problem(), AStarOptions(resolution=1.0, expand_batch=64, batch=200, batch_window=1.0))
     assert one.ok and grouped.ok
     assert grouped.stats.first_solution_cost is not None and one.stats.first_solution_cost is not None
     assert math.isclose(grouped.stats.first_solution_cost, one.stats.first_solution_cost, rel_tol=1e-9)
     assert grouped.stats.nodes_expanded > one.stats.nodes_expanded  # the groups did expand early
 
 
-def test_the_search_windows_must_be_a_finite_non_negative_number():
-    for name in ("batch_window", "run_window"):
-        for bad in (-0.1, math.inf, math.nan):
-            with pytest.raises(ValueError, match=f"{name} must be finite and >= 0"):
-                AStarOptions(**{name: bad})
+def test_the_search_window_must_be_a_finite_non_negative_number():
+    for bad in (-0.1, math.inf, math.nan):
+        with pytest.raises(ValueError, match="batch_window must be finite and >= 0"):
+            AStarOptions(batch_window=bad)
 
 
 @given(

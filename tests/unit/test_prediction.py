@@ -5,18 +5,8 @@ import pytest
 
 from formation.control import Model
 from formation.geometry import Box, World
-from formation.planning.prediction import (
-    EdgeOutcome,
-    EdgePool,
-    EdgeRequest,
-    PredictionCache,
-    _doomed,
-    _simulate,
-    _swept_free,
-    assign_slots,
-    simulate_edge,
-    simulate_edges,
-)
+from formation.kernels import edge as kernel
+from formation.planning.prediction import EdgeRequest, assign_slots, predict, reason, simulate_edge, simulate_edges
 from formation.shapes import make
 
 FREE = Model(World(((0, 0), (60, 60)), ()))
@@ -51,7 +41,8 @@ def test_the_closed_form_past_an_obstacle_agrees_with_the_controller_and_its_swe
         if c0.min() <= need or not np.any(b != a):
             continue
         length = float(np.linalg.norm(b - a))
-        swept = bool(_swept_free(a[None], (b - a)[None], tau[None], np.array([length]), need, model)[0])
+        obs, poly, _ = world.kernel_arrays
+        swept = bool(kernel.swept_free(a[0], a[1], b[0] - a[0], b[1] - a[1], tau, length, need, obs, poly, np.full(1, np.inf)))
         dense = a + tau[None] + np.linspace(0, 1, 201)[:, None, None] * (b - a)
         assert not swept or world.clearance(dense.reshape(-1, 2)).min() > need
         ends_only = min(c0.min(), world.clearance(b + tau).min()) > need + 0.5 * length
@@ -64,32 +55,6 @@ def test_the_closed_form_past_an_obstacle_agrees_with_the_controller_and_its_swe
         assert np.abs(fast.x - full.x).max() <= model.control.settle_tol
         assert min(float(world.clearance(s).min()) for s in full.states) >= model.clear.c_c
     assert taken >= 10, taken
-
-
-def test_a_cached_prediction_is_exactly_what_the_controller_computes_elsewhere():
-    world = World(((0, 0), (60, 60)), (Box("far", (50, 50, 1), (2, 2, 2)),))
-    model = Model(world)
-    old = make("circle", 6).offsets
-    new = assign_slots(np.array([10.0, 10.0]) + old, make("column", 6).offsets)
-    cache = PredictionCache()
-    a = simulate_edge(np.array([10.0, 10.0]) + old, np.array([10.0, 10.0]), new, model, cache=cache)
-    shift = np.array([7.0, -3.0])
-    b = simulate_edge(np.array([10.0, 10.0]) + shift + old, np.array([10.0, 10.0]) + shift, new, model, cache=cache)
-    direct = simulate_edge(np.array([10.0, 10.0]) + shift + old, np.array([10.0, 10.0]) + shift, new, model, allow_fast=False)
-    assert cache.hits == 1 and b.fast
-    assert a.ok and b.ok and direct.ok
-    assert np.allclose(b.x, direct.x, atol=1e-9)
-
-
-def test_the_cache_is_not_used_where_an_obstacle_would_act():
-    world = World(((0, 0), (60, 60)), (Box("near", (20.0, 11.5, 1), (2, 2, 2)),))
-    model = Model(world)
-    old = make("circle", 6).offsets
-    new = assign_slots(np.array([10.0, 10.0]) + old, make("line", 6).offsets)
-    cache = PredictionCache()
-    simulate_edge(np.array([10.0, 10.0]) + old, np.array([10.0, 10.0]), new, model, cache=cache)
-    out = simulate_edge(np.array([20.0, 9.0]) + old, np.array([20.0, 9.0]), new, model, cache=cache)
-    assert cache.hits == 0 and not out.fast
 
 
 def test_slot_assignment_minimises_squared_travel():
@@ -114,6 +79,33 @@ def test_an_edge_into_an_obstacle_is_rejected_with_a_reason():
     assert not out.ok and "obstacle" in out.reason
 
 
+def _run(req: EdgeRequest, model: Model) -> tuple[int, int]:
+    """The controller run of an edge alone, without the closed forms or the check for edges certain
+    to fail: (outcome code, steps)."""
+    obs, poly, box = model.world.kernel_arrays
+    pr = model.kernel_params
+    n = req.x0.shape[0]
+    work = kernel.new_work(n, obs.shape[0], pr)
+    code, steps, *_ = kernel.run(
+        req.x0,
+        req.b,
+        req.tau,
+        req.c_start,
+        False,
+        False,
+        obs,
+        poly,
+        box,
+        pr,
+        work,
+        np.zeros((n, 2)),
+        np.zeros(n),
+        np.zeros(4),
+        np.zeros((0, n, 2)),
+    )
+    return code, steps
+
+
 def test_edges_rejected_before_stepping_also_fail_when_stepped():
     # The shortcut rejects an edge whose leader path touches an obstacle or whose slot lies too deep
     # in one; running the controller on every such edge must fail as well.
@@ -121,6 +113,7 @@ def test_edges_rejected_before_stepping_also_fail_when_stepped():
         ((0, 0), (30, 30)), (Box("a", (15, 15, 1), (3, 3, 2), 0.4), Box("b", (10, 19, 1), (2, 4, 2)), Box("c", (19, 9, 1), (4, 1, 2)))
     )
     model = Model(world)
+    obs, poly, _ = world.kernel_arrays
     rng = np.random.default_rng(3)
     shapes = [make("circle", 6).offsets, make("grid", 9, 1.2).offsets, make("line", 5).offsets]
     doomed_edges = []
@@ -132,22 +125,28 @@ def test_edges_rejected_before_stepping_also_fail_when_stepped():
             continue
         b = a + rng.uniform(-1.5, 1.5, 2)
         req = EdgeRequest(x0, b, tau, world.clearance(x0))
-        why = _doomed([req], model)[0]
-        if why is not None:
-            doomed_edges.append((req, why))
+        info = np.zeros(4)
+        code = kernel.doomed(req.x0, req.b, req.tau, req.c_start, obs, poly, model.kernel_params, info, np.full(1, np.inf))
+        if code != kernel.OK:
+            doomed_edges.append((req, reason(code, info, model.kernel_params)))
+            # the prediction itself answers so, before any step
+            out = simulate_edge(req.x0, req.b, req.tau, model, c_start=req.c_start, allow_fast=False)
+            assert (out.ok, out.reason, out.steps) == (False, doomed_edges[-1][1], 0)
     reasons = {why.split(" ")[0] for _, why in doomed_edges}
     assert reasons == {"leader", "followers"}, reasons
-    runs = [_simulate([r], model, record=[False], snap=False)[0] for r, _ in doomed_edges]
-    assert [o.ok for o in runs] == [False] * len(doomed_edges), [
-        (why, o.reason) for (_, why), o in zip(doomed_edges, runs, strict=True) if o.ok
+    runs = [_run(r, model) for r, _ in doomed_edges]
+    assert all(code != kernel.OK for code, _ in runs), [
+        (why, c) for (_, why), (c, _) in zip(doomed_edges, runs, strict=True) if c == kernel.OK
     ]
 
 
 def test_skipping_robots_known_to_be_far_from_obstacles_changes_no_prediction(monkeypatch):
     # The run keeps lower bounds of the clearances (1-Lipschitz, at most one step of travel per
     # period) and does not measure robots whose bound is beyond the obstacle reach; the edges must
-    # come out exactly as when every robot is measured at every step.
-    import formation.planning.prediction as prediction
+    # come out exactly as when every robot is measured at every step (the numpy oracle, with its
+    # own skipping turned off).
+    import tests.oracle.prediction as oracle_prediction
+    from tests.oracle import oracle_model
 
     world = World(((0, 0), (30, 30)), (Box("a", (15, 15, 1), (3, 3, 2), 0.4), Box("b", (10, 19, 1), (2, 4, 2))))
     model = Model(world)
@@ -162,29 +161,25 @@ def test_skipping_robots_known_to_be_far_from_obstacles_changes_no_prediction(mo
             towards = np.array([15.0, 15.0]) - a  # every other edge heads for the rotated box
             step = 1.5 * towards / np.linalg.norm(towards) if len(reqs) % 2 else rng.uniform(-1.5, 1.5, 2)
             reqs.append(EdgeRequest(x0, a + step, tau, c0))
-    real = prediction.step_checked
-    skipped = []
-
-    def counting(x, t, m, far=None):
-        skipped.append(0 if far is None else int(far.sum()))
-        return real(x, t, m, far)
-
-    monkeypatch.setattr(prediction, "step_checked", counting)
-    with_bounds = _simulate(reqs, model, record=[True] * len(reqs), snap=False)
-    monkeypatch.setattr(prediction, "step_checked", lambda x, t, m, far=None: real(x, t, m))
-    measured = _simulate(reqs, model, record=[True] * len(reqs), snap=False)
-    assert sum(skipped) > 1000  # most robots were skipped most of the time
+    real = oracle_prediction.step_checked
+    monkeypatch.setattr(oracle_prediction, "step_checked", lambda x, t, m, far=None: real(x, t, m))
+    om = oracle_model(model)
+    measured = [
+        oracle_prediction.simulate_edges([oracle_prediction.EdgeRequest(r.x0, r.b, r.tau, r.c_start)], om, record=True, allow_fast=False)[0]
+        for r in reqs
+    ]
+    got = simulate_edges(reqs, model, record=True, allow_fast=False)
     assert any(o.ok for o in measured) and not all(o.ok for o in measured)
-    for a, b in zip(with_bounds, measured, strict=True):
+    for a, b in zip(got, measured, strict=True):
         assert (a.ok, a.reason, a.steps) == (b.ok, b.reason, b.steps)
-        assert np.array_equal(np.stack(a.states), np.stack(b.states))
+        assert len(a.states) == len(b.states) and all(np.array_equal(p, q) for p, q in zip(a.states, b.states, strict=True))
 
 
-def test_an_edge_comes_out_the_same_whenever_it_joins_the_pool():
-    # The A* search starts edges while others are half-way through their run; each edge's outcome
-    # (status, reason, steps, end state, clearances) must be what predicting it alone gives. Edges
-    # near a rotated box and a bound, with switches of shape, so that runs take different lengths
-    # and some fail; the shortcuts are off so every edge is stepped.
+def test_an_edge_comes_out_the_same_in_any_batch():
+    # The search predicts edges in batches of any size and mix; each edge's outcome (status, reason,
+    # steps, end state, clearances, cost terms) must be what predicting it alone gives. Edges near a
+    # rotated box and a bound, with switches of shape, so that runs take different lengths and some
+    # fail; some in closed form.
     world = World(((0, 0), (30, 30)), (Box("a", (15, 15, 1), (3, 3, 2), 0.4), Box("b", (10, 19, 1), (2, 4, 2))))
     model = Model(world)
     rng = np.random.default_rng(8)
@@ -193,29 +188,20 @@ def test_an_edge_comes_out_the_same_whenever_it_joins_the_pool():
     while len(reqs) < 30:
         a = rng.uniform([7.0, 10.0], [20.0, 29.0])
         tau0 = shapes[len(reqs) % 4]
-        x0 = a + tau0 + rng.normal(0, 0.05, tau0.shape)
+        x0 = a + tau0 + (rng.normal(0, 0.05, tau0.shape) if len(reqs) % 2 else 0.0)
         c0 = world.clearance(x0)
         if world.in_bounds(x0).all() and c0.min() >= model.clear.c_s:
             tau = assign_slots(x0, shapes[(len(reqs) + 1) % 4]) if len(reqs) % 3 == 0 else tau0
             reqs.append(EdgeRequest(x0, a + rng.uniform(-2.5, 2.5, 2), tau, c0))
-    alone = [simulate_edge(r.x0, r.b, r.tau, model, c_start=r.c_start, allow_fast=False) for r in reqs]
-    pool = EdgePool(model, allow_fast=False)
-    got: dict[int, EdgeOutcome] = {}
-    waves = [reqs[:10], reqs[10:12], reqs[12:25], reqs[25:]]
-    for wave, ticks in zip(waves, (7, 1, 13, 0), strict=True):
-        got.update(pool.submit(wave))
-        for _ in range(ticks):
-            got.update(pool.tick())
-    while pool.running:
-        got.update(pool.tick())
-    assert sorted(got) == list(range(len(reqs)))
-    for i, want in enumerate(alone):
-        o = got[i]
-        assert (o.ok, o.reason, o.steps) == (want.ok, want.reason, want.steps), i
-        assert np.array_equal(o.x, want.x) and np.array_equal(o.c_o, want.c_o), i
-    assert 3 <= sum(not o.ok for o in alone) <= 27  # both outcomes occur
-    assert any(not o.ok and o.steps > 0 for o in alone)  # a run that fails after it started
-    assert len({o.steps for o in alone}) > 5  # runs of many lengths overlap
+    stack = [np.stack([getattr(r, f) for r in reqs]) for f in ("x0", "b", "tau", "c_start")]
+    together = predict(model, *stack)
+    for i, r in enumerate(reqs):
+        alone = predict(model, r.x0[None], r.b[None], r.tau[None], r.c_start[None])
+        for f in ("code", "steps", "halvings", "fast", "x", "c_o", "g"):
+            assert np.array_equal(getattr(alone, f)[0], getattr(together, f)[i]), (i, f)
+    outs = [together.outcome(i, model) for i in range(len(reqs))]
+    assert 3 <= sum(not o.ok for o in outs) <= 27  # both outcomes occur
+    assert any(o.fast for o in outs) and len({o.steps for o in outs}) > 5  # closed forms and runs of many lengths
 
 
 def test_a_leader_alone_is_predicted_in_closed_form_as_the_run_would():
