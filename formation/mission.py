@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from formation.control import Model
 from formation.geometry import FclWorld, World
 from formation.kernels import controller as kernel
-from formation.planning.common import MOVES8, grid_dijkstra
+from formation.planning.cost_to_go import MOVES8, grid_dijkstra
 from formation.team import REJOIN_DISTANCE_M, has_closed_in, robot_boxes
 
 Array = NDArray[np.float64]

@@ -20,7 +20,7 @@ from formation.control import Model
 from formation.geometry import Box, World
 from formation.params import MAX_AGENTS, SEED_MAX, ControlParams, Robot, Safety, Weights, check_grid
 from formation.planning.astar import AStarOptions
-from formation.planning.common import Problem
+from formation.planning.problem import Problem
 from formation.planning.rrtstar import RRTStarOptions
 from formation.shapes import SHAPES, Formation, from_offsets, make, validate
 

@@ -17,7 +17,7 @@ from formation.geometry import Box, World
 from formation.kernels import _cache
 from formation.mission import follower_command, safe_command
 from formation.params import ControlParams
-from formation.planning.common import _thin, segment_safe
+from formation.planning.final_pass import segment_safe, thin
 from formation.planning.prediction import EdgeRequest, predict, simulate_edges
 
 
@@ -33,7 +33,7 @@ def warm() -> None:
         predict(model, x[None], b[None], tau[None], c0[None], np.ones(1))
         predict(model, x[:1][None], b[None], tau[:1][None], c0[:1][None], np.ones(1))
         out = simulate_edges([EdgeRequest(x, b, tau, c0)], model, record=True, allow_fast=False, snap=True)[0]
-        _thin(out.states, model, 0.3)
+        thin(out.states, model, 0.3)
         follower_velocities(x, tau, model)
         step_followers(x, tau, model)
         follower_command(1, x, tau, model, 0.1)

@@ -20,7 +20,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon, Rectangle
 
 from formation.geometry import Box, World
-from formation.planning.common import PlanResult, Problem, Waypoint, initial_state
+from formation.planning.problem import PlanResult, Problem, Waypoint, initial_state
 from formation.planning.summary import stretches
 from formation.shapes import shape_color
 

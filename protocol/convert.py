@@ -12,7 +12,7 @@ from formation.control import Model
 from formation.geometry import Box, World
 from formation.params import ControlParams, Robot, Safety, Weights, check_grid
 from formation.planning.astar import AStarOptions
-from formation.planning.common import PlanResult, Problem
+from formation.planning.problem import PlanResult, Problem
 from formation.planning.rrtstar import RRTStarOptions
 from formation.scenario import Scenario
 from formation.shapes import Formation, from_offsets, validate

@@ -11,7 +11,7 @@ from hypothesis import settings
 
 from formation.control import Model
 from formation.geometry import FclWorld
-from formation.planning.common import PlanResult
+from formation.planning.problem import PlanResult
 from formation.scenario import Scenario, loads
 
 # CI runs the property tests derandomized (the same examples every run, so a red run is

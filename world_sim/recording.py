@@ -15,7 +15,7 @@ import rerun.blueprint as rrb
 from formation.control import Model, min_pair_distance
 from formation.costs import g_formation
 from formation.geometry import World
-from formation.planning.common import PlanResult
+from formation.planning.problem import PlanResult
 from formation.planning.summary import stretches, switch_text, switches, tree_by_formation
 from formation.shapes import rms_radius, shape_color
 from protocol.keys import RECORDING_APP

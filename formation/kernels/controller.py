@@ -133,17 +133,65 @@ def obstacle_terms(
                 og[i, 1] += c * gy
 
 
+class Pairs(NamedTuple):
+    """One scan over a team's pairs (`pair_scan`): squared distances sq (N, N) (inf diagonal), each
+    robot's neighbours inside the collision band in ascending order (near[i, :n_near[i]]), and the
+    pairs closer than the guard's limit (i < j) with their distances, in row order."""
+
+    sq: np.ndarray
+    near: np.ndarray  # (N, N) int
+    n_near: np.ndarray  # (N,) int
+    gi: np.ndarray  # (N (N - 1) / 2,) int
+    gj: np.ndarray
+    d_old: np.ndarray
+    meta: np.ndarray  # [guard pairs, bands: 1 a pair in the collision band, 2 in the connectivity band]
+
+
 @njit(cache=True, nogil=True)
-def pair_sq(x: np.ndarray, sq: np.ndarray) -> None:
-    """Squared pair distances (N, N) of x, with an inf diagonal."""
+def new_pairs(n: int) -> Pairs:
+    m = max(n * (n - 1) // 2, 1)
+    return Pairs(
+        np.zeros((n, n)),
+        np.zeros((n, n), dtype=np.int64),
+        np.zeros(n, dtype=np.int64),
+        np.zeros(m, dtype=np.int64),
+        np.zeros(m, dtype=np.int64),
+        np.zeros(m),
+        np.zeros(2, dtype=np.int64),
+    )
+
+
+@njit(cache=True, nogil=True)
+def pair_scan(x: np.ndarray, pp: Pairs, reach: float, pr: Params) -> None:
+    """Fill pp from positions x: the guard's pairs are those closer than pair_min + 2 reach (a step
+    of at most reach per robot can bring no other below pair_min)."""
     n = x.shape[0]
+    lim = (pr.pair_min + 2 * reach) ** 2
+    dc2, ra2 = pr.d_c * pr.d_c, pr.r_a * pr.r_a
+    sq, near, count = pp.sq, pp.near, pp.n_near
+    for i in range(n):
+        count[i] = 0
+    g, bands = 0, 0
     for i in range(n):
         sq[i, i] = INF
+        xi, yi = x[i, 0], x[i, 1]
         for j in range(i + 1, n):
-            dx, dy = x[i, 0] - x[j, 0], x[i, 1] - x[j, 1]
+            dx, dy = xi - x[j, 0], yi - x[j, 1]
             s = dx * dx + dy * dy
             sq[i, j] = s
             sq[j, i] = s
+            if s < lim:
+                pp.gi[g], pp.gj[g], pp.d_old[g] = i, j, math.sqrt(s)
+                g += 1
+            if s < dc2:
+                bands |= 1
+                near[i, count[i]] = j
+                count[i] += 1
+                near[j, count[j]] = i
+                count[j] += 1
+            elif s > ra2:
+                bands |= 2
+    pp.meta[0], pp.meta[1] = g, bands
 
 
 @njit(cache=True, nogil=True)
@@ -167,47 +215,43 @@ def laplacian(n: int, pr: Params) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def pair_bands(sq: np.ndarray, pr: Params) -> int:
-    """Which barrier bands hold some pair: 1 collision (< d_c), 2 connectivity (> r_a), 3 both."""
-    n = sq.shape[0]
-    dc2, ra2 = pr.d_c * pr.d_c, pr.r_a * pr.r_a
-    out = 0
-    for i in range(n):
-        for j in range(i + 1, n):
-            s = sq[i, j]
-            if s < dc2:
-                out |= 1
-            elif s > ra2:
-                out |= 2
-    return out
+def formation_terms(lap: np.ndarray, z: np.ndarray, form: np.ndarray) -> None:
+    """form (N, 2) = lap z, each row's sum an fma chain over j in order (as numpy's matrix product
+    accumulates), four rows at a time so that the chains overlap."""
+    n = z.shape[0]
+    i = 0
+    while i + 3 < n:
+        a0, b0, a1, b1, a2, b2, a3, b3 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        for j in range(n):
+            zx, zy = z[j, 0], z[j, 1]
+            a0, b0 = fma(lap[i, j], zx, a0), fma(lap[i, j], zy, b0)
+            a1, b1 = fma(lap[i + 1, j], zx, a1), fma(lap[i + 1, j], zy, b1)
+            a2, b2 = fma(lap[i + 2, j], zx, a2), fma(lap[i + 2, j], zy, b2)
+            a3, b3 = fma(lap[i + 3, j], zx, a3), fma(lap[i + 3, j], zy, b3)
+        form[i, 0], form[i, 1], form[i + 1, 0], form[i + 1, 1] = a0, b0, a1, b1
+        form[i + 2, 0], form[i + 2, 1], form[i + 3, 0], form[i + 3, 1] = a2, b2, a3, b3
+        i += 4
+    while i < n:
+        a0, b0 = 0.0, 0.0
+        for j in range(n):
+            a0, b0 = fma(lap[i, j], z[j, 0], a0), fma(lap[i, j], z[j, 1], b0)
+        form[i, 0], form[i, 1] = a0, b0
+        i += 1
 
 
 @njit(cache=True, nogil=True)
-def gradient_row(
-    i: int,
-    x: np.ndarray,
-    tau: np.ndarray,
-    sq: np.ndarray,
-    og: np.ndarray,
-    lap: np.ndarray,
-    z: np.ndarray,
-    bands: int,
-    pr: Params,
-    row: np.ndarray,
-) -> tuple[float, float]:
-    """grad_i V (formation.control's docstring) for robot i, from z (N, 2) = Y_j - Y_0, the squared
-    pair distances sq, the obstacle terms og (N, 2), the Laplacian lap and the pair bands present
-    (`pair_bands`); row (N,) is scratch. The formation terms are linear in Y, lap (Y - Y_0); then the
-    pair barriers sum_j coef_ij (x_i - x_j) (for N^2 <= DENSE_PAIRS as x_i sum_j coef_ij -
-    sum_j coef_ij x_j relative to agent 0, else in band order); then the obstacle terms. The sums
-    run in the order numpy's matrix products and sums took (fma chains, pairwise sums), so the law
-    equals its numpy form bit for bit."""
+def gradient_row(i: int, x: np.ndarray, pp: Pairs, og: np.ndarray, form: np.ndarray, pr: Params, row: np.ndarray) -> tuple[float, float]:
+    """grad_i V (formation.control's docstring) for robot i, from its formation term form[i] (the
+    Laplacian's row times Y - Y_0: the formation terms are linear in Y), the pair scan pp and the
+    obstacle terms og; row (N,) is scratch. Then the pair barriers sum_j coef_ij (x_i - x_j): for
+    N^2 <= DENSE_PAIRS as x_i sum_j coef_ij - sum_j coef_ij x_j relative to agent 0 (an fma chain
+    and a pairwise sum over every j), else the collision band's pairs and then the connectivity
+    band's in order of j; then the obstacle terms. So the law equals its numpy form bit for bit."""
     n = x.shape[0]
+    bands = pp.meta[1]
     near, far = (bands & 1) != 0 and pr.k_c > 0, (bands & 2) != 0 and pr.k_m > 0
-    gx, gy = 0.0, 0.0
-    for j in range(n):
-        gx = fma(lap[i, j], z[j, 0], gx)
-        gy = fma(lap[i, j], z[j, 1], gy)
+    sq = pp.sq
+    gx, gy = form[i, 0], form[i, 1]
     if (near or far) and n * n <= DENSE_PAIRS:
         mx, my = 0.0, 0.0
         for j in range(n):
@@ -225,15 +269,15 @@ def gradient_row(
         gx += (x[i, 0] - x[0, 0]) * rs - mx
         gy += (x[i, 1] - x[0, 1]) * rs - my
     elif near or far:
-        dc2, ra2 = pr.d_c * pr.d_c, pr.r_a * pr.r_a
         tx, ty = 0.0, 0.0
         if near:
-            for j in range(n):
-                if j != i and sq[i, j] < dc2:
-                    c = pr.k_c * band_coef(sq[i, j], pr.pair_min, pr.d_c)
-                    tx += c * (x[i, 0] - x[j, 0])
-                    ty += c * (x[i, 1] - x[j, 1])
+            for q in range(pp.n_near[i]):
+                j = pp.near[i, q]
+                c = pr.k_c * band_coef(sq[i, j], pr.pair_min, pr.d_c)
+                tx += c * (x[i, 0] - x[j, 0])
+                ty += c * (x[i, 1] - x[j, 1])
         if far:
+            ra2 = pr.r_a * pr.r_a
             for j in range(n):
                 if j != i and sq[i, j] > ra2:
                     c = pr.k_m * conn_coef(sq[i, j], pr.r_a, pr.r_s)
@@ -254,26 +298,19 @@ def slot_errors(x: np.ndarray, tau: np.ndarray, z: np.ndarray) -> None:
 
 @njit(cache=True, nogil=True)
 def barrier_velocities(
-    x: np.ndarray,
-    tau: np.ndarray,
-    sq: np.ndarray,
-    og: np.ndarray,
-    lap: np.ndarray,
-    pr: Params,
-    u: np.ndarray,
-    z: np.ndarray,
-    row: np.ndarray,
+    x: np.ndarray, tau: np.ndarray, pp: Pairs, og: np.ndarray, lap: np.ndarray, pr: Params, u: np.ndarray, z: np.ndarray, row: np.ndarray
 ) -> None:
     """Every follower's law u_i = -k grad_i V, saturated at v_max per robot (u; row 0, the leader,
-    zero), from the squared pair distances sq, the obstacle terms og and the Laplacian lap; z (N, 2)
-    and row (N,) are scratch."""
+    zero), from the pair scan pp, the obstacle terms og and the Laplacian lap; z (N, 2) and row (N,)
+    are scratch (z then holds the formation terms)."""
     n = x.shape[0]
     slot_errors(x, tau, z)
-    bands = pair_bands(sq, pr) if n > 1 else 0
+    form = np.empty((n, 2))
+    formation_terms(lap, z, form)
     u[0, 0] = 0.0
     u[0, 1] = 0.0
     for i in range(1, n):
-        gx, gy = gradient_row(i, x, tau, sq, og, lap, z, bands, pr, row)
+        gx, gy = gradient_row(i, x, pp, og, form, pr, row)
         ux, uy = -pr.k * gx, -pr.k * gy
         sp = math.sqrt(ux * ux + uy * uy)
         if sp > pr.v_max:
@@ -283,45 +320,28 @@ def barrier_velocities(
 
 
 class Guard(NamedTuple):
-    """What a step from x can bring to a limit (formation.control._StepGuard): the pairs closer than
-    pair_min + 2 max_move (i < j, and their distances), the robots with a clearance below c_s +
-    max_move, and, unless every robot is max_move inside the bounds, each robot's in-bounds flag."""
+    """What a step from x can bring to a limit (formation.control._StepGuard): the pair scan's pairs
+    closer than pair_min + 2 reach, the robots with a clearance below c_s + reach, and, unless every
+    robot is reach inside the bounds, each robot's in-bounds flag."""
 
-    gi: np.ndarray
-    gj: np.ndarray
-    d_old: np.ndarray
+    pp: Pairs
     rows: np.ndarray
     c_old: np.ndarray
     inb_old: np.ndarray
-    counts: np.ndarray  # [pairs, rows, inside (0/1)]
+    counts: np.ndarray  # [rows, inside (0/1)]
 
 
 @njit(cache=True, nogil=True)
 def new_guard(n: int) -> Guard:
-    m = n * (n - 1) // 2
-    return Guard(
-        np.zeros(m, dtype=np.int64),
-        np.zeros(m, dtype=np.int64),
-        np.zeros(m),
-        np.zeros(n, dtype=np.int64),
-        np.zeros(n),
-        np.zeros(n, dtype=np.bool_),
-        np.zeros(3, dtype=np.int64),
-    )
+    return Guard(new_pairs(n), np.zeros(n, dtype=np.int64), np.zeros(n), np.zeros(n, dtype=np.bool_), np.zeros(2, dtype=np.int64))
 
 
 @njit(cache=True, nogil=True)
-def set_guard(g: Guard, x: np.ndarray, sq: np.ndarray, clear: np.ndarray, box: np.ndarray, pr: Params, reach: float) -> bool:
-    """Fill the guard for steps of at most `reach` per robot from x (clear: the clearances of x,
-    exact below c_s + reach); returns whether it is idle (no such step can reach a limit)."""
+def set_guard(g: Guard, x: np.ndarray, clear: np.ndarray, box: np.ndarray, pr: Params, reach: float) -> bool:
+    """Fill the guard for steps of at most `reach` per robot from x (its pairs: the scan g.pp, made
+    with the same reach; clear: the clearances of x, exact below c_s + reach); returns whether it
+    is idle (no such step can reach a limit)."""
     n = x.shape[0]
-    lim = (pr.pair_min + 2 * reach) ** 2
-    p = 0
-    for i in range(n):
-        for j in range(i + 1, n):
-            if sq[i, j] < lim:
-                g.gi[p], g.gj[p], g.d_old[p] = i, j, math.sqrt(sq[i, j])
-                p += 1
     c_lim = pr.c_s + reach
     r = 0
     for i in range(n):
@@ -336,8 +356,8 @@ def set_guard(g: Guard, x: np.ndarray, sq: np.ndarray, clear: np.ndarray, box: n
     if not inside:
         for i in range(n):
             g.inb_old[i] = in_box(x[i, 0], x[i, 1], box)
-    g.counts[0], g.counts[1], g.counts[2] = p, r, 1 if inside else 0
-    return p == 0 and r == 0 and inside
+    g.counts[0], g.counts[1] = r, 1 if inside else 0
+    return g.pp.meta[0] == 0 and r == 0 and inside
 
 
 @njit(cache=True, nogil=True)
@@ -350,18 +370,19 @@ def mark_unsafe(
     n = trial.shape[0]
     for i in range(n):
         bad[i] = False
-    for p in range(g.counts[0]):
-        i, j = g.gi[p], g.gj[p]
+    pp = g.pp
+    for p in range(pp.meta[0]):
+        i, j = pp.gi[p], pp.gj[p]
         dx, dy = trial[i, 0] - trial[j, 0], trial[i, 1] - trial[j, 1]
         dn = math.sqrt(dx * dx + dy * dy)
         note(mg, dn, pr.pair_min)
         if dn < pr.pair_min:
-            note(mg, dn, g.d_old[p] - 1e-12)
-            if dn < g.d_old[p] - 1e-12:
+            note(mg, dn, pp.d_old[p] - 1e-12)
+            if dn < pp.d_old[p] - 1e-12:
                 bad[i] = True
                 bad[j] = True
     cs = pr.c_s
-    for r in range(g.counts[1]):
+    for r in range(g.counts[0]):
         i = g.rows[r]
         cn = clearance(trial[i, 0], trial[i, 1], obs, poly, cs)
         note(mg, cn, cs)
@@ -369,7 +390,7 @@ def mark_unsafe(
             note(mg, cn, g.c_old[r] - 1e-12)
             if cn < g.c_old[r] - 1e-12:
                 bad[i] = True
-    if g.counts[2] == 0:
+    if g.counts[1] == 0:
         for i in range(n):
             if g.inb_old[i] and not in_box(trial[i, 0], trial[i, 1], box):
                 bad[i] = True
@@ -386,8 +407,9 @@ def pairs_ok(g: Guard, x: np.ndarray, new: np.ndarray, pr: Params, mg: np.ndarra
         return True
     ok = True
     lim = pr.pair_min - 1e-12
-    for p in range(g.counts[0]):
-        i, j = g.gi[p], g.gj[p]
+    pp = g.pp
+    for p in range(pp.meta[0]):
+        i, j = pp.gi[p], pp.gj[p]
         dx, dy = new[i, 0] - new[j, 0], new[i, 1] - new[j, 1]
         dn = math.sqrt(dx * dx + dy * dy)
         note(mg, dn, lim)
@@ -577,29 +599,29 @@ def law(x: np.ndarray, tau: np.ndarray, obs: np.ndarray, poly: np.ndarray, pr: P
     """Every follower's velocity by the model's law (the barrier gradient law, or the CBF-QP filter
     in the CBF mode) into u (N, 2); row 0 zero."""
     n, k = x.shape[0], obs.shape[0]
-    far = np.zeros(n, dtype=np.bool_)
-    clear, og, sq = np.empty(n), np.empty((n, 2)), np.empty((n, n))
     if pr.cbf:
         cbf_velocities(x, tau, obs, poly, pr, u, np.empty((n + k + 8, 2)), np.empty(n + k + 8))
         return
-    obstacle_terms(x, far, obs, poly, pr, np.empty(max(k, 1), dtype=np.int64), clear, og)
-    pair_sq(x, sq)
-    barrier_velocities(x, tau, sq, og, laplacian(n, pr), pr, u, np.empty((n, 2)), np.empty(n))
+    clear, og = np.empty(n), np.empty((n, 2))
+    obstacle_terms(x, np.zeros(n, dtype=np.bool_), obs, poly, pr, np.empty(max(k, 1), dtype=np.int64), clear, og)
+    pp = new_pairs(n)
+    pair_scan(x, pp, pr.max_move, pr)
+    barrier_velocities(x, tau, pp, og, laplacian(n, pr), pr, u, np.empty((n, 2)), np.empty(n))
 
 
 @njit(cache=True, nogil=True)
 def gradient(x: np.ndarray, tau: np.ndarray, obs: np.ndarray, poly: np.ndarray, pr: Params, g: np.ndarray) -> None:
     """grad_i V of the barrier law for every robot, the leader's row too (g (N, 2))."""
     n, k = x.shape[0], obs.shape[0]
-    far = np.zeros(n, dtype=np.bool_)
-    clear, og, sq, z, row = np.empty(n), np.empty((n, 2)), np.empty((n, n)), np.empty((n, 2)), np.empty(n)
-    obstacle_terms(x, far, obs, poly, pr, np.empty(max(k, 1), dtype=np.int64), clear, og)
-    pair_sq(x, sq)
+    clear, og, z, form = np.empty(n), np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
+    obstacle_terms(x, np.zeros(n, dtype=np.bool_), obs, poly, pr, np.empty(max(k, 1), dtype=np.int64), clear, og)
+    pp = new_pairs(n)
+    pair_scan(x, pp, pr.max_move, pr)
     slot_errors(x, tau, z)
-    lap = laplacian(n, pr)
-    bands = pair_bands(sq, pr) if n > 1 else 0
+    formation_terms(laplacian(n, pr), z, form)
+    row = np.empty(n)
     for i in range(n):
-        g[i, 0], g[i, 1] = gradient_row(i, x, tau, sq, og, lap, z, bands, pr, row)
+        g[i, 0], g[i, 1] = gradient_row(i, x, pp, og, form, pr, row)
 
 
 @njit(cache=True, nogil=True)
@@ -622,14 +644,14 @@ def safe_velocities(
     for i in range(n):
         if moving[i]:
             reach = max(reach, math.sqrt(u[i, 0] * u[i, 0] + u[i, 1] * u[i, 1]) * dt * (1 + 1e-9) + 1e-12)
-    sq, clear = np.empty((n, n)), np.empty(n)
-    pair_sq(x, sq)
+    clear = np.empty(n)
     for i in range(n):
         clear[i] = clearance(x[i, 0], x[i, 1], obs, poly, pr.c_s + reach + 1e-9)
     g = new_guard(n)
+    pair_scan(x, g.pp, reach, pr)
     h, new, bad, mg = np.empty(n), np.empty((n, 2)), np.empty(n, dtype=np.bool_), np.full(1, INF)
     halvings = 0
-    if set_guard(g, x, sq, clear, box, pr, reach):
+    if set_guard(g, x, clear, box, pr, reach):
         for i in range(n):
             h[i] = dt if moving[i] else 0.0
     else:

@@ -26,7 +26,7 @@ from formation.kernels.controller import (
     new_guard,
     note,
     obstacle_terms,
-    pair_sq,
+    pair_scan,
     pairs_ok,
     set_guard,
 )
@@ -48,11 +48,9 @@ class Work(NamedTuple):
     """Buffers of one team size (N robots, K obstacles), reused edge after edge."""
 
     x: np.ndarray  # (N, 2)
-    before: np.ndarray
     new: np.ndarray
     u: np.ndarray
     og: np.ndarray
-    sq: np.ndarray  # (N, N)
     clear: np.ndarray  # (N,)
     lb: np.ndarray
     h: np.ndarray
@@ -78,8 +76,6 @@ def new_work(n: int, k: int, pr: Params) -> Work:
         np.zeros((n, 2)),
         np.zeros((n, 2)),
         np.zeros((n, 2)),
-        np.zeros((n, 2)),
-        np.zeros((n, n)),
         np.zeros(n),
         np.zeros(n),
         np.zeros(n),
@@ -128,14 +124,33 @@ def swept_free(
 ) -> bool:
     """Does every robot of the rigid translation (leader a -> a + delta, slots tau) keep a clearance
     above `need` along its whole segment? Measured at points h apart with h / 2 to spare (clearance
-    is 1-Lipschitz), so a yes is certain."""
+    is 1-Lipschitz), so a yes is certain. Only the obstacles whose bounding box comes within the
+    cap of the box swept by the team are measured (the others are at least that far from every point)."""
+    n = tau.shape[0]
     k = max(1, math.ceil(length / SWEEP_STEP))
     margin = need + 0.5 * length / k
     cap = margin + 1e-9
+    lox, loy, hix, hiy = INF, INF, -INF, -INF
+    for i in range(n):
+        for px, py in ((ax + tau[i, 0], ay + tau[i, 1]), ((ax + tau[i, 0]) + dx, (ay + tau[i, 1]) + dy)):
+            lox, loy, hix, hiy = min(lox, px), min(loy, py), max(hix, px), max(hiy, py)
+    cand = np.empty(obs.shape[0], dtype=np.int64)
+    count = 0
+    for o in range(obs.shape[0]):
+        gx = max(max(obs[o, 5] - hix, lox - obs[o, 7]), 0.0)
+        gy = max(max(obs[o, 6] - hiy, loy - obs[o, 8]), 0.0)
+        if gx * gx + gy * gy + obs[o, 10] < cap * cap:
+            cand[count] = o
+            count += 1
+    if count == 0:
+        note(mg, cap, margin)  # every clearance is at least cap
+        return True
+    sub = obs[cand[:count]]
+    sub_poly = poly[cand[:count]]
     for q in range(k + 1):
         t = min(q / k, 1.0)
-        for i in range(tau.shape[0]):
-            c = clearance((ax + tau[i, 0]) + t * dx, (ay + tau[i, 1]) + t * dy, obs, poly, cap)
+        for i in range(n):
+            c = clearance((ax + tau[i, 0]) + t * dx, (ay + tau[i, 1]) + t * dy, sub, sub_poly, cap)
             note(mg, c, margin)
             if not c > margin:
                 return False
@@ -143,13 +158,38 @@ def swept_free(
 
 
 @njit(cache=True, nogil=True)
+def same_rows(a: np.ndarray, b: np.ndarray) -> bool:
+    """Are two (N, 2) arrays equal element by element?"""
+    for i in range(a.shape[0]):  # noqa: SIM110 (a loop: nopython code)
+        if a[i, 0] != b[i, 0] or a[i, 1] != b[i, 1]:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def tau_extent(tau: np.ndarray) -> tuple[float, float]:
+    """The least and the largest distance between two slots of offsets tau (N, 2) (N >= 2)."""
+    n = tau.shape[0]
+    near2, far2 = INF, 0.0
+    for i in range(n):
+        for j in range(n):
+            tx, ty = tau[i, 0] - tau[j, 0], tau[i, 1] - tau[j, 1]
+            s = tx * tx + ty * ty
+            far2 = max(far2, s)
+            if i != j:
+                near2 = min(near2, s)
+    return math.sqrt(near2), math.sqrt(far2)
+
+
+@njit(cache=True, nogil=True)
 def fast_translation(
     x0: np.ndarray, b: np.ndarray, tau: np.ndarray, c0: np.ndarray, obs: np.ndarray, poly: np.ndarray, box: np.ndarray, pr: Params,
-    x1: np.ndarray, c_end: np.ndarray, mg: np.ndarray,
+    x1: np.ndarray, c_end: np.ndarray, mg: np.ndarray, extent: np.ndarray,
 ) -> bool:  # fmt: skip
     """The closed-form prediction in free space (formation.planning.prediction's proposition): when
     every follower starts in its slot and no barrier can act on the way, all followers move rigidly
-    with the leader and settle in their slots. Writes the end (the slots x1) and its clearances."""
+    with the leader and settle in their slots. Writes the end (the slots x1) and its clearances.
+    extent (2,): `tau_extent` of tau (the caller's, kept while tau stays the same)."""
     n = x0.shape[0]
     tol = pr.settle_tol
     ax, ay = x0[0, 0], x0[0, 1]
@@ -165,15 +205,7 @@ def fast_translation(
         if not (in_box(x0[i, 0], x0[i, 1], box) and in_box(x1[i, 0], x1[i, 1], box)):
             return False
     if n > 1:
-        near2, far2 = INF, 0.0
-        for i in range(n):
-            for j in range(n):
-                tx, ty = tau[i, 0] - tau[j, 0], tau[i, 1] - tau[j, 1]
-                s = tx * tx + ty * ty
-                far2 = max(far2, s)
-                if i != j:
-                    near2 = min(near2, s)
-        near, far = math.sqrt(near2), math.sqrt(far2)
+        near, far = extent[0], extent[1]
         note(mg, near, pr.d_c - 1e-9)
         note(mg, far, pr.r_a - length - 2 * tol)
         if not (near >= pr.d_c - 1e-9 and far <= pr.r_a - length - 2 * tol):
@@ -326,13 +358,13 @@ def step(w: Work, tau: np.ndarray, obs: np.ndarray, poly: np.ndarray, box: np.nd
     for i in range(n):
         w.far[i] = has_obs and w.lb[i] >= pr.reach
     obstacle_terms(x, w.far, obs, poly, pr, w.cand, w.clear, w.og)
-    pair_sq(x, w.sq)
+    pair_scan(x, w.guard.pp, pr.max_move, pr)
     if pr.cbf:
         cbf_velocities(x, tau, obs, poly, pr, w.u, w.qa, w.qb)
     else:
-        barrier_velocities(x, tau, w.sq, w.og, w.lap, pr, w.u, w.z, w.row)
+        barrier_velocities(x, tau, w.guard.pp, w.og, w.lap, pr, w.u, w.z, w.row)
     halvings = 0
-    if set_guard(w.guard, x, w.sq, w.clear, box, pr, pr.max_move):
+    if set_guard(w.guard, x, w.clear, box, pr, pr.max_move):
         for i in range(n):
             w.new[i, 0] = x[i, 0] + pr.dt * w.u[i, 0]
             w.new[i, 1] = x[i, 1] + pr.dt * w.u[i, 1]
@@ -471,13 +503,14 @@ def run(
 def predict_one(
     x0: np.ndarray, b: np.ndarray, tau: np.ndarray, c0: np.ndarray, allow_fast: bool, record: bool, snap: bool, obs: np.ndarray,
     poly: np.ndarray, box: np.ndarray, pr: Params, w: Work, xout: np.ndarray, cout: np.ndarray, info: np.ndarray, states: np.ndarray,
+    extent: np.ndarray,
 ) -> tuple[int, int, int, bool, int, np.ndarray]:  # fmt: skip
     """One edge: the closed form where it holds (allow_fast and not record), else an edge certain to
     fail, else the leader alone in closed form, else the run. Returns (code, steps, halvings, fast,
     recorded states, their buffer)."""
     n = x0.shape[0]
     w.mg[0] = INF
-    if allow_fast and not record and fast_translation(x0, b, tau, c0, obs, poly, box, pr, xout, cout, w.mg):
+    if allow_fast and not record and fast_translation(x0, b, tau, c0, obs, poly, box, pr, xout, cout, w.mg, extent):
         dx, dy = b[0] - x0[0, 0], b[1] - x0[0, 1]
         return OK, substeps(math.sqrt(dx * dx + dy * dy), pr, w.mg), 0, True, 0, states
     if obs.shape[0]:
@@ -498,9 +531,10 @@ def predict_one(
 
 
 @njit(cache=True, nogil=True)
-def cost_terms(x: np.ndarray, tau: np.ndarray, beta: float, c: np.ndarray, c_parent: np.ndarray, o_s: float) -> tuple[float, float]:
+def cost_terms(x: np.ndarray, tau: np.ndarray, beta: float, c: np.ndarray, c_parent: np.ndarray, o_s: float) -> tuple[float, float, float]:
     """g_f (eq. 1: E_f / (N^2 beta), E_f = 1/2 sum_i sum_j ||Y_ij||) and g_o (eq. 3 with both
-    clearance sets clipped to [0, o_s]) of an edge ending at x; summed in numpy's order."""
+    clearance sets clipped to [0, o_s]) of an edge ending at x, and the mean clipped clearance there
+    (what the search's heuristic needs of a state); summed in numpy's order."""
     n = x.shape[0]
     g_f = 0.0
     if n >= 2:
@@ -509,17 +543,20 @@ def cost_terms(x: np.ndarray, tau: np.ndarray, beta: float, c: np.ndarray, c_par
             yx, yy = x[i, 0] - tau[i, 0], x[i, 1] - tau[i, 1]
             for j in range(n):
                 dx, dy = yx - (x[j, 0] - tau[j, 0]), yy - (x[j, 1] - tau[j, 1])
-                d[i * n + j] = math.sqrt(dx * dx + dy * dy)
+                d[i * n + j] = dx * dx + dy * dy
+        for q in range(n * n):  # apart, so that the square roots vectorise
+            d[q] = math.sqrt(d[q])
         if beta > 0:
             g_f = 0.5 * pairwise_sum(d, 0, n * n) / (n * n * beta)
     least = INF
-    m = np.empty(n)
+    m, clipped = np.empty(n), np.empty(n)
     for i in range(n):
         ci = min(max(c[i], 0.0), o_s)
+        clipped[i] = ci
         least = min(least, ci)
         m[i] = ci - min(max(c_parent[i], 0.0), o_s)
     a = (o_s - least) / o_s
-    return g_f, a * math.exp(-a * (pairwise_sum(m, 0, n) / n))
+    return g_f, a * math.exp(-a * (pairwise_sum(m, 0, n) / n)), pairwise_sum(clipped, 0, n) / n
 
 
 @njit(cache=True, nogil=True)
@@ -531,17 +568,21 @@ def predict(
     """M edges of one team size (x0, tau (M, N, 2), b (M, 2), c0 (M, N) the start's clearances,
     exact or lower bounds, beta (M,) the target formation's scale): per edge its outcome code and
     info, end state and clearances, steps, halvings, closed form or not, margin, and for a
-    successful edge its cost terms g (M, 2) = (g_f, g_o) against c0."""
+    successful edge g (M, 3): its cost terms g_f, g_o against c0 and its end's mean clipped
+    clearance."""
     m, n = x0.shape[0], x0.shape[1]
     w = new_work(n, obs.shape[0], pr)
     none = np.zeros((0, n, 2))
+    extent = np.zeros(2)
     for e in range(m):
+        if n > 1 and allow_fast and (e == 0 or not same_rows(tau[e], tau[e - 1])):
+            extent[0], extent[1] = tau_extent(tau[e])
         c, s, h, f, _, _ = predict_one(
-            x0[e], b[e], tau[e], c0[e], allow_fast, False, snap, obs, poly, box, pr, w, xout[e], cout[e], info[e], none
+            x0[e], b[e], tau[e], c0[e], allow_fast, False, snap, obs, poly, box, pr, w, xout[e], cout[e], info[e], none, extent
         )
         code[e], steps[e], halvings[e], fast[e], margin[e] = c, s, h, f, w.mg[0]
         if c == OK:
-            g[e, 0], g[e, 1] = cost_terms(xout[e], tau[e], beta[e], cout[e], c0[e], pr.o_s)
+            g[e, 0], g[e, 1], g[e, 2] = cost_terms(xout[e], tau[e], beta[e], cout[e], c0[e], pr.o_s)
 
 
 @njit(cache=True, nogil=True)
@@ -554,7 +595,7 @@ def predict_recorded(
     n = x0.shape[0]
     w = new_work(n, obs.shape[0], pr)
     c, s, h, _, count, states = predict_one(
-        x0, b, tau, c0, False, True, snap, obs, poly, box, pr, w, xout, cout, info, np.empty((64, n, 2))
+        x0, b, tau, c0, False, True, snap, obs, poly, box, pr, w, xout, cout, info, np.empty((64, n, 2)), np.zeros(2)
     )
     return c, s, h, w.mg[0], states[:count].copy()
 

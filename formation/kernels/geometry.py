@@ -244,3 +244,18 @@ def boxes_clear(lo: np.ndarray, hi: np.ndarray, obs: np.ndarray, margin: float) 
                 out[i] = False
                 break
     return out
+
+
+@njit(cache=True, nogil=True)
+def formation_fits(px: float, py: float, offsets: np.ndarray, obs: np.ndarray, poly: np.ndarray, box: np.ndarray, c_s: float) -> bool:
+    """Do all robots of a formation (offsets (N, 2)) with the leader at (px, py) stand inside the
+    bounds with a clearance of at least c_s?"""
+    n = offsets.shape[0]
+    for i in range(n):
+        if not in_box(px + offsets[i, 0], py + offsets[i, 1], box):
+            return False
+    if obs.shape[0]:
+        for i in range(n):
+            if not clearance(px + offsets[i, 0], py + offsets[i, 1], obs, poly, c_s) >= c_s:
+                return False
+    return True

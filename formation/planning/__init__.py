@@ -1,6 +1,6 @@
 """Global planners over leader position and formation shape: A* (astar) and RRT* (rrtstar)."""
 
-from formation.planning.common import (
+from formation.planning.problem import (
     Deadline,
     PlanResult,
     PlanStats,

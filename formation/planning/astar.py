@@ -17,21 +17,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.planning.common import (
-    Deadline,
-    PlanResult,
-    PlanStats,
-    Problem,
-    Progress,
-    Stopped,
-    TeamShapes,
-    formation_fits,
-    initial_state,
-    leader_cost_to_go,
-    trace_path,
-    verify_path,
-)
+from formation.planning.cost_to_go import TeamShapes, leader_cost_to_go
+from formation.planning.final_pass import trace_path, verify_path
 from formation.planning.prediction import assign_slots, predict
+from formation.planning.problem import Deadline, PlanResult, PlanStats, Problem, Progress, Stopped, formation_fits, initial_state
 
 Array = NDArray[np.float64]
 _Key = tuple[int, int, int]  # (cell x, cell y, formation variant)
@@ -313,7 +302,7 @@ def _search(
             if g >= best_g.get(bkey, math.inf) or is_closed(bkey, g):
                 continue
             best_g[bkey] = g
-            mean_c = h2d.mean_clearance(out.c_o[q])
+            mean_c = float(out.g[q, 2])
             nid = nodes.add(bcell, bv, p, out.x[q], tau, out.c_o[q], g, bpid, bkey, mean_c)
             seq += 1
             heapq.heappush(heap, (g + h(bcell, bv, mean_c), -g, seq, bpid, bcell, bv, nid))

@@ -86,8 +86,9 @@ def assign_slots(x: Array, offsets: Array) -> Array:
 class EdgeBatch:
     """The outcomes of M edges of one team size, as arrays: code (M,) (0 = success, else a
     REASONS key), info (M, 4) for the words, x (M, N, 2) the end states, c_o (M, N) their clearances
-    (the start's on failure), steps, halvings, fast (closed form), margin, and g (M, 2) the cost
-    terms (g_f, g_o) of the successful edges against the start's clearances."""
+    (the start's on failure), steps, halvings, fast (closed form), margin, and g (M, 3) of the
+    successful edges: the cost terms g_f and g_o against the start's clearances, and the mean
+    clipped clearance of the end (CostToGo.mean_clearance)."""
 
     code: NDArray[np.int64]
     info: Array
@@ -152,7 +153,7 @@ def predict(
         np.zeros(m, dtype=np.int64),
         np.zeros(m, dtype=np.bool_),
         np.zeros(m),
-        np.zeros((m, 2)),
+        np.zeros((m, 3)),
     )
     if m:
         kernel.predict(

@@ -19,38 +19,56 @@ Karaman & Frazzoli; Perez et al. 2011).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
+from formation.control import Model
 from formation.costs import CostBreakdown, EdgeCost
 from formation.geometry import sq_norm
 from formation.params import SEED_MAX
-from formation.planning.common import (
-    Deadline,
-    PathNode,
-    PlanResult,
-    PlanStats,
-    Problem,
-    Progress,
-    Stopped,
-    Waypoint,
-    formation_fits,
-    initial_state,
-    leader_guide_path,
-    retract,
-    trace_path,
-    verify_path,
-)
+from formation.planning.cost_to_go import leader_guide_path
+from formation.planning.final_pass import PathNode, trace_path, verify_path
 from formation.planning.prediction import EdgeOutcome, assign_slots, predict
+from formation.planning.problem import Deadline, PlanResult, PlanStats, Problem, Progress, Stopped, Waypoint, formation_fits, initial_state
 from formation.planning.summary import runs
-from formation.shapes import shape_key
+from formation.shapes import Formation, shape_key
 
 Array = NDArray[np.float64]
 _RETRACT_STEP = 0.05  # m, between the shifts a retraction tries
 _GUIDE_REACH = 0.5  # m: a node this near a guide point has reached it
+
+
+def retract(p: Array, normal: Array, order: Sequence[Formation], model: Model, width: float, step: float) -> tuple[Array, int] | None:
+    """Move a sample where a formation fits: over the shifts p + s normal, |s| <= width, the first
+    formation of `order` that fits (every robot in bounds, clearance >= c_s) at some shift, placed
+    at the shift where its least clearance min(c, c_c) is largest, the smallest |s| among equals
+    (beyond c_c the controller's obstacle term is off, so more room changes nothing). Returns
+    (position, index in order) or None when no formation fits anywhere on the segment.
+
+    A retraction in the sense of Zhang & Manocha (2008): samples that land in an obstacle band of
+    a narrow passage are pulled across to its middle instead of being thrown away, which is what
+    lets a tree enter a passage only a little wider than its formation."""
+    if not step > 0:
+        raise ValueError(f"retract: step must be > 0, got {step}")
+    k = max(0, math.floor(width / step + 1e-9))
+    s = step * np.arange(-k, k + 1, dtype=float)
+    s = s[np.argsort(np.abs(s), kind="stable")]  # the smallest shift first among ties
+    pts = np.asarray(p, dtype=float)[None] + s[:, None] * np.asarray(normal, dtype=float)[None]  # (S, 2)
+    c_s, c_c = model.clear.c_s, model.clear.c_c
+    for fi, f in enumerate(order):
+        slots = pts[:, None, :] + f.offsets[None]  # (S, N, 2)
+        ok = np.nonzero(model.world.in_bounds(slots).all(axis=-1))[0]
+        if not ok.size:
+            continue
+        if not model.world.n_obstacles:
+            return pts[ok[0]], fi
+        least = model.world.clearance(slots[ok].reshape(-1, 2), cap=c_c).reshape(ok.size, -1).min(axis=1)
+        if float(least.max()) >= c_s:
+            return pts[ok[int(np.argmax(least))]], fi
+    return None
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ import numpy as np
 
 from formation.control import Model, min_pair_distance
 from formation.costs import formational_error
-from formation.planning.common import Waypoint
+from formation.planning.problem import Waypoint
 from formation.shapes import shape_key
 
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from formation.kernels import edge as kernel
 from formation.planning import Deadline, PlanResult, astar, prediction, rrtstar
-from formation.planning import common as planning_common
+from formation.planning import final_pass as final_pass
 from formation.scenario import Scenario, loads
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -59,7 +59,7 @@ def capturing() -> Iterator[Capture]:
     """Record every edge the compiled kernel predicts (its options, inputs and outcome; a batch's
     edges in order) and the path of every final pass, while the block runs."""
     cap = Capture()
-    predict, recorded, verify = kernel.predict, kernel.predict_recorded, planning_common.verify_path
+    predict, recorded, verify = kernel.predict, kernel.predict_recorded, final_pass.verify_path
 
     def row(x0: Any, b: Any, tau: Any, c0: Any, mode: dict[str, bool], pr: Any, out: tuple[Any, ...]) -> dict[str, Any]:
         code, info, x, c_o, steps, fast, n_states = out
@@ -88,7 +88,7 @@ def capturing() -> Iterator[Capture]:
         return verify(x0, path, goal, m, *args, **kwargs)
 
     kernel.predict, kernel.predict_recorded = predict_rec, recorded_rec
-    modules = [m for m in (planning_common, astar, rrtstar) if getattr(m, "verify_path", None) is verify]
+    modules = [m for m in (final_pass, astar, rrtstar) if getattr(m, "verify_path", None) is verify]
     for m in modules:
         m.verify_path = verify_rec  # type: ignore[attr-defined]
     try:

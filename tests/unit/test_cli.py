@@ -103,7 +103,7 @@ def test_the_summary_says_when_a_star_leaves_the_scenarios_min_scale_unused(tmp_
 def test_the_plan_figure_puts_the_labels_of_nearby_switches_on_opposite_sides(tmp_path, monkeypatch):
     from matplotlib.text import Annotation
 
-    from formation.planning.common import PlanResult, Waypoint
+    from formation.planning.problem import PlanResult, Waypoint
     from launcher import figure
 
     problem = load("open_field").problem()  # three robots on a 16 x 10 m field
@@ -135,7 +135,7 @@ def test_the_plan_figure_puts_the_labels_of_nearby_switches_on_opposite_sides(tm
 def test_the_figure_of_a_failed_plan_shows_the_team_at_its_start_and_is_written_at_the_path_given(tmp_path, monkeypatch):
     from matplotlib.patches import Rectangle
 
-    from formation.planning.common import PlanResult
+    from formation.planning.problem import PlanResult
     from launcher import figure
     from tests.conftest import load
 
@@ -155,7 +155,7 @@ def test_the_figure_of_a_failed_plan_shows_the_team_at_its_start_and_is_written_
 
 
 def test_the_plan_figure_draws_a_switched_team_where_it_settles_or_near_its_switch_when_it_trails():
-    from formation.planning.common import Waypoint
+    from formation.planning.problem import Waypoint
     from launcher.figure import SWITCH_WINDOW_M, _switched
 
     offsets = np.array([[0.0, 0.0], [-1.0, 0.0]])

@@ -139,7 +139,8 @@ def test_the_step_guard_flags_exactly_the_agents_the_full_check_flags():
         reach = dt * float(np.linalg.norm(u, axis=-1).max()) * (1 + 1e-9) + 1e-12
         clear = model.world.clearance(x, cap=model.clear.c_s + reach + 1e-9)
         guard = kc.new_guard(n)
-        kc.set_guard(guard, x, pair_sq(x, np.inf), clear, box, pr, reach)
+        kc.pair_scan(x, guard.pp, reach, pr)
+        kc.set_guard(guard, x, clear, box, pr, reach)
         bad = np.zeros(n, dtype=bool)
         kc.mark_unsafe(guard, trial, obs, poly, box, pr, bad, np.full(1, np.inf))
         want = oracle_control.unsafe_agents(trial, x, om)

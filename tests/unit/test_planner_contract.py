@@ -156,7 +156,7 @@ def test_a_goal_inside_an_obstacle_is_reported(algorithm, single_file):
 
 
 def test_the_final_pass_asks_fcl_and_rejects_what_it_rejects(single_file, monkeypatch):
-    import formation.planning.common as common
+    import formation.planning.final_pass as common
 
     def wall(self, teams):  # FCL "sees" a wall at x = 20
         return next(((t, a) for t, team in enumerate(teams) for a, p in enumerate(team) if p[0] > 20.0), None)

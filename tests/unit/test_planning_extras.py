@@ -16,19 +16,11 @@ from formation.geometry import Box, World
 from formation.params import ControlParams
 from formation.planning import Deadline, astar, rrtstar
 from formation.planning.astar import AStarOptions
-from formation.planning.common import (
-    _LAMBDAS,
-    TeamShapes,
-    _least_follower_clearance,
-    _phi,
-    formation_fits,
-    leader_can_reach,
-    leader_cost_to_go,
-    leader_guide_path,
-    retract,
-    segment_safe,
-)
+from formation.planning.cost_to_go import _LAMBDAS, TeamShapes, _least_follower_clearance, _phi, leader_cost_to_go, leader_guide_path
+from formation.planning.final_pass import segment_safe
 from formation.planning.prediction import simulate_edge
+from formation.planning.problem import formation_fits, leader_can_reach
+from formation.planning.rrtstar import retract
 from formation.scenario import loads
 from tests.conftest import SCENARIOS, load
 
@@ -152,7 +144,7 @@ def test_the_final_pass_runs_ahead_from_the_search_states_and_redoes_an_edge_who
     """resimulate runs every edge at once from the search's states; the result is the strictly
     sequential re-simulation's (here exactly, single_file has no cache-rounded junction), also when
     a search state is wrong: the edge after it is run again from the true state."""
-    from formation.planning import common
+    from formation.planning import final_pass as common
 
     sc = load("single_file")
     seen = []
@@ -363,7 +355,7 @@ def test_the_final_pass_takes_out_a_short_detour_through_a_third_shape_when_that
     """rrtstar.fewer_switches: a plan whose stretch in one shape is broken by two nodes in another
     (as random sampling leaves them) gets its own shape back there: two switches fewer, cheaper;
     a plan with no short stretch between two others is left as it is."""
-    from formation.planning import common
+    from formation.planning import final_pass as common
     from formation.planning.prediction import assign_slots
 
     sc = load("single_file")

@@ -369,7 +369,7 @@ def test_unusable_requests_are_refused_with_a_reason():
 
 
 def test_plan_results_become_replies_or_errors():
-    from formation.planning.common import PlanResult
+    from formation.planning.problem import PlanResult
 
     err = reply_from_result("r", PlanResult("no_path", "astar", "walls everywhere"))
     assert isinstance(err, PlanError) and err.code == "no_path" and "walls" in err.message
