@@ -176,6 +176,8 @@ class PlanStats:
     first_solution_s: float | None = None
     first_solution_cost: float | None = None
     resim_attempts: int = 0
+    setup_s: float = 0.0  # before the search's first step (start and goal checks, heuristic grid or guide path)
+    first_pass_s: float = 0.0  # final passes run until the first solution (RRT*: of the goal nodes found by then)
 
 
 @dataclass(frozen=True)

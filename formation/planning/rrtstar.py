@@ -32,7 +32,18 @@ from formation.params import SEED_MAX
 from formation.planning.cost_to_go import leader_guide_path
 from formation.planning.final_pass import PathNode, trace_path, verify_path
 from formation.planning.prediction import EdgeOutcome, assign_slots, predict
-from formation.planning.problem import Deadline, PlanResult, PlanStats, Problem, Progress, Stopped, Waypoint, formation_fits, initial_state
+from formation.planning.problem import (
+    Deadline,
+    PlanResult,
+    PlanStats,
+    Problem,
+    Progress,
+    Status,
+    Stopped,
+    Waypoint,
+    formation_fits,
+    initial_state,
+)
 from formation.planning.summary import runs
 from formation.shapes import Formation, shape_key
 
@@ -130,6 +141,11 @@ class RRTStarOptions:
 
 @dataclass
 class _Node:
+    """A tree node: leader position, formation variant, the predicted robots x and their
+    clearances (of the edge from its parent, in its offsets tau), cost-to-come g, parent, children.
+    dirty: an ancestor was rewired since x, c_o and g were predicted (g is then the old cost shifted
+    by the rewired node's change: an estimate); dead: its edge failed when predicted again."""
+
     p: Array
     v: int
     x: Array
@@ -138,67 +154,90 @@ class _Node:
     g: float
     parent: int
     children: set[int] = field(default_factory=set)
+    dirty: bool = False
+    dead: bool = False
 
 
-def plan(
-    problem: Problem,
-    options: RRTStarOptions | None = None,
-    deadline: Deadline | None = None,
-    progress: Callable[[Progress], None] | None = None,
-) -> PlanResult:
-    """Plan with RRT*; seeded by options.seed (same seed and problem -> same plan)."""
-    options = options or RRTStarOptions()
-    deadline = deadline or Deadline()
-    model, weights = problem.model, problem.weights
-    x0, f0, bad = initial_state(problem)
-    if bad is not None:
-        return PlanResult(bad.status, "rrtstar", bad.message, stats=PlanStats(time_s=deadline.elapsed()))
-    rng = np.random.default_rng(options.seed)
-    variants = problem.variants(options.scales)
-    vindex = {f.key: i for i, f in enumerate(variants)}
-    # re-try order for the clutter bias: shapes at scale 1 first, then smaller scales
-    retry_order = sorted(range(len(variants)), key=lambda i: (-variants[i].scale, i))
-    goal_vs = [i for i, f in enumerate(variants) if problem.goal_formation in (None, f.name)]
-    unit_vs = [i for i, f in enumerate(variants) if f.scale == 1.0]  # smaller scales come from the clutter bias
-    start = np.asarray(problem.start, dtype=float)
-    goal = np.asarray(problem.goal, dtype=float)
-    (bx0, by0), (bx1, by1) = model.world.bounds
-    area = (bx1 - bx0) * (by1 - by0) - sum(b.size[0] * b.size[1] for b in model.world.obstacles)
-    gamma = 1.1 * math.sqrt(3 * max(area, 1.0) / math.pi)
-    # guide samples go one steer length past the furthest guide point a node has come near (the
-    # tree's frontier along the guide), not anywhere along it: behind the frontier the tree is
-    # already there, further ahead no node can reach in one extension
-    guide = np.zeros((0, 2))
-    if options.guide_bias > 0:
-        try:
-            guide_path = leader_guide_path(model, start, goal, problem.goal_tolerance, weights, options.guide_resolution, deadline)
-        except Stopped as e:
-            why = "planning was cancelled" if e.status == "cancelled" else "the time limit ran out while the guide path was made"
-            return PlanResult(e.status, "rrtstar", why, stats=PlanStats(time_s=deadline.elapsed()))
-        guide = np.array(guide_path).reshape(-1, 2)
-    frontier = 0
-    ahead = max(1, round(options.eta / options.guide_resolution))
-    nodes = [_Node(start, vindex[f0.key], x0, assign_slots(x0, f0.offsets), model.world.clearance(x0), 0.0, -1)]
-    pos = np.zeros((2 * options.max_iterations + 1, 2))
-    pos[0] = start
-    pool: list[Array] = []
-    fails: dict[int, int] = {}
-    switched: dict[tuple[int, int], int] = {}  # (node, variant) -> the node switched in place there
-    place: dict[int, int] = {}  # a node switched in place -> the node whose place it shares
-    resims = 0
-    retired: set[int] = set()
-    goal_nodes: list[int] = []
-    edges = fast = 0
-    first_s: float | None = None
-    first_cost: float | None = None
-    status = None
-    it = 0
+Edge = tuple[EdgeOutcome, Array, EdgeCost]  # an edge's outcome, the offsets it ends in, its cost
 
-    def edges_from(jobs: list[tuple[int, Array, int, Array | None]]) -> list[tuple[EdgeOutcome, Array, EdgeCost] | None]:
-        """Predict edges (from node i to q in variant v, offsets tau or assigned) in one compiled call."""
-        nonlocal edges, fast
+
+class Tree:
+    """RRT*'s search (the steps the paper and Karaman & Frazzoli name: sample, steer, the clutter
+    bias, choose-parent, rewire, extract) over one problem; `grow` runs it to its end, `result`
+    makes the reply. Nodes are re-predicted lazily after a rewire (`refresh`)."""
+
+    def __init__(self, problem: Problem, options: RRTStarOptions, deadline: Deadline, progress: Callable[[Progress], None] | None) -> None:
+        self.problem, self.options, self.deadline, self.progress = problem, options, deadline, progress
+        self.model, self.weights = problem.model, problem.weights
+        self.status: Status | None = None
+        self.message = ""
+        x0, f0, bad = initial_state(problem)
+        self.x0 = x0
+        self.rng = np.random.default_rng(options.seed)
+        self.variants = variants = problem.variants(options.scales)
+        self.keys = [f.key for f in variants]
+        # re-try order for the clutter bias: shapes at scale 1 first, then smaller scales
+        self.retry_order = sorted(range(len(variants)), key=lambda i: (-variants[i].scale, i))
+        self.goal_vs = [i for i, f in enumerate(variants) if problem.goal_formation in (None, f.name)]
+        self.unit_vs = [i for i, f in enumerate(variants) if f.scale == 1.0]  # smaller scales come from the clutter bias
+        self.start = np.asarray(problem.start, dtype=float)
+        self.goal = np.asarray(problem.goal, dtype=float)
+        (bx0, by0), (bx1, by1) = self.model.world.bounds
+        self.bounds = (bx0, by0, bx1, by1)
+        area = (bx1 - bx0) * (by1 - by0) - sum(b.size[0] * b.size[1] for b in self.model.world.obstacles)
+        self.gamma = 1.1 * math.sqrt(3 * max(area, 1.0) / math.pi)
+        self.nodes: list[_Node] = []
+        self.pos = np.zeros((2 * options.max_iterations + 1, 2))  # node positions; inf: not extended any more
+        self.pool: list[Array] = []  # clutter bias: samples whose leader was free and followers not
+        self.fails: dict[int, int] = {}
+        self.switched: dict[tuple[int, int], int] = {}  # (node, variant) -> the node switched in place there
+        self.place: dict[int, int] = {}  # a node switched in place -> the node whose place it shares
+        self.retired: set[int] = set()
+        self.goal_nodes: list[int] = []
+        self.edges = self.fast = self.resims = self.it = 0
+        self.first_s: float | None = None
+        self.first_cost: float | None = None
+        self.first_pass_s = 0.0  # final passes until the first solution
+        self.rewired = 0  # parent changes so far: a path to a node is the same while this is
+        self.extracted: dict[tuple[int, int], tuple[bool, str, list[Waypoint], CostBreakdown]] = {}
+        self.paths: dict[int, list[PathNode]] = {}  # goal node -> its path, as last extracted
+        self.verify_s: dict[int, float] = {}  # goal node -> how long its final pass took
+        self.guide = np.zeros((0, 2))
+        self.frontier = 0
+        self.ahead = max(1, round(options.eta / options.guide_resolution))
+        self.setup_s = 0.0
+        if bad is not None:
+            self.status, self.message = bad.status, bad.message
+            return
+        # guide samples go one steer length past the furthest guide point a node has come near (the
+        # tree's frontier along the guide), not anywhere along it: behind the frontier the tree is
+        # already there, further ahead no node can reach in one extension
+        if options.guide_bias > 0:
+            try:
+                path = leader_guide_path(
+                    self.model, self.start, self.goal, problem.goal_tolerance, self.weights, options.guide_resolution, deadline
+                )
+            except Stopped as e:
+                self.status = e.status
+                self.message = (
+                    "planning was cancelled" if e.status == "cancelled" else "the time limit ran out while the guide path was made"
+                )
+                return
+            self.guide = np.array(path).reshape(-1, 2)
+        self.nodes.append(
+            _Node(self.start, self.keys.index(f0.key), x0, assign_slots(x0, f0.offsets), self.model.world.clearance(x0), 0.0, -1)
+        )
+        self.pos[0] = self.start
+        self.setup_s = deadline.elapsed()
+
+    # --- edges and nodes -------------------------------------------------------------------------
+
+    def edges_from(self, jobs: list[tuple[int, Array, int, Array | None]]) -> list[Edge | None]:
+        """Predict edges (from node i, clean, to q in variant v, offsets tau or assigned) in one
+        compiled call: each its outcome, offsets and cost, or None where it fails."""
         if not jobs:
             return []
+        nodes, variants = self.nodes, self.variants
         taus = []
         for i, _, v, tau in jobs:
             src = nodes[i]
@@ -206,95 +245,113 @@ def plan(
                 tau = src.tau if v == src.v else assign_slots(src.x, variants[v].offsets)
             taus.append(tau)
         out = predict(
-            model,
+            self.model,
             np.stack([nodes[i].x for i, _, _, _ in jobs]),
             np.stack([q for _, q, _, _ in jobs]),
             np.stack(taus),
             np.stack([nodes[i].c_o for i, _, _, _ in jobs]),
             np.array([variants[v].beta for _, _, v, _ in jobs]),
         )
-        edges += len(jobs)
-        fast += int(np.count_nonzero(out.fast))
-        res: list[tuple[EdgeOutcome, Array, EdgeCost] | None] = [None] * len(jobs)
+        self.edges += len(jobs)
+        self.fast += int(np.count_nonzero(out.fast))
+        res: list[Edge | None] = [None] * len(jobs)
         for k in np.nonzero(out.ok)[0].tolist():
             i, q, v, _ = jobs[k]
             dx, dy = float(q[0] - nodes[i].p[0]), float(q[1] - nodes[i].p[1])
-            switched = variants[v].key != variants[nodes[i].v].key
-            e = EdgeCost.of(math.sqrt(dx * dx + dy * dy), float(out.g[k, 0]), float(out.g[k, 1]), switched, weights)
-            res[k] = (out.outcome(k, model), taus[k], e)
+            e = EdgeCost.of(
+                math.sqrt(dx * dx + dy * dy), float(out.g[k, 0]), float(out.g[k, 1]), self.keys[v] != self.keys[nodes[i].v], self.weights
+            )
+            res[k] = (out.outcome(k, self.model), taus[k], e)
         return res
 
-    def edge(i: int, q: Array, v: int, tau: Array | None = None) -> tuple[EdgeOutcome, Array, EdgeCost] | None:
-        return edges_from([(i, q, v, tau)])[0]
+    def edge(self, i: int, q: Array, v: int, tau: Array | None = None) -> Edge | None:
+        return self.edges_from([(i, q, v, tau)])[0]
 
-    def add_node(parent: int, q: Array, v: int, out: EdgeOutcome, tau: Array, g: float) -> int:
-        nonlocal frontier
-        k = len(nodes)
-        nodes.append(_Node(q, v, out.x, tau, out.c_o, g, parent))
-        nodes[parent].children.add(k)
-        pos[k] = q
+    def add_node(self, parent: int, q: Array, v: int, out: EdgeOutcome, tau: Array, g: float) -> int:
+        k = len(self.nodes)
+        self.nodes.append(_Node(q, v, out.x, tau, out.c_o, g, parent))
+        self.nodes[parent].children.add(k)
+        self.pos[k] = q
+        guide = self.guide
         if len(guide):
             # only up to two steps ahead: where the guide comes back along the other side of a thin
             # wall, a node can be near a point far ahead that the tree has not reached
-            reached = np.nonzero(sq_norm(guide[frontier : frontier + 2 * ahead + 1] - q) <= _GUIDE_REACH**2)[0]
+            f = self.frontier
+            reached = np.nonzero(sq_norm(guide[f : f + 2 * self.ahead + 1] - q) <= _GUIDE_REACH**2)[0]
             if reached.size:
-                frontier += int(reached[-1])
+                self.frontier += int(reached[-1])
         return k
 
-    extracted: dict[tuple[int, int], tuple[bool, str, list[Waypoint], CostBreakdown]] = {}
-    paths: dict[int, list[PathNode]] = {}  # goal node -> its path, as last extracted
-    verify_s: dict[int, float] = {}  # goal node -> how long its final pass took
-    rewired = 0  # parent changes so far: a path to a node is the same while this is
-
-    def extract(gi: int) -> tuple[bool, str, list[Waypoint], CostBreakdown]:
-        """The path to goal node gi (plus an exact-goal tail when feasible), re-simulated (once per
-        node while no parent in the tree changes: the first solution is not re-run at the end)."""
-        memo = extracted.get((gi, rewired))
-        if memo is not None:
-            return memo
-        extracted[(gi, rewired)] = out = _extract(gi)
+    def subtree(self, i: int) -> list[int]:
+        out, stack = [], [i]
+        while stack:
+            k = stack.pop()
+            out.append(k)
+            stack.extend(self.nodes[k].children)
         return out
 
-    def _extract(gi: int) -> tuple[bool, str, list[Waypoint], CostBreakdown]:
-        nonlocal resims
-        resims += 1
-        chain, path = trace_path(nodes, gi, variants)
-        paths[gi] = path
-        t0 = deadline.elapsed()
-        ok, why, wps, cost, k = verify_path(x0, path, goal, model, weights)
-        verify_s[gi] = deadline.elapsed() - t0
-        if not ok:
-            # the tree's stored followers were optimistic here: retire this node's subtree
-            stack = [chain[k]]
-            while stack:
-                n_ = stack.pop()
-                pos[n_] = np.inf
-                retired.add(n_)
-                stack.extend(nodes[n_].children)
-        return ok, why, wps, cost
+    def retire(self, i: int) -> None:
+        """Take node i's subtree out of the search (no more extensions, not a goal)."""
+        for k in self.subtree(i):
+            self.pos[k] = np.inf
+            self.retired.add(k)
 
-    def failed(i: int) -> None:
+    def refresh(self, i: int) -> bool:
+        """Make node i's state exact again after a rewire above it: its dirty ancestors and then it
+        are predicted again from their parents' new states, in their own offsets (a node's shape and
+        slot assignment are its own). A node whose edge now fails dies with its subtree. Returns
+        whether node i is alive."""
+        nodes = self.nodes
+        chain = []
+        k = i
+        while k >= 0 and nodes[k].dirty and not nodes[k].dead:
+            chain.append(k)
+            k = nodes[k].parent
+        if k >= 0 and nodes[k].dead:
+            return False
+        for k in reversed(chain):
+            nd = nodes[k]
+            res = self.edge(nd.parent, nd.p, nd.v, nd.tau)
+            if res is None:
+                for d in self.subtree(k):
+                    nodes[d].dead = nodes[d].dirty = True
+                self.retire(k)
+                nodes[nd.parent].children.discard(k)
+                return False
+            out, _, e = res
+            nd.x, nd.c_o, nd.g, nd.dirty = out.x, out.c_o, nodes[nd.parent].g + e.total, False
+        return not nodes[i].dead
+
+    def failed(self, i: int) -> None:
         """Count a failed extension from node i; retire it from extension after retire_after."""
-        fails[i] = fails.get(i, 0) + 1
-        if fails[i] >= options.retire_after and i != 0:
-            pos[i] = np.inf  # a dead end (e.g. wedged in a passage mouth): stop extending it
+        self.fails[i] = self.fails.get(i, 0) + 1
+        if self.fails[i] >= self.options.retire_after and i != 0:
+            self.pos[i] = np.inf  # a dead end (e.g. wedged in a passage mouth): stop extending it
 
-    def best_goal() -> float:
-        return min((nodes[i].g for i in goal_nodes), default=math.inf)
+    def best_goal(self) -> float:
+        live = [i for i in self.goal_nodes if self.refresh(i)]
+        return min((self.nodes[i].g for i in live), default=math.inf)
 
-    def sample() -> tuple[Array, int | None]:
+    # --- the steps ---------------------------------------------------------------------------
+
+    def sample(self) -> tuple[Array, int | None]:
+        """A sample position and, when the sample says so, its shape: the goal (goal_bias), a stored
+        clutter-bias sample in a random shape and scale (clutter_bias), the guide path's frontier
+        (guide_bias), else uniform, in the informed ellipse once a solution exists."""
+        o, rng, goal, start = self.options, self.rng, self.goal, self.start
+        bx0, by0, bx1, by1 = self.bounds
         u = rng.random()
-        if u < options.goal_bias:
-            return goal.copy(), int(goal_vs[rng.integers(len(goal_vs))]) if problem.goal_formation else None
-        if u < options.goal_bias + options.clutter_bias and pool:
-            p = pool[int(rng.integers(len(pool)))] + rng.normal(0.0, 0.25, 2)
-            return p, int(retry_order[int(rng.integers(len(retry_order)))])
-        if u < options.goal_bias + options.clutter_bias + options.guide_bias and len(guide):
-            return guide[min(frontier + ahead, len(guide) - 1)] + rng.normal(0.0, 0.3, 2), None
-        c_best = best_goal()
-        if options.informed and math.isfinite(c_best):
+        if u < o.goal_bias:
+            return goal.copy(), int(self.goal_vs[rng.integers(len(self.goal_vs))]) if self.problem.goal_formation else None
+        if u < o.goal_bias + o.clutter_bias and self.pool:
+            p = self.pool[int(rng.integers(len(self.pool)))] + rng.normal(0.0, 0.25, 2)
+            return p, int(self.retry_order[int(rng.integers(len(self.retry_order)))])
+        if u < o.goal_bias + o.clutter_bias + o.guide_bias and len(self.guide):
+            return self.guide[min(self.frontier + self.ahead, len(self.guide) - 1)] + rng.normal(0.0, 0.3, 2), None
+        c_best = self.best_goal()
+        if o.informed and math.isfinite(c_best):
             c_min = float(np.linalg.norm(goal - start))
-            a = 0.5 * c_best / weights.length
+            a = 0.5 * c_best / self.weights.length
             bsq = max(a * a - 0.25 * c_min * c_min, 1e-12)
             for _ in range(20):
                 r, th = math.sqrt(rng.random()), 2 * math.pi * rng.random()
@@ -306,141 +363,254 @@ def plan(
                     return p, None
         return np.array([rng.uniform(bx0, bx1), rng.uniform(by0, by1)]), None
 
-    while it < options.max_iterations:
-        status = deadline.check()
-        if status is not None:
-            break
-        if first_s is not None and deadline.elapsed() - first_s >= options.refine_s:
-            break  # refined for long enough: the caller (a team waiting to move) wants the plan now
-        it += 1
-        p, v_s = sample()
-        n = len(nodes)
-        d = np.linalg.norm(pos[:n] - p, axis=1)
-        inear = int(np.argmin(d))
-        dist = float(d[inear])
-        if dist < 1e-9:
-            continue
-        q = nodes[inear].p + (p - nodes[inear].p) * min(1.0, options.eta / dist)
-        if v_s is None:
-            near_clutter = float(nodes[inear].c_o.min()) < options.switch_clearance
-            keep = rng.random() < options.keep_shape or not near_clutter
-            v_s = nodes[inear].v if keep else int(unit_vs[int(rng.integers(len(unit_vs)))])
-        if not formation_fits(q, variants[v_s], model):
-            leader_free = bool(model.world.in_bounds(q[None])[0]) and (
-                not model.world.n_obstacles or float(model.world.clearance(q[None])[0]) >= model.clear.c_s
-            )
-            if leader_free and len(pool) < 500:
-                pool.append(q.copy())  # clutter bias: the leader is free, its followers are not
-            order = [v_s, *(v for v in retry_order if v != v_s)]
-            heading = q - nodes[inear].p
-            normal = np.array([-heading[1], heading[0]]) / max(float(np.linalg.norm(heading)), 1e-12)
-            moved = retract(q, normal, [variants[v] for v in order], model, options.retract, _RETRACT_STEP)
-            if moved is None:
-                continue
-            q, v_s = moved[0], order[moved[1]]
-        r = min(gamma * math.sqrt(math.log(n + 1) / (n + 1)), options.eta)
-        dq = np.linalg.norm(pos[:n] - q, axis=1)
+    def steer(self, p: Array) -> tuple[int, Array] | None:
+        """The nearest node (brought up to date) and the point at most eta from it towards p."""
+        n = len(self.nodes)
+        while True:
+            d = np.linalg.norm(self.pos[:n] - p, axis=1)
+            inear = int(np.argmin(d))
+            dist = float(d[inear])
+            if not math.isfinite(dist) or dist < 1e-9:
+                return None
+            if self.refresh(inear):
+                break
+        q = self.nodes[inear].p + (p - self.nodes[inear].p) * min(1.0, self.options.eta / dist)
+        return inear, q
+
+    def shape(self, inear: int, v_s: int | None) -> int:
+        """The sample's shape: its own, else the nearest node's, or near clutter now and then
+        (1 - keep_shape) another shape at scale 1."""
+        if v_s is not None:
+            return v_s
+        near_clutter = float(self.nodes[inear].c_o.min()) < self.options.switch_clearance
+        keep = self.rng.random() < self.options.keep_shape or not near_clutter
+        return self.nodes[inear].v if keep else int(self.unit_vs[int(self.rng.integers(len(self.unit_vs)))])
+
+    def clutter_bias(self, inear: int, q: Array, v_s: int) -> tuple[Array, int] | None:
+        """Where the formation does not fit at q: the paper's clutter bias (keep the sample when the
+        leader is free, re-try it in other shapes and smaller scales) with the retraction across
+        the steering direction; the place and shape to go on with, or None."""
+        model, variants = self.model, self.variants
+        if formation_fits(q, variants[v_s], model):
+            return q, v_s
+        leader_free = bool(model.world.in_bounds(q[None])[0]) and (
+            not model.world.n_obstacles or float(model.world.clearance(q[None])[0]) >= model.clear.c_s
+        )
+        if leader_free and len(self.pool) < 500:
+            self.pool.append(q.copy())
+        order = [v_s, *(v for v in self.retry_order if v != v_s)]
+        heading = q - self.nodes[inear].p
+        normal = np.array([-heading[1], heading[0]]) / max(float(np.linalg.norm(heading)), 1e-12)
+        moved = retract(q, normal, [variants[v] for v in order], model, self.options.retract, _RETRACT_STEP)
+        if moved is None:
+            return None
+        return moved[0], order[moved[1]]
+
+    def near(self, q: Array, inear: int) -> tuple[list[int], Array]:
+        """The nodes within the shrinking radius min(gamma (log n / n)^(1/2), eta) of q (the nearest
+        one always among them), and every node's distance to q."""
+        n = len(self.nodes)
+        r = min(self.gamma * math.sqrt(math.log(n + 1) / (n + 1)), self.options.eta)
+        dq = np.linalg.norm(self.pos[:n] - q, axis=1)
         near = [int(i) for i in np.nonzero(dq <= max(r, 1e-9))[0]]
         if inear not in near:
             near.append(inear)
-        sw = weights.switch
+        return near, dq
 
-        def lower(i: int, v: int = v_s, dq: Array = dq) -> float:
-            return nodes[i].g + weights.length * float(dq[i]) + (weights.switch if variants[nodes[i].v].key != variants[v].key else 0.0)
+    def switch_cost(self, i: int, v: int) -> float:
+        return self.weights.switch if self.keys[self.nodes[i].v] != self.keys[v] else 0.0
 
-        best: tuple[int, tuple[EdgeOutcome, Array, EdgeCost]] | None = None
-        best_cost = math.inf
-        cands = sorted(near, key=lower)[: options.max_parent_candidates]
-        for i, res in zip(cands, edges_from([(i, q, v_s, None) for i in cands]), strict=True):  # direction Q -> P
-            if res is not None and nodes[i].g + res[2].total < best_cost:
-                best, best_cost = (i, res), nodes[i].g + res[2].total
-        if best is None and v_s != nodes[inear].v and len(nodes) + 2 <= len(pos):
+    def choose_parent(self, inear: int, q: Array, v_s: int, near: list[int], dq: Array) -> tuple[int, Edge, float] | None:
+        """The cheapest parent for a node at q in v_s (direction Q -> P): the near nodes in order of
+        their lower bound g + w_L |q - p| (+ w_s), at most max_parent_candidates predicted. Failing
+        all, switch in place at the nearest node, then move in the new shape (one switched node per
+        place and shape, kept and re-used). Returns (parent, edge, cost-to-come) or None."""
+        nodes, w = self.nodes, self.weights
+
+        def lower(i: int) -> float:
+            return nodes[i].g + w.length * float(dq[i]) + self.switch_cost(i, v_s)
+
+        cands: list[int] = []
+        for i in sorted(near, key=lower):  # the candidates brought up to date, as many as may be predicted
+            if len(cands) == self.options.max_parent_candidates:
+                break
+            if self.refresh(i):
+                cands.append(i)
+        best: tuple[int, Edge, float] | None = None
+        for i, res in zip(cands, self.edges_from([(i, q, v_s, None) for i in cands]), strict=True):
+            if res is not None and nodes[i].g + res[2].total < (best[2] if best else math.inf):
+                best = (i, res, nodes[i].g + res[2].total)
+        if best is None and v_s != nodes[inear].v and len(nodes) + 2 <= len(self.pos):
             # switching while driving into clutter fails where switching first succeeds: switch in
             # place at the nearest node, then move in the new shape. The switched node stays in the
             # tree when the move fails, and later tries re-use it: one node per place and shape
             # (a failed switch is tried again: the node's state may change by rewiring)
-            origin = place.get(inear, inear)
-            mid = switched.get((origin, v_s))
+            origin = self.place.get(inear, inear)
+            mid = self.switched.get((origin, v_s))
+            if mid is not None and not self.refresh(mid):
+                mid = None
             if mid is None and v_s != nodes[origin].v:
-                res_sw = edge(inear, nodes[inear].p, v_s)
+                res_sw = self.edge(inear, nodes[inear].p, v_s)
                 if res_sw is not None:
-                    mid = add_node(inear, nodes[inear].p, v_s, res_sw[0], res_sw[1], nodes[inear].g + res_sw[2].total)
-                    switched[(origin, v_s)], place[mid] = mid, origin
-            if mid is not None and math.isfinite(pos[mid, 0]):
-                res_mv = edge(mid, q, v_s)
+                    mid = self.add_node(inear, nodes[inear].p, v_s, res_sw[0], res_sw[1], nodes[inear].g + res_sw[2].total)
+                    self.switched[(origin, v_s)], self.place[mid] = mid, origin
+            if mid is not None and math.isfinite(self.pos[mid, 0]):
+                res_mv = self.edge(mid, q, v_s)
                 if res_mv is not None:
-                    best, best_cost = (mid, res_mv), nodes[mid].g + res_mv[2].total
+                    best = (mid, res_mv, nodes[mid].g + res_mv[2].total)
                 else:
-                    failed(mid)
-        if best is None:
-            failed(inear)
-            continue
-        ip, (out, tau, _) = best
-        new = add_node(ip, q, v_s, out, tau, best_cost)
-        # rewire: direction P -> Q, which differs from Q -> P when the shapes differ
-        rewire = [
+                    self.failed(mid)
+        return best
+
+    def rewire(self, new: int, near: list[int], dq: Array) -> None:
+        """Give the near nodes the new node as their parent where that is cheaper (direction P -> Q,
+        which differs from Q -> P when the shapes differ; each node keeps its shape and slots). A
+        rewired node's state is its new edge's; its descendants' states came from its old one, so
+        they are marked dirty (re-predicted when next used, `refresh`) and their costs shifted by
+        the change meanwhile."""
+        nodes, w = self.nodes, self.weights
+        g_new = nodes[new].g
+        cands = [
             j
             for j in near
-            if j != ip
-            and best_cost + weights.length * float(dq[j]) + (sw if variants[nodes[j].v].key != variants[v_s].key else 0.0) < nodes[j].g
+            if j != nodes[new].parent
+            and g_new + w.length * float(dq[j]) + self.switch_cost(j, nodes[new].v) < nodes[j].g
+            and self.refresh(j)
         ]
-        for j, res in zip(rewire, edges_from([(new, nodes[j].p, nodes[j].v, nodes[j].tau) for j in rewire]), strict=True):
+        for j, res in zip(cands, self.edges_from([(new, nodes[j].p, nodes[j].v, nodes[j].tau) for j in cands]), strict=True):
             nj = nodes[j]
-            if res is None or best_cost + res[2].total >= nj.g:
+            if res is None or g_new + res[2].total >= nj.g:
                 continue
-            delta = best_cost + res[2].total - nj.g
-            rewired += 1
+            delta = g_new + res[2].total - nj.g
+            self.rewired += 1
             nodes[nj.parent].children.discard(j)
-            nj.parent, nj.x, nj.c_o = new, res[0].x, res[0].c_o
+            nj.parent, nj.x, nj.c_o, nj.g = new, res[0].x, res[0].c_o, g_new + res[2].total
             nodes[new].children.add(j)
-            stack = [j]
-            while stack:  # propagate the cost change to descendants
-                k = stack.pop()
+            for k in self.subtree(j)[1:]:
                 nodes[k].g += delta
-                stack.extend(nodes[k].children)
-        if float(np.linalg.norm(q - goal)) <= problem.goal_tolerance and v_s in goal_vs:
-            if first_s is None:  # the first solution counts once it passes the final re-simulation
-                verified = extract(new)
-                if verified[0]:
-                    first_s, first_cost = deadline.elapsed(), best_cost
-                    goal_nodes.append(new)
-                    if options.stop_at_first:
-                        break
-            else:
-                goal_nodes.append(new)
-        if progress is not None and it % options.progress_every == 0:
-            progress(Progress("rrtstar", len(nodes), edges, best_goal() if goal_nodes else None, deadline.elapsed()))
+                nodes[k].dirty = True
 
-    tree = tuple(
-        ((float(nodes[k.parent].p[0]), float(nodes[k.parent].p[1])), (float(k.p[0]), float(k.p[1])), variants[k.v].name)
-        for k in nodes
-        if k.parent >= 0
-    )
-    stats = PlanStats(deadline.elapsed(), len(nodes), edges, fast, it, first_s, first_cost)
-    why = ""
-    for gi in sorted(goal_nodes, key=lambda i: nodes[i].g):
-        if gi in retired:
-            continue
-        ok, why, wps, cost = extract(gi)
-        if ok and options.prune_switches > 0:
-            # within the deadline and, like refinement, within refine_s (a running leader's hold)
-            until = deadline.elapsed() + options.refine_s
-            limit = options.prune_switches
-            wps, cost, tried = fewer_switches(x0, paths[gi], goal, problem, wps, cost, limit, deadline, until, verify_s[gi])
-            resims += tried
-        stats = PlanStats(deadline.elapsed(), len(nodes), edges, fast, it, first_s, first_cost, resims)
-        if ok:
-            return PlanResult("ok", "rrtstar", "", tuple(wps), cost, stats, tree)
-    if status is None:
-        status = "no_path"
-    msg = {
-        "no_path": f"RRT* drew {it} samples ({len(nodes)} nodes) without a collision-free way to the goal",
-        "timeout": f"no path found within the time limit ({it} samples, {len(nodes)} nodes)",
-        "cancelled": "planning was cancelled",
-    }[status]
-    if why:
-        msg += f"; the best candidate failed re-simulation: {why}"
-    return PlanResult(status, "rrtstar", msg, (), CostBreakdown(), stats, tree)
+    def extract(self, gi: int) -> tuple[bool, str, list[Waypoint], CostBreakdown]:
+        """The path to goal node gi (brought up to date; plus an exact-goal tail when feasible),
+        re-simulated, once per node while no parent in the tree changes (the first solution is not
+        re-run at the end). A path that fails retires the subtree of the node where it failed."""
+        memo = self.extracted.get((gi, self.rewired))
+        if memo is not None:
+            return memo
+        if not self.refresh(gi):
+            out: tuple[bool, str, list[Waypoint], CostBreakdown] = (False, "its edge failed when predicted again", [], CostBreakdown())
+            self.extracted[(gi, self.rewired)] = out
+            return out
+        self.resims += 1
+        chain, path = trace_path(self.nodes, gi, self.variants)
+        self.paths[gi] = path
+        t0 = self.deadline.elapsed()
+        ok, why, wps, cost, k = verify_path(self.x0, path, self.goal, self.model, self.weights)
+        self.verify_s[gi] = self.deadline.elapsed() - t0
+        if not ok:
+            self.retire(chain[k])  # the tree's stored followers were optimistic here
+        self.extracted[(gi, self.rewired)] = out = (ok, why, wps, cost)
+        return out
+
+    def grow(self) -> None:
+        """Sample and extend until the samples, the deadline or (after a first solution) refine_s
+        run out, or the first solution with stop_at_first."""
+        o, deadline, problem = self.options, self.deadline, self.problem
+        if self.status is not None:
+            return
+        while self.it < o.max_iterations:
+            self.status = deadline.check()
+            if self.status is not None:
+                return
+            if self.first_s is not None and deadline.elapsed() - self.first_s >= o.refine_s:
+                return  # refined for long enough: the caller (a team waiting to move) wants the plan now
+            self.it += 1
+            p, v_sample = self.sample()
+            steered = self.steer(p)
+            if steered is None:
+                continue
+            inear, q = steered
+            placed = self.clutter_bias(inear, q, self.shape(inear, v_sample))
+            if placed is None:
+                continue
+            q, v_s = placed
+            near, dq = self.near(q, inear)
+            chosen = self.choose_parent(inear, q, v_s, near, dq)
+            if chosen is None:
+                self.failed(inear)
+                continue
+            ip, (out, tau, _), g = chosen
+            new = self.add_node(ip, q, v_s, out, tau, g)
+            self.rewire(new, near, dq)
+            if float(np.linalg.norm(q - self.goal)) <= problem.goal_tolerance and v_s in self.goal_vs:
+                if self.first_s is None:  # the first solution counts once it passes the final re-simulation
+                    t0 = deadline.elapsed()
+                    verified = self.extract(new)
+                    self.first_pass_s += deadline.elapsed() - t0
+                    if verified[0]:
+                        self.first_s, self.first_cost = deadline.elapsed(), self.nodes[new].g
+                        self.goal_nodes.append(new)
+                        if o.stop_at_first:
+                            return
+                else:
+                    self.goal_nodes.append(new)
+            if self.progress is not None and self.it % o.progress_every == 0:
+                best = self.best_goal() if self.goal_nodes else None
+                self.progress(Progress("rrtstar", len(self.nodes), self.edges, best, deadline.elapsed()))
+
+    def stats(self) -> PlanStats:
+        return PlanStats(
+            self.deadline.elapsed(), len(self.nodes), self.edges, self.fast, self.it, self.first_s, self.first_cost,
+            self.resims, self.setup_s, self.first_pass_s,
+        )  # fmt: skip
+
+    def result(self) -> PlanResult:
+        """The reply: the cheapest goal node whose path passes the final pass (with its switch
+        pruning), else why none did."""
+        if not self.nodes:
+            return PlanResult(self.status or "no_path", "rrtstar", self.message, stats=PlanStats(time_s=self.deadline.elapsed()))
+        nodes, o = self.nodes, self.options
+        tree = tuple(
+            ((float(nodes[k.parent].p[0]), float(nodes[k.parent].p[1])), (float(k.p[0]), float(k.p[1])), self.variants[k.v].name)
+            for k in nodes
+            if k.parent >= 0 and not k.dead
+        )
+        why = ""
+        live = [i for i in self.goal_nodes if i not in self.retired and self.refresh(i)]
+        for gi in sorted(live, key=lambda i: nodes[i].g):
+            if gi in self.retired:
+                continue
+            ok, why, wps, cost = self.extract(gi)
+            if ok and o.prune_switches > 0:
+                # within the deadline and, like refinement, within refine_s (a running leader's hold)
+                until = self.deadline.elapsed() + o.refine_s
+                wps, cost, tried = fewer_switches(
+                    self.x0, self.paths[gi], self.goal, self.problem, wps, cost, o.prune_switches, self.deadline, until, self.verify_s[gi]
+                )
+                self.resims += tried
+            if ok:
+                return PlanResult("ok", "rrtstar", "", tuple(wps), cost, self.stats(), tree)
+        status = self.status or "no_path"
+        msg = {
+            "no_path": f"RRT* drew {self.it} samples ({len(nodes)} nodes) without a collision-free way to the goal",
+            "timeout": f"no path found within the time limit ({self.it} samples, {len(nodes)} nodes)",
+            "cancelled": "planning was cancelled",
+        }[status]
+        if why:
+            msg += f"; the best candidate failed re-simulation: {why}"
+        return PlanResult(status, "rrtstar", msg, (), CostBreakdown(), self.stats(), tree)
+
+
+def plan(
+    problem: Problem,
+    options: RRTStarOptions | None = None,
+    deadline: Deadline | None = None,
+    progress: Callable[[Progress], None] | None = None,
+) -> PlanResult:
+    """Plan with RRT*; seeded by options.seed (same seed and problem -> same plan)."""
+    tree = Tree(problem, options or RRTStarOptions(), deadline or Deadline(), progress)
+    tree.grow()
+    return tree.result()
 
 
 def fewer_switches(

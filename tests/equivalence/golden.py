@@ -3,7 +3,9 @@ its inputs and outcome, and the plan itself, for every scenario and both algorit
 clockless deadline (no step of the search stops on the clock) and the scenario's RRT* seed.
 
 `python -m tests.equivalence.golden [NAME ...]` records them anew from the code as it is: do that
-only for a deliberate change of the planners' behaviour, and say so in the commit. The record was
+only for a deliberate change of the planners' behaviour, and say so in the commit; `--plans`
+records only the plans, beside the edge records (RRT*'s plans since its rewiring re-predicts a
+rewired node's descendants: the edges recorded before stay the kernel's test). The record was
 made at commit 0469354, before the compiled kernels (with the capture of that commit, which read
 the numpy EdgePool), with the numpy oracle (tests/oracle) run on every edge alone for its back-off
 halvings and, where the search's outcome was not bit for bit the controller's alone, its outcome.
@@ -139,17 +141,10 @@ def oracle_alone(sc: Scenario, rows: list[dict[str, Any]]) -> dict[str, np.ndarr
     }
 
 
-def record(name: str, algorithm: str) -> dict[str, np.ndarray]:
-    """The golden record of one scenario and algorithm, as arrays (see `save`)."""
-    sc = load_scenario(name)
-    with capturing() as cap:
-        result = plan(sc, algorithm)
-    rows = cap.rows
-    n = sc.n
+def plan_arrays(result: PlanResult, n: int) -> dict[str, np.ndarray]:
+    """A plan as arrays: status, message, waypoints, cost, stats, tree."""
     wps = result.waypoints
-    arrays: dict[str, np.ndarray] = {
-        "n": np.array(n),
-        **oracle_alone(sc, rows),
+    return {
         "status": np.array(result.status),
         "message": np.array(result.message),
         "wp_leader": np.array([w.leader for w in wps], dtype=float).reshape(-1, 2),
@@ -162,6 +157,20 @@ def record(name: str, algorithm: str) -> dict[str, np.ndarray]:
         "stats": np.array([result.stats.nodes_expanded, result.stats.edges_evaluated, result.stats.fast_edges, result.stats.iterations]),
         "tree": np.array([[a, b] for a, b, _ in result.tree], dtype=float).reshape(-1, 2, 2),
         "tree_formation": np.array([f for _, _, f in result.tree], dtype=str),
+    }
+
+
+def record(name: str, algorithm: str) -> dict[str, np.ndarray]:
+    """The golden record of one scenario and algorithm, as arrays (see `save`)."""
+    sc = load_scenario(name)
+    with capturing() as cap:
+        result = plan(sc, algorithm)
+    rows = cap.rows
+    n = sc.n
+    arrays: dict[str, np.ndarray] = {
+        "n": np.array(n),
+        **oracle_alone(sc, rows),
+        **plan_arrays(result, n),
         "path_call": np.array([i for i, p in enumerate(cap.paths) for _ in p], dtype=np.int64),
         "path_p": np.array([(x, y) for p in cap.paths for x, y, _, _ in p], dtype=float).reshape(-1, 2),
         "path_formation": np.array([f for p in cap.paths for _, _, f, _ in p], dtype=str),
@@ -180,13 +189,13 @@ def record(name: str, algorithm: str) -> dict[str, np.ndarray]:
     return arrays
 
 
-def path_of(name: str, algorithm: str) -> Path:
-    return GOLDEN / f"{name}-{algorithm}.npz"
+def path_of(name: str, algorithm: str, plan_only: bool = False) -> Path:
+    return GOLDEN / f"{name}-{algorithm}{'-plan' if plan_only else ''}.npz"
 
 
-def save(name: str, algorithm: str, arrays: dict[str, np.ndarray]) -> Path:
+def save(name: str, algorithm: str, arrays: dict[str, np.ndarray], plan_only: bool = False) -> Path:
     GOLDEN.mkdir(parents=True, exist_ok=True)
-    p = path_of(name, algorithm)
+    p = path_of(name, algorithm, plan_only)
     np.savez_compressed(p, **arrays)  # type: ignore[arg-type]
     return p
 
@@ -196,14 +205,30 @@ def load(name: str, algorithm: str) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
+def load_plan(name: str, algorithm: str) -> dict[str, np.ndarray]:
+    """The plan a scenario's search should give: recorded again (`--plans`) where a deliberate
+    change of the planner's behaviour changed it (RRT*'s rewiring: PLAN_RECORDS), else the record's."""
+    p = path_of(name, algorithm, plan_only=True)
+    if not p.exists():
+        return load(name, algorithm)
+    with np.load(p, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("names", nargs="*", help=f"scenarios (default: all of {', '.join(SCENARIOS)})")
     ap.add_argument("--algorithm", choices=ALGORITHMS, action="append", help="only this algorithm (repeatable)")
+    ap.add_argument("--plans", action="store_true", help="record the plans only, beside the edge records (NAME-ALGORITHM-plan.npz)")
     args = ap.parse_args(argv)
     for name in args.names or SCENARIOS:
         for algorithm in args.algorithm or ALGORITHMS:
             t0 = time.perf_counter()
+            if args.plans:
+                sc = load_scenario(name)
+                p = save(name, algorithm, {"n": np.array(sc.n), **plan_arrays(plan(sc, algorithm), sc.n)}, plan_only=True)
+                print(f"{name:15s} {algorithm:8s} plan  {p.stat().st_size / 1e6:6.2f} MB  {time.perf_counter() - t0:6.1f} s", flush=True)
+                continue
             arrays = record(name, algorithm)
             p = save(name, algorithm, arrays)
             print(

@@ -1,5 +1,6 @@
 """Every scenario planned by both planners as the golden records planned it (a clockless deadline,
-the scenario's seed) gives the recorded plan: the same status, formation sequence and switch
+the scenario's seed) gives the recorded plan (RRT*'s recorded again since its rewiring changed,
+golden.load_plan): the same status, formation sequence and switch
 points, waypoints within 1e-6 m and a cost within 1e-9 relative. A plan that differs because a
 tie broke otherwise (the search visits states in another order than the numpy search did, and a
 cache hit there moved a state by rounding) is listed as a warning with the first waypoint at
@@ -51,7 +52,7 @@ def first_departure(r, g: dict[str, np.ndarray]) -> str:
 
 @pytest.mark.parametrize(("name", "algorithm"), CASES)
 def test_each_plan_is_the_recorded_one_or_a_tie_broken_otherwise(name, algorithm):
-    g = golden.load(name, algorithm)
+    g = golden.load_plan(name, algorithm)
     sc = golden.load_scenario(name)
     r = golden.plan(sc, algorithm)
     print(

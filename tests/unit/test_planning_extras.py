@@ -402,3 +402,43 @@ def test_the_final_pass_takes_out_a_short_detour_through_a_third_shape_when_that
     # its own budget (a leader's refine_s): none when a re-simulation, as long as expected, would overrun it
     assert rrtstar.fewer_switches(x0, detour, goal, problem, dwps, dcost, 3.0, Deadline(60.0, clock), until_s=0.0)[2] == 0
     assert rrtstar.fewer_switches(x0, detour, goal, problem, dwps, dcost, 3.0, Deadline(60.0, clock), expect_s=61.0)[2] == 0
+
+
+@pytest.mark.parametrize("name", ["narrow_passage", "zigzag"])
+def test_every_rrt_star_node_is_what_a_fresh_prediction_of_its_path_gives(name):
+    # After a rewire the rewired node's descendants were predicted from its old state; they are
+    # marked and predicted again when used. Walking the grown tree from the root, every live node
+    # (brought up to date where marked) must be exactly what predicting its path afresh gives: its
+    # robots, clearances and cost-to-come.
+    from formation.costs import EdgeCost
+    from formation.planning.prediction import predict
+    from formation.planning.rrtstar import Tree
+
+    sc = load(name)
+    opts = dataclasses.replace(sc.planner.rrtstar, prune_switches=0.0)
+    tree = Tree(sc.problem(), opts, Deadline(), None)
+    tree.grow()
+    nodes = tree.nodes
+    assert tree.rewired > 5  # the tree was rewired: descendants were marked
+    marked = sum(nd.dirty and not nd.dead for nd in nodes)
+    order, checked = [0], 0
+    while order:
+        i = order.pop()
+        for j in sorted(nodes[i].children):
+            if not tree.refresh(j):
+                continue
+            nd, parent = nodes[j], nodes[i]
+            out = predict(sc.model, parent.x[None], nd.p[None], nd.tau[None], parent.c_o[None], np.array([tree.variants[nd.v].beta]))
+            assert out.ok[0], j
+            e = EdgeCost.of(
+                float(np.linalg.norm(nd.p - parent.p)),
+                float(out.g[0, 0]),
+                float(out.g[0, 1]),
+                tree.keys[nd.v] != tree.keys[parent.v],
+                sc.weights,
+            )
+            assert np.array_equal(nd.x, out.x[0]) and np.array_equal(nd.c_o, out.c_o[0]), j
+            assert math.isclose(nd.g, parent.g + e.total, rel_tol=1e-12), (j, nd.g, parent.g + e.total)
+            checked += 1
+            order.append(j)
+    assert checked > 100 and marked > 0, (checked, marked)
