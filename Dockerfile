@@ -29,6 +29,12 @@ COPY world_sim/ world_sim/
 COPY launcher/ launcher/
 RUN /opt/venv/bin/pip install . \
  && /opt/venv/bin/formation --help > /dev/null
+# The compiled planning kernels, compiled once here (about a minute) into the image's own cache:
+# for any x86-64 CPU (NUMBA_CPU_NAME=generic), since the image may run on another than it was
+# built on; the folder is keyed by the package version and the kernels' source (formation/kernels/_cache.py).
+ENV NUMBA_CACHE_DIR=/opt/numba-cache \
+    NUMBA_CPU_NAME=generic
+RUN /opt/venv/bin/python -m formation.warmup
 
 # --- runtime: the virtual environment, the scenarios and a non-root user, no sources or build files --
 FROM ${PYTHON_IMAGE}
@@ -40,12 +46,17 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONDONTWRITEBYTECODE=1 \
     RERUN_TELEMETRY_ENABLED=false \
     MPLBACKEND=Agg \
-    MPLCONFIGDIR=/tmp/matplotlib
+    MPLCONFIGDIR=/tmp/matplotlib \
+    NUMBA_CACHE_DIR=/opt/numba-cache \
+    NUMBA_CPU_NAME=generic
 # uid/gid 1000: the usual owner of a host checkout, so a bind-mounted ./runs is writable
 # (docker-compose.yml lets the recorder run as another uid: FORMATION_UID / FORMATION_GID).
 RUN groupadd --gid 1000 formation \
  && useradd --uid 1000 --gid formation --home-dir /app --no-create-home --shell /usr/sbin/nologin formation
 COPY --from=build /opt/venv /opt/venv
+# the warm cache, readable by every uid the services run as (a kernel missing from it would be
+# compiled in memory by a process that cannot write there, costing that process its minute)
+COPY --from=build --chmod=a+rX /opt/numba-cache /opt/numba-cache
 WORKDIR /app
 COPY scenarios/ /app/scenarios/
 # /app/state: the world's snapshot (a named volume in docker-compose.yml takes this owner)

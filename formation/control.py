@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formation.geometry import World
+from formation.kernels import arg
 from formation.kernels import controller as kernel
 from formation.kernels import edge as edge_kernel
 from formation.kernels.controller import Params
@@ -120,8 +121,8 @@ def potential(x: Array, tau: Array, model: Model) -> float:
 
 
 def _arrays(x: Array, tau: Array) -> tuple[Array, Array]:
-    x = np.ascontiguousarray(x, dtype=float)
-    return x, np.ascontiguousarray(np.broadcast_to(tau, x.shape), dtype=float)
+    x = arg(x)
+    return x, arg(np.broadcast_to(tau, x.shape))
 
 
 def potential_gradient(x: Array, tau: Array, model: Model) -> Array:

@@ -11,6 +11,7 @@ import fcl
 import numpy as np
 from numpy.typing import NDArray
 
+from formation.kernels import arg
 from formation.kernels import geometry as kernels
 from formation.params import Robot
 
@@ -196,7 +197,7 @@ class World:
 
 
 def _points(p: Array) -> Array:
-    return np.ascontiguousarray(np.asarray(p, dtype=float).reshape(-1, 2))
+    return arg(np.asarray(p, dtype=float).reshape(-1, 2))
 
 
 def sq_norm(a: Array) -> Array:

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from formation.control import Model
 from formation.geometry import FclWorld, World
+from formation.kernels import arg
 from formation.kernels import controller as kernel
 from formation.planning.cost_to_go import MOVES8, grid_dijkstra
 from formation.team import REJOIN_DISTANCE_M, has_closed_in, robot_boxes
@@ -196,7 +197,7 @@ def safe_command(agent: int, u: Array, x: Array, model: Model, dt: float) -> Arr
     its step over dt, the others held, breaks no barrier (pairs >= the pair safety distance,
     clearance >= c_s, inside the bounds — or at least does not make a violation worse): the
     controller's back-off (formation.kernels.controller.backoff) for one moving robot."""
-    x = np.ascontiguousarray(x, dtype=float)
+    x = arg(x)
     vel = np.zeros_like(x)
     vel[agent] = u
     moving = np.zeros(x.shape[0], dtype=bool)
@@ -214,9 +215,7 @@ def follower_command(agent: int, x: Array, tau: Array, model: Model, dt: float) 
     if not 1 <= agent < x.shape[0]:
         raise ValueError(f"follower index must be in 1..{x.shape[0] - 1}, got {agent}")
     obs, poly, box = model.world.kernel_arrays
-    ux, uy = kernel.follower_command(
-        agent, np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(tau, dtype=float), float(dt), obs, poly, box, model.kernel_params
-    )
+    ux, uy = kernel.follower_command(agent, arg(x), arg(tau), float(dt), obs, poly, box, model.kernel_params)
     return np.array([ux, uy])
 
 

@@ -117,6 +117,18 @@ class Job:
         return Job(req.request_id or Path(path).stem, desc, problem, opts, time_limit_s or req.time_limit_s)
 
 
+def load_kernels(err: TextIO) -> None:
+    """Load the compiled kernels before the plan's time limit starts; say so when they must be
+    compiled first (the first run after an install or an edit of formation/kernels)."""
+    from formation.kernels import _cache
+    from formation.warmup import warm
+
+    if not _cache.is_warm():
+        err.write("formation plan: compiling the planning kernels for this version (once; about a minute on 2 cores)...\n")
+        err.flush()
+    warm()
+
+
 def run_planner(job: Job, progress: ProgressLine | None) -> PlanResult:
     deadline = Deadline(job.time_limit_s, time.monotonic)
     if isinstance(job.options, AStarOptions):
@@ -213,6 +225,7 @@ def main(args: object, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> in
             unmake(made)
             err.write(f"formation plan: error: {e}\n")
             return EXIT_BAD_INPUT
+    load_kernels(err)
     progress = ProgressLine(err)
     result = run_planner(job, progress)
     progress.done()

@@ -290,6 +290,10 @@ def _role_main(args: argparse.Namespace, role: str, ident: int, bus: Bus, sc: Sc
         state = Path(args.state) if args.state else None
         opts = world.WorldOptions(rate_hz=args.rate, speed=args.speed, lockstep=lockstep, max_time_s=args.max_time, state_file=state)
         return lambda: world.run(bus, sc, opts)
+    if role in ("leader", "follower"):
+        from formation.warmup import warm
+
+        warm(planners=False)  # the controllers' kernels, before the role's token says it is up
     if role == "leader":
         from agents import leader
 

@@ -1,7 +1,9 @@
 """The planner process: a Zenoh queryable on `planner/plan` around formation.planning.
 
-Requests are decoded and validated in the Zenoh callback, then planned on a worker pool, so several
-requests can be in flight and the session is never blocked (PITFALLS.md). Every query gets exactly one
+Requests are decoded and validated in the Zenoh callback, then planned in worker processes (as many
+as --workers: two requests plan in parallel on two cores, the search's Python included), so several
+requests can be in flight and the session is never blocked (PITFALLS.md). Every worker loads the
+compiled kernels before the process declares its liveliness token. Every query gets exactly one
 answer — a PlanReply, or a PlanError whose code and message say what to fix — and is finalised.
 """
 
@@ -10,10 +12,12 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import multiprocessing
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -29,6 +33,28 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("formation.planner")
 KEEP_AT_MOST = 50  # failed requests kept per process (a leader retrying for hours must not fill the disk)
+WORKER_START_S = 600.0  # a worker loads the kernels in a second; compiles them (a cold cache) in about a minute
+
+_cancel: Any = None  # in a worker process: the service's cancel event (set when the service closes)
+
+
+def _worker_start(cancel: Any, barrier: Any) -> None:
+    """A worker process's start: keep the cancel event, load every kernel, then wait until all
+    workers have (the barrier: the service declares its token once every worker is ready)."""
+    global _cancel
+    _cancel = cancel
+    from formation.warmup import warm
+
+    warm()
+    barrier.wait(WORKER_START_S)
+
+
+def _worker_ready() -> bool:
+    return True
+
+
+def _solve_in_worker(req: PlanRequest) -> PlanResult | PlanError:
+    return solve(req, _cancel.is_set if _cancel is not None else None)
 
 
 class PlannerService:
@@ -47,12 +73,26 @@ class PlannerService:
         self.keep_failed = keep_failed
         self.recording = recording
         self.kept = 0
-        self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="plan")
+        self.workers = workers
+        self._ctx = multiprocessing.get_context("spawn")  # no fork of a process with Zenoh's threads running
+        self._cancel = self._ctx.Event()
+        self.pool = self._start_pool()
+        # a thread per worker waits for its process's answer, so the queryable's callback never does
+        self._waiters = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="plan")
         self.max_in_flight = max_in_flight
         self._lock = threading.Lock()
         self.in_flight = 0
         self.served = 0
         bus.queryable(bus.keys.plan, self._on_query)
+
+    def _start_pool(self) -> ProcessPoolExecutor:
+        """The worker processes, every one of them started and with its kernels loaded."""
+        barrier = self._ctx.Barrier(self.workers)
+        pool = ProcessPoolExecutor(self.workers, mp_context=self._ctx, initializer=_worker_start, initargs=(self._cancel, barrier))
+        # as many jobs as workers, each held at the barrier until all have started: every process is spawned now
+        for f in [pool.submit(_worker_ready) for _ in range(self.workers)]:
+            f.result(timeout=WORKER_START_S)
+        return pool
 
     def _on_query(self, query: Any) -> None:
         received = time.monotonic()
@@ -75,7 +115,7 @@ class PlannerService:
                 )
                 return self._error(query, busy)
             self.in_flight += 1
-        self.pool.submit(self._serve, query, req, received)
+        self._waiters.submit(self._serve, query, req, received)
 
     def _error(self, query: Any, err: PlanError) -> None:
         try:
@@ -124,7 +164,16 @@ class PlannerService:
         return f"; replay it: formation plan --request {path}"
 
     def plan(self, req: PlanRequest) -> PlanReply | PlanError:
-        out = solve(req, self.bus.stop.is_set)
+        pool = self.pool
+        try:
+            out = pool.submit(_solve_in_worker, req).result()
+        except BrokenProcessPool:
+            # a worker died (killed, out of memory): the pool is of no use any more; start it again
+            with self._lock:
+                if self.pool is pool and not self.bus.stop.is_set():
+                    log.error("%s: a planner worker process died; starting the workers again", req.request_id)
+                    self.pool = self._start_pool()
+            return PlanError(req.request_id, "internal", "a planner worker process died while planning this request; ask again")
         if isinstance(out, PlanError):
             return out
         if self.recording is not None:
@@ -136,6 +185,8 @@ class PlannerService:
 
     def close(self) -> None:
         self.bus.stop.set()
+        self._cancel.set()  # a worker's search stops at its next deadline check
+        self._waiters.shutdown(wait=True, cancel_futures=True)
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 

@@ -6,7 +6,8 @@ package version and a digest of every kernel module's source: an edit of any ker
 folder. It lies under $NUMBA_CACHE_DIR when that is set (a container warms it at build time), else
 under the user's cache folder ($XDG_CACHE_HOME or ~/.cache, formation-nav/numba), else (neither
 writable) under the system's temporary folder. Folders of other keys untouched for PRUNE_DAYS are
-removed."""
+removed. A cache file numba cannot read (a write cut short, a stranger's file) counts as absent:
+the kernel is compiled again and the file written anew (`tolerate_broken_files`)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from importlib import metadata
 from pathlib import Path
 
 import numba
+import numba.core.caching
 
 PRUNE_DAYS = 14
 _HERE = Path(__file__).resolve().parent
@@ -89,8 +91,48 @@ def prune(current: Path, days: float = PRUNE_DAYS) -> None:
             pass
 
 
+def tolerate_broken_files() -> None:
+    """numba reads its index and data files with pickle and lets any error but a missing file
+    escape from the kernel's first call. Read such a file as missing instead (an index as empty, a
+    data file as absent): the kernel is then compiled as if never cached and its files rewritten."""
+    cls = getattr(getattr(numba.core, "caching", None), "IndexDataCacheFile", None)
+    if cls is None or getattr(cls, "_formation_tolerant", False) or not hasattr(cls, "_load_index") or not hasattr(cls, "_load_data"):
+        return
+    load_index, load_data = cls._load_index, cls._load_data
+
+    def _load_index(self: object) -> dict[object, object]:
+        try:
+            out: dict[object, object] = load_index(self)
+            return out
+        except Exception:  # unreadable: as if there were none
+            return {}
+
+    def _load_data(self: object, name: str) -> object:
+        try:
+            return load_data(self, name)
+        except OSError:
+            raise
+        except Exception as e:  # unreadable: the caller treats an OSError as a file gone
+            raise OSError(f"unreadable numba cache file {name}") from e
+
+    cls._load_index, cls._load_data = _load_index, _load_data
+    cls._formation_tolerant = True
+
+
+WARM_FILES = 40  # index files in a folder whose kernels have been compiled (there are about 60)
+
+
+def is_warm() -> bool:
+    """Has this version's cache folder been filled (its kernels compiled once)? A hint for telling a
+    user that the first call will compile for a while."""
+    f = folder()
+    return f is not None and sum(1 for _ in f.rglob("*.nbi")) >= WARM_FILES
+
+
 def configure() -> Path | None:
-    """Point numba's cache at `folder()` (before any kernel is defined); returns it."""
+    """Point numba's cache at `folder()` (before any kernel is defined) and make it tolerate broken
+    files; returns the folder."""
+    tolerate_broken_files()
     f = folder()
     if f is not None:
         numba.config.CACHE_DIR = str(f)  # type: ignore[attr-defined]

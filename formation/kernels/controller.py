@@ -51,7 +51,7 @@ class Params(NamedTuple):
     cbf_gamma: float
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def note(mg: np.ndarray, a: float, b: float) -> None:
     """Keep in mg[0] the least |a - b| of a threshold test that decided something."""
     d = abs(a - b)
@@ -239,7 +239,7 @@ def formation_terms(lap: np.ndarray, z: np.ndarray, form: np.ndarray) -> None:
         i += 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def gradient_row(i: int, x: np.ndarray, pp: Pairs, og: np.ndarray, form: np.ndarray, pr: Params, row: np.ndarray) -> tuple[float, float]:
     """grad_i V (formation.control's docstring) for robot i, from its formation term form[i] (the
     Laplacian's row times Y - Y_0: the formation terms are linear in Y), the pair scan pp and the

@@ -632,13 +632,28 @@ def segment_safe(xa: np.ndarray, xb: np.ndarray, diag: float, obs: np.ndarray, p
     m = max(1, math.ceil(span / step))
     lim = (diag + 2 * span + 1e-9) ** 2
     d2 = diag * diag
+    # the obstacles whose bounding box comes within `step` of the box the team sweeps (no other can
+    # come within step of a sampled point)
+    lox, loy, hix, hiy = INF, INF, -INF, -INF
+    for i in range(n):
+        lox, hix = min(lox, xa[i, 0], xb[i, 0]), max(hix, xa[i, 0], xb[i, 0])
+        loy, hiy = min(loy, xa[i, 1], xb[i, 1]), max(hiy, xa[i, 1], xb[i, 1])
+    near = np.empty(obs.shape[0], dtype=np.int64)
+    count = 0
+    for o in range(obs.shape[0]):
+        gx = max(max(obs[o, 5] - hix, lox - obs[o, 7]), 0.0)
+        gy = max(max(obs[o, 6] - hiy, loy - obs[o, 8]), 0.0)
+        if gx * gx + gy * gy + obs[o, 10] < step * step:
+            near[count] = o
+            count += 1
+    sub, sub_poly = obs[near[:count]], poly[near[:count]]
     for q in range(m + 1):
         f = q / m
         for i in range(n):
             px, py = xa[i, 0] + (xb[i, 0] - xa[i, 0]) * f, xa[i, 1] + (xb[i, 1] - xa[i, 1]) * f
             if not in_box(px, py, box):
                 return False
-            if obs.shape[0] and clearance(px, py, obs, poly, step) <= 0.5 * step:
+            if count and clearance(px, py, sub, sub_poly, step) <= 0.5 * step:
                 return False
     for i in range(n):
         for j in range(n):

@@ -12,8 +12,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formation.control import Model
-from formation.costs import CostBreakdown, edge_cost
+from formation.costs import CostBreakdown, EdgeCost
 from formation.geometry import FclWorld
+from formation.kernels import arg
 from formation.kernels import edge as edge_kernel
 from formation.params import Weights
 from formation.planning.prediction import EdgeRequest, simulate_edge, simulate_edges
@@ -46,11 +47,7 @@ def segment_safe(xa: Array, xb: Array, model: Model, step: float = SEGMENT_STEP)
     formation.kernels.edge.segment_safe)."""
     w = model.world
     obs, poly, box = w.kernel_arrays
-    return bool(
-        edge_kernel.segment_safe(
-            np.ascontiguousarray(xa, dtype=float), np.ascontiguousarray(xb, dtype=float), w.robot.diagonal, obs, poly, box, step
-        )
-    )
+    return bool(edge_kernel.segment_safe(arg(xa), arg(xb), w.robot.diagonal, obs, poly, box, step))
 
 
 class TreeNode(Protocol):
@@ -127,7 +124,7 @@ def thin(states: list[Array], model: Model, spacing: float) -> list[Array]:
     safe (`segment_safe`), else every controller step between them (compiled: formation.kernels.edge.thin)."""
     w = model.world
     obs, poly, box = w.kernel_arrays
-    idx = edge_kernel.thin(np.ascontiguousarray(np.stack(states)), spacing, w.robot.diagonal, obs, poly, box, SEGMENT_STEP)
+    idx = edge_kernel.thin(arg(np.stack(states)), spacing, w.robot.diagonal, obs, poly, box, SEGMENT_STEP)
     return [states[i] for i in idx.tolist()]
 
 
@@ -145,11 +142,10 @@ def resimulate(
     (PathNode.x, c_o). The controller is deterministic and a batched run steps each edge as a run of
     its own would, so where that start is within _JOIN_TOL (1e-9 m) of the state the edge before
     really ends in, the batched run is taken; an edge whose start differs more (the search took a
-    closed-form shortcut there) is run again from the true state. The tolerance is the prediction
-    cache's own (its keys are rounded to 1e-9 m). Such a junction is a jump of at most 1e-9 m, yet the
-    barrier law's back-off can turn it into centimetres a few edges later: the reply is then a
-    controller trajectory from a start 1e-9 m away from the strictly sequential one, not that one.
-    Settling in free space completes analytically, as in the search."""
+    closed-form shortcut there) is run again from the true state. Such a junction is a jump of at
+    most 1e-9 m, yet the barrier law's back-off can turn it into centimetres a few edges later: the
+    reply is then a controller trajectory from a start 1e-9 m away from the strictly sequential
+    one, not that one. Settling in free space completes analytically, as in the search."""
     x = np.array(x0, dtype=float)
     cost = CostBreakdown()
     c_prev = model.world.clearance(x)
@@ -166,9 +162,8 @@ def resimulate(
         if not out.ok:
             return False, f"edge {k} to ({node.p[0]:.2f}, {node.p[1]:.2f}) failed on re-simulation: {out.reason}", wps, cost, k
         switched = shape_key(prev.name, prev.scale) != shape_key(node.name, node.scale)
-        e = edge_cost(
-            float(np.linalg.norm(node.p - prev.p)), out.x, node.offsets, node.beta, out.c_o, c_prev, model.safety.o_s, switched, weights
-        )
+        g_f, g_o, _ = edge_kernel.cost_terms(out.x, arg(node.offsets), node.beta, out.c_o, arg(c_prev), model.safety.o_s)
+        e = EdgeCost.of(float(np.linalg.norm(node.p - prev.p)), g_f, g_o, switched, weights)
         cost = cost.add(e)
         for s in thin(out.states, model, spacing)[1:]:
             wps.append(Waypoint((float(s[0, 0]), float(s[0, 1])), node.name, node.scale, node.offsets, s[1:].copy()))

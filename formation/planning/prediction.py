@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from formation.control import Model
+from formation.kernels import arg
 from formation.kernels import edge as kernel
 from formation.kernels.controller import Params
 
@@ -141,7 +142,7 @@ def predict(
     the starts' clearances (exact, or lower bounds), beta (M,) the target formations' scales for the
     cost terms (default 1). See `simulate_edges` for the model of an edge."""
     allow_fast, snap = _fast_allowed(model, allow_fast, snap)
-    x0 = np.ascontiguousarray(x0, dtype=float)
+    x0 = arg(x0)
     m, n = x0.shape[0], x0.shape[1]
     obs, poly, box = model.world.kernel_arrays
     out = EdgeBatch(
@@ -158,10 +159,10 @@ def predict(
     if m:
         kernel.predict(
             x0,
-            np.ascontiguousarray(b, dtype=float),
-            np.ascontiguousarray(tau, dtype=float),
-            np.ascontiguousarray(c0, dtype=float),
-            np.ones(m) if beta is None else np.ascontiguousarray(beta, dtype=float),
+            arg(b),
+            arg(tau),
+            arg(c0),
+            np.ones(m) if beta is None else arg(beta),
             allow_fast,
             snap,
             obs,
@@ -245,10 +246,10 @@ def simulate_edges(
         n = x.shape[0]
         xe, ce, info = np.zeros((n, 2)), np.zeros(n), np.zeros(4)
         code, steps, halvings, margin, states = kernel.predict_recorded(
-            x,
-            np.asarray(r.b, dtype=float),
-            np.ascontiguousarray(r.tau, dtype=float),
-            c,
+            arg(x),
+            arg(r.b),
+            arg(r.tau),
+            arg(c),
             snap,
             obs,
             poly,

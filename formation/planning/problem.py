@@ -14,6 +14,7 @@ from scipy.ndimage import label
 
 from formation.control import Model
 from formation.costs import CostBreakdown
+from formation.kernels import arg
 from formation.kernels import geometry as geometry_kernel
 from formation.params import Weights
 from formation.shapes import Formation, scales_for
@@ -231,7 +232,7 @@ def static_problem(x: Array, model: Model) -> str | None:
 def formation_fits(p: Array, f: Formation, model: Model) -> bool:
     """Do all robots of f with the leader at p stand free (clearance >= c_s, in bounds)? (compiled)"""
     obs, poly, box = model.world.kernel_arrays
-    return bool(geometry_kernel.formation_fits(float(p[0]), float(p[1]), f.offsets, obs, poly, box, model.clear.c_s))
+    return bool(geometry_kernel.formation_fits(float(p[0]), float(p[1]), arg(f.offsets), obs, poly, box, model.clear.c_s))
 
 
 def initial_state(problem: Problem) -> tuple[Array, Formation, PlanResult | None]:

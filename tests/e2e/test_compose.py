@@ -357,6 +357,34 @@ def test_dockerfile_installs_the_project_as_a_non_root_formation_entrypoint() ->
         assert name in ignored, f".dockerignore does not exclude {name}"
 
 
+def test_the_image_carries_the_compiled_kernels_for_any_x86_64_cpu() -> None:
+    # the build compiles the planning kernels once (about a minute) into a cache the image keeps,
+    # for a generic CPU (the image may run on another than it was built on); every service finds it
+    ins = _dockerfile_instructions()
+    stages = [i for i, (w, _) in enumerate(ins) if w == "FROM"]
+    build, final = ins[stages[0] : stages[-1]], ins[stages[-1] :]
+
+    def env_of(stage: list[tuple[str, str]]) -> dict[str, str]:
+        out: dict[str, str] = {}
+        for w, r in stage:
+            if w == "ENV":
+                out.update(kv.split("=", 1) for kv in r.split() if "=" in kv)
+        return out
+
+    benv, fenv = env_of(build), env_of(final)
+    cache = benv.get("NUMBA_CACHE_DIR")
+    assert cache and benv.get("NUMBA_CPU_NAME") == "generic", benv
+    warm = [i for i, (w, r) in enumerate(build) if w == "RUN" and "formation.warmup" in r]
+    install = [i for i, (w, r) in enumerate(build) if w == "RUN" and "pip install" in r]
+    env_at = [i for i, (w, r) in enumerate(build) if w == "ENV" and "NUMBA_CACHE_DIR" in r]
+    assert warm and install and env_at and install[0] < warm[0] and env_at[0] < warm[0], (
+        "the kernels must be warmed after the install, into the cache"
+    )
+    assert fenv.get("NUMBA_CACHE_DIR") == cache and fenv.get("NUMBA_CPU_NAME") == "generic", fenv
+    copies = [r for w, r in final if w == "COPY" and "--from=build" in r and r.split()[-1].rstrip("/") == cache]
+    assert copies and "a+rX" in copies[0], "the final stage must copy the warm cache, readable by every uid"
+
+
 # --- the compose services as local processes -------------------------------------------------------
 @dataclass
 class Proc:
