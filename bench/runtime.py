@@ -27,6 +27,13 @@ Every role is its own OS process on loopback, as `formation run` starts them.
    world's simulated seconds per wall second and the longest gap between two states (50 Hz:
    0.02 s), medians over the repeats.
 
+7. Replan holds: live narrow_passage runs (real time x2, A*); while the leader is under way, a
+   0.6 m box is dropped onto its planned path 3.5 m ahead of it (on the approach: a box in the
+   passage would close the only way), removed once the leader is past, and the next dropped 1.5 m
+   further on; runs follow each other until DROPS drops (24; --quick 10) have been measured: the
+   team's hold at each, from the world's ObstacleSet that holds the box to the leader's new
+   Reference, both as this observer receives them; p50 and p95.
+
 --quick: 4 s phases (3 s for K = 19), 2 fan-out repeats, 2 obstacle runs, one live run of each kind
 (about 8-10 minutes on a loaded 2-core VM). The full run (repeats 3) took about 20 minutes on a loaded
 2-core VM; live runs that fail run into their timeouts (150-240 s) and make it longer.
@@ -40,6 +47,7 @@ import contextlib
 import ctypes
 import itertools
 import json
+import math
 import os
 import platform
 import re
@@ -952,6 +960,136 @@ def bench_obstacles(runs: int, tmp: Path) -> dict[str, Any]:
     }
 
 
+@dataclass
+class Hold:
+    at: tuple[float, float]
+    hold_s: float  # the ObstacleSet holding the drop -> the new Reference, at the observer
+    plan_time_s: float  # the planner's own time for that Reference
+
+
+def _ahead_on(ref: Any, leader: np.ndarray, dist: float) -> np.ndarray | None:
+    """The point `dist` m along the reference's leader path ahead of the waypoint nearest the leader."""
+    pts = np.array([w.leader for w in ref.waypoints], dtype=float).reshape(-1, 2)
+    if len(pts) < 2:
+        return None
+    i = int(np.argmin(np.linalg.norm(pts - leader, axis=1)))
+    left = dist
+    for a, b in zip(pts[i:-1], pts[i + 1 :], strict=True):
+        seg = float(np.linalg.norm(b - a))
+        if seg >= left:
+            return a + (b - a) * (left / max(seg, 1e-12))
+        left -= seg
+    return None
+
+
+PASSAGE_X0 = 19.5  # narrow_passage's wall begins here
+
+
+def replan_run(tmp: Path, want: int, timeout_s: float) -> tuple[list[Hold], list[str], int | None]:
+    """One narrow_passage run with drops onto the path (see the module docstring, section 7)."""
+    from protocol.messages import Obstacle, ObstacleSet, Reference
+    from tests.e2e.harness import Observer, RunProcess
+
+    run = RunProcess("narrow_passage", tmp, "--speed", "2", "-q", timeout=timeout_s)
+    holds: list[Hold] = []
+    notes: list[str] = []
+    obs = None
+    code: int | None = None
+    ref_at: dict[str, float] = {}
+    set_at: dict[int, float] = {}  # an ObstacleSet revision -> when it arrived here
+    try:
+        obs = Observer(run.endpoint, run.fleet)
+
+        def on_ref(_k: str, r: Reference) -> None:
+            ref_at.setdefault(r.plan_id, time.monotonic())
+
+        def on_set(_k: str, o: ObstacleSet) -> None:
+            set_at.setdefault(o.revision, time.monotonic())
+
+        obs.bus.subscribe(obs.bus.keys.reference, Reference, on_ref)
+        obs.bus.subscribe(obs.bus.keys.obstacle_set, ObstacleSet, on_set)
+        obs.wait_for(lambda s: s.references, 120, "the first plan")
+        last_x = -math.inf
+        k = 0
+        while len(holds) < want:
+
+            def moved_on(s: Any, lx: float = last_x) -> bool:
+                return bool(s.states) and float(s.states[-1][1][0, 0]) >= lx + 1.5
+
+            obs.wait_for(moved_on, 60, "the leader 1.5 m further on")
+            with obs.cond:
+                leader = obs.seen.states[-1][1][0].copy()
+                ref = obs.seen.references[-1]
+            if leader[0] > PASSAGE_X0 - 4.0:
+                break  # the rest of the way is the passage and the goal: no room for a detour
+            at = _ahead_on(ref, leader, 3.5)
+            last_x = float(leader[0])
+            if at is None or at[0] > PASSAGE_X0 - 3.0:
+                continue  # no room ahead, or at the passage: a box there would close the only way through
+            k += 1
+            box = Obstacle(f"drop-{k}", (float(at[0]), float(at[1]) + 0.25, 1.0), (0.6, 0.6, 2.0))
+            with obs.cond:
+                rev_before = max((o.revision for o in obs.seen.obstacle_sets), default=-1)
+            obs.bus.put(obs.bus.keys.obstacle(box.id), box)
+
+            def holding(s: Any, rb: int = rev_before, bid: str = box.id) -> Any:
+                return next((o for o in s.obstacle_sets if o.revision > rb and any(b.id == bid for b in o.obstacles)), None)
+
+            s_new = obs.wait_for(holding, 20, f"the obstacle set with {box.id}")
+            rev = s_new.revision  # type: ignore[attr-defined]
+            t_set = set_at.get(rev, time.monotonic())
+            try:
+
+                def replanned(s: Any, rv: int = rev, ts: float = t_set) -> Any:
+                    return next((r for r in s.references if r.obstacle_revision >= rv and ref_at.get(r.plan_id, 0.0) > ts), None)
+
+                new = obs.wait_for(replanned, 30, f"a plan after {box.id}")
+                holds.append(Hold((float(at[0]), float(at[1])), ref_at[new.plan_id] - t_set, new.plan_time_s))  # type: ignore[attr-defined]
+            except AssertionError as e:
+                notes.append(f"{box.id} at ({at[0]:.1f}, {at[1]:.1f}): {str(e)[:160]}")
+            # the box goes once the leader is past it (a removal is replanned in the background)
+            with contextlib.suppress(AssertionError):
+
+                def past(s: Any, x: float = float(at[0])) -> bool:
+                    return bool(s.states) and float(s.states[-1][1][0, 0]) > x + 1.0
+
+                obs.wait_for(past, 30, "the leader past the drop")
+            obs.bus.delete(obs.bus.keys.obstacle(box.id))
+        try:
+            code = run.proc.wait(timeout=timeout_s + 30)
+        except subprocess.TimeoutExpired:
+            code = None
+    except AssertionError as e:
+        notes.append(f"run aborted: {str(e)[:200]}")
+    finally:
+        if obs is not None:
+            obs.close()
+        run.stop()
+    return holds, notes, code
+
+
+def bench_replans(drops: int, tmp: Path) -> dict[str, Any]:
+    print(f"\n## 7. the team's hold at a replan: {drops} drops onto the planned path (narrow_passage, A*, real time x2)")
+    print("   hold = the world's ObstacleSet holding the drop -> the leader's new Reference, both as received here")
+    holds: list[Hold] = []
+    runs = 0
+    while len(holds) < drops and runs < drops:
+        runs += 1
+        got, notes, code = replan_run(tmp, drops - len(holds), 240.0)
+        holds += got
+        print(f"   run {runs}: {len(got)} drops measured, exit {code}" + "".join(f"\n      ({n})" for n in notes))
+        if not got and runs >= 3:
+            break
+    h = [x.hold_s for x in holds]
+    pt = [x.plan_time_s for x in holds]
+    if h:
+        print(
+            f"   over {len(h)} drops in {runs} runs: hold p50 {ms(pct(h, 50))} p95 {ms(pct(h, 95))} max {ms(max(h))} ms;"
+            f" planner time p50 {ms(pct(pt, 50))} p95 {ms(pct(pt, 95))} ms   (target: hold p95 <= 300 ms)"
+        )
+    return {"holds": [x.__dict__ for x in holds], "runs": runs}
+
+
 def print_live(lives: list[LiveResult]) -> None:
     print("   lag = world tick - tick of the last command of followers 1 and N-1, sampled 4/s:")
     print("   p50 / max ticks, share of samples at or beyond the command time-to-live (stale: the world stops that robot)")
@@ -1098,12 +1236,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="fan-out repeats and live runs per scenario (default 3)")
     ap.add_argument("--quick", action="store_true", help="short phases, 2 fan-out repeats, 2 obstacle runs, one live run each")
     ap.add_argument("--json", metavar="FILE", help="also write the raw results here")
-    ap.add_argument("--only", choices=["fanout", "obstacle", "live", "burst"], action="append", help="run only these sections (repeatable)")
+    ap.add_argument(
+        "--only", choices=["fanout", "obstacle", "live", "burst", "replan"], action="append", help="run only these sections (repeatable)"
+    )
+    ap.add_argument("--drops", type=int, default=24, help="obstacle drops measured by the replan section (default 24; --quick 10)")
     args = ap.parse_args(argv)
     # SIGTERM (e.g. from `timeout`) unwinds like Ctrl-C, so every finally block tears its processes down
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     r = max(1, args.repeats)
-    only = set(args.only or ["fanout", "obstacle", "live", "burst"])
+    only = set(args.only or ["fanout", "obstacle", "live", "burst", "replan"])
     print(
         f"# runtime benchmarks\nmachine: {machine()}\ndate: {time.strftime('%Y-%m-%d %H:%M %Z')}, code {revision()}\nbefore: {load_note()}"
     )
@@ -1119,6 +1260,8 @@ def main(argv: list[str] | None = None) -> int:
             results["live"] = bench_live(args.quick, r, tmp)
         if "burst" in only:
             results["burst"] = bench_bursts(2 if args.quick else r, tmp)
+        if "replan" in only:
+            results["replan"] = bench_replans(10 if args.quick else max(1, args.drops), tmp)
     print(f"\nafter: {load_note()}; total {time.monotonic() - t_start:.0f} s")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
