@@ -86,7 +86,7 @@ class World:
     obstacles: tuple[Box, ...]
     robot: Robot = field(default_factory=Robot)
     # the world as the compiled kernels take it (formation.kernels.geometry's obs, poly and box)
-    _obs: Array = field(init=False, repr=False)  # (K, OBS_COLS)
+    _obs: Array = field(init=False, repr=False)  # (OBS_COLS, K)
     _poly: Array = field(init=False, repr=False)  # (K, 8, POLY_COLS)
     _box: Array = field(init=False, repr=False)  # (4,) the box of allowed robot centres
 
@@ -132,6 +132,7 @@ class World:
             obs[i, 7:9] = verts.max(axis=0)
             obs[i, 9], obs[i, 10], obs[i, 11] = dz, dz * dz, m
         box = np.array([x0 + hx, y0 + hy, x1 - hx, y1 - hy])
+        obs = np.ascontiguousarray(obs.T)  # (OBS_COLS, K): the kernels read a quantity across obstacles in order
         for name, val in (("_obs", obs), ("_poly", poly), ("_box", box)):
             val.setflags(write=False)
             object.__setattr__(self, name, val)

@@ -93,10 +93,10 @@ def near_obstacles(x: np.ndarray, far: np.ndarray, obs: np.ndarray, cap: float, 
     count = 0
     if lox > hix:
         return 0
-    for k in range(obs.shape[0]):
-        gx = max(max(obs[k, 5] - hix, lox - obs[k, 7]), 0.0)
-        gy = max(max(obs[k, 6] - hiy, loy - obs[k, 8]), 0.0)
-        if gx * gx + gy * gy + obs[k, 10] < cap * cap:
+    for k in range(obs.shape[1]):
+        gx = max(max(obs[5, k] - hix, lox - obs[7, k]), 0.0)
+        gy = max(max(obs[6, k] - hiy, loy - obs[8, k]), 0.0)
+        if gx * gx + gy * gy + obs[10, k] < cap * cap:
             cand[count] = k
             count += 1
     return count
@@ -164,11 +164,21 @@ def new_pairs(n: int) -> Pairs:
 @njit(cache=True, nogil=True)
 def pair_scan(x: np.ndarray, pp: Pairs, reach: float, pr: Params) -> None:
     """Fill pp from positions x: the guard's pairs are those closer than pair_min + 2 reach (a step
-    of at most reach per robot can bring no other below pair_min)."""
+    of at most reach per robot can bring no other below pair_min). A team beyond DENSE_PAIRS whose
+    bounding box is shorter than r_a across (no pair can be in the connectivity band) visits only
+    the pairs near enough to matter (`_near_pairs`); then pp.sq holds only theirs."""
     n = x.shape[0]
+    if n * n > DENSE_PAIRS:
+        lox, loy, hix, hiy = INF, INF, -INF, -INF
+        for i in range(n):
+            lox, loy, hix, hiy = min(lox, x[i, 0]), min(loy, x[i, 1]), max(hix, x[i, 0]), max(hiy, x[i, 1])
+        dx, dy = hix - lox, hiy - loy
+        if dx * dx + dy * dy <= pr.r_a * pr.r_a:
+            _near_pairs(x, pp, reach, pr)
+            return
     lim = (pr.pair_min + 2 * reach) ** 2
     dc2, ra2 = pr.d_c * pr.d_c, pr.r_a * pr.r_a
-    sq, near, count = pp.sq, pp.near, pp.n_near
+    sq, near, count, gi, gj, d_old = pp.sq, pp.near, pp.n_near, pp.gi, pp.gj, pp.d_old
     for i in range(n):
         count[i] = 0
     g, bands = 0, 0
@@ -181,7 +191,7 @@ def pair_scan(x: np.ndarray, pp: Pairs, reach: float, pr: Params) -> None:
             sq[i, j] = s
             sq[j, i] = s
             if s < lim:
-                pp.gi[g], pp.gj[g], pp.d_old[g] = i, j, math.sqrt(s)
+                gi[g], gj[g], d_old[g] = i, j, math.sqrt(s)
                 g += 1
             if s < dc2:
                 bands |= 1
@@ -191,6 +201,54 @@ def pair_scan(x: np.ndarray, pp: Pairs, reach: float, pr: Params) -> None:
                 count[j] += 1
             elif s > ra2:
                 bands |= 2
+    pp.meta[0], pp.meta[1] = g, bands
+
+
+@njit(cache=True, nogil=True)
+def _near_pairs(x: np.ndarray, pp: Pairs, reach: float, pr: Params) -> None:
+    """`pair_scan` for a large team with no pair in the connectivity band: the robots in order of x,
+    each paired with those after it less than the larger of the two limits further in x; the
+    neighbour lists sorted (ascending, as the full scan makes them), pp.sq set for those pairs."""
+    n = x.shape[0]
+    lim = (pr.pair_min + 2 * reach) ** 2
+    dc2 = pr.d_c * pr.d_c
+    r = math.sqrt(max(lim, dc2))
+    sq, near, count, gi, gj, d_old = pp.sq, pp.near, pp.n_near, pp.gi, pp.gj, pp.d_old
+    order = np.argsort(x[:, 0], kind="mergesort")
+    for i in range(n):
+        count[i] = 0
+        sq[i, i] = INF
+    g, bands = 0, 0
+    for a in range(n):
+        i = order[a]
+        xi = x[i, 0]
+        for c in range(a + 1, n):
+            j = order[c]
+            if x[j, 0] - xi >= r:
+                break
+            lo, hi = (i, j) if i < j else (j, i)
+            dx, dy = x[lo, 0] - x[hi, 0], x[lo, 1] - x[hi, 1]  # as the full scan: row minus column
+            s = dx * dx + dy * dy
+            sq[lo, hi] = s
+            sq[hi, lo] = s
+            if s < lim:
+                gi[g], gj[g], d_old[g] = lo, hi, math.sqrt(s)
+                g += 1
+            if s < dc2:
+                bands |= 1
+                near[i, count[i]] = j
+                count[i] += 1
+                near[j, count[j]] = i
+                count[j] += 1
+    for i in range(n):  # ascending neighbours (the sum over them runs in that order)
+        m = count[i]
+        for q in range(1, m):
+            v = near[i, q]
+            t = q - 1
+            while t >= 0 and near[i, t] > v:
+                near[i, t + 1] = near[i, t]
+                t -= 1
+            near[i, t + 1] = v
     pp.meta[0], pp.meta[1] = g, bands
 
 
@@ -240,17 +298,27 @@ def formation_terms(lap: np.ndarray, z: np.ndarray, form: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True, inline="always")
-def gradient_row(i: int, x: np.ndarray, pp: Pairs, og: np.ndarray, form: np.ndarray, pr: Params, row: np.ndarray) -> tuple[float, float]:
+def gradient_row(
+    i: int,
+    x: np.ndarray,
+    sq: np.ndarray,
+    near_j: np.ndarray,
+    n_near: np.ndarray,
+    bands: int,
+    og: np.ndarray,
+    form: np.ndarray,
+    pr: Params,
+    row: np.ndarray,
+) -> tuple[float, float]:
     """grad_i V (formation.control's docstring) for robot i, from its formation term form[i] (the
-    Laplacian's row times Y - Y_0: the formation terms are linear in Y), the pair scan pp and the
-    obstacle terms og; row (N,) is scratch. Then the pair barriers sum_j coef_ij (x_i - x_j): for
-    N^2 <= DENSE_PAIRS as x_i sum_j coef_ij - sum_j coef_ij x_j relative to agent 0 (an fma chain
-    and a pairwise sum over every j), else the collision band's pairs and then the connectivity
-    band's in order of j; then the obstacle terms. So the law equals its numpy form bit for bit."""
+    Laplacian's row times Y - Y_0: the formation terms are linear in Y), the pair scan's distances,
+    collision-band neighbours and bands (`Pairs`) and the obstacle terms og; row (N,) is scratch.
+    Then the pair barriers sum_j coef_ij (x_i - x_j): for N^2 <= DENSE_PAIRS as x_i sum_j coef_ij -
+    sum_j coef_ij x_j relative to agent 0 (an fma chain and a pairwise sum over every j), else the
+    collision band's pairs and then the connectivity band's in order of j; then the obstacle terms.
+    So the law equals its numpy form bit for bit."""
     n = x.shape[0]
-    bands = pp.meta[1]
     near, far = (bands & 1) != 0 and pr.k_c > 0, (bands & 2) != 0 and pr.k_m > 0
-    sq = pp.sq
     gx, gy = form[i, 0], form[i, 1]
     if (near or far) and n * n <= DENSE_PAIRS:
         mx, my = 0.0, 0.0
@@ -271,8 +339,8 @@ def gradient_row(i: int, x: np.ndarray, pp: Pairs, og: np.ndarray, form: np.ndar
     elif near or far:
         tx, ty = 0.0, 0.0
         if near:
-            for q in range(pp.n_near[i]):
-                j = pp.near[i, q]
+            for q in range(n_near[i]):
+                j = near_j[i, q]
                 c = pr.k_c * band_coef(sq[i, j], pr.pair_min, pr.d_c)
                 tx += c * (x[i, 0] - x[j, 0])
                 ty += c * (x[i, 1] - x[j, 1])
@@ -307,14 +375,19 @@ def barrier_velocities(
     slot_errors(x, tau, z)
     form = np.empty((n, 2))
     formation_terms(lap, z, form)
+    sq, near_j, n_near, bands = pp.sq, pp.near, pp.n_near, pp.meta[1]
+    k, v_max = pr.k, pr.v_max
     u[0, 0] = 0.0
     u[0, 1] = 0.0
     for i in range(1, n):
-        gx, gy = gradient_row(i, x, pp, og, form, pr, row)
-        ux, uy = -pr.k * gx, -pr.k * gy
+        if bands:
+            gx, gy = gradient_row(i, x, sq, near_j, n_near, bands, og, form, pr, row)
+        else:  # no pair in a band: the formation and obstacle terms alone (gradient_row's sum)
+            gx, gy = form[i, 0] + og[i, 0], form[i, 1] + og[i, 1]
+        ux, uy = -k * gx, -k * gy
         sp = math.sqrt(ux * ux + uy * uy)
-        if sp > pr.v_max:
-            f = pr.v_max / sp
+        if sp > v_max:
+            f = v_max / sp
             ux, uy = ux * f, uy * f
         u[i, 0], u[i, 1] = ux, uy
 
@@ -343,10 +416,11 @@ def set_guard(g: Guard, x: np.ndarray, clear: np.ndarray, box: np.ndarray, pr: P
     is idle (no such step can reach a limit)."""
     n = x.shape[0]
     c_lim = pr.c_s + reach
+    rows, c_old, inb_old = g.rows, g.c_old, g.inb_old
     r = 0
     for i in range(n):
         if clear[i] < c_lim:
-            g.rows[r], g.c_old[r] = i, clear[i]
+            rows[r], c_old[r] = i, clear[i]
             r += 1
     inside = True
     for i in range(n):
@@ -355,7 +429,7 @@ def set_guard(g: Guard, x: np.ndarray, clear: np.ndarray, box: np.ndarray, pr: P
             break
     if not inside:
         for i in range(n):
-            g.inb_old[i] = in_box(x[i, 0], x[i, 1], box)
+            inb_old[i] = in_box(x[i, 0], x[i, 1], box)
     g.counts[0], g.counts[1] = r, 1 if inside else 0
     return g.pp.meta[0] == 0 and r == 0 and inside
 
@@ -371,28 +445,31 @@ def mark_unsafe(
     for i in range(n):
         bad[i] = False
     pp = g.pp
+    gi, gj, d_old = pp.gi, pp.gj, pp.d_old
+    pm = pr.pair_min
     for p in range(pp.meta[0]):
-        i, j = pp.gi[p], pp.gj[p]
+        i, j = gi[p], gj[p]
         dx, dy = trial[i, 0] - trial[j, 0], trial[i, 1] - trial[j, 1]
         dn = math.sqrt(dx * dx + dy * dy)
-        note(mg, dn, pr.pair_min)
-        if dn < pr.pair_min:
-            note(mg, dn, pp.d_old[p] - 1e-12)
-            if dn < pp.d_old[p] - 1e-12:
+        note(mg, dn, pm)
+        if dn < pm:
+            note(mg, dn, d_old[p] - 1e-12)
+            if dn < d_old[p] - 1e-12:
                 bad[i] = True
                 bad[j] = True
     cs = pr.c_s
+    rows, c_old, inb_old = g.rows, g.c_old, g.inb_old
     for r in range(g.counts[0]):
-        i = g.rows[r]
+        i = rows[r]
         cn = clearance(trial[i, 0], trial[i, 1], obs, poly, cs)
         note(mg, cn, cs)
         if cn < cs:
-            note(mg, cn, g.c_old[r] - 1e-12)
-            if cn < g.c_old[r] - 1e-12:
+            note(mg, cn, c_old[r] - 1e-12)
+            if cn < c_old[r] - 1e-12:
                 bad[i] = True
     if g.counts[1] == 0:
         for i in range(n):
-            if g.inb_old[i] and not in_box(trial[i, 0], trial[i, 1], box):
+            if inb_old[i] and not in_box(trial[i, 0], trial[i, 1], box):
                 bad[i] = True
 
 
@@ -408,8 +485,9 @@ def pairs_ok(g: Guard, x: np.ndarray, new: np.ndarray, pr: Params, mg: np.ndarra
     ok = True
     lim = pr.pair_min - 1e-12
     pp = g.pp
+    gi, gj = pp.gi, pp.gj
     for p in range(pp.meta[0]):
-        i, j = pp.gi[p], pp.gj[p]
+        i, j = gi[p], gj[p]
         dx, dy = new[i, 0] - new[j, 0], new[i, 1] - new[j, 1]
         dn = math.sqrt(dx * dx + dy * dy)
         note(mg, dn, lim)
@@ -577,7 +655,7 @@ def cbf_velocities(
             a[m, 0], a[m, 1] = -2.0 * dx, -2.0 * dy
             b[m] = 0.5 * gamma * math.pow(max(h, 0.0), 3.0)
             m += 1
-        for k in range(obs.shape[0]):
+        for k in range(obs.shape[1]):
             dist, gx, gy = pair(x[i, 0], x[i, 1], k, obs, poly)
             if dist < 10 * pr.c_c:
                 a[m, 0], a[m, 1] = -2.0 * dist * gx, -2.0 * dist * gy
@@ -598,7 +676,7 @@ def cbf_velocities(
 def law(x: np.ndarray, tau: np.ndarray, obs: np.ndarray, poly: np.ndarray, pr: Params, u: np.ndarray) -> None:
     """Every follower's velocity by the model's law (the barrier gradient law, or the CBF-QP filter
     in the CBF mode) into u (N, 2); row 0 zero."""
-    n, k = x.shape[0], obs.shape[0]
+    n, k = x.shape[0], obs.shape[1]
     if pr.cbf:
         cbf_velocities(x, tau, obs, poly, pr, u, np.empty((n + k + 8, 2)), np.empty(n + k + 8))
         return
@@ -612,7 +690,7 @@ def law(x: np.ndarray, tau: np.ndarray, obs: np.ndarray, poly: np.ndarray, pr: P
 @njit(cache=True, nogil=True)
 def gradient(x: np.ndarray, tau: np.ndarray, obs: np.ndarray, poly: np.ndarray, pr: Params, g: np.ndarray) -> None:
     """grad_i V of the barrier law for every robot, the leader's row too (g (N, 2))."""
-    n, k = x.shape[0], obs.shape[0]
+    n, k = x.shape[0], obs.shape[1]
     clear, og, z, form = np.empty(n), np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
     obstacle_terms(x, np.zeros(n, dtype=np.bool_), obs, poly, pr, np.empty(max(k, 1), dtype=np.int64), clear, og)
     pp = new_pairs(n)
@@ -621,7 +699,7 @@ def gradient(x: np.ndarray, tau: np.ndarray, obs: np.ndarray, poly: np.ndarray, 
     formation_terms(laplacian(n, pr), z, form)
     row = np.empty(n)
     for i in range(n):
-        g[i, 0], g[i, 1] = gradient_row(i, x, pp, og, form, pr, row)
+        g[i, 0], g[i, 1] = gradient_row(i, x, pp.sq, pp.near, pp.n_near, pp.meta[1], og, form, pr, row)
 
 
 @njit(cache=True, nogil=True)

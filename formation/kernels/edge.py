@@ -30,7 +30,7 @@ from formation.kernels.controller import (
     pairs_ok,
     set_guard,
 )
-from formation.kernels.geometry import INF, boxes_clear, clearance, in_box, pairwise_sum
+from formation.kernels.geometry import INF, boxes_clear, clearance, clearance_near, in_box, pairwise_sum
 
 # outcome codes (formation.planning.prediction.REASONS words them)
 OK = 0
@@ -105,8 +105,12 @@ def substeps(length: float, pr: Params, mg: np.ndarray) -> int:
 
 @njit(cache=True, nogil=True)
 def clearance_exact(x: np.ndarray, obs: np.ndarray, poly: np.ndarray, out: np.ndarray) -> None:
+    """Every robot's exact clearance (out (N,)), each search starting at its neighbour's nearest obstacle."""
+    k = -1
     for i in range(x.shape[0]):
-        out[i] = clearance(x[i, 0], x[i, 1], obs, poly, INF)
+        out[i], found = clearance_near(x[i, 0], x[i, 1], obs, poly, INF, k)
+        if found >= 0:
+            k = found
 
 
 @njit(cache=True, nogil=True)
@@ -134,18 +138,18 @@ def swept_free(
     for i in range(n):
         for px, py in ((ax + tau[i, 0], ay + tau[i, 1]), ((ax + tau[i, 0]) + dx, (ay + tau[i, 1]) + dy)):
             lox, loy, hix, hiy = min(lox, px), min(loy, py), max(hix, px), max(hiy, py)
-    cand = np.empty(obs.shape[0], dtype=np.int64)
+    cand = np.empty(obs.shape[1], dtype=np.int64)
     count = 0
-    for o in range(obs.shape[0]):
-        gx = max(max(obs[o, 5] - hix, lox - obs[o, 7]), 0.0)
-        gy = max(max(obs[o, 6] - hiy, loy - obs[o, 8]), 0.0)
-        if gx * gx + gy * gy + obs[o, 10] < cap * cap:
+    for o in range(obs.shape[1]):
+        gx = max(max(obs[5, o] - hix, lox - obs[7, o]), 0.0)
+        gy = max(max(obs[6, o] - hiy, loy - obs[8, o]), 0.0)
+        if gx * gx + gy * gy + obs[10, o] < cap * cap:
             cand[count] = o
             count += 1
     if count == 0:
         note(mg, cap, margin)  # every clearance is at least cap
         return True
-    sub = obs[cand[:count]]
+    sub = obs[:, cand[:count]]
     sub_poly = poly[cand[:count]]
     for q in range(k + 1):
         t = min(q / k, 1.0)
@@ -228,7 +232,7 @@ def fast_translation(
             if not c2 >= lim:
                 return False
     clearance_exact(x1, obs, poly, c_end)
-    if obs.shape[0]:
+    if obs.shape[1]:
         need = pr.c_c + 0.5 * length + tol
         cs_min, ce_min = np.min(c0), np.min(c_end)
         note(mg, cs_min, need)
@@ -311,7 +315,7 @@ def free_of_obstacles(
             hi[0, 0], hi[0, 1] = max(hi[0, 0], px), max(hi[0, 1], py)
     if not (in_box(lo[0, 0], lo[0, 1], box) and in_box(hi[0, 0], hi[0, 1], box)):
         return False
-    if not obs.shape[0] or boxes_clear(lo, hi, obs, pr.c_c)[0]:
+    if not obs.shape[1] or boxes_clear(lo, hi, obs, pr.c_c)[0]:
         return True
     for i in range(n):
         for px, py in ((x[i, 0], x[i, 1]), (x[0, 0] + tau[i, 0], x[0, 1] + tau[i, 1])):
@@ -355,8 +359,9 @@ def step(w: Work, tau: np.ndarray, obs: np.ndarray, poly: np.ndarray, box: np.nd
     clearances of w.x (exact below reach), w.lb the clearance lower bounds of the next state.
     Returns the halvings and whether every pair of the new state is safe (`pairs_ok`)."""
     x, n = w.x, w.x.shape[0]
+    far, lb, new, u, clear = w.far, w.lb, w.new, w.u, w.clear
     for i in range(n):
-        w.far[i] = has_obs and w.lb[i] >= pr.reach
+        far[i] = has_obs and lb[i] >= pr.reach
     obstacle_terms(x, w.far, obs, poly, pr, w.cand, w.clear, w.og)
     pair_scan(x, w.guard.pp, pr.max_move, pr)
     if pr.cbf:
@@ -365,15 +370,16 @@ def step(w: Work, tau: np.ndarray, obs: np.ndarray, poly: np.ndarray, box: np.nd
         barrier_velocities(x, tau, w.guard.pp, w.og, w.lap, pr, w.u, w.z, w.row)
     halvings = 0
     if set_guard(w.guard, x, w.clear, box, pr, pr.max_move):
+        dt = pr.dt
         for i in range(n):
-            w.new[i, 0] = x[i, 0] + pr.dt * w.u[i, 0]
-            w.new[i, 1] = x[i, 1] + pr.dt * w.u[i, 1]
+            new[i, 0] = x[i, 0] + dt * u[i, 0]
+            new[i, 1] = x[i, 1] + dt * u[i, 1]
     else:
         halvings = backoff(x, w.u, w.moving, pr.dt, w.guard, obs, poly, box, pr, w.h, w.new, w.bad, w.mg)
     ok = pairs_ok(w.guard, x, w.new, pr, w.mg)
     if has_obs:
         for i in range(n):
-            w.lb[i] = (w.lb[i] if w.far[i] else min(w.clear[i], pr.reach)) - pr.max_move
+            lb[i] = (lb[i] if far[i] else min(clear[i], pr.reach)) - pr.max_move
     return halvings, ok
 
 
@@ -390,7 +396,7 @@ def run(
     mg = w.mg
     x = w.x
     x[:] = x0
-    has_obs = obs.shape[0] > 0
+    has_obs = obs.shape[1] > 0
     for i in range(n):
         w.lb[i] = c0[i] - pr.max_move  # the first step comes after the leader's first sub-step
     ax, ay = x0[0, 0], x0[0, 1]
@@ -446,8 +452,9 @@ def run(
                 info[0], info[1] = x[0, 0], x[0, 1]
                 return LEADER_NEAR_OBSTACLE, steps, halvings, count, states
         moved = 0.0
+        new = w.new
         for i in range(n):
-            moved = max(moved, abs(w.new[i, 0] - x[i, 0]), abs(w.new[i, 1] - x[i, 1]))
+            moved = max(moved, abs(new[i, 0] - x[i, 0]), abs(new[i, 1] - x[i, 1]))
         x[:] = w.new
         steps += 1
         if record:
@@ -513,7 +520,7 @@ def predict_one(
     if allow_fast and not record and fast_translation(x0, b, tau, c0, obs, poly, box, pr, xout, cout, w.mg, extent):
         dx, dy = b[0] - x0[0, 0], b[1] - x0[0, 1]
         return OK, substeps(math.sqrt(dx * dx + dy * dy), pr, w.mg), 0, True, 0, states
-    if obs.shape[0]:
+    if obs.shape[1]:
         code = doomed(x0, b, tau, c0, obs, poly, pr, info, w.mg)
         if code != OK:
             xout[:] = x0
@@ -571,7 +578,7 @@ def predict(
     successful edge g (M, 3): its cost terms g_f, g_o against c0 and its end's mean clipped
     clearance."""
     m, n = x0.shape[0], x0.shape[1]
-    w = new_work(n, obs.shape[0], pr)
+    w = new_work(n, obs.shape[1], pr)
     none = np.zeros((0, n, 2))
     extent = np.zeros(2)
     for e in range(m):
@@ -593,7 +600,7 @@ def predict_recorded(
     """One edge run with its states recorded (no closed form): returns (code, steps, halvings,
     margin, states (S, N, 2))."""
     n = x0.shape[0]
-    w = new_work(n, obs.shape[0], pr)
+    w = new_work(n, obs.shape[1], pr)
     c, s, h, _, count, states = predict_one(
         x0, b, tau, c0, False, True, snap, obs, poly, box, pr, w, xout, cout, info, np.empty((64, n, 2)), np.zeros(2)
     )
@@ -608,11 +615,11 @@ def team_step(
     the new positions and the clearances of x (exact below reach); returns (every new pair safe,
     halvings)."""
     n = x.shape[0]
-    w = new_work(n, obs.shape[0], pr)
+    w = new_work(n, obs.shape[1], pr)
     w.x[:] = x
     for i in range(n):
         w.lb[i] = -INF
-    h, ok = step(w, tau, obs, poly, box, pr, obs.shape[0] > 0)
+    h, ok = step(w, tau, obs, poly, box, pr, obs.shape[1] > 0)
     new[:] = w.new
     clear[:] = w.clear
     return ok, h
@@ -638,15 +645,15 @@ def segment_safe(xa: np.ndarray, xb: np.ndarray, diag: float, obs: np.ndarray, p
     for i in range(n):
         lox, hix = min(lox, xa[i, 0], xb[i, 0]), max(hix, xa[i, 0], xb[i, 0])
         loy, hiy = min(loy, xa[i, 1], xb[i, 1]), max(hiy, xa[i, 1], xb[i, 1])
-    near = np.empty(obs.shape[0], dtype=np.int64)
+    near = np.empty(obs.shape[1], dtype=np.int64)
     count = 0
-    for o in range(obs.shape[0]):
-        gx = max(max(obs[o, 5] - hix, lox - obs[o, 7]), 0.0)
-        gy = max(max(obs[o, 6] - hiy, loy - obs[o, 8]), 0.0)
-        if gx * gx + gy * gy + obs[o, 10] < step * step:
+    for o in range(obs.shape[1]):
+        gx = max(max(obs[5, o] - hix, lox - obs[7, o]), 0.0)
+        gy = max(max(obs[6, o] - hiy, loy - obs[8, o]), 0.0)
+        if gx * gx + gy * gy + obs[10, o] < step * step:
             near[count] = o
             count += 1
-    sub, sub_poly = obs[near[:count]], poly[near[:count]]
+    sub, sub_poly = obs[:, near[:count]], poly[near[:count]]
     for q in range(m + 1):
         f = q / m
         for i in range(n):

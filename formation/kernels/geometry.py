@@ -3,7 +3,8 @@ formation.geometry.World, pair by pair, with the same arithmetic as its numpy fo
 against FCL and the numpy oracle).
 
 A world reaches the kernels as three arrays (World.kernel_arrays):
-  obs (K, OBS_COLS): per obstacle [axis-aligned?, centre x, y, Minkowski half-size x, y, bounding box
+  obs (OBS_COLS, K): a row per quantity, a column per obstacle (so that a loop over the obstacles
+      reads one row in order): [axis-aligned?, centre x, y, Minkowski half-size x, y, bounding box
       lo x, y, hi x, y, vertical gap dz, dz^2, polygon vertex count];
   poly (K, 8, POLY_COLS): per polygon vertex [vertex x, y, edge x, y, 1/|edge|^2, outward normal x,
       y, normal . vertex], padded to 8 vertices (padding: the first vertex, a zero edge, offset inf);
@@ -114,18 +115,18 @@ def in_box(px: float, py: float, box: np.ndarray) -> bool:
 def gap2(px: float, py: float, k: int, obs: np.ndarray) -> float:
     """Squared distance from (px, py) to obstacle k's Minkowski bounding box, with the vertical gap:
     a lower bound of the clearance squared."""
-    gx = max(max(obs[k, 5] - px, px - obs[k, 7]), 0.0)
-    gy = max(max(obs[k, 6] - py, py - obs[k, 8]), 0.0)
-    return gx * gx + gy * gy + obs[k, 10]
+    gx = max(max(obs[5, k] - px, px - obs[7, k]), 0.0)
+    gy = max(max(obs[6, k] - py, py - obs[8, k]), 0.0)
+    return gx * gx + gy * gy + obs[10, k]
 
 
 @njit(cache=True, nogil=True)
 def pair(px: float, py: float, k: int, obs: np.ndarray, poly: np.ndarray) -> tuple[float, float, float]:
     """Clearance of a robot at (px, py) to obstacle k (< 0: penetration depth in the plane) and its
     gradient, the unit direction that increases it fastest."""
-    if obs[k, 0] > 0.5:  # axis-aligned: the Minkowski sum is a box
-        rx, ry = px - obs[k, 1], py - obs[k, 2]
-        qx, qy = abs(rx) - obs[k, 3], abs(ry) - obs[k, 4]
+    if obs[0, k] > 0.5:  # axis-aligned: the Minkowski sum is a box
+        rx, ry = px - obs[1, k], py - obs[2, k]
+        qx, qy = abs(rx) - obs[3, k], abs(ry) - obs[4, k]
         qpx, qpy = max(qx, 0.0), max(qy, 0.0)
         out = math.sqrt(qpx * qpx + qpy * qpy)
         d = out + min(max(qx, qy), 0.0)
@@ -158,7 +159,7 @@ def pair(px: float, py: float, k: int, obs: np.ndarray, poly: np.ndarray) -> tup
         else:
             div = d_out if d_out > 0 else 1.0
             d, gx, gy = d_out, dbx / div, dby / div
-    dz = obs[k, 9]
+    dz = obs[9, k]
     if dz > 0:
         dp = max(d, 0.0)
         d3 = math.sqrt(dp * dp + dz * dz)
@@ -168,14 +169,21 @@ def pair(px: float, py: float, k: int, obs: np.ndarray, poly: np.ndarray) -> tup
 
 
 @njit(cache=True, nogil=True)
-def clearance(px: float, py: float, obs: np.ndarray, poly: np.ndarray, cap: float) -> float:
-    """min(clearance of a robot at (px, py) over every obstacle, cap): exact below cap (inf without
-    obstacles and cap = inf). Measured are the obstacles whose bounding box is nearer than cap (as
-    the numpy form measured them) and than the least clearance found so far (+ 1e-9 m, so that a
-    rounding of the box's distance never leaves out an obstacle that ties)."""
-    best = INF
+def clearance_near(px: float, py: float, obs: np.ndarray, poly: np.ndarray, cap: float, first: int) -> tuple[float, int]:
+    """min(clearance of a robot at (px, py) over every obstacle, cap), exact below cap (inf without
+    obstacles and cap = inf), and the obstacle that gives it (-1: none below cap). Obstacle `first`
+    (say, the nearest to a robot beside this one) is measured first; then only the obstacles whose
+    bounding box is nearer than the cap (as the numpy form measured them) and than the least
+    clearance found so far (+ 1e-9 m, so that a rounding of a box's distance never leaves out an
+    obstacle that ties). The order changes which are measured, not the least."""
+    best, kbest = INF, -1
     cap2 = cap * cap
-    for k in range(obs.shape[0]):
+    k_count = obs.shape[1]
+    if 0 <= first < k_count and gap2(px, py, first, obs) < cap2:
+        best, kbest = pair(px, py, first, obs, poly)[0], first
+    for k in range(k_count):
+        if k == first:
+            continue
         g2 = gap2(px, py, k, obs)
         if not g2 < cap2:
             continue
@@ -187,23 +195,34 @@ def clearance(px: float, py: float, obs: np.ndarray, poly: np.ndarray, cap: floa
             continue  # a penetration is below anything an obstacle box away can give
         d = pair(px, py, k, obs, poly)[0]
         if d < best:
-            best = d
-    return min(best, cap)
+            best, kbest = d, k
+    return min(best, cap), kbest
+
+
+@njit(cache=True, nogil=True)
+def clearance(px: float, py: float, obs: np.ndarray, poly: np.ndarray, cap: float) -> float:
+    """min(clearance of a robot at (px, py) over every obstacle, cap): exact below cap (inf without
+    obstacles and cap = inf); see `clearance_near`."""
+    return clearance_near(px, py, obs, poly, cap, -1)[0]
 
 
 @njit(cache=True, nogil=True)
 def clearances(p: np.ndarray, obs: np.ndarray, poly: np.ndarray, cap: float) -> np.ndarray:
-    """`clearance` of robots at points p (M, 2) -> (M,)."""
+    """`clearance` of robots at points p (M, 2) -> (M,); each point's search starts at the obstacle
+    nearest the point before it (points in a batch lie near each other)."""
     out = np.empty(p.shape[0])
+    k = -1
     for i in range(p.shape[0]):
-        out[i] = clearance(p[i, 0], p[i, 1], obs, poly, cap)
+        out[i], found = clearance_near(p[i, 0], p[i, 1], obs, poly, cap, k)
+        if found >= 0:
+            k = found
     return out
 
 
 @njit(cache=True, nogil=True)
 def clearance_matrix(p: np.ndarray, obs: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-obstacle clearance (M, K) of robots at points p (M, 2) and its gradient (M, K, 2)."""
-    m, k = p.shape[0], obs.shape[0]
+    m, k = p.shape[0], obs.shape[1]
     d = np.empty((m, k))
     g = np.empty((m, k, 2))
     for i in range(m):
@@ -217,11 +236,11 @@ def closer_than(p: np.ndarray, obs: np.ndarray, poly: np.ndarray, c: float) -> n
     """Where a robot at p (M, 2) has a clearance below c (c < 0: penetrates deeper than -c)."""
     out = np.zeros(p.shape[0], dtype=np.bool_)
     for i in range(p.shape[0]):
-        for k in range(obs.shape[0]):
-            if obs[k, 9] > 0 and obs[k, 9] >= c:
+        for k in range(obs.shape[1]):
+            if obs[9, k] > 0 and obs[9, k] >= c:
                 continue  # above or below the robots: clearance >= the vertical gap >= c
             px, py = p[i, 0], p[i, 1]
-            if not (obs[k, 5] - c < px < obs[k, 7] + c and obs[k, 6] - c < py < obs[k, 8] + c):
+            if not (obs[5, k] - c < px < obs[7, k] + c and obs[6, k] - c < py < obs[8, k] + c):
                 continue
             if pair(px, py, k, obs, poly)[0] < c:
                 out[i] = True
@@ -237,10 +256,10 @@ def boxes_clear(lo: np.ndarray, hi: np.ndarray, obs: np.ndarray, margin: float) 
     out = np.ones(lo.shape[0], dtype=np.bool_)
     m2 = margin * margin
     for i in range(lo.shape[0]):
-        for k in range(obs.shape[0]):
-            gx = max(max(obs[k, 5] - hi[i, 0], lo[i, 0] - obs[k, 7]), 0.0)
-            gy = max(max(obs[k, 6] - hi[i, 1], lo[i, 1] - obs[k, 8]), 0.0)
-            if not gx * gx + gy * gy + obs[k, 10] > m2:
+        for k in range(obs.shape[1]):
+            gx = max(max(obs[5, k] - hi[i, 0], lo[i, 0] - obs[7, k]), 0.0)
+            gy = max(max(obs[6, k] - hi[i, 1], lo[i, 1] - obs[8, k]), 0.0)
+            if not gx * gx + gy * gy + obs[10, k] > m2:
                 out[i] = False
                 break
     return out
@@ -254,7 +273,7 @@ def formation_fits(px: float, py: float, offsets: np.ndarray, obs: np.ndarray, p
     for i in range(n):
         if not in_box(px + offsets[i, 0], py + offsets[i, 1], box):
             return False
-    if obs.shape[0]:
+    if obs.shape[1]:
         for i in range(n):
             if not clearance(px + offsets[i, 0], py + offsets[i, 1], obs, poly, c_s) >= c_s:
                 return False

@@ -6,6 +6,7 @@ import pytest
 from formation.control import Model
 from formation.geometry import Box, World
 from formation.kernels import edge as kernel
+from formation.params import Safety
 from formation.planning.prediction import EdgeRequest, assign_slots, predict, reason, simulate_edge, simulate_edges
 from formation.shapes import make
 
@@ -225,3 +226,36 @@ def test_a_leader_alone_is_predicted_in_closed_form_as_the_run_would():
     assert sum(c.fast for c in closed) > 100  # the closed form answered most
     assert 10 <= sum(not s.ok for s in stepped) <= 190  # and edges fail both ways
     assert any(s.reason.startswith("leader leaves") for s in stepped)
+
+
+def test_a_team_of_forty_is_predicted_as_its_numpy_form_bit_for_bit():
+    # teams beyond 32 robots sum a robot's pair terms over its collision-band neighbours only (the
+    # numpy form's sparse path); no golden record has such a team: the oracle, edge by edge
+    from tests.oracle import oracle_model
+    from tests.oracle.prediction import EdgeRequest as OracleRequest
+    from tests.oracle.prediction import simulate_edges as oracle_simulate
+
+    rng = np.random.default_rng(11)
+    boxes = tuple(
+        Box(f"b{i}", (float(rng.uniform(5, 35)), float(rng.uniform(5, 35)), 1.0), (2.0, 2.0, 2.0), float(rng.uniform(0, 1.5)))
+        for i in range(10)
+    )
+    world = World(((0, 0), (40, 40)), boxes)
+    model = Model(world, Safety(r_s=60.0))
+    om = oracle_model(model)
+    shapes = [make(s, 40, 1.05).offsets for s in ("grid", "circle", "hexagon")]
+    checked = {True: 0, False: 0}
+    while sum(checked.values()) < 16:
+        a = rng.uniform(10, 30, 2)
+        x0 = a + shapes[0] + rng.normal(0, 0.08, shapes[0].shape)
+        x0[0] = a
+        if world.clearance(x0).min() < 0.1 or not world.in_bounds(x0).all():
+            continue
+        b = a + rng.uniform(-1.5, 1.5, 2)
+        tau = shapes[sum(checked.values()) % 3]
+        want = oracle_simulate([OracleRequest(x0, b, tau, None)], om, record=True, allow_fast=False)[0]
+        got = simulate_edges([EdgeRequest(x0, b, tau)], model, record=True, allow_fast=False)[0]
+        assert (got.ok, got.reason, got.steps, got.halvings) == (want.ok, want.reason, want.steps, want.halvings)
+        assert len(got.states) == len(want.states) and all(np.array_equal(p, q) for p, q in zip(got.states, want.states, strict=True))
+        checked[got.ok] += 1
+    assert min(checked.values()) > 0, checked  # edges that succeed and edges that fail
