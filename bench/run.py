@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import json
 import os
 import platform
@@ -443,18 +444,20 @@ class Service:
         self.start_s = time.monotonic() - t0
 
     def ask(self, req: Any) -> tuple[float, Any]:
-        """One request's round trip (s) and its answer."""
+        """One request's round trip (s: from encoding the request to holding the decoded answer, as
+        a leader does) and its answer."""
         from protocol.codec import decode_as, encode
         from protocol.messages import PlanError, PlanReply
 
         t0 = time.perf_counter()
         replies = list(self.bus.session.get(self.bus.keys.plan, payload=encode(req), timeout=600.0))
-        dt = time.perf_counter() - t0
         r = replies[0]
         if r.ok is not None:
-            return dt, decode_as(r.ok.payload.to_bytes(), PlanReply)
-        assert r.err is not None
-        return dt, decode_as(r.err.payload.to_bytes(), PlanError)
+            out: Any = decode_as(r.ok.payload.to_bytes(), PlanReply)
+        else:
+            assert r.err is not None
+            out = decode_as(r.err.payload.to_bytes(), PlanError)
+        return time.perf_counter() - t0, out
 
     def close(self) -> None:
         self.bus.close()
@@ -472,6 +475,8 @@ def bench_service(repeats: int) -> None:
     print("\n## 4. the planner service over Zenoh on loopback (router and planner processes, --workers 2)")
     sc = load("narrow_passage")
     req = request_of(sc.problem(), "first", sc.planner.astar, 60.0)
+    gc.collect()  # this process decodes the replies as a leader does, whose start-up heap is frozen (launcher.roles)
+    gc.freeze()
     with tempfile.TemporaryDirectory(prefix="bench-service-") as d:
         svc = Service(Path(d))
         try:
@@ -513,21 +518,31 @@ def bench_service(repeats: int) -> None:
 
 
 def bench_startup(repeats: int) -> None:
-    print("\n## 5. start-up: the CLI's import and the kernels' cache load (each a fresh process)")
+    print("\n## 5. start-up: the CLI, the planning stack's import and the kernels' cache load (each a fresh process)")
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
 
     def child(code: str) -> float:
-        out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+        out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600, check=True)
         return float(out.stdout.strip().splitlines()[-1])
 
-    imp = statistics.median(
-        child("import time; t = time.perf_counter(); import launcher.cli; print(time.perf_counter() - t)") for _ in range(repeats)
-    )
-    load_s = statistics.median(
-        child("import time; import formation.warmup as w; t = time.perf_counter(); w.warm(); print(time.perf_counter() - t)")
-        for _ in range(repeats)
-    )
-    print(f"import launcher.cli: {imp:.2f} s; loading every kernel from the cache (formation.warmup): {load_s:.2f} s")
+    def wall(*args: str) -> float:
+        t = time.perf_counter()
+        subprocess.run([sys.executable, *args], cwd=ROOT, env=env, capture_output=True, timeout=600, check=True)
+        return time.perf_counter() - t
+
+    def med_child(code: str) -> float:
+        return statistics.median(child(code) for _ in range(repeats))
+
+    bare = statistics.median(wall("-c", "pass") for _ in range(repeats))
+    cli = statistics.median(wall("-m", "launcher.cli", "--help") for _ in range(repeats))
+    clock = "import time; t = time.perf_counter(); "
+    numba_s = med_child(clock + "import numba; print(time.perf_counter() - t)")
+    modules = "formation.planning.astar, formation.planning.rrtstar, formation.scenario"
+    stack = med_child(clock + f"import {modules}; print(time.perf_counter() - t)")
+    load_s = med_child("import time; import formation.warmup as w; t = time.perf_counter(); w.warm(); print(time.perf_counter() - t)")
+    print(f"formation --help (python -m launcher.cli --help), whole process: {cli:.2f} s (python itself: {bare:.2f} s)")
+    print(f"import of the planning stack (astar, rrtstar, scenario): {stack:.2f} s, of which numba's own import {numba_s:.2f} s")
+    print(f"loading every kernel from the cache (formation.warmup): {load_s:.2f} s")
     print("   (compiling them, the first time after an install or an edit of formation/kernels: about a minute; scripts/setup.sh does it)")
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import gc
 import logging
 import multiprocessing
 import threading
@@ -46,6 +47,8 @@ def _worker_start(cancel: Any, barrier: Any) -> None:
     from formation.warmup import warm
 
     warm()
+    gc.collect()  # the imports and the kernels live as long as the worker: out of the cyclic collector's passes
+    gc.freeze()
     barrier.wait(WORKER_START_S)
 
 

@@ -195,6 +195,11 @@ STATUS_CODES = {
 }
 
 
+def _pairs(a: Any) -> tuple[tuple[float, float], ...]:
+    """(k, 2) numbers as a tuple of float pairs (through tolist: no numpy scalar per element)."""
+    return tuple(map(tuple, np.asarray(a, dtype=float).reshape(-1, 2).tolist()))
+
+
 def reply_from_result(request_id: str, result: PlanResult) -> PlanReply | PlanError:
     if not result.ok:
         return PlanError(request_id, STATUS_CODES.get(result.status, "internal"), result.message or result.status)
@@ -203,8 +208,8 @@ def reply_from_result(request_id: str, result: PlanResult) -> PlanReply | PlanEr
             (float(w.leader[0]), float(w.leader[1])),
             w.formation,
             float(w.scale),
-            tuple((float(a), float(b)) for a, b in w.offsets),
-            tuple((float(a), float(b)) for a, b in w.followers),
+            _pairs(w.offsets),
+            _pairs(w.followers),
         )
         for w in result.waypoints
     )

@@ -107,9 +107,27 @@ def _fast_vec(x: Any, n: int) -> Vec | None:
     return tuple(map(float, x))
 
 
+def _fast_pairs(items: list[Any]) -> tuple[Vec, ...] | None:
+    """A list of [x, y] floats within ±MAX_COORD as a tuple of pairs, in two passes without a call
+    per pair (a Reference or PlanReply for 50 robots holds some 20 000 of them); None sends the
+    caller to the pair-by-pair path."""
+    if not all(type(x) is list and len(x) == 2 for x in items):
+        return None
+    out = [(a, b) for a, b in items]
+    m = MAX_COORD
+    if all(type(a) is float and type(b) is float and -m <= a <= m and -m <= b <= m for a, b in out):
+        return tuple(out)
+    return None
+
+
 def _vecs(v: Any, where: str, n: int, max_len: int, exact: int | None = None) -> tuple[Vec, ...]:
+    items = _list(v, where, max_len, exact)
+    if n == 2:
+        pairs = _fast_pairs(items)
+        if pairs is not None:
+            return pairs
     out = []
-    for i, x in enumerate(_list(v, where, max_len, exact)):
+    for i, x in enumerate(items):
         fast = _fast_vec(x, n)
         out.append(fast if fast is not None else _vec(x, f"{where}[{i}]", n))
     return tuple(out)
@@ -153,8 +171,8 @@ class Message:
         return {"v": VERSION, "type": self.TYPE}
 
 
-def _l(v: Vec | tuple[Vec, ...]) -> list[Any]:
-    return [list(x) if isinstance(x, tuple) else x for x in v]
+def _l(v: tuple[Vec, ...]) -> list[list[float]]:
+    return list(map(list, v))
 
 
 # --- world ----------------------------------------------------------------------------------------
