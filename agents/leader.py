@@ -108,6 +108,7 @@ class Leader:
         self._taken = False
         self._next: tuple[str, bool] | None = None
         self._conflict: str | None = None
+        self._held_since: float | None = None  # when the first request that holds the team was asked for (the log's hold)
         self._seq = 0
         self._blocked_s = 0.0
         self._want_gen = 0  # bumped by every request_plan: a reply only settles the requests made before it
@@ -287,6 +288,8 @@ class Leader:
         request that holds the team is not made a background one by a later background request."""
         with self._lock:
             bg = background and self.tracker is not None
+            if not bg and self._held_since is None:
+                self._held_since = time.monotonic()
             if self._plan_wanted.is_set() and self._taken:
                 if self._next is None or not bg:
                     self._next = (reason, bg)
@@ -597,7 +600,11 @@ class Leader:
             1 for a, b in zip(ref.waypoints, ref.waypoints[1:], strict=False) if a.formation != b.formation or a.scale != b.scale
         )
         at = f", joined at waypoint {start}" if start > 1 else ""
-        log.info("plan %s adopted (%.2f s): %d waypoints, %d formation switches%s", plan_id, took_s, len(ref.waypoints), switches, at)
+        held = "" if self._held_since is None else f"; the team held {time.monotonic() - self._held_since:.2f} s"
+        self._held_since = None
+        log.info(
+            "plan %s adopted (%.2f s%s): %d waypoints, %d formation switches%s", plan_id, took_s, held, len(ref.waypoints), switches, at
+        )
         self._set("executing", f"plan {plan_id}")
         self._publish_status(None)  # now, not at the next world state: followers switch to the plan at once
         self._check_team("team changed while planning")  # a follower came or went meanwhile

@@ -25,6 +25,7 @@ import argparse
 import dataclasses
 import gc
 import json
+import math
 import os
 import platform
 import statistics
@@ -35,7 +36,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -238,8 +239,20 @@ def bench_narrow_passage(repeats: int, base: dict[str, Any] | None) -> None:
 
 # --- 2. scaling ----------------------------------------------------------------------------------
 
-ScalingRow = tuple[int, float, float]  # N, formation-aware A* (s), leader-only A* (s)
-PAPER_RATIO, GOAL_RATIO = 5.0, 3.0
+
+class ScalingRow(NamedTuple):
+    """Section 2's medians for one N, now and at the baseline commit (nan where not measured)."""
+
+    n: int
+    formation_s: float
+    leader_s: float
+    per_node: float  # the ratio per expanded node
+    base_formation_s: float = math.nan
+    base_leader_s: float = math.nan
+    base_per_node: float = math.nan
+
+
+PAPER_RATIO, GOAL_RATIO, GOAL_PER_NODE = 5.0, 3.0, 2.0
 
 
 def bench_scaling(ns: tuple[int, ...], repeats: int, base: dict[str, Any] | None) -> list[ScalingRow]:
@@ -263,7 +276,7 @@ def bench_scaling(ns: tuple[int, ...], repeats: int, base: dict[str, Any] | None
             b_txt = f"{b[0]:.3f} s, {b[1]:.3f} s, {b[0] / b[1]:.1f}x, {b_pn:.1f}x"
         nodes = f"{r_f.stats.nodes_expanded:>6} / {r_l.stats.nodes_expanded:<6}"
         print(f"{n:4d} | {t_f:16.3f} | {t_l:15.3f} | {t_f / t_l:4.1f}x | {per_node:7.1f}x | {nodes:26s} | {b_txt}")
-        rows.append((n, t_f, t_l))
+        rows.append(ScalingRow(n, t_f, t_l, per_node, *((b[0], b[1], b_pn) if b is not None else ())))
         why = ""
         if b is not None and t_f / t_l > GOAL_RATIO and t_f < b[0]:
             why = f"; formation-aware {ratio(b[0], t_f)} faster, leader-only {ratio(b[1], t_l)} faster than the baseline"
@@ -279,28 +292,40 @@ def bench_scaling(ns: tuple[int, ...], repeats: int, base: dict[str, Any] | None
 
 
 def scaling_chart(rows: list[ScalingRow], path: Path, host: str) -> None:
-    """Both plan times against N (left) and their ratio against the paper's 5x and the 3x goal (right)."""
+    """The plan times against N, now and at the baseline (left, log scale), and the ratios whole and
+    per expanded node against the goals and the paper's 5x (right)."""
     from launcher.figure import plt  # the project's matplotlib, set up without a display
 
-    ns = [r[0] for r in rows]
-    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
-    left.plot(ns, [r[1] for r in rows], "o-", color="tab:blue", label="formation-aware A*")
-    left.plot(ns, [r[2] for r in rows], "s--", color="0.4", label="leader-only A* (same grid)")
+    ns = [r.n for r in rows]
+    base = any(math.isfinite(r.base_formation_s) for r in rows)
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4.2))
+    left.plot(ns, [r.formation_s for r in rows], "o-", color="tab:blue", label="formation-aware A*")
+    left.plot(ns, [r.leader_s for r in rows], "s-", color="0.3", label="leader-only A* (same grid)")
+    if base:
+        left.plot(ns, [r.base_formation_s for r in rows], "o--", color="tab:blue", alpha=0.45, label=f"formation-aware at {BASELINE}")
+        left.plot(ns, [r.base_leader_s for r in rows], "s--", color="0.3", alpha=0.45, label=f"leader-only at {BASELINE}")
+    left.set_yscale("log")
     left.set_xlabel("robots N")
-    left.set_ylabel("plan time, median (s)")
-    left.set_ylim(bottom=0)
-    left.legend(fontsize=8)
-    right.plot(ns, [r[1] / r[2] for r in rows], "o-", color="tab:red", label="measured ratio")
+    left.set_ylabel("plan time, median (s, log scale)")
+    left.legend(fontsize=7)
+    right.plot(ns, [r.formation_s / r.leader_s for r in rows], "o-", color="tab:red", label="whole plan")
+    right.plot(ns, [r.per_node for r in rows], "^-", color="tab:orange", label="per expanded node")
+    if base:
+        right.plot(
+            ns, [r.base_formation_s / r.base_leader_s for r in rows], "o--", color="tab:red", alpha=0.4, label=f"whole, at {BASELINE}"
+        )
+        right.plot(ns, [r.base_per_node for r in rows], "^--", color="tab:orange", alpha=0.4, label=f"per node, at {BASELINE}")
     right.axhline(PAPER_RATIO, color="0.5", ls=":", label=f"paper: about {PAPER_RATIO:g}x")
-    right.axhline(GOAL_RATIO, color="tab:green", ls="--", label=f"goal: at most {GOAL_RATIO:g}x")
+    right.axhline(GOAL_RATIO, color="tab:red", ls=(0, (1, 3)), lw=1, label=f"goal, whole: {GOAL_RATIO:g}x")
+    right.axhline(GOAL_PER_NODE, color="tab:orange", ls=(0, (1, 3)), lw=1, label=f"goal, per node: {GOAL_PER_NODE:g}x")
     right.set_xlabel("robots N")
     right.set_ylabel("formation-aware / leader-only")
-    right.set_ylim(bottom=0)
-    right.legend(fontsize=8)
+    right.set_ylim(0, max([6.0, *(r.base_per_node for r in rows if math.isfinite(r.base_per_node))]) * 1.05)
+    right.legend(fontsize=7, ncol=2)
     for ax in (left, right):
         ax.set_xticks(ns)
         ax.grid(alpha=0.3)
-    fig.suptitle(f"formation-aware A* against leader-only A* (scaling world, one shape)\n{host}", fontsize=9)
+    fig.suptitle(f"formation-aware A* against leader-only A* (scaling world, one shape), now and before the kernels\n{host}", fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, format="png")  # exactly at path, whatever its suffix (without one, matplotlib would add ".png")
@@ -597,4 +622,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    if "ompl" in sys.modules:  # OMPL's nanobind bindings print a page of "leaked instance" lines at interpreter exit
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)

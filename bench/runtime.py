@@ -62,7 +62,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -965,6 +965,8 @@ class Hold:
     at: tuple[float, float]
     hold_s: float  # the ObstacleSet holding the drop -> the new Reference, at the observer
     plan_time_s: float  # the planner's own time for that Reference
+    plan_id: str = ""
+    leader_hold_s: float | None = None  # the leader's own: its request for the replan -> the Reference put (its log)
 
 
 def _ahead_on(ref: Any, leader: np.ndarray, dist: float) -> np.ndarray | None:
@@ -1044,7 +1046,8 @@ def replan_run(tmp: Path, want: int, timeout_s: float) -> tuple[list[Hold], list
                     return next((r for r in s.references if r.obstacle_revision >= rv and ref_at.get(r.plan_id, 0.0) > ts), None)
 
                 new = obs.wait_for(replanned, 30, f"a plan after {box.id}")
-                holds.append(Hold((float(at[0]), float(at[1])), ref_at[new.plan_id] - t_set, new.plan_time_s))  # type: ignore[attr-defined]
+                pid = new.plan_id  # type: ignore[attr-defined]
+                holds.append(Hold((float(at[0]), float(at[1])), ref_at[pid] - t_set, new.plan_time_s, pid))  # type: ignore[attr-defined]
             except AssertionError as e:
                 notes.append(f"{box.id} at ({at[0]:.1f}, {at[1]:.1f}): {str(e)[:160]}")
             # the box goes once the leader is past it (a removal is replanned in the background)
@@ -1065,6 +1068,10 @@ def replan_run(tmp: Path, want: int, timeout_s: float) -> tuple[list[Hold], list
         if obs is not None:
             obs.close()
         run.stop()
+    held: dict[str, str] = {}  # plan id -> the hold the leader logged for it
+    for path in tmp.glob("*/logs/leader.log"):
+        held.update(re.findall(r"plan (\S+) adopted \([\d.]+ s; the team held ([\d.]+) s\)", path.read_text(errors="replace")))
+    holds = [replace(h, leader_hold_s=float(held[h.plan_id])) if h.plan_id in held else h for h in holds]
     return holds, notes, code
 
 
@@ -1082,11 +1089,15 @@ def bench_replans(drops: int, tmp: Path) -> dict[str, Any]:
             break
     h = [x.hold_s for x in holds]
     pt = [x.plan_time_s for x in holds]
+    lh = [x.leader_hold_s for x in holds if x.leader_hold_s is not None]
     if h:
         print(
             f"   over {len(h)} drops in {runs} runs: hold p50 {ms(pct(h, 50))} p95 {ms(pct(h, 95))} max {ms(max(h))} ms;"
             f" planner time p50 {ms(pct(pt, 50))} p95 {ms(pct(pt, 95))} ms   (target: hold p95 <= 300 ms)"
         )
+    if lh:
+        n_lh = len(lh)
+        print(f"   the leader's own log (its request -> its Reference put), {n_lh} of them: p50 {ms(pct(lh, 50))} p95 {ms(pct(lh, 95))} ms")
     return {"holds": [x.__dict__ for x in holds], "runs": runs}
 
 

@@ -129,21 +129,34 @@ class PlannerService:
     def _serve(self, query: Any, req: PlanRequest, received: float) -> None:
         t0 = time.monotonic()
         try:
-            out = self.plan(req)
+            result = self.solve(req)
+            out = result if isinstance(result, PlanError) else reply_from_result(req.request_id, result)
             if isinstance(out, PlanReply):  # the service's whole time: decoding, queueing, set-up, search, final pass
                 out = dataclasses.replace(out, stats={**out.stats, "service_s": time.monotonic() - received})
-            if isinstance(out, PlanReply):
                 query.reply(self.bus.keys.plan, encode(out))
-                log.info("%s: %s, %d waypoints in %.2f s", req.request_id, req.algorithm, len(out.waypoints), time.monotonic() - t0)
+                log.info(
+                    "%s: %s, %d waypoints in %.2f s (the search %.2f s)",
+                    req.request_id,
+                    req.algorithm,
+                    len(out.waypoints),
+                    time.monotonic() - t0,
+                    out.stats.get("time_s", 0.0),
+                )
             else:
                 query.reply_err(encode(out))
                 log.info("%s: %s: %s (%s)%s", req.request_id, req.algorithm, out.code, out.message, self._keep(req))
+            query.drop()  # answered: the caller has it before the search is recorded
+            query = None
+            if not isinstance(result, PlanError):
+                self._record(req, result)
         except Exception as e:  # a bug must still answer the caller, with a code it understands
             log.exception("%s: planning failed", req.request_id)
-            with contextlib.suppress(Exception):
-                query.reply_err(encode(PlanError(req.request_id, "internal", f"planner failed: {type(e).__name__}: {e}")))
+            if query is not None:
+                with contextlib.suppress(Exception):
+                    query.reply_err(encode(PlanError(req.request_id, "internal", f"planner failed: {type(e).__name__}: {e}")))
         finally:
-            query.drop()
+            if query is not None:
+                query.drop()
             with self._lock:
                 self.in_flight -= 1
                 self.served += 1
@@ -166,10 +179,11 @@ class PlannerService:
             return ""
         return f"; replay it: formation plan --request {path}"
 
-    def plan(self, req: PlanRequest) -> PlanReply | PlanError:
+    def solve(self, req: PlanRequest) -> PlanResult | PlanError:
+        """Plan one request in a worker process: its result, or a PlanError."""
         pool = self.pool
         try:
-            out = pool.submit(_solve_in_worker, req).result()
+            out: PlanResult | PlanError = pool.submit(_solve_in_worker, req).result()
         except BrokenProcessPool:
             # a worker died (killed, out of memory): the pool is of no use any more; start it again
             with self._lock:
@@ -177,14 +191,15 @@ class PlannerService:
                     log.error("%s: a planner worker process died; starting the workers again", req.request_id)
                     self.pool = self._start_pool()
             return PlanError(req.request_id, "internal", "a planner worker process died while planning this request; ask again")
-        if isinstance(out, PlanError):
-            return out
-        if self.recording is not None:
-            try:
-                self.recording.log(req, out)
-            except Exception:  # the recording is for watching: it never costs a caller its answer
-                log.exception("%s: could not record the search", req.request_id)
-        return reply_from_result(req.request_id, out)
+        return out
+
+    def _record(self, req: PlanRequest, result: PlanResult) -> None:
+        if self.recording is None:
+            return
+        try:
+            self.recording.log(req, result)
+        except Exception:  # the recording is for watching: it never costs a caller its answer
+            log.exception("%s: could not record the search", req.request_id)
 
     def close(self) -> None:
         self.bus.stop.set()

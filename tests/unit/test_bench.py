@@ -54,11 +54,13 @@ def test_the_close_in_figure_shows_the_routed_follower_reaching_the_team_and_the
 
 
 def test_the_scaling_chart_is_drawn_from_the_measured_rows(tmp_path):
-    from bench.run import scaling_chart
+    from bench.run import ScalingRow, scaling_chart
 
-    path = tmp_path / "charts" / "scaling.png"
-    scaling_chart([(6, 0.35, 0.10), (20, 0.49, 0.10), (50, 1.10, 0.10)], path, "test host")
-    assert path.stat().st_size > 10_000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rows = [ScalingRow(6, 0.044, 0.030, 0.9, 0.35, 0.10, 2.0), ScalingRow(50, 0.09, 0.038, 2.6, 1.10, 0.10, 11.4)]
+    for name, given in (("with-baseline", rows), ("without", [ScalingRow(*r[:4]) for r in rows])):
+        path = tmp_path / "charts" / f"{name}.png"
+        scaling_chart(given, path, "test host")
+        assert path.stat().st_size > 10_000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_the_benchmark_refuses_a_chart_it_could_not_write_before_measuring_anything(tmp_path, capsys):
