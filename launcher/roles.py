@@ -16,12 +16,15 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from formation.scenario import Scenario, ScenarioError
 from launcher.tool import check_folder
 from protocol.bus import Bus, BusError, setup_logging
 from protocol.config import add_bus_arguments, bus_options
 from protocol.exits import EXIT_BAD_INPUT, EXIT_FAIL, EXIT_OK
+
+if TYPE_CHECKING:  # (the planning stack is imported by the roles that use it: `formation --help` stays quick)
+    from formation.scenario import Scenario
 
 # seconds a role has to exit once told to stop (SIGTERM/SIGINT, or its main loop ending); the
 # recorder flushes its recording on the way out (docker-compose.yml gives it 30 s, others 10 s)
@@ -218,7 +221,7 @@ def run_role(args: argparse.Namespace) -> int:
             raise ValueError(f"{flag} needs --run-id: the recording id of the run (the recorder's --run-id) for the searches to join")
         if role == "planner" and args.rrd_dir:
             check_folder(args.rrd_dir, "--rrd-dir")
-    except (ScenarioError, ValueError) as e:
+    except ValueError as e:  # (a ScenarioError is one)
         print(f"formation {role}: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:

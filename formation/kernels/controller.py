@@ -15,7 +15,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from formation.kernels.geometry import INF, clearance, fma, gap2, in_box, pair, pairwise_sum
+from formation.kernels.geometry import INF, clearance, fma, gap2, in_box, obstacles_near, pair, pairwise_sum
 
 DENSE_PAIRS = 1024  # teams with N^2 up to this sum a row's pair terms relative to agent 0 (the numpy form's dense path)
 
@@ -90,16 +90,9 @@ def near_obstacles(x: np.ndarray, far: np.ndarray, obs: np.ndarray, cap: float, 
         if not far[i]:
             lox, loy = min(lox, x[i, 0]), min(loy, x[i, 1])
             hix, hiy = max(hix, x[i, 0]), max(hiy, x[i, 1])
-    count = 0
     if lox > hix:
         return 0
-    for k in range(obs.shape[1]):
-        gx = max(max(obs[5, k] - hix, lox - obs[7, k]), 0.0)
-        gy = max(max(obs[6, k] - hiy, loy - obs[8, k]), 0.0)
-        if gx * gx + gy * gy + obs[10, k] < cap * cap:
-            cand[count] = k
-            count += 1
-    return count
+    return obstacles_near(obs, lox, loy, hix, hiy, cap, cand)
 
 
 @njit(cache=True, nogil=True)

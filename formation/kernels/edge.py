@@ -30,7 +30,7 @@ from formation.kernels.controller import (
     pairs_ok,
     set_guard,
 )
-from formation.kernels.geometry import INF, boxes_clear, clearance, clearance_near, in_box, pairwise_sum
+from formation.kernels.geometry import INF, boxes_clear, clearance, clearance_near, in_box, obstacles_near, pairwise_sum
 
 # outcome codes (formation.planning.prediction.REASONS words them)
 OK = 0
@@ -139,13 +139,7 @@ def swept_free(
         for px, py in ((ax + tau[i, 0], ay + tau[i, 1]), ((ax + tau[i, 0]) + dx, (ay + tau[i, 1]) + dy)):
             lox, loy, hix, hiy = min(lox, px), min(loy, py), max(hix, px), max(hiy, py)
     cand = np.empty(obs.shape[1], dtype=np.int64)
-    count = 0
-    for o in range(obs.shape[1]):
-        gx = max(max(obs[5, o] - hix, lox - obs[7, o]), 0.0)
-        gy = max(max(obs[6, o] - hiy, loy - obs[8, o]), 0.0)
-        if gx * gx + gy * gy + obs[10, o] < cap * cap:
-            cand[count] = o
-            count += 1
+    count = obstacles_near(obs, lox, loy, hix, hiy, cap, cand)
     if count == 0:
         note(mg, cap, margin)  # every clearance is at least cap
         return True
@@ -646,13 +640,7 @@ def segment_safe(xa: np.ndarray, xb: np.ndarray, diag: float, obs: np.ndarray, p
         lox, hix = min(lox, xa[i, 0], xb[i, 0]), max(hix, xa[i, 0], xb[i, 0])
         loy, hiy = min(loy, xa[i, 1], xb[i, 1]), max(hiy, xa[i, 1], xb[i, 1])
     near = np.empty(obs.shape[1], dtype=np.int64)
-    count = 0
-    for o in range(obs.shape[1]):
-        gx = max(max(obs[5, o] - hix, lox - obs[7, o]), 0.0)
-        gy = max(max(obs[6, o] - hiy, loy - obs[8, o]), 0.0)
-        if gx * gx + gy * gy + obs[10, o] < step * step:
-            near[count] = o
-            count += 1
+    count = obstacles_near(obs, lox, loy, hix, hiy, step, near)
     sub, sub_poly = obs[:, near[:count]], poly[near[:count]]
     for q in range(m + 1):
         f = q / m

@@ -121,6 +121,21 @@ def gap2(px: float, py: float, k: int, obs: np.ndarray) -> float:
 
 
 @njit(cache=True, nogil=True)
+def obstacles_near(obs: np.ndarray, lox: float, loy: float, hix: float, hiy: float, cap: float, out: np.ndarray) -> int:
+    """The obstacles whose Minkowski bounding box (with the vertical gap) comes within cap of the
+    box [lox, hix] x [loy, hiy] of robot centres: their indices in out[:count]; returns count. No
+    other obstacle comes within cap of a robot centred in that box (`gap2` bounds the clearance)."""
+    count = 0
+    for k in range(obs.shape[1]):
+        gx = max(max(obs[5, k] - hix, lox - obs[7, k]), 0.0)
+        gy = max(max(obs[6, k] - hiy, loy - obs[8, k]), 0.0)
+        if gx * gx + gy * gy + obs[10, k] < cap * cap:
+            out[count] = k
+            count += 1
+    return count
+
+
+@njit(cache=True, nogil=True)
 def pair(px: float, py: float, k: int, obs: np.ndarray, poly: np.ndarray) -> tuple[float, float, float]:
     """Clearance of a robot at (px, py) to obstacle k (< 0: penetration depth in the plane) and its
     gradient, the unit direction that increases it fastest."""
