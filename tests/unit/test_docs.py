@@ -53,7 +53,7 @@ def test_the_define_example_is_a_valid_library():
 
 def test_every_relative_link_in_the_docs_points_to_a_file_in_the_repository():
     # the README and runtime.md sent users to ../shared/design/, which a clone does not have
-    pages = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+    pages = [ROOT / "README.md", ROOT / "CHANGELOG.md", *sorted((ROOT / "docs").rglob("*.md"))]
     broken = []
     for page in pages:
         text = page.read_text()
