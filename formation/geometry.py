@@ -241,15 +241,19 @@ class FclWorld:
         z = self.world.robot.size[2] / 2
         return fcl.CollisionObject(self._robot_geom, fcl.Transform(np.eye(3), np.array([p[0], p[1], z], dtype=float)))
 
-    def first_collision(self, teams: list[Array]) -> tuple[int, int] | None:
+    def first_collision(self, teams: list[Array] | Array) -> tuple[int, int] | None:
         """(team index, robot index) of the first robot box intersecting an obstacle box, for teams
-        of robot positions (N, 2) each, or None. A broadphase first, as FCL's own: only a robot whose
-        box's bounding box meets an obstacle's (3-D, closed) can intersect it, and only those are
-        given to FCL, in order."""
-        if not self._obs or not teams:
+        of robot positions (N, 2) each (a list, or one (T, N, 2) array), or None. A broadphase
+        first, as FCL's own: only a robot whose box's bounding box meets an obstacle's (3-D, closed)
+        can intersect it, and only those are given to FCL, in order."""
+        if not self._obs or not len(teams):
             return None
-        counts = [len(t) for t in teams]
-        pts = np.concatenate([np.asarray(t, dtype=float).reshape(-1, 2) for t in teams])
+        if isinstance(teams, np.ndarray) and teams.ndim == 3:
+            counts = [teams.shape[1]] * teams.shape[0]
+            pts = np.asarray(teams, dtype=float).reshape(-1, 2)
+        else:
+            counts = [len(t) for t in teams]
+            pts = np.concatenate([np.asarray(t, dtype=float).reshape(-1, 2) for t in teams])
         sx, sy, sz = self.world.robot.size
         lo, hi = self._aabb
         rz0, rz1 = 0.0, sz

@@ -108,9 +108,11 @@ def verify_path(
 
 def fcl_violation(wps: list[Waypoint], model: Model) -> str | None:
     """The first waypoint where FCL finds a robot box in an obstacle box, or None."""
-    if not model.world.n_obstacles:
+    if not model.world.n_obstacles or not wps:
         return None
-    teams = [w.positions() for w in wps]
+    teams = np.empty((len(wps), wps[0].followers.shape[0] + 1, 2))  # (W, N, 2): the waypoints' robots
+    teams[:, 0] = [w.leader for w in wps]
+    teams[:, 1:] = np.stack([w.followers for w in wps])
     hit = FclWorld(model.world).first_collision(teams)
     if hit is None:
         return None
@@ -119,13 +121,14 @@ def fcl_violation(wps: list[Waypoint], model: Model) -> str | None:
     return f"waypoint {i}: agent {a} at ({p[0]:.3f}, {p[1]:.3f}) intersects an obstacle"
 
 
-def thin(states: list[Array], model: Model, spacing: float) -> list[Array]:
+def thin(states: Array, model: Model, spacing: float) -> Array:
     """Keep states so that consecutive kept ones are <= spacing apart per robot and straight-line
-    safe (`segment_safe`), else every controller step between them (compiled: formation.kernels.edge.thin)."""
+    safe (`segment_safe`), else every controller step between them (compiled: formation.kernels.edge.thin).
+    states (S, N, 2) in, the kept ones (K, N, 2) out."""
     w = model.world
     obs, poly, box = w.kernel_arrays
-    idx = edge_kernel.thin(arg(np.stack(states)), spacing, w.robot.diagonal, obs, poly, box, SEGMENT_STEP)
-    return [states[i] for i in idx.tolist()]
+    states = arg(states)
+    return states[edge_kernel.thin(states, spacing, w.robot.diagonal, obs, poly, box, SEGMENT_STEP)]
 
 
 _JOIN_TOL = 1e-9  # m: a search state this close to the true one starts the true edge (see resimulate)
@@ -157,7 +160,7 @@ def resimulate(
     for k in range(1, len(path)):
         prev, node = path[k - 1], path[k]
         out = ahead.get(k)
-        if out is None or prev.x is None or not np.allclose(prev.x, x, rtol=0.0, atol=_JOIN_TOL):
+        if out is None or prev.x is None or not float(np.abs(prev.x - x).max()) <= _JOIN_TOL:
             out = simulate_edge(x, node.p, node.offsets, model, c_start=c_prev, record=True, allow_fast=False, snap=True)
         if not out.ok:
             return False, f"edge {k} to ({node.p[0]:.2f}, {node.p[1]:.2f}) failed on re-simulation: {out.reason}", wps, cost, k
@@ -165,7 +168,8 @@ def resimulate(
         g_f, g_o, _ = edge_kernel.cost_terms(out.x, arg(node.offsets), node.beta, out.c_o, arg(c_prev), model.safety.o_s)
         e = EdgeCost.of(float(np.linalg.norm(node.p - prev.p)), g_f, g_o, switched, weights)
         cost = cost.add(e)
-        for s in thin(out.states, model, spacing)[1:]:
-            wps.append(Waypoint((float(s[0, 0]), float(s[0, 1])), node.name, node.scale, node.offsets, s[1:].copy()))
+        kept = thin(out.states, model, spacing)
+        for s, (lx, ly) in zip(kept[1:], kept[1:, 0].tolist(), strict=True):
+            wps.append(Waypoint((lx, ly), node.name, node.scale, node.offsets, s[1:]))
         x, c_prev = out.x, out.c_o
     return True, "", wps, cost, len(path)

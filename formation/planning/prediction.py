@@ -49,7 +49,7 @@ class EdgeOutcome:
     c_o: Array
     steps: int
     fast: bool = False
-    states: list[Array] = field(default_factory=list)
+    states: Array = field(default_factory=lambda: np.zeros((0, 0, 2)))  # (S, N, 2) when recorded
     halvings: int = 0
     margin: float = math.inf
 
@@ -260,6 +260,6 @@ def simulate_edges(
             info,
         )
         out.append(
-            EdgeOutcome(code == kernel.OK, reason(code, info, model.kernel_params), xe, ce, steps, False, list(states), halvings, margin)
+            EdgeOutcome(code == kernel.OK, reason(code, info, model.kernel_params), xe, ce, steps, False, states, halvings, margin)
         )
     return out

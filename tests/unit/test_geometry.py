@@ -136,6 +136,7 @@ def test_the_broadphase_team_check_finds_the_first_robot_fcl_finds_one_by_one(sc
     teams = list(np.random.default_rng(seed).uniform(-9, 9, (6, n, 2)))
     one_by_one = next(((t, a) for t, team in enumerate(teams) for a, p in enumerate(team) if fw.collides(p)), None)
     assert fw.first_collision(teams) == one_by_one
+    assert fw.first_collision(np.stack(teams)) == one_by_one  # the same teams as one (T, N, 2) array
 
 
 def test_robots_collide_with_fcl_exactly_when_closer_than_box_extents():
