@@ -1,6 +1,7 @@
 """The planner process: a Zenoh queryable on `planner/plan` around formation.planning.
 
-Requests are decoded and validated in the Zenoh callback, then planned in worker processes (as many
+Zenoh's callback only checks a request's byte limit (protocol.limits); the request is decoded and
+validated on a thread of its own, in arrival order, then planned in worker processes (as many
 as --workers: two requests plan in parallel on two cores, the search's Python included), so several
 requests can be in flight and the session is never blocked (PITFALLS.md). Every worker loads the
 compiled kernels before the process declares its liveliness token. Every query gets exactly one
@@ -25,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 from formation.planning import Deadline, PlanResult, astar, rrtstar
 from formation.planning.astar import AStarOptions
 from protocol.bus import Bus
-from protocol.codec import decode_as, encode, peek_id
+from protocol.codec import check_size, decode_as, encode
 from protocol.convert import RequestError, problem_from_request, reply_from_result
 from protocol.messages import DecodeError, PlanError, PlanReply, PlanRequest
 
@@ -82,6 +83,8 @@ class PlannerService:
         self.pool = self._start_pool()
         # a thread per worker waits for its process's answer, so the queryable's callback never does
         self._waiters = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="plan")
+        # requests are decoded here, in arrival order, not in Zenoh's callback (a request may be 8 MiB)
+        self._decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="plan-decode")
         self.max_in_flight = max_in_flight
         self._lock = threading.Lock()
         self.in_flight = 0
@@ -103,12 +106,27 @@ class PlannerService:
         if payload is None:
             self.bus.drop(self.bus.keys.plan, "a plan query without a payload")
             return self._error(query, PlanError("", "invalid_request", "the query carries no payload: send a msgpack PlanRequest"))
+        try:
+            check_size(len(payload), PlanRequest.TYPE)  # before the bytes are copied out of Zenoh's buffer
+        except DecodeError as e:
+            self.bus.drop(self.bus.keys.plan, str(e))
+            return self._error(query, PlanError("", e.code, f"refused the request: {e}"))
         data = payload.to_bytes()
+        try:
+            self._decoder.submit(self._admit, query, data, received)
+        except RuntimeError:  # shutting down
+            self._error(query, PlanError("", "internal", "the planner is shutting down; ask another or again"))
+
+    def _admit(self, query: Any, data: bytes, received: float) -> None:
+        """Decode a request (on the decoding thread) and queue it for a worker, or refuse it."""
         try:
             req = decode_as(data, PlanRequest)
         except DecodeError as e:
             self.bus.drop(self.bus.keys.plan, str(e))
-            return self._error(query, PlanError(peek_id(data), e.code, f"refused the request: {e}"))
+            return self._error(query, PlanError(e.request_id, e.code, f"refused the request: {e}"))
+        except Exception as e:  # a bug must still answer the caller
+            log.exception("decoding a plan request failed")
+            return self._error(query, PlanError("", "internal", f"planner failed to decode the request: {type(e).__name__}: {e}"))
         with self._lock:
             if self.in_flight >= self.max_in_flight:
                 busy = PlanError(
@@ -204,6 +222,7 @@ class PlannerService:
     def close(self) -> None:
         self.bus.stop.set()
         self._cancel.set()  # a worker's search stops at its next deadline check
+        self._decoder.shutdown(wait=True, cancel_futures=True)
         self._waiters.shutdown(wait=True, cancel_futures=True)
         self.pool.shutdown(wait=True, cancel_futures=True)
 

@@ -23,7 +23,7 @@ from collections.abc import Callable
 from types import FrameType
 from typing import Any, TypeVar
 
-from protocol.codec import decode_as, encode
+from protocol.codec import check_size, decode_as, encode
 from protocol.config import BusOptions, zenoh_config, zenoh_message
 from protocol.keys import ALIVE_ANY_FLEET, ROLES, Keys
 from protocol.messages import DecodeError, Health, Message
@@ -405,13 +405,26 @@ class Bus:
             self._guard(k, lambda: handler(k, msg))
 
         def cb(sample: Any) -> None:
-            args = (str(sample.key_expr), sample.kind, sample.payload.to_bytes())
+            k = str(sample.key_expr)
+            if sample.kind != zenoh.SampleKind.DELETE and not self._fits(k, sample.payload, cls):
+                return
+            args = (k, sample.kind, sample.payload.to_bytes())
             if inline:
                 handle(*args)
             else:
                 self.dispatch(args[0], handle, args)
 
         self._entities.append(self.session.declare_subscriber(key, cb))
+
+    def _fits(self, key: str, payload: Any, cls: type[Message]) -> bool:
+        """Whether a received payload (Zenoh's bytes, not yet copied) is within its key's byte limit
+        (protocol.limits); a larger or empty one is dropped unread and counted."""
+        try:
+            check_size(len(payload), cls.TYPE)
+        except DecodeError as e:
+            self.drop(key, str(e))
+            return False
+        return True
 
     def dispatch(self, key: str, fn: Callable[..., None], args: tuple[Any, ...]) -> None:
         """Run fn(*args) on the dispatcher thread, after what arrived before (a received sample of
@@ -438,7 +451,10 @@ class Bus:
         slot: list[tuple[str, bytes] | None] = [None]
 
         def cb(sample: Any) -> None:
-            item = (str(sample.key_expr), sample.payload.to_bytes())
+            k = str(sample.key_expr)
+            if not self._fits(k, sample.payload, cls):
+                return
+            item = (k, sample.payload.to_bytes())
             with cv:
                 if slot[0] is not None:
                     self.skipped[key] += 1
@@ -486,7 +502,7 @@ class Bus:
         """First valid reply of cls to a get on key, or None (no replier, error reply or timeout)."""
         replies = self.session.get(key, payload=payload, timeout=timeout_s)
         for r in replies:
-            if r.ok is None:
+            if r.ok is None or not self._fits(key, r.ok.payload, cls):
                 continue
             try:
                 return decode_as(r.ok.payload.to_bytes(), cls)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from protocol.keys import DEFAULT_FLEET, check_chunk
+from protocol.limits import RX_MAX_MESSAGE
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ENV = {
@@ -96,6 +97,12 @@ def router_link_tx(lease_ms: int = BusOptions.lease_ms) -> dict[str, Any]:
     the same lease, keep-alive and block wait as `zenoh_config` sets."""
     block = {"wait_before_close": block_wait_us(lease_ms)}
     return {"lease": int(lease_ms), "keep_alive": KEEP_ALIVE, "queue": {"congestion_control": {"block": block}}}
+
+
+def router_link_rx() -> dict[str, Any]:
+    """The `transport/link/rx` block of a router's config file: Zenoh reassembles no message larger
+    than the largest key's limit (protocol.limits), as `zenoh_config` sets for every process."""
+    return {"max_message_size": RX_MAX_MESSAGE}
 
 
 def _split(v: str | None) -> tuple[str, ...]:
@@ -210,6 +217,8 @@ def _fill(conf: Any, opts: BusOptions) -> Any:
         # it until the queue frees or this wait ends (then that one transport is closed). Zenoh's 5 s
         # default outlasts the lease, so every other session behind the stall expired too.
         conf.insert_json5(BLOCK_WAIT_KEY, str(block_wait_us(opts.lease_ms)))
+    # Zenoh reassembles a message up to this size before anyone sees it (1 GiB by default): no key takes more
+    conf.insert_json5("transport/link/rx/max_message_size", str(RX_MAX_MESSAGE))
     # Shared memory only for puts: queries under load misbehave with it (PITFALLS.md).
     conf.insert_json5("transport/shared_memory/enabled", "false")
     if opts.tls is not None:

@@ -29,11 +29,13 @@ Vec = tuple[float, ...]
 
 
 class DecodeError(ValueError):
-    """A message that was refused: `code` is a PlanError code, `str()` says what and why."""
+    """A message that was refused: `code` is a PlanError code, `str()` says what and why, and
+    `request_id` is the refused request's own id when its head named one ("" otherwise)."""
 
-    def __init__(self, reason: str, code: str = "invalid_request") -> None:
+    def __init__(self, reason: str, code: str = "invalid_request", request_id: str = "") -> None:
         super().__init__(reason)
         self.code = code
+        self.request_id = request_id
 
 
 # --- field readers -------------------------------------------------------------------------------

@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from protocol.config import router_link_tx
+from protocol.config import router_link_rx, router_link_tx
 
 P = "formation/@v1/*"  # any fleet
 A = "@formation/v1/*"  # liveliness and health of any fleet
@@ -126,6 +126,6 @@ def router_config(listen: list[str], ca: str, cert: str, key: str, max_followers
         "mode": "router",
         "listen": {"endpoints": list(listen)},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"link": {"tx": router_link_tx(), "tls": tls_block(ca, cert, key, router=True)}},
+        "transport": {"link": {"tx": router_link_tx(), "rx": router_link_rx(), "tls": tls_block(ca, cert, key, router=True)}},
         "access_control": access_control(max_followers),
     }

@@ -259,7 +259,5 @@ def simulate_edges(
             ce,
             info,
         )
-        out.append(
-            EdgeOutcome(code == kernel.OK, reason(code, info, model.kernel_params), xe, ce, steps, False, states, halvings, margin)
-        )
+        out.append(EdgeOutcome(code == kernel.OK, reason(code, info, model.kernel_params), xe, ce, steps, False, states, halvings, margin))
     return out
