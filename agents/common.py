@@ -17,7 +17,7 @@ from formation.team import robot_boxes
 from protocol.bus import Bus
 from protocol.convert import to_box
 from protocol.exits import EXIT_BAD_INPUT
-from protocol.messages import ObstacleSet, Reference, WorldState
+from protocol.messages import ObstacleSet, WorldState
 
 STRAY_MOVE_M = 0.02  # a robot outside the team that moved this far is re-placed in the controller's world
 NO_WORLD_S = 5.0  # wall seconds without a world state before an agent says so in its log
@@ -163,13 +163,6 @@ class View:
     def changed_since(self, before: dict[str, Box]) -> tuple[Box, ...]:
         """Obstacles added or changed since the snapshot `before` (id -> box)."""
         return tuple(b for oid, b in self.obstacles.items() if before.get(oid) != b)
-
-
-def check_reference(ref: Reference, n: int) -> str | None:
-    """Why a reference cannot be used by a team of at most n agents (ids 0..n-1), or None."""
-    if not ref.agents or ref.agents[0] != 0 or max(ref.agents) >= n:
-        return f"reference {ref.plan_id} is for agents {list(ref.agents)[:8]}, this team has ids 0..{n - 1}"
-    return None
 
 
 def supervise(bus: Bus, view: View, log: logging.Logger, doing: Callable[[], str]) -> int:

@@ -20,11 +20,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from agents.common import View, check_reference, supervise
+from agents.common import View, supervise
 from formation.mission import CloseIn, follower_command
 from formation.scenario import Scenario
 from protocol.bus import Bus
-from protocol.convert import reference_arrays
+from protocol.convert import check_reference, reference_arrays
 from protocol.messages import LeaderStatus, ObstacleSet, Reference, VelocityCommand, WorldState
 
 log = logging.getLogger("formation.follower")

@@ -28,6 +28,7 @@ from formation.planning.astar import AStarOptions
 from protocol.bus import Bus
 from protocol.codec import check_size, decode_as, encode
 from protocol.convert import RequestError, problem_from_request, reply_from_result
+from protocol.limits import max_bytes
 from protocol.messages import DecodeError, PlanError, PlanReply, PlanRequest
 
 if TYPE_CHECKING:
@@ -149,9 +150,20 @@ class PlannerService:
         try:
             result = self.solve(req)
             out = result if isinstance(result, PlanError) else reply_from_result(req.request_id, result)
+            data = b""
             if isinstance(out, PlanReply):  # the service's whole time: decoding, queueing, set-up, search, final pass
                 out = dataclasses.replace(out, stats={**out.stats, "service_s": time.monotonic() - received})
-                query.reply(self.bus.keys.plan, encode(out))
+                data = encode(out)
+                if len(data) > max_bytes(PlanReply.TYPE):  # every receiver would drop it unread: say so instead
+                    n = len(out.waypoints[0].offsets) if out.waypoints else 0
+                    out = PlanError(
+                        req.request_id,
+                        "internal",
+                        f"the plan's {len(out.waypoints)} waypoints for {n} robots take {len(data):,} bytes, more than the "
+                        f"{max_bytes(PlanReply.TYPE):,} a PlanReply may (docs/runtime.md); ask for a shorter trip or fewer robots",
+                    )
+            if isinstance(out, PlanReply):
+                query.reply(self.bus.keys.plan, data)
                 log.info(
                     "%s: %s, %d waypoints in %.2f s (the search %.2f s)",
                     req.request_id,

@@ -359,8 +359,13 @@ class Bus:
         The roles publish with session puts, not declared publishers: behind a router with access
         control (zenoh 1.10), only the first put of a declared publisher gets through
         (docs/security.md)."""
-        cc = self.zenoh.CongestionControl.DROP if msg.STREAM else self.zenoh.CongestionControl.BLOCK
-        self.session.put(key, encode(msg), express=express, congestion_control=cc)
+        z = self.zenoh
+        if msg.STREAM:  # ahead of any bulk in the links' queues: a plan of megabytes in transit must not hold up the 50 Hz streams
+            self.session.put(
+                key, encode(msg), express=express, congestion_control=z.CongestionControl.DROP, priority=z.Priority.INTERACTIVE_HIGH
+            )
+        else:
+            self.session.put(key, encode(msg), express=express, congestion_control=z.CongestionControl.BLOCK)
 
     def delete(self, key: str) -> None:
         self.session.delete(key, congestion_control=self.zenoh.CongestionControl.BLOCK)

@@ -20,7 +20,7 @@ from protocol import schema
 from protocol.limits import LARGEST, max_bytes
 from protocol.messages import TYPES, VERSION, DecodeError, Message
 
-MAX_PAYLOAD = LARGEST  # bytes: no key takes more (a Reference for 50 agents fits about 8 000 waypoints with predicted followers)
+MAX_PAYLOAD = LARGEST  # bytes: no key takes more (a Reference for 50 robots fits about 4 000 waypoints with predicted followers)
 M = TypeVar("M", bound=Message)
 
 _REFUSED = msgspec.msgpack.Decoder(schema.Refused)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from protocol.keys import DEFAULT_FLEET, check_chunk
-from protocol.limits import RX_MAX_MESSAGE
+from protocol.limits import RX_MAX_MESSAGE, router_filters
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ENV = {
@@ -219,6 +219,10 @@ def _fill(conf: Any, opts: BusOptions) -> Any:
         conf.insert_json5(BLOCK_WAIT_KEY, str(block_wait_us(opts.lease_ms)))
     # Zenoh reassembles a message up to this size before anyone sees it (1 GiB by default): no key takes more
     conf.insert_json5("transport/link/rx/max_message_size", str(RX_MAX_MESSAGE))
+    if opts.mode == "router":  # an oversize payload dies where it comes in, not copied to every subscriber
+        given = json.loads(conf.get_json("low_pass_filter") or "null") or []  # a config file's own (or ours, from one)
+        ids = {r.get("id") for r in given}
+        conf.insert_json5("low_pass_filter", json.dumps([*given, *(r for r in router_filters() if r["id"] not in ids)]))
     # Shared memory only for puts: queries under load misbehave with it (PITFALLS.md).
     conf.insert_json5("transport/shared_memory/enabled", "false")
     if opts.tls is not None:

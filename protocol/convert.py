@@ -243,3 +243,10 @@ def predicted_offsets(ref: Reference) -> np.ndarray | None:
 def reference_arrays(ref: Reference) -> tuple[np.ndarray, np.ndarray]:
     """Leader positions (W, 2) and offsets (W, N, 2) of a reference."""
     return np.array([w.leader for w in ref.waypoints], dtype=float), np.array([w.offsets for w in ref.waypoints], dtype=float)
+
+
+def check_reference(ref: Reference, n: int) -> str | None:
+    """Why a reference cannot be used by a team of at most n agents (ids 0..n-1), or None."""
+    if not ref.agents or ref.agents[0] != 0 or max(ref.agents) >= n:
+        return f"reference {ref.plan_id} is for agents {list(ref.agents)[:8]}, this team has ids 0..{n - 1}"
+    return None

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from protocol.config import router_link_rx, router_link_tx
+from protocol.limits import router_filters
 
 P = "formation/@v1/*"  # any fleet
 A = "@formation/v1/*"  # liveliness and health of any fleet
@@ -127,5 +128,6 @@ def router_config(listen: list[str], ca: str, cert: str, key: str, max_followers
         "listen": {"endpoints": list(listen)},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {"link": {"tx": router_link_tx(), "rx": router_link_rx(), "tls": tls_block(ca, cert, key, router=True)}},
+        "low_pass_filter": router_filters(),
         "access_control": access_control(max_followers),
     }

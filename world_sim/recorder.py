@@ -26,7 +26,7 @@ from formation.planning.summary import switch_text, switches
 from formation.scenario import Scenario
 from formation.shapes import rms_radius, shape_color
 from protocol.bus import Bus
-from protocol.convert import predicted_offsets, reference_arrays, to_box
+from protocol.convert import check_reference, predicted_offsets, reference_arrays, to_box
 from protocol.messages import LeaderStatus, ObstacleSet, Reference, WorldEvent, WorldState
 from protocol.recording import VIEWER_PORT, close_recording, open_recording
 from world_sim.recording import LEADER_COLOR, SAFETY_VIEW, agent_color, log_bounds, log_obstacles, log_series_names
@@ -217,6 +217,9 @@ class Recorder:
             self.rec.log("metrics/speed/followers_max", rr.Scalars(float(sp[1:].max())))
 
     def _on_reference(self, ref: Reference) -> None:
+        why = check_reference(ref, self.sc.n)
+        if why:  # not this scenario's robots (its states would index past the team)
+            return self.bus.drop(self.bus.keys.reference, why)
         if ref.plan_id in self._plan_ids:
             return  # asked for and also delivered
         self._plan_ids.add(ref.plan_id)

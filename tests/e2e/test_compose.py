@@ -52,6 +52,7 @@ from launcher.roles import ROLE_HELP
 from launcher.run_cmd import free_port
 from protocol.bus import Bus
 from protocol.config import BLOCK_WAIT_KEY, BusOptions, block_wait_us, router_link_rx, router_link_tx
+from protocol.limits import router_filters
 from protocol.messages import LeaderStatus, WorldEvent
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -322,6 +323,8 @@ def test_router_is_the_official_zenoh_image_with_multicast_scouting_off() -> Non
     assert json.loads(conf.get_json("transport/link/tx/keep_alive")) == router_link_tx()["keep_alive"]
     assert json.loads(conf.get_json(BLOCK_WAIT_KEY)) == block_wait_us(router_link_tx()["lease"])
     assert json.loads(conf.get_json("transport/link/rx/max_message_size")) == router_link_rx()["max_message_size"]
+    rules = [{k: v for k, v in r.items() if v is not None} for r in json.loads(conf.get_json("low_pass_filter"))]
+    assert rules == router_filters(), "the router's per-key byte limits are not protocol.limits'"
     assert any(str(p).endswith(":7447") for p in router.get("ports", [])), "the router's port 7447 is not published"
 
 

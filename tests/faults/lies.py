@@ -49,7 +49,7 @@ def _get(obj: Any, path: tuple[Any, ...]) -> Any:
 
 def lies(msg: Message, huge: bool = False) -> list[tuple[str, bytes]]:
     """(name, payload) pairs that a receiver of msg's type must refuse. `huge` adds a payload over
-    the codec's size limit (16 MiB: send it on one key only)."""
+    the largest key limit (protocol.limits: send it on one key only)."""
     wire = msg.to_wire()
     good = encode(msg)
     out: list[tuple[str, bytes]] = [
@@ -91,5 +91,17 @@ def lies(msg: Message, huge: bool = False) -> list[tuple[str, bytes]]:
     if "size" in wire:
         out += [("negative size", _pack({**wire, "size": [-1.0, 1.0, 1.0]})), ("size of 100 km", _pack({**wire, "size": [1e5, 1.0, 1.0]}))]
     if huge:
-        out.append(("over 16 MiB", b"\x00" * (MAX_PAYLOAD + 1)))
+        out.append(("over the largest key limit", b"\x00" * (MAX_PAYLOAD + 1)))
     return out
+
+
+HOSTILE_BYTES = 16 * 1024 * 1024
+
+
+def hostile(message_type: str, size: int = HOSTILE_BYTES) -> bytes:
+    """The report's payload: `size` bytes of MessagePack, a v1 head of the given type and then an
+    array of empty maps (16 MiB of them built about 1 GB of Python objects before the decoder was
+    bounded)."""
+    head = b"\x83" + _pack("v") + _pack(1) + _pack("type") + _pack(message_type) + _pack("junk")
+    n = size - len(head) - 5
+    return head + b"\xdd" + n.to_bytes(4, "big") + b"\x80" * n

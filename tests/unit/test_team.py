@@ -10,11 +10,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.common import View, check_reference
+from agents.common import View
 from formation.geometry import FclWorld
 from formation.scenario import loads
 from formation.shapes import make, validate
 from formation.team import STRAY_PREFIX, closest_formation, robot_boxes, team_of, within_reach
+from protocol.convert import check_reference
 from protocol.messages import AgentState, ObstacleSet, Reference, RefWaypoint, WorldState
 from tests.conftest import load
 
