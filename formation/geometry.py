@@ -4,6 +4,7 @@ the planner uses and is tested against FCL."""
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -28,6 +29,8 @@ class Box:
     yaw: float = 0.0
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "center", tuple(float(v) for v in self.center))  # hashable: worlds cache each box's rows
+        object.__setattr__(self, "size", tuple(float(v) for v in self.size))
         if len(self.center) != 3 or not all(math.isfinite(v) for v in self.center):
             raise ValueError(f"obstacle {self.id!r}: center must be 3 finite numbers, got {self.center}")
         if len(self.size) != 3 or not all(math.isfinite(v) and v > 0 for v in self.size):
@@ -73,6 +76,46 @@ def _convex_hull(p: Array) -> Array:
 _MAXV = 8  # a rectangle (+) an axis-aligned rectangle has at most 8 vertices
 
 
+@functools.lru_cache(maxsize=1 << 15)
+def _footprint_rows(b: Box, hx: float, hy: float, rz1: float) -> tuple[Array, Array]:
+    """A box's row of the kernels' obstacle table (OBS_COLS,) and its Minkowski polygon (_MAXV,
+    POLY_COLS), for a robot of half sizes hx, hy and height rz1 (read-only, shared by every World
+    that holds the box: the world, the leader and the recorder rebuild theirs on every change)."""
+    obs = np.zeros(kernels.OBS_COLS)
+    poly = np.zeros((_MAXV, kernels.POLY_COLS))
+    poly[:, 7] = np.inf  # padding: no offset
+    rob = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
+    rz0 = 0.0
+    hull = _convex_hull((b.corners_xy()[:, None, :] + rob[None, :, :]).reshape(-1, 2))
+    m = len(hull)
+    verts = np.concatenate([hull, np.repeat(hull[:1], _MAXV - m, axis=0)])  # padded with the first vertex
+    e = np.roll(hull, -1, axis=0) - hull
+    nrm = np.stack([e[:, 1], -e[:, 0]], axis=1)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    edges = np.roll(verts, -1, axis=0) - verts
+    l2 = np.sum(edges * edges, axis=-1)
+    poly[:, 0:2] = verts
+    poly[:, 2:4] = edges
+    poly[:, 4] = np.where(l2 > 0, 1.0 / np.where(l2 > 0, l2, 1.0), 0.0)
+    poly[:m, 5:7] = nrm
+    poly[:m, 7] = np.sum(nrm * hull, axis=1)
+    oz0, oz1 = b.center[2] - b.size[2] / 2, b.center[2] + b.size[2] / 2
+    dz = max(0.0, oz0 - rz1, rz0 - oz1)
+    obs[1:3] = b.center[:2]
+    quarter = (b.yaw / (math.pi / 2)) % 1.0
+    if min(quarter, 1 - quarter) < 1e-12:  # yaw = 0 (mod pi/2): the Minkowski sum is a box (closed form)
+        swap = round(b.yaw / (math.pi / 2)) % 2 == 1
+        sx, sy = (b.size[1], b.size[0]) if swap else (b.size[0], b.size[1])
+        obs[0] = 1.0
+        obs[3:5] = (sx / 2 + hx, sy / 2 + hy)
+    obs[5:7] = verts.min(axis=0)
+    obs[7:9] = verts.max(axis=0)
+    obs[9], obs[10], obs[11] = dz, dz * dz, m
+    obs.setflags(write=False)
+    poly.setflags(write=False)
+    return obs, poly
+
+
 @dataclass(frozen=True, eq=False)
 class World:
     """Bounds [[xmin, ymin], [xmax, ymax]], obstacle boxes and the robot footprint.
@@ -99,38 +142,11 @@ class World:
             dup = sorted({i for i in ids if ids.count(i) > 1})
             raise ValueError(f"obstacle ids must be unique, repeated: {dup}")
         k = len(self.obstacles)
+        hx, hy = self.robot.size[0] / 2, self.robot.size[1] / 2
         obs = np.zeros((k, kernels.OBS_COLS))
         poly = np.zeros((k, _MAXV, kernels.POLY_COLS))
-        poly[..., 7] = np.inf  # padding: no offset
-        hx, hy = self.robot.size[0] / 2, self.robot.size[1] / 2
-        rob = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
-        rz0, rz1 = 0.0, self.robot.size[2]
-        for i, b in enumerate(self.obstacles):
-            hull = _convex_hull((b.corners_xy()[:, None, :] + rob[None, :, :]).reshape(-1, 2))
-            m = len(hull)
-            verts = np.concatenate([hull, np.repeat(hull[:1], _MAXV - m, axis=0)])  # padded with the first vertex
-            e = np.roll(hull, -1, axis=0) - hull
-            nrm = np.stack([e[:, 1], -e[:, 0]], axis=1)
-            nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-            edges = np.roll(verts, -1, axis=0) - verts
-            l2 = np.sum(edges * edges, axis=-1)
-            poly[i, :, 0:2] = verts
-            poly[i, :, 2:4] = edges
-            poly[i, :, 4] = np.where(l2 > 0, 1.0 / np.where(l2 > 0, l2, 1.0), 0.0)
-            poly[i, :m, 5:7] = nrm
-            poly[i, :m, 7] = np.sum(nrm * hull, axis=1)
-            oz0, oz1 = b.center[2] - b.size[2] / 2, b.center[2] + b.size[2] / 2
-            dz = max(0.0, oz0 - rz1, rz0 - oz1)
-            obs[i, 1:3] = b.center[:2]
-            quarter = (b.yaw / (math.pi / 2)) % 1.0
-            if min(quarter, 1 - quarter) < 1e-12:  # yaw = 0 (mod pi/2): the Minkowski sum is a box (closed form)
-                swap = round(b.yaw / (math.pi / 2)) % 2 == 1
-                sx, sy = (b.size[1], b.size[0]) if swap else (b.size[0], b.size[1])
-                obs[i, 0] = 1.0
-                obs[i, 3:5] = (sx / 2 + hx, sy / 2 + hy)
-            obs[i, 5:7] = verts.min(axis=0)
-            obs[i, 7:9] = verts.max(axis=0)
-            obs[i, 9], obs[i, 10], obs[i, 11] = dz, dz * dz, m
+        for i, b in enumerate(self.obstacles):  # each box's rows computed once per robot size (a world of 10 000 is rebuilt often)
+            obs[i], poly[i] = _footprint_rows(b, hx, hy, self.robot.size[2])
         box = np.array([x0 + hx, y0 + hy, x1 - hx, y1 - hy])
         obs = np.ascontiguousarray(obs.T)  # (OBS_COLS, K): the kernels read a quantity across obstacles in order
         for name, val in (("_obs", obs), ("_poly", poly), ("_box", box)):
@@ -214,24 +230,39 @@ def _rotz(yaw: float) -> Array:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+@functools.lru_cache(maxsize=1 << 15)
+def _fcl_object(b: Box) -> fcl.CollisionObject:
+    """A box's FCL object (never moved once made: every FclWorld that holds the box shares it)."""
+    return fcl.CollisionObject(fcl.Box(*b.size), fcl.Transform(_rotz(b.yaw), np.array(b.center, dtype=float)))
+
+
+@functools.lru_cache(maxsize=1 << 15)
+def _aabb(b: Box) -> tuple[float, ...]:
+    """A box's 3-D bounding box (lo x, y, z, hi x, y, z), grown by 1e-9 m: the broadphase's."""
+    c, grow = b.corners_xy(), 1e-9
+    lo, hi = c.min(axis=0), c.max(axis=0)
+    z0, z1 = b.center[2] - b.size[2] / 2, b.center[2] + b.size[2] / 2
+    return (lo[0] - grow, lo[1] - grow, z0 - grow, hi[0] + grow, hi[1] + grow, z1 + grow)
+
+
+def warm_box(b: Box, robot: Robot) -> None:
+    """Make a box's rows for a World and its FCL objects now (cached: a World or FclWorld built
+    with it later finds them made)."""
+    _footprint_rows(b, robot.size[0] / 2, robot.size[1] / 2, robot.size[2])
+    _fcl_object(b)
+    _aabb(b)
+
+
 class FclWorld:
     """FCL mirror of a World: the reference for collision and distance (eq. 2)."""
 
     def __init__(self, world: World) -> None:
         self.world = world
-        self._obs = [
-            fcl.CollisionObject(fcl.Box(*b.size), fcl.Transform(_rotz(b.yaw), np.array(b.center, dtype=float))) for b in world.obstacles
-        ]
+        self._obs = [_fcl_object(b) for b in world.obstacles]
         self._robot_geom = fcl.Box(*world.robot.size)
         # the obstacles' 3-D bounding boxes (lo (K, 3), hi (K, 3)), slightly grown: the broadphase
-        corners = [b.corners_xy() for b in world.obstacles]
-        grow = 1e-9
-        self._aabb = (
-            np.array([[*c.min(axis=0), b.center[2] - b.size[2] / 2] for c, b in zip(corners, world.obstacles, strict=True)]).reshape(-1, 3)
-            - grow,
-            np.array([[*c.max(axis=0), b.center[2] + b.size[2] / 2] for c, b in zip(corners, world.obstacles, strict=True)]).reshape(-1, 3)
-            + grow,
-        )
+        rows = np.array([_aabb(b) for b in world.obstacles]).reshape(-1, 6)
+        self._aabb = (rows[:, :3], rows[:, 3:])
         self._manager = fcl.DynamicAABBTreeCollisionManager()
         if self._obs:
             self._manager.registerObjects(self._obs)
@@ -272,6 +303,30 @@ class FclWorld:
                 t = int(np.searchsorted(starts, q, side="right")) - 1
                 return t, q - int(starts[t])
         return None
+
+    def robots_in(self, boxes: list[Box], pts: Array) -> dict[str, list[int]]:
+        """For each of these boxes (obstacles of this world) the robots at pts (N, 2) whose boxes
+        intersect it (FCL, after a bounding-box test of every pair at once); boxes no robot meets
+        are absent."""
+        if not boxes or len(pts) == 0:
+            return {}
+        sx, sy, sz = self.world.robot.size
+        ab = np.array([_aabb(b) for b in boxes])  # (K, 6)
+        p = np.asarray(pts, dtype=float)
+        meet = (
+            (p[None, :, 0] - sx / 2 <= ab[:, None, 3])
+            & (p[None, :, 0] + sx / 2 >= ab[:, None, 0])
+            & (p[None, :, 1] - sy / 2 <= ab[:, None, 4])
+            & (p[None, :, 1] + sy / 2 >= ab[:, None, 1])
+            & (ab[:, None, 2] <= sz)
+            & (ab[:, None, 5] >= 0.0)
+        )
+        out: dict[str, list[int]] = {}
+        for k, i in zip(*np.nonzero(meet), strict=True):
+            req, res = fcl.CollisionRequest(), fcl.CollisionResult()
+            if fcl.collide(_fcl_object(boxes[k]), self._robot(p[i]), req, res):
+                out.setdefault(boxes[k].id, []).append(int(i))
+        return out
 
     def collides(self, p: Array) -> bool:
         """Does a robot box at p (2,) intersect any obstacle box?"""

@@ -11,7 +11,7 @@ from launcher import tool
 from protocol.config import bus_options
 from protocol.convert import to_box
 from protocol.keys import check_chunk
-from protocol.messages import Obstacle, ObstacleSet, WorldEvent, parse_obstacle_detail
+from protocol.messages import MAX_OBSTACLES, Obstacle, ObstacleSet, WorldEvent, parse_obstacle_detail
 
 
 def main(args: argparse.Namespace) -> int:
@@ -69,20 +69,34 @@ def main(args: argparse.Namespace) -> int:
             if change(old.get(args.id), ob) == "unchanged":
                 print(f"obstacle {args.id!r} is already there as given: nothing changed (the world is at revision {cur.revision})")
                 return 0
+            if args.id not in old and len(old) >= MAX_OBSTACLES:
+                print(
+                    f"formation obstacle: error: the world holds {len(old):,} obstacles, its limit: it would refuse {args.id!r}; "
+                    "remove some first (formation obstacle remove ID)",
+                    file=sys.stderr,
+                )
+                return 1
             bus.put(bus.keys.obstacle(ob.id), ob)
         else:
             bus.delete(bus.keys.obstacle(args.id))
 
+        seen: list[WorldEvent] = []
         while (left := deadline - time.monotonic()) > 0:
             try:
-                got = sets.get(timeout=left)
+                got = sets.get(timeout=min(left, 0.1))
             except queue.Empty:
-                break
+                refused = _refused(events, seen, args.id) if args.action == "add" else None
+                if refused is not None:
+                    print(f"formation obstacle: error: the world refused {args.id!r}: {refused}", file=sys.stderr)
+                    return 1
+                continue
             if confirms(cur, got, args.id, args.action):
                 verb = "removed" if args.action == "remove" else change(old.get(args.id) if got.epoch == cur.epoch else None, ob)
                 print(f"obstacle {args.id!r} {verb}: the world is at revision {got.revision} with {len(got.obstacles)} obstacles")
                 if args.action == "add":
                     _warn_outside(ob, got)
+                    for ev in seen:  # the events taken while waiting, for the overlap check
+                        events.put(ev)
                     _warn_overlap(events, args.id, (cur.revision if got.epoch == cur.epoch else 0, got.revision))
                 return 0
         print(
@@ -90,6 +104,18 @@ def main(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
+
+
+def _refused(events: queue.Queue[WorldEvent], seen: list[WorldEvent], oid: str) -> str | None:
+    """The world's reason when an `obstacle_refused` event names oid (events taken are kept in seen)."""
+    while True:
+        try:
+            ev = events.get_nowait()
+        except queue.Empty:
+            return None
+        seen.append(ev)
+        if ev.kind == "obstacle_refused" and ev.detail.startswith(f"{oid}: "):
+            return ev.detail[len(oid) + 2 :]
 
 
 def confirms(before: ObstacleSet, s: ObstacleSet, oid: str, action: str) -> bool:

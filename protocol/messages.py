@@ -16,7 +16,8 @@ from typing import Any, ClassVar
 from formation.params import MAX_AGENTS, SEED_MAX  # the core's limit: every scenario's team fits the wire
 
 VERSION = 1
-MAX_OBSTACLES = 10_000
+MAX_OBSTACLES = 10_000  # what a world holds (it refuses a put beyond), and so an ObstacleSet
+MAX_REQUEST_OBSTACLES = MAX_OBSTACLES + MAX_AGENTS  # a PlanRequest's: the world's and the robots outside the team
 MAX_WAYPOINTS = 100_000
 MAX_FORMATIONS = 64
 MAX_STR = 4096
@@ -205,8 +206,8 @@ class Obstacle(Message):
         return cls(oid, _vec(_get(d, "center", where), f"{where}center", 3), size, _num(d.get("yaw", 0.0), f"{where}yaw", -1e3, 1e3))
 
 
-def _obstacles(v: Any, where: str) -> tuple[Obstacle, ...]:
-    out = tuple(Obstacle.from_wire(_map(o, f"{where}[{i}]"), f"{where}[{i}].") for i, o in enumerate(_list(v, where, MAX_OBSTACLES)))
+def _obstacles(v: Any, where: str, limit: int = MAX_OBSTACLES) -> tuple[Obstacle, ...]:
+    out = tuple(Obstacle.from_wire(_map(o, f"{where}[{i}]"), f"{where}[{i}].") for i, o in enumerate(_list(v, where, limit)))
     ids = [o.id for o in out]
     if len(set(ids)) != len(ids):
         raise DecodeError(f"{where}: obstacle ids repeat")
@@ -597,7 +598,7 @@ class PlanRequest(Message):
             start_formation=_str(_get(d, "start_formation", ""), "start_formation", max_len=128),
             goal=_vec(_get(d, "goal", ""), "goal", 2),
             formations=tuple(forms),
-            obstacles=_obstacles(_get(d, "obstacles", ""), "obstacles"),
+            obstacles=_obstacles(_get(d, "obstacles", ""), "obstacles", MAX_REQUEST_OBSTACLES),
             bounds=_bounds(_get(d, "bounds", ""), "bounds"),
             robot_size=_vec(_get(d, "robot_size", ""), "robot_size", 3, positive=True),
             safety=_floats(safety, "safety.", SAFETY_FIELDS),

@@ -18,7 +18,7 @@ from typing import Annotated, TypedDict
 from msgspec import Meta
 
 from formation.params import MAX_AGENTS
-from protocol.messages import MAX_FORMATIONS, MAX_OBSTACLES, MAX_WAYPOINTS
+from protocol.messages import MAX_FORMATIONS, MAX_OBSTACLES, MAX_REQUEST_OBSTACLES, MAX_WAYPOINTS
 
 Vec = Annotated[list[float], Meta(max_length=3)]  # a point, a size, a velocity: from_wire checks the exact length
 Pair = Annotated[list[float], Meta(max_length=2)]
@@ -135,7 +135,7 @@ class PlanRequest(Head, total=False):
     start_formation: str | None
     goal: Vec | None
     formations: Annotated[list[FormationSpec], Meta(max_length=MAX_FORMATIONS)] | None
-    obstacles: Obstacles | None
+    obstacles: Annotated[list[Obstacle], Meta(max_length=MAX_REQUEST_OBSTACLES)] | None
     bounds: Bounds | None
     robot_size: Vec | None
     safety: Numbers | None

@@ -22,6 +22,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import queue
 import threading
 import time
 from dataclasses import dataclass
@@ -31,15 +32,29 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from formation.geometry import Box, FclWorld, World
+from formation.geometry import Box, FclWorld, World, warm_box
 from formation.mission import collisions, integrate
 from formation.scenario import Scenario
 from protocol.bus import Bus
 from protocol.codec import encode
 from protocol.convert import to_box, to_obstacle
-from protocol.messages import AgentState, DecodeError, Obstacle, ObstacleSet, VelocityCommand, WorldEvent, WorldState, obstacle_detail
+from protocol.messages import (
+    MAX_OBSTACLES,
+    AgentState,
+    DecodeError,
+    Obstacle,
+    ObstacleSet,
+    VelocityCommand,
+    WorldEvent,
+    WorldState,
+    obstacle_detail,
+)
 
 log = logging.getLogger("formation.world")
+APPLY_EVERY_S = 0.25  # wall seconds between the batches of a burst of obstacle changes
+QUIET_S = 0.03  # wall seconds without a change after which the changes counted are applied (a burst has ended)
+LOG_EACH_CHANGE = 10  # a batch of more changes is logged in one line (each one at debug level)
+REFUSED_EVENTS_PER_S = 10  # obstacle_refused events a second at most, in a flood of puts beyond the limit
 
 
 @dataclass(frozen=True)
@@ -102,6 +117,13 @@ class WorldSim:
         self.resumed = False
         self._snapshot_warned = -1e9
         self._pending: list[tuple[str, str, int]] = []  # (event kind, obstacle id, revision) not yet applied
+        self._set: ObstacleSet | None = None
+        self._changed_at = self._applied_at = -math.inf  # monotonic: the last change counted, the last applied
+        self._refused_at, self._refused_quiet = -math.inf, 0  # puts refused at the obstacle limit (their events, rate-limited)
+        # events go out in order from a thread of their own: a burst of thousands must not hold up a tick
+        self._events: queue.SimpleQueue[WorldEvent | None] = queue.SimpleQueue()
+        self._event_thread = threading.Thread(target=self._publish_events, name="events", daemon=True)
+        self._event_thread.start()
         if opts.state_file is not None and opts.state_file.exists():
             self._resume(opts.state_file)
         self._rebuild()
@@ -118,10 +140,13 @@ class WorldSim:
         self.fcl = FclWorld(self.world)
 
     def obstacle_set(self) -> ObstacleSet:
-        b = self.sc.world.bounds
-        obstacles = tuple(to_obstacle(o) for o in self.obstacles.values())
-        bounds = ((b[0][0], b[0][1]), (b[1][0], b[1][1]))
-        return ObstacleSet(self.revision, obstacles, bounds, self.epoch, self.sc.name, self.sc.digest)
+        """The set at this revision (kept until the next change: it is published every second)."""
+        if self._set is None or self._set.revision != self.revision:
+            b = self.sc.world.bounds
+            obstacles = tuple(to_obstacle(o) for o in self.obstacles.values())
+            bounds = ((b[0][0], b[0][1]), (b[1][0], b[1][1]))
+            self._set = ObstacleSet(self.revision, obstacles, bounds, self.epoch, self.sc.name, self.sc.digest)
+        return self._set
 
     # --- snapshots ------------------------------------------------------------------------------
     def save_snapshot(self, state: WorldState | None = None) -> None:
@@ -174,28 +199,34 @@ class WorldSim:
         """Count a change (under the lock); `_apply_changes` publishes it before the next tick."""
         self.revision += 1
         self._pending.append((kind, oid, self.revision))
+        self._changed_at = time.monotonic()
         self._wake.set()
 
-    def _apply_changes(self) -> None:
+    def _apply_changes(self, force: bool = True) -> None:
         """Apply the obstacle changes counted since the last call (under the lock): rebuild the
         collision model, save a snapshot, publish the set, and one event per change, naming the
-        agents an added obstacle overlaps (FCL, that obstacle alone)."""
+        agents an added obstacle overlaps (FCL). Without `force` (the tick's call) a burst is
+        applied in batches: once no change came in for QUIET_S, or APPLY_EVERY_S after the last
+        batch, so that thousands of puts cost a few rebuilds, not one per tick."""
         if not self._pending:
             return
+        now = time.monotonic()
+        if not force and now - self._changed_at < QUIET_S and now - self._applied_at < APPLY_EVERY_S:
+            return
         pending, self._pending = self._pending, []
+        self._applied_at = now
         self._rebuild()
         self.save_snapshot()
         self.bus.put(self.bus.keys.obstacle_set, self.obstacle_set())
+        added = [self.obstacles[oid] for kind, oid, _ in pending if kind == "obstacle_added" and oid in self.obstacles]
+        under = self.fcl.robots_in(added, self.x)
+        quiet = len(pending) > LOG_EACH_CHANGE
         for kind, oid, revision in pending:
-            box = self.obstacles.get(oid)
-            under: list[int] = []
-            if kind == "obstacle_added" and box is not None:
-                alone = FclWorld(World(self.sc.world.bounds, (box,), self.sc.world.robot))
-                under = [i for i in range(self.n) if alone.collides(self.x[i])]
-            self.event(kind, tuple(under), obstacle_detail(oid, revision, under))
-            log.info("%s %s (revision %d)", kind, oid, revision)
+            hit = under.get(oid, []) if kind == "obstacle_added" else []
+            self.event(kind, tuple(hit), obstacle_detail(oid, revision, hit))
+            (log.debug if quiet else log.info)("%s %s (revision %d)", kind, oid, revision)
         if len(pending) > 1:
-            log.info("applied %d obstacle changes together (revision %d)", len(pending), self.revision)
+            log.info("applied %d obstacle changes together (revision %d, %d obstacles)", len(pending), self.revision, len(self.obstacles))
 
     def _not_an_obstacle_key(self, key: str) -> None:
         self.bus.drop(key, "not an obstacle's key: the id after world/obstacles/ is one key chunk (letters, digits, '_', '-' or '.')")
@@ -210,12 +241,29 @@ class WorldSim:
             box = to_box(o)
         except ValueError as e:
             return self.bus.drop(key, str(e))
+        warm_box(box, self.sc.world.robot)  # its collision rows made here, not in the tick's rebuild under the lock
         with self._lock:
             if self.obstacles.get(o.id) == box:
                 log.debug("obstacle %s put again unchanged", o.id)
                 return
+            if o.id not in self.obstacles and len(self.obstacles) >= MAX_OBSTACLES:
+                return self._refuse(key, o.id)
             self.obstacles[o.id] = box
             self._changed("obstacle_added", o.id)
+
+    def _refuse(self, key: str, oid: str) -> None:
+        """A new obstacle beyond the limit (under the lock): counted and logged as a dropped put, and
+        told in an `obstacle_refused` event naming it (at most REFUSED_EVENTS_PER_S a second; the
+        next one counts the ones not told)."""
+        why = f"obstacle {oid!r} refused: the world holds {len(self.obstacles):,} obstacles, the limit; remove some first"
+        self.bus.drop(key, why)
+        now = time.monotonic()
+        if now - self._refused_at < 1.0 / REFUSED_EVENTS_PER_S:
+            self._refused_quiet += 1
+            return
+        more = f" ({self._refused_quiet} more refused since the last such event)" if self._refused_quiet else ""
+        self._refused_at, self._refused_quiet = now, 0
+        self.event("obstacle_refused", (), f"{oid}: {why.split(': ', 1)[1]}{more}")
 
     def _on_obstacle_delete(self, key: str) -> None:
         oid = self.bus.keys.parse_obstacle(key)
@@ -273,7 +321,20 @@ class WorldSim:
         self._wake.set()
 
     def event(self, kind: str, agents: tuple[int, ...] = (), detail: str = "") -> None:
-        self.bus.put(self.bus.keys.events, WorldEvent(self.t, kind, agents, detail))
+        """Publish an event, in order with the others, from the events thread."""
+        self._events.put(WorldEvent(self.t, kind, agents, detail))
+
+    def _publish_events(self) -> None:
+        while (ev := self._events.get()) is not None:
+            try:
+                self.bus.put(self.bus.keys.events, ev)
+            except Exception:  # a closing session: the events still queued are lost with it
+                log.debug("event not published", exc_info=True)
+
+    def flush_events(self, timeout_s: float = 2.0) -> None:
+        """Publish the events still queued (bounded), then stop the events thread."""
+        self._events.put(None)
+        self._event_thread.join(timeout_s)
 
     # --- simulation -----------------------------------------------------------------------------
     def _answered(self) -> bool:
@@ -287,7 +348,7 @@ class WorldSim:
     def step(self) -> None:
         stale_ticks = max(1, math.ceil(self.opts.stale_s / self.dt))
         with self._lock:
-            self._apply_changes()
+            self._apply_changes(force=False)
             u = np.zeros_like(self.x)
             for i, (tick, v) in self.cmds.items():
                 if self.tick - tick < stale_ticks:  # applied for stale_s at most
@@ -377,4 +438,7 @@ def run(bus: Bus, sc: Scenario, opts: WorldOptions) -> int:
         opts.speed,
         " lock step" if opts.lockstep else "",
     )
-    return sim.run()
+    try:
+        return sim.run()
+    finally:
+        sim.flush_events()

@@ -3,16 +3,25 @@ time-to-live, ground-truth collisions and goal events, and validation of what ar
 
 from __future__ import annotations
 
+import contextlib
+import itertools
+import os
 import queue
+import subprocess
+import sys
 import threading
 import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TypedDict
 
 import msgpack
+import msgspec
 import numpy as np
 import pytest
 
 from protocol.codec import decode_as, encode
-from protocol.messages import Obstacle, ObstacleSet, VelocityCommand, WorldEvent, WorldState
+from protocol.messages import MAX_OBSTACLES, Obstacle, ObstacleSet, VelocityCommand, WorldEvent, WorldState
 from tests.conftest import SCENARIOS, load
 from tests.integration.conftest import client, put_blocking
 from world_sim.world import WorldOptions, WorldSim
@@ -108,6 +117,9 @@ def test_the_changes_of_a_tick_are_applied_together_each_with_its_revision_and_e
         assert puts == [] and w.sim.revision == first + k  # counted, not yet published
         with w.sim._lock:
             w.sim._apply_changes()
+        end = time.monotonic() + 10.0  # the events go out from the world's events thread
+        while len([1 for key, _ in puts if key == w.bus.keys.events]) < k and time.monotonic() < end:
+            w.bus.stop.wait(0.01)
         sets = [m for key, m in puts if key == w.bus.keys.obstacle_set]
         events = [m for key, m in puts if key == w.bus.keys.events]
         assert len(sets) == 1 and sets[0].revision == first + k and len(sets[0].obstacles) == k + 2
@@ -119,6 +131,98 @@ def test_the_changes_of_a_tick_are_applied_together_each_with_its_revision_and_e
         assert puts == [] and w.sim.revision == first + k  # no change: no revision, no set, no event
     finally:
         w.bus.close()
+
+
+@contextlib.contextmanager
+def _world_process(router: str, fleet: str, tmp: Path) -> Iterator[subprocess.Popen[bytes]]:
+    """`formation world` on open_field as a process of its own (its ticks not sharing this process's GIL), stopped after."""
+    root = Path(__file__).resolve().parents[2]
+    cmd = [
+        sys.executable,
+        "-m",
+        "launcher.cli",
+        "world",
+        "-e",
+        router,
+        "--fleet",
+        fleet,
+        "--scenario",
+        str(root / "scenarios" / "open_field.toml"),
+    ]
+    with open(tmp / "world.log", "wb") as log:
+        p = subprocess.Popen(cmd, cwd=root, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONPATH=str(root)))
+    try:
+        yield p
+    finally:
+        p.terminate()
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=10)
+
+
+def test_a_burst_of_10000_puts_is_applied_in_batches_within_10_s_and_the_states_keep_coming(router, fleet, tmp_path):
+    """The world at its obstacle limit: 10 000 puts sent at once, applied in a few batches (one
+    rebuild, snapshot and set each) while it ticks; then one more new obstacle is refused, with an
+    event that names it, and a replacement of one it holds is still taken."""
+    n = MAX_OBSTACLES - 2  # open_field has two obstacles of its own
+    with _world_process(router, fleet, tmp_path), client(router, fleet) as c:
+        events = collect(c, c.keys.events, WorldEvent)
+        first = None
+        end = time.monotonic() + 30.0  # the world process starting
+        while first is None and time.monotonic() < end:
+            first = c.get_one(c.keys.obstacle_set, ObstacleSet, timeout_s=1.0)
+        assert first is not None, "the world process did not answer within 30 s"
+        # the sets' revisions only (this process is the world's too: decoding 10 000 obstacles per set here would cost it the GIL)
+        revision = msgspec.msgpack.Decoder(_Revision)
+        applied: list[float] = []
+        arrivals: list[float] = []
+        subs = [
+            c.session.declare_subscriber(c.keys.state, lambda _s: arrivals.append(time.monotonic())),
+            c.session.declare_subscriber(
+                c.keys.obstacle_set,
+                lambda s: (
+                    applied.append(time.monotonic())
+                    if revision.decode(s.payload.to_bytes()).get("revision", 0) == first.revision + n
+                    else None
+                ),
+            ),
+        ]
+        boxes = [encode(Obstacle(f"b{i}", (1.0 + (i % 100) * 0.35, 30.0 + (i // 100) * 0.35, 1.0), (0.1, 0.1, 2.0))) for i in range(n)]
+        t0 = time.monotonic()
+        for i, data in enumerate(boxes):
+            c.session.put(c.keys.obstacle(f"b{i}"), data, congestion_control=c.zenoh.CongestionControl.BLOCK)
+        while not applied:
+            assert time.monotonic() - t0 < 30.0, f"{n} puts not applied in 30 s"
+            c.stop.wait(0.05)
+        for sub in subs:
+            sub.undeclare()
+        took = applied[0] - t0
+        full = c.get_one(c.keys.obstacle_set, ObstacleSet, timeout_s=10.0)
+        assert full is not None and len(full.obstacles) == MAX_OBSTACLES
+        during = [b - a for a, b in itertools.pairwise(x for x in arrivals if x >= t0)]
+        print(f"{n} puts applied in {took:.1f} s at revision {full.revision}; world-state gaps up to {max(during) * 1e3:.0f} ms")
+        assert took < 10.0, f"{n} puts took {took:.1f} s to be applied"
+        assert max(during) < 0.5, f"the world's states stopped for {max(during):.2f} s during the burst"
+        sets = collect(c, c.keys.obstacle_set, ObstacleSet)
+        # one more is refused and told; a replacement of one the world holds is still a change
+        c.put(c.keys.obstacle("one-more"), Obstacle("one-more", (5.0, 5.0, 1.0), (0.5, 0.5, 2.0)))
+        ev = until(events, lambda e: e.kind == "obstacle_refused")
+        assert ev.detail.startswith("one-more: ") and "limit" in ev.detail, ev.detail
+        root = Path(__file__).resolve().parents[2]  # what an operator sees
+        cmd = [sys.executable, "-m", "launcher.cli", "obstacle", "add", "two-more", "--center", "6", "6", "-e", router, "--fleet", fleet]
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=root, env=dict(os.environ, PYTHONPATH=str(root)))
+        assert out.returncode == 1 and "its limit" in out.stderr, (out.returncode, out.stdout, out.stderr)
+        c.put(c.keys.obstacle("b0"), Obstacle("b0", (1.0, 29.0, 1.0), (0.1, 0.1, 2.0)))
+        moved = until(sets, lambda s: any(o.id == "b0" and o.center[1] == 29.0 for o in s.obstacles))
+        assert len(moved.obstacles) == MAX_OBSTACLES and all(o.id != "one-more" for o in moved.obstacles)
+
+
+class _Revision(TypedDict, total=False):
+    """An ObstacleSet's revision alone: msgspec skips the rest (its obstacles) without building them."""
+
+    revision: int
 
 
 def test_an_obstacle_put_again_unchanged_over_the_bus_is_no_change(router, fleet):
