@@ -503,6 +503,8 @@ class Leader:
                         self._plan_wanted.clear()  # keep the current plan; try again at the next period
                     continue
             delay = self.opts.retry_s[min(failures, len(self.opts.retry_s) - 1)]
+            if isinstance(out, PlanError) and out.code == "busy" and out.retry_after_s is not None:
+                delay = min(max(out.retry_after_s, 0.2), self.opts.retry_s[-1])  # when the planner says it has room
             failures += 1
             self._wait_retry(delay)
 

@@ -85,14 +85,20 @@ def build_parser() -> argparse.ArgumentParser:
         "secure-config",
         help="print the Zenoh router config of the secure deployment (mTLS + access control by role)",
         description="Prints the router's JSON config: tls/ listeners that require client certificates signed by the CA, "
-        "and access-control rules that let each role (certificate common name) publish, subscribe, serve and ask only "
-        "what the protocol gives it. See docs/security.md.",
+        "and access-control rules that let each role of each fleet (certificate common name <role>.<fleet>) publish, "
+        "subscribe, serve and ask only what the protocol gives it, in its own fleet. See docs/security.md.",
     )
     sc.add_argument("--ca", required=True, metavar="PEM", help="CA certificate (as the router will see the path)")
     sc.add_argument("--cert", required=True, metavar="PEM", help="the router's certificate")
     sc.add_argument("--key", required=True, metavar="PEM", help="the router's private key")
     sc.add_argument("--listen", action="append", metavar="ENDPOINT", help="tls/ endpoint, repeatable (default tls/0.0.0.0:7447)")
     sc.add_argument("--followers", type=int, default=32, metavar="N", help="certificates follower-1..N are known (default 32)")
+    sc.add_argument(
+        "--fleet",
+        action="append",
+        metavar="NAME",
+        help="a fleet whose certificates (<role>.<fleet>) the router knows, repeatable (default: default)",
+    )
 
     add_role_parsers(sub)
     for level in (sub, obs):  # the nested level's defaults are applied after its parent's
@@ -126,7 +132,8 @@ def main(argv: list[str] | None = None) -> int:
         from protocol.security import router_config
 
         try:
-            cfg = router_config(args.listen or ["tls/0.0.0.0:7447"], args.ca, args.cert, args.key, args.followers)
+            fleets = tuple(args.fleet or ["default"])
+            cfg = router_config(args.listen or ["tls/0.0.0.0:7447"], args.ca, args.cert, args.key, args.followers, fleets)
         except ValueError as e:
             print(f"formation secure-config: error: {e}", file=sys.stderr)
             return 2

@@ -125,7 +125,7 @@ def add_bus_arguments(p: argparse.ArgumentParser, default_timeout_s: float = 30.
     g.add_argument("-c", "--config", metavar="ZENOH_JSON5", help=f"zenoh config file, applied first [{ENV['config']}]")
     g.add_argument("--fleet", metavar="NAME", help=f"fleet name, the key prefix (default {DEFAULT_FLEET}) [{ENV['fleet']}]")
     g.add_argument("--tls-ca", metavar="PEM", help=f"CA certificate for tls/ endpoints [{ENV['tls_ca']}]")
-    g.add_argument("--tls-cert", metavar="PEM", help=f"this process's certificate (its common name is its role) [{ENV['tls_cert']}]")
+    g.add_argument("--tls-cert", metavar="PEM", help=f"this process's certificate (common name <role>.<fleet>) [{ENV['tls_cert']}]")
     g.add_argument("--tls-key", metavar="PEM", help=f"the certificate's private key [{ENV['tls_key']}]")
     g.add_argument(
         "--connect-timeout",

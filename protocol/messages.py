@@ -23,7 +23,16 @@ MAX_FORMATIONS = 64
 MAX_STR = 4096
 MAX_COORD = 1e6  # metres; anything beyond is a lie or a unit error
 LEADER_STATES = ("idle", "planning", "executing", "holding", "reached", "failed")
-PLAN_ERROR_CODES = ("invalid_request", "unsupported_version", "infeasible_start", "infeasible_goal", "no_path", "timeout", "internal")
+PLAN_ERROR_CODES = (
+    "invalid_request",
+    "unsupported_version",
+    "infeasible_start",
+    "infeasible_goal",
+    "no_path",
+    "timeout",
+    "busy",
+    "internal",
+)
 ALGORITHMS = ("astar", "rrtstar")
 
 Vec = tuple[float, ...]
@@ -695,16 +704,22 @@ class PlanError(Message):
     request_id: str
     code: str
     message: str
+    retry_after_s: float | None = None  # with `busy`: when to ask again
 
     def to_wire(self) -> dict[str, Any]:
-        return {**self._head(), "request_id": self.request_id, "code": self.code, "message": self.message}
+        d = {**self._head(), "request_id": self.request_id, "code": self.code, "message": self.message}
+        if self.retry_after_s is not None:
+            d["retry_after_s"] = self.retry_after_s
+        return d
 
     @classmethod
     def from_wire(cls, d: dict[str, Any]) -> PlanError:
+        retry = d.get("retry_after_s")
         return cls(
             _str(d.get("request_id", ""), "request_id", max_len=128),
             _str(_get(d, "code", ""), "code", PLAN_ERROR_CODES),
             _str(_get(d, "message", ""), "message"),
+            None if retry is None else _num(retry, "retry_after_s", 0.0, 3600.0),
         )
 
 

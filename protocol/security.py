@@ -1,11 +1,17 @@
 """The secure deployment's router configuration: TLS with client certificates (mTLS) and Zenoh
 access control by certificate common name, so each role may publish, subscribe, serve and ask only
-what PROTOCOL.md gives it. Pure: it builds the JSON the router reads (`formation secure-config`
-writes it; deploy/zenohd-secure.json5 is its output for the container paths).
+what PROTOCOL.md gives it, in its own fleet only. Pure: it builds the JSON the router reads
+(`formation secure-config` writes it; deploy/zenohd-secure.json5 is its output for the container
+paths).
 
-Certificate common names: `world`, `planner`, `leader`, `recorder`, `follower-<k>` (k >= 1) and
-`tool` (an operator's command-line tools and observers: `formation obstacle`, `formation health`,
-`formation run`'s watcher). A follower may command only its own robot.
+Certificate common names are `<role>.<fleet>` (`follower-1.default`: a fleet name has no `/`, and a
+role no `.`): `world`, `planner`, `leader`, `recorder`, `follower-<k>` (k >= 1), `tool` (an
+operator's command-line tools: `formation obstacle`, `formation health`, `formation run`'s watcher),
+`operator` (a tool that may also set the mission's goal), `observer` (viewers, dashboards: may
+subscribe to and ask for everything of its fleet, publish nothing) and `bridge` (the ROS 2 bridge:
+an observer that may set the goal). Every rule names the fleet: a certificate of one fleet can do
+nothing in another on a shared router, even with a shared CA. A follower may command only its own
+robot.
 
 How Zenoh applies the rules (default deny): a message passes the router only when the sender's
 rule allows it *ingress* and the receiver's rule allows it *egress*; declarations (subscriber,
@@ -21,10 +27,15 @@ from dataclasses import dataclass
 from typing import Any
 
 from protocol.config import router_link_rx, router_link_tx
+from protocol.keys import DEFAULT_FLEET, check_chunk
 from protocol.limits import router_filters
 
-P = "formation/@v1/*"  # any fleet
-A = "@formation/v1/*"  # liveliness and health of any fleet
+ROLES = ("world", "planner", "leader", "recorder", "tool", "operator", "observer", "bridge")  # and follower-<k>
+
+
+def subject(role: str, fleet: str) -> str:
+    """A certificate's common name: `<role>.<fleet>`."""
+    return f"{role}.{check_chunk(fleet, 'fleet name')}"
 
 
 @dataclass(frozen=True)
@@ -35,9 +46,16 @@ class Access:
     ask: tuple[str, ...] = ()
 
 
-def role_access(max_followers: int) -> dict[str, Access]:
-    """subject (certificate common name) -> what it may do."""
+def role_access(max_followers: int, fleet: str = DEFAULT_FLEET) -> dict[str, Access]:
+    """role (the common name without its fleet) -> what it may do in that fleet."""
+    P = f"formation/@v1/{check_chunk(fleet, 'fleet name')}"  # the key prefix, as PROTOCOL.md writes it
+    A = f"@formation/v1/{fleet}"  # liveliness and health
     follower_sub = (f"{P}/world/obstacle_set", f"{P}/leader/reference", f"{P}/leader/status", f"{P}/world/state")
+    watch = Access(
+        subscribe=(f"{P}/**",),
+        ask=(f"{P}/world/obstacle_set", f"{P}/world/obstacles/*", f"{P}/leader/reference", f"{P}/leader/goal", f"{A}/health/**"),
+    )
+    tool = Access(publish=(f"{P}/world/obstacles/*",), subscribe=watch.subscribe, ask=(*watch.ask, f"{P}/planner/plan"))
     out = {
         "world": Access(
             publish=(f"{P}/world/state", f"{P}/world/obstacle_set", f"{P}/world/events"),
@@ -47,17 +65,16 @@ def role_access(max_followers: int) -> dict[str, Access]:
         "planner": Access(serve=(f"{P}/planner/plan",)),
         "leader": Access(
             publish=(f"{P}/agent/0/cmd", f"{P}/leader/reference", f"{P}/leader/status"),
-            subscribe=(f"{P}/world/obstacle_set", f"{P}/world/state"),
-            serve=(f"{P}/leader/reference",),
+            subscribe=(f"{P}/world/obstacle_set", f"{P}/world/state", f"{P}/leader/goal"),
+            serve=(f"{P}/leader/reference", f"{P}/leader/goal"),
             ask=(f"{P}/world/obstacle_set", f"{P}/planner/plan"),
         ),
         # it asks for the obstacle set and the reference it joined too late for (Bus.ask)
         "recorder": Access(subscribe=(f"{P}/**",), ask=(f"{P}/world/obstacle_set", f"{P}/leader/reference")),
-        "tool": Access(
-            publish=(f"{P}/world/obstacles/*",),
-            subscribe=(f"{P}/**",),
-            ask=(f"{P}/world/obstacle_set", f"{P}/world/obstacles/*", f"{P}/leader/reference", f"{P}/planner/plan", f"{A}/health/**"),
-        ),
+        "tool": tool,
+        "operator": Access(publish=(*tool.publish, f"{P}/leader/goal"), subscribe=tool.subscribe, ask=tool.ask),
+        "observer": watch,
+        "bridge": Access(publish=(f"{P}/leader/goal",), subscribe=watch.subscribe, ask=watch.ask),
     }
     for k in range(1, max_followers + 1):
         out[f"follower-{k}"] = Access(
@@ -70,8 +87,10 @@ def _role_of(subject: str) -> str:
     return "follower" if subject.startswith("follower-") else subject
 
 
-def access_control(max_followers: int = 32) -> dict[str, Any]:
-    """The `access_control` block of the router's config."""
+def access_control(max_followers: int = 32, fleets: tuple[str, ...] = (DEFAULT_FLEET,)) -> dict[str, Any]:
+    """The `access_control` block of the router's config: the rules of every role of every fleet."""
+    if not fleets or len(set(fleets)) != len(fleets):
+        raise ValueError(f"give one or more distinct fleet names, got {list(fleets)}")
     rules: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
@@ -80,32 +99,34 @@ def access_control(max_followers: int = 32) -> dict[str, Any]:
         rules.append({"id": rid, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": list(keys)})
         return rid
 
-    for subject, acc in role_access(max_followers).items():
-        role = _role_of(subject)
-        ids = []
-        if acc.publish:
-            ids.append(rule(f"{subject}/publish", ["put", "delete"], "ingress", acc.publish))
-        if acc.subscribe:
-            ids.append(rule(f"{subject}/subscribe", ["declare_subscriber"], "ingress", acc.subscribe))
-            ids.append(rule(f"{subject}/receive", ["put", "delete"], "egress", acc.subscribe))
-        if acc.serve:
-            ids.append(rule(f"{subject}/serve", ["declare_queryable", "reply"], "ingress", acc.serve))
-            ids.append(rule(f"{subject}/queried", ["query"], "egress", acc.serve))
-        if acc.ask:
-            ids.append(rule(f"{subject}/ask", ["query"], "ingress", acc.ask))
-            ids.append(rule(f"{subject}/answered", ["reply"], "egress", acc.ask))
-        if role in ("world", "planner", "leader", "follower", "recorder"):
-            # its own liveliness token and health queryable
-            ident = subject.split("-", 1)[1] if role == "follower" else "*"
-            ids.append(rule(f"{subject}/alive", ["liveliness_token"], "ingress", (f"{A}/alive/{role}/{ident}",)))
-            ids.append(rule(f"{subject}/health", ["declare_queryable", "reply"], "ingress", (f"{A}/health/{role}/{ident}",)))
-            # asked by a query on health/** (`formation health`): the query's key must fall within the rule's
-            ids.append(rule(f"{subject}/health-asked", ["query"], "egress", (f"{A}/health/**",)))
-        # everyone watches everyone's liveliness
-        ids.append(rule(f"{subject}/watch", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", (f"{A}/alive/**",)))
-        ids.append(rule(f"{subject}/watched", ["liveliness_token", "reply"], "egress", (f"{A}/alive/**",)))
-        subjects.append({"id": subject, "cert_common_names": [subject]})
-        policies.append({"id": subject, "rules": ids, "subjects": [subject]})
+    for fleet in fleets:
+        a = f"@formation/v1/{fleet}"
+        for name, acc in role_access(max_followers, fleet).items():
+            role, cn = _role_of(name), subject(name, fleet)
+            ids = []
+            if acc.publish:
+                ids.append(rule(f"{cn}/publish", ["put", "delete"], "ingress", acc.publish))
+            if acc.subscribe:
+                ids.append(rule(f"{cn}/subscribe", ["declare_subscriber"], "ingress", acc.subscribe))
+                ids.append(rule(f"{cn}/receive", ["put", "delete"], "egress", acc.subscribe))
+            if acc.serve:
+                ids.append(rule(f"{cn}/serve", ["declare_queryable", "reply"], "ingress", acc.serve))
+                ids.append(rule(f"{cn}/queried", ["query"], "egress", acc.serve))
+            if acc.ask:
+                ids.append(rule(f"{cn}/ask", ["query"], "ingress", acc.ask))
+                ids.append(rule(f"{cn}/answered", ["reply"], "egress", acc.ask))
+            if role in ("world", "planner", "leader", "follower", "recorder"):
+                # its own liveliness token and health queryable
+                ident = name.split("-", 1)[1] if role == "follower" else "*"
+                ids.append(rule(f"{cn}/alive", ["liveliness_token"], "ingress", (f"{a}/alive/{role}/{ident}",)))
+                ids.append(rule(f"{cn}/health", ["declare_queryable", "reply"], "ingress", (f"{a}/health/{role}/{ident}",)))
+                # asked by a query on health/** (`formation health`): the query's key must fall within the rule's
+                ids.append(rule(f"{cn}/health-asked", ["query"], "egress", (f"{a}/health/**",)))
+            # everyone watches its fleet's liveliness
+            ids.append(rule(f"{cn}/watch", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", (f"{a}/alive/**",)))
+            ids.append(rule(f"{cn}/watched", ["liveliness_token", "reply"], "egress", (f"{a}/alive/**",)))
+            subjects.append({"id": cn, "cert_common_names": [cn]})
+            policies.append({"id": cn, "rules": ids, "subjects": [cn]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
@@ -115,9 +136,11 @@ def tls_block(ca: str, cert: str, key: str, router: bool) -> dict[str, Any]:
     return {"root_ca_certificate": ca, f"{which}_certificate": cert, f"{which}_private_key": key, "enable_mtls": True}
 
 
-def router_config(listen: list[str], ca: str, cert: str, key: str, max_followers: int = 32) -> dict[str, Any]:
+def router_config(
+    listen: list[str], ca: str, cert: str, key: str, max_followers: int = 32, fleets: tuple[str, ...] = (DEFAULT_FLEET,)
+) -> dict[str, Any]:
     """A complete router config: TLS listeners with client certificates required, multicast
-    scouting off, and the access control of `access_control`."""
+    scouting off, every key's byte limit, and the access control of `access_control` for these fleets."""
     bad = [e for e in listen if not e.startswith("tls/")]
     if bad:
         raise ValueError(f"a secure router listens on tls/ endpoints only, got {bad}")
@@ -129,5 +152,5 @@ def router_config(listen: list[str], ca: str, cert: str, key: str, max_followers
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {"link": {"tx": router_link_tx(), "rx": router_link_rx(), "tls": tls_block(ca, cert, key, router=True)}},
         "low_pass_filter": router_filters(),
-        "access_control": access_control(max_followers),
+        "access_control": access_control(max_followers, fleets),
     }

@@ -15,7 +15,10 @@ if [ ! -f "$stamp" ]; then
   rm -f .venv/.installed-* && touch "$stamp"
 fi
 # the compiled planning kernels: loaded from numba's cache in a second, compiled the first time
-# (about a minute on 2 cores) after an install or an edit of formation/kernels
-start=$SECONDS
-.venv/bin/python -m formation.warmup
-echo "setup: kernels ready in $((SECONDS - start)) s"
+# (about a minute on 2 cores) after an install or an edit of formation/kernels. With
+# FORMATION_WARMUP=later the caller does it (scripts/test.sh: beside the linters, on the other core).
+if [ "${FORMATION_WARMUP:-now}" != later ]; then
+  start=$SECONDS
+  .venv/bin/python -m formation.warmup
+  echo "setup: kernels ready in $((SECONDS - start)) s"
+fi

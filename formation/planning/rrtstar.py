@@ -82,6 +82,9 @@ def retract(p: Array, normal: Array, order: Sequence[Formation], model: Model, w
     return None
 
 
+MAX_ITERATIONS = 1_000_000  # samples: about 100 MB of tree arrays, hours of search
+
+
 @dataclass(frozen=True)
 class RRTStarOptions:
     """eta: steer length (m); goal_bias / clutter_bias: sampling probabilities; scales: scale
@@ -137,6 +140,10 @@ class RRTStarOptions:
             raise ValueError(f"seed must be an integer in 0..{SEED_MAX}, got {self.seed!r}")
         if self.scales < 1 or self.max_iterations < 1 or self.max_parent_candidates < 1:
             raise ValueError("scales, max_iterations and max_parent_candidates must be >= 1")
+        if self.max_iterations > MAX_ITERATIONS:  # the tree's arrays are made for it at the start
+            raise ValueError(
+                f"max_iterations must be at most {MAX_ITERATIONS:,} (the tree's arrays are sized by it), got {self.max_iterations:,}"
+            )
 
 
 @dataclass

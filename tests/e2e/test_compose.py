@@ -552,8 +552,14 @@ def test_the_secure_overlay_is_valid_and_gives_every_role_its_own_certificate_ov
         role = command(base["services"][name])[0]
         cn = f"follower-{follower_id(base['services'][name])}" if role == "follower" else role
         assert env["FORMATION_CONNECT"].startswith("tls/"), name
-        assert env["FORMATION_TLS_CERT"] == f"/certs/{cn}.pem" and env["FORMATION_TLS_KEY"] == f"/certs/{cn}.key", name
-        assert env["FORMATION_TLS_CA"] == "/certs/ca.pem" and "./certs:/certs:ro" in svc["volumes"], name
+        assert (env["FORMATION_TLS_CA"], env["FORMATION_TLS_CERT"], env["FORMATION_TLS_KEY"]) == (
+            "/certs/ca.pem",
+            "/certs/cert.pem",
+            "/certs/key.pem",
+        )
+        # least privilege: its own folder of certs/ only (make-certs.sh: the CA's certificate, its certificate and key)
+        certs = [v for v in svc["volumes"] if isinstance(v, str) and v.startswith("./certs")]
+        assert certs == [f"./certs/default/{cn}:/certs:ro"], f"{name} mounts {certs}"
         # the role's command line takes these (and refuses a tls endpoint without them)
         assert parse_command([*command(base["services"][name]), "--tls-ca", "a", "--tls-cert", "b", "--tls-key", "c"])
     router = sec["services"][ROUTER]
@@ -561,5 +567,10 @@ def test_the_secure_overlay_is_valid_and_gives_every_role_its_own_certificate_ov
     mounts = {v.split(":")[1]: v.split(":")[0] for v in router["volumes"]}
     assert Path(ROOT, mounts[conf_path]).resolve() == ROOT / "deploy" / "zenohd-secure.json5"
     tls = json.loads((ROOT / "deploy" / "zenohd-secure.json5").read_text())["transport"]["link"]["tls"]
+    folders = {target: src for target, src in mounts.items() if src.startswith("./certs")}
+    assert folders == {"/etc/zenoh/certs": "./certs/router"}, f"the router mounts {folders}"
     for k in ("root_ca_certificate", "listen_certificate", "listen_private_key"):
-        assert tls[k] in mounts, f"{k} {tls[k]} is not mounted into the router"
+        assert Path(tls[k]).parent == Path("/etc/zenoh/certs"), f"{k} {tls[k]} is not in the router's certificate folder"
+    # nothing anywhere mounts the CA's key or the whole certs folder
+    every = [v for svc in sec["services"].values() for v in svc.get("volumes", []) if isinstance(v, str)]
+    assert not [v for v in every if v.split(":")[0] in ("./certs", "./certs/", "./certs/ca.key")], every

@@ -24,7 +24,8 @@ from tests.faults.netns import ROUTER_PORT, Hosts
 
 class Secure:
     """Certificates for every role (tests/faults/certs.py) and the secure router's config file
-    (protocol.security.router_config) on a free loopback port."""
+    (protocol.security.router_config) on a free loopback port, for a fleet of its own and a second
+    one (`other`) on the same router and CA: common names `<role>.<fleet>`."""
 
     def __init__(self, folder: Path, max_followers: int = 8) -> None:
         import json
@@ -33,20 +34,27 @@ class Secure:
         from tests.faults.certs import CA
 
         self.ca = CA(folder)
+        self.fleet, self.other = "flt" + uuid.uuid4().hex[:6], "oth" + uuid.uuid4().hex[:6]
         self.endpoint = f"tls/127.0.0.1:{free_port()}"
         cert, key = self.ca.issue("router", server=True)
         self.router_config = folder / "router.json5"
-        self.router_config.write_text(json.dumps(router_config([self.endpoint], str(self.ca.path), str(cert), str(key), max_followers)))
+        config = router_config([self.endpoint], str(self.ca.path), str(cert), str(key), max_followers, (self.fleet, self.other))
+        self.router_config.write_text(json.dumps(config))
         self._issued: dict[str, tuple[Path, Path]] = {}
 
-    def files(self, cn: str) -> tuple[str, str, str]:
+    def files(self, role: str, fleet: str | None = None) -> tuple[str, str, str]:
+        """(CA, certificate, key) of `role` (a process name: world, follower-2, tool, observer, ...) in
+        this fleet, or in another."""
+        from protocol.security import subject
+
+        cn = subject(role, fleet or self.fleet)
         if cn not in self._issued:
             self._issued[cn] = self.ca.issue(cn)
         cert, key = self._issued[cn]
         return str(self.ca.path), str(cert), str(key)
 
     def flags(self, name: str) -> list[str]:
-        ca, cert, key = self.files(name)  # process names are the certificates' common names
+        ca, cert, key = self.files(name)  # process names are the certificates' roles
         return ["--tls-ca", ca, "--tls-cert", cert, "--tls-key", key]
 
 
@@ -72,7 +80,7 @@ class Fleet:
         self.hosts = hosts  # each process on its own network-namespace host, or all on loopback
         self.secure = secure  # mutual TLS and access control: every process with its role's certificate
         self.endpoint = hosts.endpoint(None) if hosts else secure.endpoint if secure else f"tcp/127.0.0.1:{free_port()}"
-        self.fleet = "flt" + uuid.uuid4().hex[:6]
+        self.fleet = secure.fleet if secure is not None else "flt" + uuid.uuid4().hex[:6]
         self.rrd = tmp / f"{self.fleet}.rrd"
         self.speed = speed
         self.state_file = tmp / f"{self.fleet}-world.msgpack" if world_state else None

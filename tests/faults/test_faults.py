@@ -115,12 +115,43 @@ def _goal_without_collision(fleet: Fleet, timeout: float = 150) -> None:
     assert fleet.min_pair_distance() >= d_s - 1e-6, f"closest pair {fleet.min_pair_distance():.3f} m < d_s {d_s}"
 
 
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is pid, from /proc (the spawned workers, and their resource tracker)."""
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat", encoding="ascii", errors="replace") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid and fields[0] != "Z":
+                out.append(int(d))
+    return out
+
+
+def _running(pid: int) -> bool:
+    """Whether pid exists and is not a zombie."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii", errors="replace") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def test_planner_killed_the_leader_keeps_its_plan_retries_and_replans_when_a_planner_is_back(fleet: Fleet) -> None:
     obs = fleet.start_all()
     obs.wait_for(_executing_at(3), 90, "the leader under way")
     plan = obs.seen.references[-1].plan_id
+    workers = _children(fleet.procs["planner"].pid)
+    assert len(workers) >= 2, f"the planner's worker processes: {workers}"
     fleet.kill("planner")
     obs.wait_for(lambda s: ("planner", "0") in fleet.lost, 5, "the planner's token to go")
+    # its worker processes do not outlive it (each checks its parent every second)
+    end = time.monotonic() + 10.0
+    while (alive := [pid for pid in workers if _running(pid)]) and time.monotonic() < end:
+        obs.bus.stop.wait(0.1)
+    assert not alive, f"the killed planner's workers {alive} live on"
     wp = obs.seen.statuses[-1].waypoint
     obs.wait_for(_executing_at(wp + 3), 30, "the leader to keep executing without a planner")
     assert obs.seen.statuses[-1].plan_id == plan

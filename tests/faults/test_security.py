@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import subprocess
 import threading
@@ -37,24 +38,37 @@ def _client(fleet: Fleet, tls: tuple[str, str, str] | None, timeout_s: float = 3
 
 
 def test_the_committed_secure_router_config_is_what_formation_secure_config_prints() -> None:
-    want = router_config(["tls/0.0.0.0:7447"], "/etc/zenoh/certs/ca.pem", "/etc/zenoh/certs/router.pem", "/etc/zenoh/certs/router.key", 8)
+    want = router_config(["tls/0.0.0.0:7447"], "/etc/zenoh/certs/ca.pem", "/etc/zenoh/certs/cert.pem", "/etc/zenoh/certs/key.pem", 8)
     assert json.loads((ROOT / "deploy" / "zenohd-secure.json5").read_text()) == want
 
 
-def test_access_control_denies_by_default_and_lets_a_follower_command_only_its_own_robot() -> None:
-    acl = access_control(3)
+def test_access_control_denies_by_default_and_lets_a_follower_command_only_its_own_robot_of_its_own_fleet() -> None:
+    acl = access_control(3, ("default", "blue"))
     assert acl["default_permission"] == "deny" and acl["enabled"]
     rules = {r["id"]: r for r in acl["rules"]}
-    assert rules["follower-2/publish"]["key_exprs"] == ["formation/@v1/*/agent/2/cmd"]
-    assert not any(k.endswith("leader/reference") for k in rules["follower-2/publish"]["key_exprs"])
+    assert rules["follower-2.default/publish"]["key_exprs"] == ["formation/@v1/default/agent/2/cmd"]
+    assert rules["follower-2.blue/publish"]["key_exprs"] == ["formation/@v1/blue/agent/2/cmd"]
+    assert not any(k.endswith("leader/reference") for k in rules["follower-2.default/publish"]["key_exprs"])
+    # every rule names its fleet: no wildcard over fleets, and a subject's keys are its own fleet's
+    for rid, r in rules.items():
+        fleet = rid.split("/")[0].split(".", 1)[1]
+        assert all(k.startswith((f"formation/@v1/{fleet}/", f"@formation/v1/{fleet}/")) for k in r["key_exprs"]), (rid, r["key_exprs"])
     published = {k for rid, r in rules.items() if rid.endswith("/publish") for k in r["key_exprs"]}
     owners = {k: [rid.split("/")[0] for rid, r in rules.items() if rid.endswith("/publish") and k in r["key_exprs"]] for k in published}
-    assert owners["formation/@v1/*/world/state"] == ["world"] and owners["formation/@v1/*/leader/reference"] == ["leader"]
-    assert [rid for rid, r in rules.items() if rid.endswith("/serve") and "formation/@v1/*/planner/plan" in r["key_exprs"]] == [
-        "planner/serve"
+    assert owners["formation/@v1/default/world/state"] == ["world.default"]
+    assert owners["formation/@v1/default/leader/reference"] == ["leader.default"]
+    assert sorted(owners["formation/@v1/default/leader/goal"]) == ["bridge.default", "operator.default"]
+    assert [rid for rid, r in rules.items() if rid.endswith("/serve") and "formation/@v1/default/planner/plan" in r["key_exprs"]] == [
+        "planner.default/serve"
     ]
+    # the observer: everything to read, nothing to say
+    observer = {rid.split("/")[1] for rid in rules if rid.startswith("observer.default/")}
+    assert {"subscribe", "ask"} <= observer and not observer & {"publish", "serve", "alive", "health"}, observer
+    assert {s["id"] for s in acl["subjects"]} >= {"observer.default", "observer.blue", "follower-3.blue", "tool.default"}
     with pytest.raises(ValueError, match="tls/ endpoints only"):
         router_config(["tcp/0.0.0.0:7447"], "a", "b", "c")
+    with pytest.raises(ValueError, match="fleet name"):
+        access_control(3, ("a/b",))
 
 
 def test_only_certified_roles_join_and_no_role_can_fake_another(tmp_path: Path) -> None:
@@ -74,12 +88,30 @@ def test_only_certified_roles_join_and_no_role_can_fake_another(tmp_path: Path) 
         with pytest.raises(BusError):
             _client(fleet, (str(secure.ca.path), str(rogue_cert), str(rogue_key)))
 
+        # an observer's certificate: it reads everything and can say nothing. Its obstacle put and
+        # reference put are refused; its get of the obstacle set is answered (the world applies
+        # what it received before answering, so the answer would hold the obstacle had it passed)
+        n = fleet.sc.n
+        wp = RefWaypoint((4.0, 20.0), "circle", tuple((0.0, float(i)) for i in range(n)))
+        with _client(fleet, secure.files("observer"), timeout_s=10.0) as observer:
+            put_blocking(observer, k.reference, Reference("observer-plan", 0, tuple(range(n)), (wp,)))
+            put_blocking(observer, k.obstacle("observed"), Obstacle("observed", (12.0, 20.0, 1.0), (1.0, 1.0, 2.0)))
+            seen = observer.get_one(k.obstacle_set, ObstacleSet, timeout_s=5.0)
+            assert seen is not None and all(o.id != "observed" for o in seen.obstacles), "the observer's get, or its obstacle got in"
+            sets_before = len(obs.seen.obstacle_sets)
+            # the world's next set reaches the operator after anything the router forwarded before it
+            obs.wait_for(lambda s: len(s.obstacle_sets) > sets_before, 5, "the world's next obstacle set")
+        # a certificate of another fleet on the same router and CA: nothing it sends gets into this fleet
+        with _client(fleet, secure.files("follower-1", secure.other), timeout_s=10.0) as stranger:
+            put_blocking(stranger, k.cmd(1), VelocityCommand(1, 0, (1.0, 0.0), "other-fleet"))
+            put_blocking(stranger, k.obstacle("stranger"), Obstacle("stranger", (12.0, 20.0, 1.0), (1.0, 1.0, 2.0)))
+            assert stranger.get_one(k.obstacle_set, ObstacleSet, timeout_s=3.0) is None, "another fleet's certificate was answered"
+
         # a follower's certificate: it joins, but cannot speak for the leader, the world, the
-        # operator or another follower, nor answer plan requests
+        # operator or another follower, nor answer plan requests (the barrier at its end comes after
+        # the stranger's puts too)
         asked: list[Any] = []
         with _client(fleet, secure.files("follower-2"), timeout_s=10.0) as liar:
-            n = fleet.sc.n
-            wp = RefWaypoint((4.0, 20.0), "circle", tuple((0.0, float(i)) for i in range(n)))
             # every put blocks rather than drops for a slow receiver: what the router let through
             # would arrive, so what does not arrive was refused
             put_blocking(liar, k.reference, Reference("fake-plan", 0, tuple(range(n)), (wp,)))
@@ -123,7 +155,9 @@ def test_only_certified_roles_join_and_no_role_can_fake_another(tmp_path: Path) 
         assert not asked and not served.is_set(), "a follower's queryable was asked for plans"
         assert "fake-plan" not in {r.plan_id for r in obs.seen.references}
         assert (1, "impostor") not in obs.seen.cmd_plan_ids, "a follower commanded another robot"
-        assert all(all(o.id != "fake" for o in s.obstacles) for s in obs.seen.obstacle_sets)
+        assert (1, "other-fleet") not in obs.seen.cmd_plan_ids, "another fleet's follower commanded this fleet's robot"
+        assert "observer-plan" not in {r.plan_id for r in obs.seen.references}, "the observer put a reference"
+        assert all(all(o.id not in ("fake", "observed", "stranger") for o in s.obstacles) for s in obs.seen.obstacle_sets)
         assert all(t < 999_999.0 for t, _x in obs.seen.states), "a fake world state got through"
         assert {r.plan_id for r in obs.seen.references} >= plans
 
@@ -137,17 +171,32 @@ def test_the_make_certs_script_makes_certificates_the_secure_router_accepts(tmp_
     if shutil.which("openssl") is None:
         pytest.skip("openssl is not installed (scripts/make-certs.sh needs it)")
     d = tmp_path / "certs"
-    out = subprocess.run(["bash", str(ROOT / "scripts" / "make-certs.sh"), str(d), "2"], capture_output=True, text=True, timeout=120)
+    env = {k: v for k, v in os.environ.items() if k != "FORMATION_FLEET"}
+    out = subprocess.run(
+        ["bash", str(ROOT / "scripts" / "make-certs.sh"), str(d), "2"], capture_output=True, text=True, timeout=120, env=env
+    )
     assert out.returncode == 0, out.stderr
-    assert {p.name for p in d.glob("*.pem")} >= {"ca.pem", "router.pem", "world.pem", "tool.pem", "follower-1.pem", "follower-2.pem"}
+    # a folder per service with the CA's certificate, its own certificate and key; the CA's key apart
+    roles = {"world", "planner", "leader", "recorder", "tool", "operator", "observer", "bridge", "follower-1", "follower-2"}
+    assert {p.name for p in (d / "default").iterdir()} == roles
+    for folder in [d / "router", *(d / "default" / r for r in roles)]:
+        assert {p.name for p in folder.iterdir()} == {"ca.pem", "cert.pem", "key.pem"}, folder
+        assert (folder / "key.pem").stat().st_mode & 0o077 == 0, f"{folder}/key.pem is readable by others"
+    assert (d / "ca.key").is_file() and not list(d.glob("*/**/ca.key"))
+    cn = subprocess.run(
+        ["openssl", "x509", "-in", str(d / "default" / "follower-2" / "cert.pem"), "-noout", "-subject"], capture_output=True, text=True
+    )
+    assert "follower-2.default" in cn.stdout, cn.stdout
     ep = f"tls/127.0.0.1:{free_port()}"
     cfg = tmp_path / "router.json5"
-    cfg.write_text(json.dumps(router_config([ep], str(d / "ca.pem"), str(d / "router.pem"), str(d / "router.key"), 2)))
+    r = d / "router"
+    cfg.write_text(json.dumps(router_config([ep], str(r / "ca.pem"), str(r / "cert.pem"), str(r / "key.pem"), 2)))
+    w, t = d / "default" / "world", d / "default" / "tool"
     with zenoh.open(zenoh_config(BusOptions(mode="router", config_file=str(cfg)))):
-        opts = BusOptions(connect=(ep,), connect_timeout_s=5.0, tls=(str(d / "ca.pem"), str(d / "world.pem"), str(d / "world.key")))
+        opts = BusOptions(connect=(ep,), connect_timeout_s=5.0, tls=(str(w / "ca.pem"), str(w / "cert.pem"), str(w / "key.pem")))
         with (
             Bus(opts, "world") as world,
-            Bus(dataclasses.replace(opts, tls=(str(d / "ca.pem"), str(d / "tool.pem"), str(d / "tool.key"))), "tool") as tool,
+            Bus(dataclasses.replace(opts, tls=(str(t / "ca.pem"), str(t / "cert.pem"), str(t / "key.pem"))), "tool") as tool,
         ):
             # the world's Health was declared a moment ago: a get before the router knew of it finds
             # nothing (Bus.wait_queryable is no help here: behind this router's access control the

@@ -124,9 +124,91 @@ def test_what_v1_cannot_mean_is_refused_not_guessed_and_the_error_names_the_requ
     assert isinstance(out, PlanError) and says in out.message and out.request_id == "odd-1", out
 
 
-def test_requests_are_served_concurrently_and_a_quick_one_is_not_stuck_behind_a_slow_one(router, fleet, service):
-    slow = request_for("narrow_passage", "slow")
-    quick = [request_for("open_field", f"quick-{i}") for i in range(3)]
+def greedy(rid: str, seconds: float = 30.0) -> bytes:
+    """A request that plans for `seconds` (RRT* refining until its time limit)."""
+    raw = request_for("narrow_passage", rid, algorithm="rrtstar", time_limit_s=seconds).to_wire()
+    raw["planner_options"] = {**raw["planner_options"], "stop_at_first": 0.0, "refine_s": seconds, "max_iterations": 1e6}
+    return msgpack.packb(raw)
+
+
+def in_background(bus: Bus, payload: bytes, out: dict[str, tuple[float, PlanReply | PlanError]], name: str) -> threading.Thread:
+    def run() -> None:
+        replies = list(bus.session.get(bus.keys.plan, payload=payload, timeout=90.0))
+        if replies:  # none when the test ends first and its session closes
+            r = replies[0]
+            got = decode_as(r.ok.payload.to_bytes(), PlanReply) if r.ok is not None else decode_as(r.err.payload.to_bytes(), PlanError)
+            out[name] = (time.monotonic(), got)
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    return th
+
+
+def until(pred, what: str, timeout: float = 20.0) -> None:
+    end = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < end, f"timed out waiting for {what}"
+        threading.Event().wait(0.01)
+
+
+def test_the_leader_is_served_ahead_of_greedy_clients_who_are_capped_and_superseded(router, fleet, service):
+    """Three greedy clients each ask for two 30 s plans (a third is refused busy, with when to ask
+    again); they share one of the two workers, so the leader's plan is answered in its usual time
+    plus one second at most; the leader's newer request supersedes its older one at once."""
+    leader = f"{fleet}-00000001"
+    with asking(router, fleet) as bus:
+        t = time.monotonic()
+        usual = ask(bus, encode(request_for("narrow_passage", f"{leader}-1")))
+        usual_s = time.monotonic() - t
+        assert isinstance(usual, PlanReply), usual
+        answers: dict[str, tuple[float, PlanReply | PlanError]] = {}
+        threads = [in_background(bus, greedy(f"greedy{c}-{k}"), answers, f"greedy{c}-{k}") for c in "abc" for k in (1, 2)]
+        until(lambda: service.in_flight == 6, "six greedy requests in the service")
+        third = ask(bus, greedy("greedya-3"))
+        assert isinstance(third, PlanError) and third.code == "busy" and third.retry_after_s is not None and third.retry_after_s >= 0.5, (
+            third
+        )
+        assert "client 'greedya' has 2 requests" in third.message, third.message
+        t = time.monotonic()
+        mine = ask(bus, encode(request_for("narrow_passage", f"{leader}-2")))
+        took = time.monotonic() - t
+        print(f"the leader's plan: {usual_s:.2f} s alone, {took:.2f} s beside three greedy clients")
+        assert isinstance(mine, PlanReply), mine
+        assert took <= usual_s + 1.0, f"the leader waited {took:.2f} s beside greedy clients, {usual_s:.2f} s alone"
+        # the leader asks anew while a long request of its own plans: that one is answered at once, superseded
+        threads.append(in_background(bus, greedy(f"{leader}-3"), answers, "leader-3"))
+        until(lambda: any(j.req.request_id == f"{leader}-3" for j in service._running), "the leader's long request planning")
+        t = time.monotonic()
+        newer = ask(bus, encode(request_for("narrow_passage", f"{leader}-4")))
+        assert isinstance(newer, PlanReply), newer
+        until(lambda: "leader-3" in answers, "the superseded request answered", 15.0)
+        at, out = answers["leader-3"]
+        assert (
+            isinstance(out, PlanError) and out.code == "timeout" and f"superseded by the leader's newer request {leader}-4" in out.message
+        )
+        assert at - t < 10.0, f"the superseded request was answered {at - t:.1f} s after the newer one came"
+    # the rest run on until the service closes (the fixture), which stops their searches
+
+
+def test_a_tree_larger_than_the_limit_is_refused_not_allocated(router, fleet, service):
+    raw = request_for("narrow_passage", "huge-1", algorithm="rrtstar").to_wire()
+    raw["planner_options"] = {**raw["planner_options"], "max_iterations": 1e9}
+    with asking(router, fleet) as bus:
+        out = ask(bus, msgpack.packb(raw))
+    assert isinstance(out, PlanError) and out.code == "invalid_request" and "max_iterations must be at most" in out.message, out
+
+
+def test_a_request_that_waited_out_its_time_limit_is_answered_without_planning():
+    from planner_service.service import solve
+
+    req = request_for("open_field", "late-1")
+    out = solve(req, received=time.monotonic() - req.time_limit_s - 1.0)
+    assert isinstance(out, PlanError) and out.code == "timeout" and "waited" in out.message, out
+
+
+def test_a_quick_request_of_the_leader_is_not_stuck_behind_a_slow_one_of_another_client(router, fleet, service):
+    slow = request_for("narrow_passage", "slow-1")
+    quick = request_for("open_field", f"{fleet}-00000002-1")
     answered: dict[str, float] = {}
     lock = threading.Lock()
     with asking(router, fleet) as bus:
@@ -139,18 +221,14 @@ def test_requests_are_served_concurrently_and_a_quick_one_is_not_stuck_behind_a_
 
         threads = [threading.Thread(target=run, args=(slow,))]
         threads[0].start()
-        deadline = time.monotonic() + 20
-        while service.in_flight == 0 and time.monotonic() < deadline:  # until the slow request is being planned
-            threading.Event().wait(0.01)
-        assert service.in_flight == 1
-        threads += [threading.Thread(target=run, args=(q,)) for q in quick]
-        for t in threads[1:]:
-            t.start()
+        until(lambda: service.in_flight == 1, "the slow request being planned")
+        threads.append(threading.Thread(target=run, args=(quick,)))
+        threads[1].start()
         for t in threads:
             t.join(timeout=100)
-    assert set(answered) == {"slow", "quick-0", "quick-1", "quick-2"}
-    assert service.served == 4
-    assert min(answered[q.request_id] for q in quick) < answered["slow"]
+    assert set(answered) == {"slow-1", quick.request_id}
+    assert service.served == 2
+    assert answered[quick.request_id] < answered["slow-1"]
 
 
 def test_a_request_answered_without_a_plan_is_kept_for_replay(router, fleet, tmp_path):
