@@ -186,8 +186,9 @@ class PlannerService:
         except Exception as e:  # a bug must still answer the caller
             log.exception("decoding a plan request failed")
             return self._error(query, PlanError("", "internal", f"planner failed to decode the request: {type(e).__name__}: {e}"))
-        client = client_of(req.request_id)
         leader = self.bus.keys.leaders_request(req.request_id)
+        # the fleet's leader is one client whatever its incarnation: a restarted leader's request supersedes its predecessor's
+        client = f"the leader of {self.bus.keys.fleet}" if leader else client_of(req.request_id)
         dropped: list[_Job] = []
         with self._lock:
             # the leader's older requests: a newer one replaces them (it asks anew for the team as it stands now)
