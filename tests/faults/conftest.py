@@ -23,8 +23,8 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) ->
 def fleet(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Fleet]:
     """The paper's scenario, every role its own process (started by the test), torn down after.
     When the test fails, the end of every process's log is printed (CI shows it with the failure)."""
-    mark = request.node.get_closest_marker("fleet_speed")  # @pytest.mark.fleet_speed(X): the world's speed
-    f = Fleet("narrow_passage", tmp_path, speed=float(mark.args[0]) if mark else 2.0)
+    mark = request.node.get_closest_marker("fleet_speed")  # @pytest.mark.fleet_speed(X): the world's speed (default 3x real time)
+    f = Fleet("narrow_passage", tmp_path, speed=float(mark.args[0]) if mark else 3.0)
     yield f
     rep = getattr(request.node, "rep_call", None)
     if rep is not None and rep.failed:
