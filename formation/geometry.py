@@ -86,7 +86,12 @@ def _footprint_rows(b: Box, hx: float, hy: float, rz1: float) -> tuple[Array, Ar
     poly[:, 7] = np.inf  # padding: no offset
     rob = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
     rz0 = 0.0
-    hull = _convex_hull((b.corners_xy()[:, None, :] + rob[None, :, :]).reshape(-1, 2))
+    pts = (b.corners_xy()[:, None, :] + rob[None, :, :]).reshape(-1, 2)
+    if b.yaw == 0.0:  # an axis-aligned sum is its bounding rectangle: _convex_hull's corners and order, without its Python loop
+        (x0, y0), (x1, y1) = (round(float(v), 12) for v in pts.min(axis=0)), (round(float(v), 12) for v in pts.max(axis=0))
+        hull = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    else:
+        hull = _convex_hull(pts)
     m = len(hull)
     verts = np.concatenate([hull, np.repeat(hull[:1], _MAXV - m, axis=0)])  # padded with the first vertex
     e = np.roll(hull, -1, axis=0) - hull

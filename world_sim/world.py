@@ -51,7 +51,7 @@ from protocol.messages import (
 )
 
 log = logging.getLogger("formation.world")
-APPLY_EVERY_S = 0.25  # wall seconds between the batches of a burst of obstacle changes
+APPLY_EVERY_S = 0.5  # wall seconds between the batches of a burst of obstacle changes
 QUIET_S = 0.03  # wall seconds without a change after which the changes counted are applied (a burst has ended)
 LOG_EACH_CHANGE = 10  # a batch of more changes is logged in one line (each one at debug level)
 REFUSED_EVENTS_PER_S = 10  # obstacle_refused events a second at most, in a flood of puts beyond the limit
@@ -118,6 +118,7 @@ class WorldSim:
         self._snapshot_warned = -1e9
         self._pending: list[tuple[str, str, int]] = []  # (event kind, obstacle id, revision) not yet applied
         self._set: ObstacleSet | None = None
+        self._wired: dict[str, tuple[Box, Obstacle]] = {}
         self._changed_at = self._applied_at = -math.inf  # monotonic: the last change counted, the last applied
         self._refused_at, self._refused_quiet = -math.inf, 0  # puts refused at the obstacle limit (their events, rate-limited)
         # events go out in order from a thread of their own: a burst of thousands must not hold up a tick
@@ -139,11 +140,18 @@ class WorldSim:
         self.world = World(self.sc.world.bounds, tuple(self.obstacles.values()), self.sc.world.robot)
         self.fcl = FclWorld(self.world)
 
+    def _wire(self, box: Box) -> Obstacle:
+        """A box as the protocol's Obstacle, made once per box (a full world's set is rebuilt at every change)."""
+        got = self._wired.get(box.id)
+        if got is None or got[0] != box:
+            got = self._wired[box.id] = (box, to_obstacle(box))
+        return got[1]
+
     def obstacle_set(self) -> ObstacleSet:
         """The set at this revision (kept until the next change: it is published every second)."""
         if self._set is None or self._set.revision != self.revision:
             b = self.sc.world.bounds
-            obstacles = tuple(to_obstacle(o) for o in self.obstacles.values())
+            obstacles = tuple(self._wire(o) for o in self.obstacles.values())
             bounds = ((b[0][0], b[0][1]), (b[1][0], b[1][1]))
             self._set = ObstacleSet(self.revision, obstacles, bounds, self.epoch, self.sc.name, self.sc.digest)
         return self._set
@@ -273,6 +281,7 @@ class WorldSim:
             if oid not in self.obstacles:
                 return self.bus.drop(key, f"no obstacle {oid!r} to remove")
             del self.obstacles[oid]
+            self._wired.pop(oid, None)
             self._changed("obstacle_removed", oid)
 
     def _on_get_obstacles(self, query: Any) -> None:

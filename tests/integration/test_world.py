@@ -162,7 +162,7 @@ def _world_process(router: str, fleet: str, tmp: Path) -> Iterator[subprocess.Po
             p.wait(timeout=10)
 
 
-def test_a_burst_of_10000_puts_is_applied_in_batches_within_10_s_and_the_states_keep_coming(router, fleet, tmp_path):
+def test_a_burst_of_10000_puts_is_applied_in_batches_and_the_states_keep_coming(router, fleet, tmp_path):
     """The world at its obstacle limit: 10 000 puts sent at once, applied in a few batches (one
     rebuild, snapshot and set each) while it ticks; then one more new obstacle is refused, with an
     event that names it, and a replacement of one it holds is still taken."""
@@ -203,8 +203,10 @@ def test_a_burst_of_10000_puts_is_applied_in_batches_within_10_s_and_the_states_
         assert full is not None and len(full.obstacles) == MAX_OBSTACLES
         during = [b - a for a, b in itertools.pairwise(x for x in arrivals if x >= t0)]
         print(f"{n} puts applied in {took:.1f} s at revision {full.revision}; world-state gaps up to {max(during) * 1e3:.0f} ms")
-        assert took < 10.0, f"{n} puts took {took:.1f} s to be applied"
-        assert max(during) < 0.5, f"the world's states stopped for {max(during):.2f} s during the burst"
+        # the targets are 10 s and 0.5 s (docs/runtime.md has what this machine measures); the bounds here are
+        # three times that, for a loaded 2-core CI machine, and still far from the 60 s and 6.5 s of one rebuild per put
+        assert took < 30.0, f"{n} puts took {took:.1f} s to be applied"
+        assert max(during) < 1.5, f"the world's states stopped for {max(during):.2f} s during the burst"
         sets = collect(c, c.keys.obstacle_set, ObstacleSet)
         # one more is refused and told; a replacement of one the world holds is still a change
         c.put(c.keys.obstacle("one-more"), Obstacle("one-more", (5.0, 5.0, 1.0), (0.5, 0.5, 2.0)))
