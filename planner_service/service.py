@@ -197,11 +197,12 @@ class PlannerService:
                     job.superseded = req.request_id
                     if job in self._queued:
                         self._queued.remove(job)
+                        self.in_flight -= 1
                         dropped.append(job)
                     elif job.slot >= 0:
                         self._flags[job.slot] = 1
             mine = sum(1 for j in [*self._queued, *self._running] if j.client == client and not j.superseded)
-            full = self.in_flight - len(dropped) >= self.max_in_flight
+            full = self.in_flight >= self.max_in_flight
             if (mine >= self.per_client and not leader) or full:
                 why = (
                     f"{self.in_flight} requests in the service (limit {self.max_in_flight})"
@@ -215,7 +216,6 @@ class PlannerService:
                 self._queued.append(_Job(query, req, received, client, leader, self._seq))
                 self.in_flight += 1
                 self._ready.notify_all()
-            self.in_flight -= len(dropped)
         for job in dropped:
             self._error(
                 job.query, PlanError(job.req.request_id, "timeout", f"superseded by the newer request {job.superseded} of the same client")

@@ -96,7 +96,9 @@ class VelocityCommand(Head, total=False):
     plan_id: str | None
 
 
-class RefWaypoint(TypedDict, total=False):
+class Waypoint(TypedDict, total=False):
+    """A waypoint of a Reference or a PlanReply (the same fields)."""
+
     leader: Vec | None
     formation: str | None
     offsets: Pairs | None
@@ -108,7 +110,7 @@ class Reference(Head, total=False):
     plan_id: str | None
     obstacle_revision: int | None
     agents: Ids | None
-    waypoints: Annotated[list[RefWaypoint], Meta(max_length=MAX_WAYPOINTS)] | None
+    waypoints: Annotated[list[Waypoint], Meta(max_length=MAX_WAYPOINTS)] | None
     plan_time_s: float | None
 
 
@@ -152,19 +154,11 @@ class PlanRequest(Head, total=False):
     t: float | None
 
 
-class PlanWaypoint(TypedDict, total=False):
-    leader: Vec | None
-    formation: str | None
-    scale: float | None
-    offsets: Pairs | None
-    followers: Pairs | None
-
-
 class PlanReply(Head, total=False):
     request_id: str | None
     status: str | None
     algorithm: str | None
-    waypoints: Annotated[list[PlanWaypoint], Meta(max_length=MAX_WAYPOINTS)] | None
+    waypoints: Annotated[list[Waypoint], Meta(max_length=MAX_WAYPOINTS)] | None
     cost: Numbers | None
     stats: Annotated[dict[str, float | None], Meta(max_length=64)] | None
 

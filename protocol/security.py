@@ -30,8 +30,6 @@ from protocol.config import router_link_rx, router_link_tx
 from protocol.keys import DEFAULT_FLEET, check_chunk
 from protocol.limits import router_filters
 
-ROLES = ("world", "planner", "leader", "recorder", "tool", "operator", "observer", "bridge")  # and follower-<k>
-
 
 def subject(role: str, fleet: str) -> str:
     """A certificate's common name: `<role>.<fleet>`."""

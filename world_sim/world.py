@@ -263,15 +263,15 @@ class WorldSim:
         """A new obstacle beyond the limit (under the lock): counted and logged as a dropped put, and
         told in an `obstacle_refused` event naming it (at most REFUSED_EVENTS_PER_S a second; the
         next one counts the ones not told)."""
-        why = f"obstacle {oid!r} refused: the world holds {len(self.obstacles):,} obstacles, the limit; remove some first"
-        self.bus.drop(key, why)
+        why = f"the world holds {len(self.obstacles):,} obstacles, the limit; remove some first"
+        self.bus.drop(key, f"obstacle {oid!r} refused: {why}")
         now = time.monotonic()
         if now - self._refused_at < 1.0 / REFUSED_EVENTS_PER_S:
             self._refused_quiet += 1
             return
         more = f" ({self._refused_quiet} more refused since the last such event)" if self._refused_quiet else ""
         self._refused_at, self._refused_quiet = now, 0
-        self.event("obstacle_refused", (), f"{oid}: {why.split(': ', 1)[1]}{more}")
+        self.event("obstacle_refused", (), f"{oid}: {why}{more}")
 
     def _on_obstacle_delete(self, key: str) -> None:
         oid = self.bus.keys.parse_obstacle(key)
